@@ -1,0 +1,185 @@
+"""The `softnav` command. Thin: it parses, then calls a module that does the work."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from softnav._configbase import ConfigError
+from softnav.config import Config, load_config
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, pretty_exceptions_enable=False)
+
+Preset = Annotated[str, typer.Option("--preset", help="Preset name (micro, tiny, paper) or a YAML file.")]
+Seed = Annotated[int, typer.Option("--seed", help="Seed for scenes, episodes, sampling and numbers.")]
+Sets = Annotated[list[str] | None, typer.Option("--set", help="Override a config value: --set sim.width=180.")]
+DataDir = Annotated[
+    Path | None,
+    typer.Option(
+        "--data-dir",
+        help="Where the embedded benchmark lives; generated there on first use. "
+        "Default: data/benchmark-seed<SEED>-<config digest> under the current directory.",
+    ),
+]
+
+
+def _config(preset: str, sets: list[str] | None, seed: int) -> Config:
+    try:
+        return load_config(preset, sets or [], seed=seed)
+    except ConfigError as err:
+        _fail(str(err))
+        raise  # unreachable
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(2)
+
+
+def _data_dir(cfg: Config, data_dir: Path | None) -> Path:
+    from softnav.sim.benchmark import default_data_dir
+
+    return data_dir if data_dir is not None else default_data_dir(cfg)
+
+
+@app.command()
+def generate(preset: Preset = "tiny", seed: Seed = 0, sets: Sets = None, data_dir: DataDir = None) -> None:
+    """Generate the embedded benchmark (homes and OVON-layout episodes for every split)."""
+    from softnav.sim.benchmark import ensure_benchmark
+
+    cfg = _config(preset, sets, seed)
+    path = ensure_benchmark(_data_dir(cfg, data_dir), cfg, progress=True)
+    typer.echo(f"benchmark ready at {path}")
+
+
+@app.command("eval")
+def eval_command(
+    agent: Annotated[str, typer.Option("--agent", help="Agent to evaluate (see `softnav agents`).")],
+    split: Annotated[
+        str, typer.Option("--split", help="train, val_seen, val_seen_synonyms or val_unseen.")
+    ] = "val_seen",
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", help="How many episodes (default: the preset's).")
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Results file (JSON lines); resumed if it exists.")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", help="Processes (default: the preset's).")] = None,
+    checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="Directory of a trained agent.")] = None,
+    figures: Annotated[Path | None, typer.Option("--figures", help="Write top-down episode PNGs here.")] = None,
+    n_figures: Annotated[int, typer.Option("--n-figures", help="How many episodes to draw.")] = 5,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Evaluate an agent on a split; print SR / SPL / SoftSPL. Killed and rerun, it resumes."""
+    from softnav.evaluate.agents import AgentError
+    from softnav.evaluate.evaluation import evaluate
+    from softnav.evaluate.tables import summarize, summary_table
+
+    cfg = _config(preset, sets, seed)
+    out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
+    try:
+        report, lines = evaluate(
+            cfg,
+            preset,
+            sets or [],
+            _data_dir(cfg, data_dir),
+            split,
+            agent,
+            episodes if episodes is not None else cfg.eval.episodes_per_split,
+            out,
+            workers if workers is not None else cfg.eval.workers,
+            checkpoint=checkpoint,
+            figures_dir=figures,
+            n_figures=n_figures if figures else 0,
+        )
+    except (AgentError, ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(summary_table(summarize(lines), fmt="text"))
+    typer.echo(f"{len(lines)} episodes in {out} ({report.already_done} resumed, {report.ran} run now)")
+
+
+@app.command()
+def agents() -> None:
+    """List the agents `softnav eval` knows."""
+    from softnav.evaluate.agents import AGENTS, NEEDS_CHECKPOINT
+
+    for name in AGENTS:
+        typer.echo(f"{name}{'  (needs --checkpoint)' if name in NEEDS_CHECKPOINT else ''}")
+
+
+@app.command()
+def table(
+    files: Annotated[list[Path], typer.Argument(help="Results files (JSON lines).")],
+    markdown: Annotated[bool, typer.Option("--markdown", help="Markdown instead of plain text.")] = False,
+) -> None:
+    """SR / SPL / SoftSPL per agent and split, recomputed from result lines."""
+    from softnav.evaluate.results import ResultsFileError, read_results
+    from softnav.evaluate.tables import summarize, summary_table
+
+    try:
+        lines = [line for path in files for line in read_results(path)]
+    except (ResultsFileError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(summary_table(summarize(lines), fmt="markdown" if markdown else "text"))
+
+
+@app.command()
+def compare(
+    a: Annotated[Path, typer.Argument(help="Results of run A (JSON lines).")],
+    b: Annotated[Path, typer.Argument(help="Results of run B (JSON lines).")],
+    resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
+    seed: Seed = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON with keys sr and spl.")] = False,
+) -> None:
+    """Paired bootstrap of B - A on SR and SPL, paired by episode_id."""
+    from softnav.evaluate.results import ResultsFileError
+    from softnav.evaluate.stats import PairingError, compare_files
+    from softnav.evaluate.tables import comparison_table
+
+    try:
+        comparison = compare_files(a, b, resamples=resamples, seed=seed)
+    except (PairingError, ResultsFileError, FileNotFoundError, ValueError) as err:
+        _fail(str(err))
+        return
+    if as_json:
+        typer.echo(json.dumps(comparison.to_json(), indent=2))
+    else:
+        typer.echo(comparison_table(comparison, fmt="text"))
+
+
+@app.command("show-home")
+def show_home(
+    out: Annotated[Path, typer.Option("--out", help="Directory for the pictures and the GLB.")] = Path("home"),
+    split: Annotated[str, typer.Option("--split")] = "val_seen",
+    index: Annotated[int, typer.Option("--index", help="Which episode of the split to show.")] = 0,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Render an episode's first RGB frame, its depth, a top-down map and the home as GLB."""
+    from softnav.sim.showcase import show_episode
+
+    cfg = _config(preset, sets, seed)
+    try:
+        written = show_episode(cfg, _data_dir(cfg, data_dir), split, index, out)
+    except (ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    for path in written:
+        typer.echo(str(path))
+
+
+def main() -> None:  # pragma: no cover - console entry for `python -m softnav.cli`
+    app(prog_name="softnav")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,30 @@
+# The paper's sizes: 360x640 sensors, Qwen2.5-VL-3B and DINOv3 ViT-B/16 from local paths, a
+# 768-d scene encoder. Needs a GPU and the weights (see README "Paper preset").
+extends: tiny
+preset: paper
+sim:
+  width: 360
+  height: 640
+scene_encoder:
+  embed_dim: 768
+  num_layers: 4
+  num_heads: 12
+  point_hidden: 128
+visual:
+  backbone_path: null  # set to a local DINOv3 ViT-B/16 directory: --set visual.backbone_path=/path
+  image_height: 320
+  image_width: 192
+  compression_channels: 512
+  compression_blocks: 2
+  lm_width: 2048
+projector:
+  in_dim: 768
+  out_dim: 2048
+lm:
+  preset: qwen2_5_vl_3b
+  path: ""  # a local Qwen2.5-VL-3B-Instruct directory: --set lm.path=/path
+  dtype: bfloat16
+  hidden_size: 2048
+prompt:
+  placeholder_token: "<|vision_pad|>"
+  delimiter_token: "<|im_end|>"

@@ -1,0 +1,26 @@
+# The CPU preset: the whole pipeline in under an hour on two cores (DESIGN.md §5).
+# Sensors are rendered at half the paper's resolution (same 42° hfov and portrait aspect),
+# which quarters the ray-casting cost; docs/deviations.md says what that changes.
+preset: tiny
+seed: 0
+sim:
+  width: 180
+  height: 320
+dataset:
+  homes: {train: 40, val_seen: 12, val_seen_synonyms: 12, val_unseen: 12}
+  episodes_per_home: 12
+mapping:
+  size_cells: 640
+eval:
+  episodes_per_split: 120
+  workers: 2
+scene_encoder:
+  embed_dim: 256
+visual:
+  lm_width: 256
+projector:
+  in_dim: 256
+  out_dim: 256
+lm:
+  preset: tiny
+  hidden_size: 256

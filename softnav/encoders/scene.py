@@ -1,0 +1,288 @@
+"""PQ3D-style 3D scene encoder with MTU3D's stage-2 heads (paper §III-B).
+
+Entities are the agent's frontiers and fused objects (from `features.py`, egocentric frame).
+Tokens: an object is a PointNet over its points (offsets from the box centre + RGB), max-pooled,
+joined with its box (centre, size, distance); a frontier is its scalars (waypoint, distance,
+extent, unknown area, centroid) joined with a small CNN over the occupancy crop around it. A
+type embedding marks the kind. Each layer then runs (pre-norm, residual):
+
+* spatial self-attention between entities, with a per-head bias computed by an MLP from each
+  pair's relative (right, forward) offset and distance (the only positional signal, so the
+  encoder is equivariant to the order of the entity set);
+* cross-attention to the instruction's MiniLM token states;
+* a feed-forward block.
+
+The output is one D-dim query per entity, frontiers first (`types.SceneTokens`). Heads:
+grounding (per-object logit "this is the goal", plus a learned multiple of the cosine between
+the object's open-vocabulary embedding and the instruction's sentence embedding), frontier
+choice (per-frontier logit, softmax over frontiers), decision (object vs frontier, from a masked
+mean/max pool of all queries, plus a learned multiple of the best grounding logit) and open vocabulary (each object's
+query mapped into MiniLM space; cosine against category-name embeddings, contrastive), which is
+what lets an unseen "armchair" land near "chair".
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+from torch.nn import functional as F
+
+from softnav._configbase import from_dict, to_dict
+from softnav.encoders.config import SceneEncoderConfig
+from softnav.encoders.features import (
+    FRONTIER_DIM,
+    OBJECT_BOX_DIM,
+    POINT_DIM,
+    SceneBatch,
+    SceneFeatures,
+    collate,
+    scene_features,
+)
+from softnav.encoders.text import TextEncoder, TextFeatures
+from softnav.geometry import MapGrid
+from softnav.types import FRONTIER, OBJECT, Frontier, Pose, SceneObject, SceneTokens
+
+CONFIG_NAME = "scene_encoder_config.json"
+WEIGHTS_NAME = "scene_encoder.safetensors"
+_NEG = -1e4  # finite "minus infinity" for masked logits (keeps softmax and max NaN-free)
+
+
+@dataclass
+class SceneOutput:
+    """Encoder outputs for a padded batch; masked entries of logits hold a large negative value."""
+
+    queries: torch.Tensor  # (B, Nf + No, D), frontiers first
+    frontier_mask: torch.Tensor  # (B, Nf)
+    object_mask: torch.Tensor  # (B, No)
+    frontier_logits: torch.Tensor  # (B, Nf)
+    grounding_logits: torch.Tensor  # (B, No)
+    decision_logits: torch.Tensor  # (B,) > 0 means "go to an object"
+    object_text: torch.Tensor  # (B, No, text_dim), unit length
+
+    @property
+    def n_frontier_slots(self) -> int:
+        return int(self.frontier_mask.shape[1])
+
+
+def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(inp, hidden), nn.GELU(), nn.Linear(hidden, out))
+
+
+class ObjectTokenizer(nn.Module):
+    """PointNet over points + box MLP -> one D-dim token per object."""
+
+    def __init__(self, cfg: SceneEncoderConfig) -> None:
+        super().__init__()
+        h = cfg.point_hidden
+        self.scale = cfg.position_scale
+        self.point_mlp = nn.Sequential(nn.Linear(POINT_DIM, h), nn.GELU(), nn.Linear(h, 2 * h), nn.GELU())
+        self.out = _mlp(2 * h + OBJECT_BOX_DIM, cfg.embed_dim, cfg.embed_dim)
+
+    def forward(self, points: torch.Tensor, point_mask: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+        per_point = self.point_mlp(points)  # (B, No, P, 2h)
+        per_point = per_point.masked_fill(~point_mask.unsqueeze(-1), _NEG)
+        pooled = per_point.max(dim=2).values
+        pooled = torch.where(point_mask.any(-1, keepdim=True), pooled, torch.zeros_like(pooled))
+        box = torch.cat([box[..., :3] / self.scale, box[..., 3:6], box[..., 6:7] / self.scale], dim=-1)
+        return self.out(torch.cat([pooled, box], dim=-1))
+
+
+class FrontierTokenizer(nn.Module):
+    """Scalar MLP + CNN over the occupancy crop -> one D-dim token per frontier."""
+
+    def __init__(self, cfg: SceneEncoderConfig) -> None:
+        super().__init__()
+        h, c = cfg.crop_hidden, cfg.features.crop_channels
+        self.scale = cfg.position_scale
+        self.cnn = nn.Sequential(
+            nn.Conv2d(c, h, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(h, 2 * h, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.Conv2d(2 * h, 2 * h, 3, stride=2, padding=1),
+            nn.GELU(),
+            nn.AdaptiveAvgPool2d(1),
+            nn.Flatten(),
+        )
+        self.out = _mlp(2 * h + FRONTIER_DIM, cfg.embed_dim, cfg.embed_dim)
+
+    def forward(self, feats: torch.Tensor, crops: torch.Tensor) -> torch.Tensor:
+        b, n = feats.shape[:2]
+        crop_code = self.cnn(crops.flatten(0, 1)).view(b, n, -1)
+        s = self.scale
+        scalars = torch.cat(
+            [feats[..., :4] / s, feats[..., 4:5] / s, torch.log1p(feats[..., 5:6].clamp_min(0)), feats[..., 6:9] / s],
+            dim=-1,
+        )
+        return self.out(torch.cat([crop_code, scalars], dim=-1))
+
+
+class SpatialLayer(nn.Module):
+    """Self-attention with pairwise-distance bias, cross-attention to text, feed-forward."""
+
+    def __init__(self, cfg: SceneEncoderConfig) -> None:
+        super().__init__()
+        d, h = cfg.embed_dim, cfg.num_heads
+        if d % h:
+            raise ValueError(f"scene encoder embed_dim {d} is not divisible by num_heads {h}")
+        self.heads, self.dropout = h, cfg.dropout
+        self.norm1 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.norm2 = nn.LayerNorm(d)
+        self.text_norm = nn.LayerNorm(cfg.text_dim)
+        self.cross = nn.MultiheadAttention(
+            d, h, dropout=cfg.dropout, kdim=cfg.text_dim, vdim=cfg.text_dim, batch_first=True
+        )
+        self.norm3 = nn.LayerNorm(d)
+        self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_mult * d), nn.GELU(), nn.Linear(cfg.ffn_mult * d, d))
+
+    def forward(
+        self, x: torch.Tensor, attn_bias: torch.Tensor, text_states: torch.Tensor, text_mask: torch.Tensor
+    ) -> torch.Tensor:
+        b, n, d = x.shape
+        q, k, v = self.qkv(self.norm1(x)).view(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
+        drop = self.dropout if self.training else 0.0
+        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_bias, dropout_p=drop)
+        x = x + self.proj(attn.transpose(1, 2).reshape(b, n, d))
+        text = self.text_norm(text_states)
+        x = x + self.cross(self.norm2(x), text, text, key_padding_mask=~text_mask, need_weights=False)[0]
+        return x + self.ffn(self.norm3(x))
+
+
+class SceneEncoder(nn.Module):
+    """Frontiers + objects + instruction -> one query per entity, and the four stage-2 heads."""
+
+    def __init__(self, cfg: SceneEncoderConfig | None = None, text_encoder: TextEncoder | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or SceneEncoderConfig()
+        d = self.cfg.embed_dim
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.cfg.seed)
+            self.objects = ObjectTokenizer(self.cfg)
+            self.frontiers = FrontierTokenizer(self.cfg)
+            self.type_embed = nn.Embedding(2, d)
+            self.pair_bias = _mlp(3, 32, self.cfg.num_heads)
+            self.layers = nn.ModuleList([SpatialLayer(self.cfg) for _ in range(self.cfg.num_layers)])
+            self.norm = nn.LayerNorm(d)
+            self.frontier_head = _mlp(d, d, 1)
+            self.grounding_head = _mlp(d, d, 1)
+            self.decision_head = _mlp(2 * d + 1, d, 1)
+            self.open_vocab_head = _mlp(d, d, self.cfg.text_dim)
+            self.ground_text_scale = nn.Parameter(torch.tensor(5.0))
+            self.decision_ground_scale = nn.Parameter(torch.tensor(1.0))
+            self.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
+        self._text_encoder = text_encoder
+
+    @property
+    def text_encoder(self) -> TextEncoder:
+        """MiniLM, loaded on first use (frozen, not part of this module's weights)."""
+        if self._text_encoder is None:
+            self._text_encoder = TextEncoder(self.cfg.text)
+        return self._text_encoder
+
+    def _attn_bias(self, pos: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, H, N, N) additive bias: pairwise-offset MLP, masked keys off (a token always sees itself)."""
+        rel = (pos[:, None, :, :] - pos[:, :, None, :]) / self.cfg.position_scale  # (B, N, N, 2)
+        dist = rel.norm(dim=-1, keepdim=True)
+        bias = self.pair_bias(torch.cat([rel, dist], dim=-1)).permute(0, 3, 1, 2)
+        n = pos.shape[1]
+        allowed = mask[:, None, None, :] | torch.eye(n, dtype=torch.bool, device=pos.device)[None, None]
+        return bias.masked_fill(~allowed, float("-inf"))
+
+    def forward(self, batch: SceneBatch, text: TextFeatures) -> SceneOutput:
+        if text.states.shape[0] != batch.object_box.shape[0]:
+            raise ValueError(f"text batch {text.states.shape[0]} != scene batch {batch.object_box.shape[0]}")
+        fr = self.frontiers(batch.frontier_feats, batch.frontier_crops) + self.type_embed.weight[FRONTIER]
+        ob = self.objects(batch.object_points, batch.object_point_mask, batch.object_box)
+        ob = ob + self.type_embed.weight[OBJECT]
+        x = torch.cat([fr, ob], dim=1)
+        mask = torch.cat([batch.frontier_mask, batch.object_mask], dim=1)
+        pos = torch.cat([batch.frontier_feats[..., [0, 2]], batch.object_box[..., [0, 2]]], dim=1)
+        bias = self._attn_bias(pos, mask)
+        for layer in self.layers:
+            x = layer(x, bias, text.states, text.mask)
+        x = self.norm(x)
+        nf = fr.shape[1]
+        q_fr, q_ob = x[:, :nf], x[:, nf:]
+
+        object_text = F.normalize(self.open_vocab_head(q_ob), dim=-1)
+        text_sim = (object_text * text.pooled[:, None, :]).sum(-1)
+        grounding = self.grounding_head(q_ob).squeeze(-1) + self.ground_text_scale * text_sim
+        grounding = grounding.masked_fill(~batch.object_mask, _NEG)
+        frontier = self.frontier_head(q_fr).squeeze(-1).masked_fill(~batch.frontier_mask, _NEG)
+
+        weights = mask.unsqueeze(-1).float()
+        mean = (x * weights).sum(1) / weights.sum(1).clamp_min(1.0)
+        peak = x.masked_fill(~mask.unsqueeze(-1), _NEG).max(1).values
+        best_ground = grounding.max(1, keepdim=True).values.clamp_min(-20.0)
+        decision = self.decision_head(torch.cat([mean, peak, best_ground], dim=-1)).squeeze(-1)
+        decision = decision + self.decision_ground_scale * best_ground.squeeze(-1)  # "the goal is in view"
+        return SceneOutput(x, batch.frontier_mask, batch.object_mask, frontier, grounding, decision, object_text)
+
+    def open_vocab_logits(self, output: SceneOutput, name_embeddings: torch.Tensor) -> torch.Tensor:
+        """(B, No, V) scaled cosines between each object and each category-name embedding."""
+        names = F.normalize(name_embeddings, dim=-1)
+        return self.logit_scale.exp().clamp(max=100.0) * output.object_text @ names.T
+
+    def text_features(self, instructions: list[str]) -> TextFeatures:
+        device = next(self.parameters()).device
+        return self.text_encoder.encode_features(instructions).to(device)
+
+    @torch.no_grad()
+    def encode_features(self, features: SceneFeatures, instruction: str) -> tuple[SceneTokens, SceneOutput]:
+        """One decision's stored features -> `SceneTokens` (frontiers first) and the raw heads."""
+        device = next(self.parameters()).device
+        out = self(collate([features]).to(device), self.text_features([instruction]))
+        nf, no = features.n_frontiers, features.n_objects
+        slots = out.n_frontier_slots
+        queries = torch.cat([out.queries[0, :nf], out.queries[0, slots : slots + no]], dim=0).cpu()
+        fr_scores = torch.softmax(out.frontier_logits[0, :nf], dim=0) if nf else torch.zeros(0)
+        ob_scores = torch.sigmoid(out.grounding_logits[0, :no])
+        tokens = SceneTokens(
+            embeddings=queries,
+            kinds=np.array([FRONTIER] * nf + [OBJECT] * no, dtype=np.int64),
+            positions=np.concatenate([features.frontier_positions, features.object_positions]).reshape(-1, 3),
+            entity_ids=np.concatenate([features.frontier_ids, features.object_ids]).astype(np.int64),
+            scores=torch.cat([fr_scores.cpu(), ob_scores.cpu()]).numpy().astype(np.float64),
+        )
+        return tokens, out
+
+    def encode(
+        self,
+        frontiers: list[Frontier],
+        objects: list[SceneObject],
+        maps: np.ndarray,
+        grid: MapGrid,
+        pose: Pose,
+        instruction: str,
+    ) -> SceneTokens:
+        """The agent's view of the scene -> one query per entity (what the projector reads)."""
+        feats = scene_features(frontiers, objects, maps, grid, pose, self.cfg.features)
+        return self.encode_features(feats, instruction)[0]
+
+    def save_pretrained(self, directory: str | Path) -> None:
+        out = Path(directory)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / CONFIG_NAME).write_text(json.dumps(to_dict(self.cfg), indent=2))
+        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(out / WEIGHTS_NAME))
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, text_encoder: TextEncoder | None = None) -> SceneEncoder:
+        path = Path(directory)
+        for name in (CONFIG_NAME, WEIGHTS_NAME):
+            if not (path / name).is_file():
+                raise FileNotFoundError(f"scene encoder checkpoint {str(path)!r} lacks {name}")
+        cfg = from_dict(SceneEncoderConfig, json.loads((path / CONFIG_NAME).read_text()), "scene_encoder_config")
+        model = cls(cfg, text_encoder)
+        missing, unexpected = model.load_state_dict(load_file(str(path / WEIGHTS_NAME)), strict=False)
+        if missing or unexpected:
+            raise ValueError(f"scene encoder checkpoint {str(path)!r}: missing {missing}, unexpected {unexpected}")
+        return model.eval()

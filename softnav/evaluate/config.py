@@ -1,0 +1,15 @@
+"""Configuration of evaluation runs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class EvalConfig:
+    """Defaults of `softnav eval`; every one can be overridden on the command line."""
+
+    splits: list[str] = field(default_factory=lambda: ["val_seen", "val_seen_synonyms", "val_unseen"])
+    episodes_per_split: int = 120
+    workers: int = 2
+    figures: int = 0  # per-episode top-down figures to draw, from the first episodes

@@ -1,0 +1,169 @@
+"""`softnav eval`: one agent over one split of the embedded benchmark, resumable and parallel.
+
+Each worker process builds its environment and agent once (`_init`), then runs episodes by id
+(`_run`); the parent appends one line per finished episode (`runner.run_episodes`). Every
+episode is seeded from its own id, so lines do not depend on which process ran them.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softnav.config import Config, load_config
+from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
+from softnav.evaluate.results import read_results
+from softnav.evaluate.runner import RunReport, episode_seed, run_episodes, seed_everything
+from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
+from softnav.sim.benchmark import ensure_benchmark, load_episodes
+from softnav.sim.env import NavEnv, SceneStore
+from softnav.types import EpisodeSpec
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    """Everything a worker process needs to rebuild the run (picklable, plain data)."""
+
+    preset: str
+    overrides: tuple[str, ...]
+    data_dir: str
+    split: str
+    agent: str
+    seed: int
+    workers: int = 1
+    checkpoint: str | None = None
+    figures_dir: str | None = None
+    figure_ids: tuple[str, ...] = ()
+
+    def config(self) -> Config:
+        return load_config(self.preset, list(self.overrides), seed=self.seed)
+
+
+_STATE: dict[str, Any] = {}
+
+
+def _init(job: EvalJob) -> None:
+    cfg = job.config()
+    threads = 1 if job.workers > 1 else None  # one ray-casting thread per worker process
+    env = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
+    _STATE.clear()
+    _STATE.update(
+        cfg=cfg,
+        env=env,
+        built=build_agent(job.agent, env, cfg, job.seed, job.checkpoint),
+        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
+    )
+
+
+def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
+    if not _STATE:
+        _init(job)
+    cfg: Config = _STATE["cfg"]
+    env: NavEnv = _STATE["env"]
+    built: BuiltAgent = _STATE["built"]
+    episode: EpisodeSpec = _STATE["episodes"][episode_id]
+    seed_everything(episode_seed(episode_id, job.seed))
+    if built.steps_itself:
+        counters, trace = run_step_agent(env, built.agent, episode)
+    else:
+        counters, trace = run_decision_agent(
+            env, built.agent, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height
+        )
+    record = result_record(
+        episode, job.agent, job.seed, env.get_metrics(), counters, steps=env.steps, stop_called=env.stop_called
+    )
+    if job.figures_dir and episode_id in job.figure_ids:
+        draw_episode(
+            env, episode, trace, Path(job.figures_dir) / f"{episode_id}.png", title=f"{job.agent}: {record.success:.0f}"
+        )
+    return record.to_json_dict()
+
+
+def draw_episode(env: NavEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png: Path, title: str = "") -> None:
+    """A top-down picture of one episode: the home's navigable space, the agent's map, the path."""
+    from softnav.evaluate.figures import plot_episode_topdown
+
+    assert env.scene is not None
+    nav = env.scene.nav
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    path = np.asarray([episode.start_position, *trace.positions])
+    plot_episode_topdown(
+        navigable=nav.navigable,
+        grid=nav.grid,
+        path=path,
+        start=np.asarray(episode.start_position),
+        goals=np.asarray([g.position for g in episode.goals]),
+        out_png=out_png,
+        frontiers=trace.frontiers or None,
+        targets=[d.target for d in trace.targets if not d.rescue] or None,
+        title=title or f"{episode.episode_id}: find the {episode.object_category}",
+    )
+
+
+def evaluate(
+    cfg: Config,
+    preset: str,
+    overrides: list[str],
+    data_dir: Path,
+    split: str,
+    agent: str,
+    episodes: int | None,
+    out: Path,
+    workers: int,
+    checkpoint: str | None = None,
+    figures_dir: Path | None = None,
+    n_figures: int = 0,
+    progress: bool = True,
+) -> tuple[RunReport, list[dict[str, Any]]]:
+    """Run (or resume) an evaluation; returns the report and this run's result lines."""
+    check_agent(agent, checkpoint)
+    ensure_benchmark(data_dir, cfg, progress=progress)
+    all_episodes = load_episodes(data_dir, split)
+    chosen = select_episodes(all_episodes, episodes)
+    ids = [e.episode_id for e in chosen]
+    job = EvalJob(
+        preset=preset,
+        overrides=tuple(overrides),
+        data_dir=str(data_dir),
+        split=split,
+        agent=agent,
+        seed=cfg.seed,
+        checkpoint=checkpoint,
+        figures_dir=str(figures_dir) if figures_dir else None,
+        figure_ids=tuple(ids[:n_figures]),
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    report = run_episodes(
+        ids,
+        functools.partial(_run, job),
+        out,
+        workers=workers,
+        worker_init=functools.partial(_init, job),
+        progress=progress,
+    )
+    wanted = set(ids)
+    lines = [r for r in read_results(out) if r["episode_id"] in wanted]
+    return report, lines
+
+
+def select_episodes(episodes: list[EpisodeSpec], n: int | None) -> list[EpisodeSpec]:
+    """The first `n` episodes in a fixed interleaved order: one per home in turn, so a short run
+    still covers many homes rather than all episodes of the first few."""
+    if n is not None and n <= 0:
+        raise ValueError(f"--episodes {n}: expected a positive number")
+    by_scene: dict[str, list[EpisodeSpec]] = {}
+    for e in episodes:
+        by_scene.setdefault(e.scene_id, []).append(e)
+    order: list[EpisodeSpec] = []
+    queues = [list(v) for _, v in sorted(by_scene.items())]
+    while any(queues):
+        for queue in queues:
+            if queue:
+                order.append(queue.pop(0))
+    if n is not None and n > len(order):
+        raise ValueError(f"--episodes {n}: the split has only {len(order)} episodes")
+    return order if n is None else order[:n]

@@ -1,0 +1,254 @@
+"""Resumable parallel episode runner.
+
+Episodes run in worker processes started with the 'spawn' context (torch and forked threads do
+not mix); each process builds its heavy state once through `worker_init`. Only the parent
+writes the results file, one whole line per finished episode, so a kill at any moment loses at
+most the episodes in flight, and a restart runs exactly those that have no line yet.
+
+Each episode is seeded from its own id (`episode_seed`) just before it runs, so the content of
+a line never depends on which process ran it or in what order; only the order of lines does.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import multiprocessing as mp
+import os
+import pickle
+import random
+import signal
+import sys
+import threading
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from softnav.evaluate.results import append_result, completed_ids
+
+Worker = Callable[[str], dict[str, Any]]
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+class EpisodeFailedError(RuntimeError):
+    """A worker raised while running an episode; lines already written are kept for resume."""
+
+
+@dataclass(frozen=True)
+class RunReport:
+    """What one call to `run_episodes` did."""
+
+    out_path: Path
+    requested: int
+    already_done: int
+    ran: int
+
+
+def episode_seed(episode_id: str, base_seed: int = 0) -> int:
+    """A 32-bit seed from the episode id (and a run's base seed), stable across processes.
+
+    Python's `hash` of a str is salted per process, so a digest is used instead.
+    """
+    digest = hashlib.sha256(f"{base_seed}:{episode_id}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's, numpy's and (if loaded) torch's global generators."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.manual_seed(seed)
+
+
+# Per-process state of a spawned worker: set once by `_init_process`.
+_STATE: dict[str, Any] = {}
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Ask Linux to kill this worker when the parent dies, so a SIGKILLed run leaves no orphans."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def _init_process(worker: Worker, worker_init: Callable[[], Any] | None, parent_pid: int, seed: int) -> None:
+    _die_with_parent(parent_pid)
+    # A worker only computes; Ctrl-C goes to the parent, which terminates the pool.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _STATE.update(worker=worker, seed=seed)
+    seed_everything(episode_seed("__worker_init__", seed))
+    try:
+        if worker_init is not None:
+            worker_init()
+    except Exception:
+        # Reported with the first episode this process is given, rather than breaking the pool.
+        _STATE["init_error"] = traceback.format_exc()
+
+
+def _run_one(episode_id: str) -> tuple[str, dict[str, Any] | None, str | None]:
+    """Run one episode in a worker; a failure comes back as its traceback text, not an exception."""
+    if "init_error" in _STATE:
+        return episode_id, None, "worker_init failed in this worker process:\n" + _STATE["init_error"]
+    seed_everything(episode_seed(episode_id, _STATE["seed"]))
+    try:
+        return episode_id, _STATE["worker"](episode_id), None
+    except Exception:
+        return episode_id, None, traceback.format_exc()
+
+
+def _check_inputs(episode_ids: Sequence[str], worker: Worker, workers: int) -> None:
+    if isinstance(episode_ids, str):
+        raise TypeError("episode_ids must be a list of episode id strings, got a single string")
+    bad = [eid for eid in episode_ids if not isinstance(eid, str) or not eid]
+    if bad:
+        raise ValueError(f"episode_ids must be non-empty strings; got {bad[:5]!r}")
+    seen: set[str] = set()
+    duplicates = sorted({eid for eid in episode_ids if eid in seen or seen.add(eid)})
+    if duplicates:
+        raise ValueError(f"episode_ids lists some ids more than once: {duplicates[:10]}")
+    if not callable(worker):
+        raise TypeError(f"worker must be callable (episode_id -> record dict), got {type(worker).__name__}")
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+
+
+def _check_picklable(name: str, fn: Callable[..., Any] | None) -> None:
+    try:
+        pickle.dumps(fn)
+    except Exception as err:
+        raise TypeError(
+            f"{name} must be picklable (a module-level function or functools.partial of one) because"
+            f" spawned worker processes receive it by pickling: {err}"
+        ) from err
+
+
+def _serial(todo: list[str], worker: Worker, worker_init: Callable[[], Any] | None, seed: int) -> Iterator[tuple]:
+    seed_everything(episode_seed("__worker_init__", seed))
+    if worker_init is not None:
+        worker_init()
+    _STATE.update(worker=worker, seed=seed)
+    try:
+        for episode_id in todo:
+            yield _run_one(episode_id)
+    finally:
+        _STATE.clear()
+
+
+def _as_completed(pool: ProcessPoolExecutor, todo: list[str]) -> Iterator[tuple]:
+    """Results as episodes finish; a worker process that dies is an error, never a hang."""
+    pending: dict[Future, str] = {pool.submit(_run_one, episode_id): episode_id for episode_id in todo}
+    for future in as_completed(pending):
+        try:
+            yield future.result()
+        except BrokenProcessPool as err:
+            raise EpisodeFailedError(
+                f"a worker process died while episode {pending[future]!r} was queued or in flight (killed, out of"
+                " memory, or a crash in native code); finished lines are kept, rerun to resume"
+            ) from err
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel queued episodes and end the worker processes now, not after their current episode."""
+    processes = list(getattr(pool, "_processes", {}).values())  # no public API to reach them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=5)
+
+
+class _Terminated(SystemExit):
+    """SIGTERM in the parent, raised as an exception so the pool's workers are terminated."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated(128 + signum)
+
+
+def run_episodes(
+    episode_ids: Sequence[str],
+    worker: Worker,
+    out_path: str | os.PathLike[str],
+    workers: int = 1,
+    worker_init: Callable[[], Any] | None = None,
+    progress: bool = True,
+    seed: int = 0,
+) -> RunReport:
+    """Run every episode that has no line in `out_path` yet, appending one line per episode.
+
+    `worker(episode_id)` returns the episode's record (RESULT_FIELDS at least, with the same
+    episode_id). With `workers == 1` episodes run in this process; otherwise in `workers`
+    spawned processes, so `worker` and `worker_init` must be picklable. `worker_init()` runs
+    once per process before its first episode (load models there, into module globals).
+    Before each episode the global RNGs (random, numpy, torch) are seeded with
+    `episode_seed(episode_id, seed)`; with `workers == 1` that reseeds this process's globals.
+    A worker exception stops the run with `EpisodeFailedError`; finished lines are kept.
+    """
+    _check_inputs(episode_ids, worker, workers)
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise TypeError(f"seed must be an integer, got {seed!r}")
+    out_path = Path(out_path)
+    done = completed_ids(out_path)
+    todo = [eid for eid in episode_ids if eid not in done]
+    already = len(episode_ids) - len(todo)
+    if not todo:
+        return RunReport(out_path, len(episode_ids), already, 0)
+
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous_handler = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
+    bar = tqdm(total=len(episode_ids), initial=already, disable=not progress, desc="episodes", unit="ep")
+    ran, successes = 0, 0.0
+    pool: ProcessPoolExecutor | None = None
+    try:
+        if workers == 1:
+            results: Iterator[tuple] = _serial(todo, worker, worker_init, seed)
+        else:
+            _check_picklable("worker", worker)
+            _check_picklable("worker_init", worker_init)
+            pool = ProcessPoolExecutor(
+                max_workers=min(workers, len(todo)),
+                mp_context=mp.get_context("spawn"),
+                initializer=_init_process,
+                initargs=(worker, worker_init, os.getpid(), seed),
+            )
+            results = _as_completed(pool, todo)
+        for episode_id, record, error in results:
+            if error is not None:
+                raise EpisodeFailedError(f"episode {episode_id!r} failed in its worker:\n{error}")
+            if not isinstance(record, dict) or record.get("episode_id") != episode_id:
+                got = record.get("episode_id") if isinstance(record, dict) else type(record).__name__
+                raise EpisodeFailedError(
+                    f"worker returned a record for {got!r} when asked for episode {episode_id!r};"
+                    " it must return a dict whose episode_id is the one it was given"
+                )
+            append_result(out_path, record)
+            ran += 1
+            successes += float(record["success"])
+            bar.update(1)
+            bar.set_postfix(sr=f"{successes / ran:.2f}")
+        if pool is not None:
+            pool.shutdown(wait=True)
+            pool = None
+    finally:
+        if pool is not None:
+            _stop(pool)
+        bar.close()
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous_handler if previous_handler is not None else signal.SIG_DFL)
+    return RunReport(out_path, len(episode_ids), already, ran)

@@ -1,0 +1,268 @@
+"""Paired bootstrap between two runs over the same episodes (the paper's Table "significance").
+
+Episodes are paired by `episode_id`; each resample draws episodes with replacement and takes
+both runs' values for the drawn episodes, so the spread of B−A reflects only how the runs
+differ, not how hard the episodes are. The one-sided p-value for H1: B > A is
+
+    p = (1 + #{resamples with delta* <= 0}) / (resamples + 1)
+
+The +1 counts the observed data as one of the resamples (Davison & Hinkley 1997; North et al.
+2002): a finite bootstrap can never show p = 0, and the smallest reportable p is 1/(R+1),
+which is what "p < 0.0001" means with R = 10,000. Identical runs give delta* = 0 everywhere,
+hence p = 1.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import stats as scipy_stats
+
+from softnav.evaluate.results import read_results, select
+
+# Metric name -> result field; any other name is read from the field of the same name.
+METRIC_FIELDS = {"sr": "success"}
+# A resampled delta this close to 0 is a tie (counts as <= 0): float sums of ±x need not cancel exactly.
+_TIES = 1e-12
+P_VALUE_DEFINITION = "(1 + #{delta* <= 0}) / (resamples + 1), one-sided, H1: B > A"
+
+
+class PairingError(ValueError):
+    """Two runs do not cover the same episodes, so they cannot be paired."""
+
+
+@dataclass(frozen=True)
+class MetricComparison:
+    """One metric of a paired comparison; CIs are (low, high) at the comparison's confidence."""
+
+    mean_a: float
+    mean_b: float
+    ci_a: tuple[float, float]
+    ci_b: tuple[float, float]
+    delta: float
+    delta_ci: tuple[float, float]
+    p_value: float
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A paired bootstrap of run B against run A over `n` shared episodes."""
+
+    metrics: dict[str, MetricComparison]
+    n: int
+    shared_successes: int
+    only_a: int
+    only_b: int
+    neither: int
+    label_a: str
+    label_b: str
+    resamples: int
+    seed: int
+    confidence: float
+    p_value_definition: str = field(default=P_VALUE_DEFINITION)
+
+    def to_json(self) -> dict[str, Any]:
+        """{"sr": {...}, "spl": {...}, "n", "shared_successes", "only_a", "only_b", ...}."""
+        out: dict[str, Any] = {}
+        for name, metric in self.metrics.items():
+            item = asdict(metric)
+            for key in ("ci_a", "ci_b", "delta_ci"):
+                item[key] = list(item[key])
+            out[name] = item
+        out.update(
+            n=self.n,
+            shared_successes=self.shared_successes,
+            only_a=self.only_a,
+            only_b=self.only_b,
+            neither=self.neither,
+            label_a=self.label_a,
+            label_b=self.label_b,
+            resamples=self.resamples,
+            seed=self.seed,
+            confidence=self.confidence,
+            p_value_definition=self.p_value_definition,
+        )
+        return out
+
+
+def metric_field(metric: str) -> str:
+    return METRIC_FIELDS.get(metric, metric)
+
+
+def pair_records(
+    a_records: Sequence[Mapping[str, Any]],
+    b_records: Sequence[Mapping[str, Any]],
+    label_a: str = "A",
+    label_b: str = "B",
+) -> tuple[list[str], list[Mapping[str, Any]], list[Mapping[str, Any]]]:
+    """Sorted shared episode ids and the two runs' records in that order.
+
+    Raises `PairingError` naming the ids each run lacks, or an id a run lists twice.
+    """
+    by_id = []
+    for label, records in ((label_a, a_records), (label_b, b_records)):
+        index: dict[str, Mapping[str, Any]] = {}
+        for record in records:
+            episode_id = record["episode_id"]
+            if episode_id in index:
+                raise PairingError(f"{label} holds episode {episode_id!r} twice")
+            index[episode_id] = record
+        by_id.append(index)
+    ids_a, ids_b = set(by_id[0]), set(by_id[1])
+    if ids_a != ids_b:
+
+        def listing(ids: set[str]) -> str:
+            shown = sorted(ids)[:10]
+            more = f" and {len(ids) - len(shown)} more" if len(ids) > len(shown) else ""
+            return f"{shown}{more}"
+
+        parts = []
+        if ids_a - ids_b:
+            parts.append(f"{len(ids_a - ids_b)} episode(s) missing from {label_b}: {listing(ids_a - ids_b)}")
+        if ids_b - ids_a:
+            parts.append(f"{len(ids_b - ids_a)} episode(s) missing from {label_a}: {listing(ids_b - ids_a)}")
+        raise PairingError("runs do not cover the same episodes; " + "; ".join(parts))
+    if not ids_a:
+        raise PairingError(f"{label_a} and {label_b} hold no episodes to compare")
+    ids = sorted(ids_a)
+    return ids, [by_id[0][i] for i in ids], [by_id[1][i] for i in ids]
+
+
+def _values(records: Sequence[Mapping[str, Any]], metric: str, label: str) -> np.ndarray:
+    name = metric_field(metric)
+    out = np.empty(len(records), dtype=np.float64)
+    for i, record in enumerate(records):
+        value = record.get(name)
+        if isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(
+                f"{label} episode {record.get('episode_id')!r}: metric {metric!r} (field {name!r}) must be a finite"
+                f" number, got {value!r}"
+            )
+        out[i] = value
+    return out
+
+
+def mean_ci(values: np.ndarray, resamples: int, confidence: float, seed: int) -> tuple[float, float]:
+    """Bootstrap CI of a mean (scipy's BCa); a constant sample has the point interval."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.size < 2 or np.all(values == values[0]):
+        return float(values[0]), float(values[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", category=scipy_stats.DegenerateDataWarning)
+        result = scipy_stats.bootstrap(
+            (values,),
+            np.mean,
+            n_resamples=resamples,
+            confidence_level=confidence,
+            method="BCa",
+            random_state=np.random.default_rng(seed),
+            batch=max(1, min(resamples, 2_000_000 // max(values.size, 1))),
+        )
+    low, high = float(result.confidence_interval.low), float(result.confidence_interval.high)
+    if not (math.isfinite(low) and math.isfinite(high)):  # BCa can fail on tiny, lumpy samples
+        means = values[np.random.default_rng(seed).integers(0, values.size, (resamples, values.size))].mean(axis=1)
+        low, high = (float(q) for q in np.quantile(means, [(1 - confidence) / 2, (1 + confidence) / 2]))
+    return low, high
+
+
+def _paired_resample_deltas(a: np.ndarray, b: np.ndarray, resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """mean(b*) − mean(a*) for `resamples` paired resamples, in chunks to bound memory."""
+    n = a.size
+    diff = b - a
+    chunk = max(1, 4_000_000 // n)
+    out = np.empty(resamples, dtype=np.float64)
+    for start in range(0, resamples, chunk):
+        stop = min(resamples, start + chunk)
+        index = rng.integers(0, n, size=(stop - start, n))
+        out[start:stop] = diff[index].mean(axis=1)
+    return out
+
+
+def paired_bootstrap(
+    a_records: Sequence[Mapping[str, Any]],
+    b_records: Sequence[Mapping[str, Any]],
+    metrics: Sequence[str] = ("sr", "spl"),
+    resamples: int = 10_000,
+    seed: int = 0,
+    confidence: float = 0.95,
+    label_a: str = "A",
+    label_b: str = "B",
+) -> Comparison:
+    """Paired bootstrap of run B against run A for each metric ("sr" is `success`; others are fields).
+
+    Every metric uses the same resampled episode indices, so their CIs are jointly consistent.
+    """
+    if not isinstance(resamples, int) or resamples < 100:
+        raise ValueError(f"resamples must be an integer >= 100, got {resamples!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    if not metrics:
+        raise ValueError("metrics must name at least one metric, e.g. ('sr', 'spl')")
+    _, recs_a, recs_b = pair_records(a_records, b_records, label_a, label_b)
+    tail = (1.0 - confidence) / 2.0
+    results: dict[str, MetricComparison] = {}
+    for k, metric in enumerate(metrics):
+        a = _values(recs_a, metric, label_a)
+        b = _values(recs_b, metric, label_b)
+        # One generator per comparison seed: the same seed draws the same episode indices per metric.
+        deltas = _paired_resample_deltas(a, b, resamples, np.random.default_rng(seed))
+        low, high = np.quantile(deltas, [tail, 1.0 - tail])
+        results[metric] = MetricComparison(
+            mean_a=float(a.mean()),
+            mean_b=float(b.mean()),
+            # Same seed for both runs: the same episodes are drawn, so identical runs get identical CIs.
+            ci_a=mean_ci(a, resamples, confidence, seed + 1 + k),
+            ci_b=mean_ci(b, resamples, confidence, seed + 1 + k),
+            delta=float(b.mean() - a.mean()),
+            delta_ci=(float(low), float(high)),
+            p_value=float((1 + np.count_nonzero(deltas <= _TIES)) / (resamples + 1)),
+        )
+    success_a = _values(recs_a, "sr", label_a) > 0.5
+    success_b = _values(recs_b, "sr", label_b) > 0.5
+    return Comparison(
+        metrics=results,
+        n=len(recs_a),
+        shared_successes=int(np.sum(success_a & success_b)),
+        only_a=int(np.sum(success_a & ~success_b)),
+        only_b=int(np.sum(~success_a & success_b)),
+        neither=int(np.sum(~success_a & ~success_b)),
+        label_a=label_a,
+        label_b=label_b,
+        resamples=resamples,
+        seed=seed,
+        confidence=confidence,
+    )
+
+
+def compare_files(
+    path_a: str | os.PathLike[str],
+    path_b: str | os.PathLike[str],
+    split: str | None = None,
+    metrics: Sequence[str] = ("sr", "spl"),
+    resamples: int = 10_000,
+    seed: int = 0,
+    confidence: float = 0.95,
+    label_a: str | None = None,
+    label_b: str | None = None,
+) -> Comparison:
+    """`paired_bootstrap` of two results files (optionally one split); labels default to the paths."""
+    a = select(read_results(path_a), split=split)
+    b = select(read_results(path_b), split=split)
+    return paired_bootstrap(
+        a,
+        b,
+        metrics=metrics,
+        resamples=resamples,
+        seed=seed,
+        confidence=confidence,
+        label_a=label_a or str(path_a),
+        label_b=label_b or str(path_b),
+    )

@@ -1,0 +1,153 @@
+"""Tables from result lines: SR / SPL / SoftSPL per agent and split, and paired comparisons.
+
+Every number is recomputed here from the lines (DESIGN.md §3). Rates print as percentages with
+one decimal, as in the paper; differences of rates as percentage points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from softnav.evaluate.stats import Comparison, metric_field
+
+# Splits in the paper's order; any other split follows, alphabetically.
+SPLIT_ORDER = ("train", "val_seen", "val_seen_synonyms", "val_unseen")
+RATE_METRICS = frozenset({"sr", "success", "spl", "soft_spl"})
+_GROUP_KEYS = ("agent", "split")
+_FORMATS = ("markdown", "text")
+
+
+@dataclass(frozen=True)
+class SummaryRow:
+    """Means over one group's episodes, as fractions in [0, 1]."""
+
+    agent: str
+    split: str
+    episodes: int
+    sr: float
+    spl: float
+    soft_spl: float
+
+
+def _split_rank(split: str) -> tuple[int, str]:
+    return (SPLIT_ORDER.index(split), "") if split in SPLIT_ORDER else (len(SPLIT_ORDER), split)
+
+
+def summarize(records: Iterable[Mapping[str, Any]], by: Sequence[str] = _GROUP_KEYS) -> list[SummaryRow]:
+    """One row per (agent, split) group; a key left out of `by` is pooled and shown as "all"."""
+    unknown = [key for key in by if key not in _GROUP_KEYS]
+    if unknown:
+        raise ValueError(f"summarize can group by {list(_GROUP_KEYS)}, got {unknown}")
+    groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for record in records:
+        key = tuple(record[k] if k in by else "all" for k in _GROUP_KEYS)
+        groups.setdefault(key, []).append(record)  # type: ignore[arg-type]
+    rows = []
+    for (agent, split), members in groups.items():
+        rows.append(
+            SummaryRow(
+                agent=agent,
+                split=split,
+                episodes=len(members),
+                sr=float(np.mean([float(r["success"]) for r in members])),
+                spl=float(np.mean([float(r["spl"]) for r in members])),
+                soft_spl=float(np.mean([float(r["soft_spl"]) for r in members])),
+            )
+        )
+    return sorted(rows, key=lambda row: (row.agent, _split_rank(row.split)))
+
+
+def _render(headers: Sequence[str], rows: Sequence[Sequence[str]], fmt: str, right: Sequence[bool]) -> str:
+    """A Markdown pipe table or a space-aligned terminal table."""
+    if fmt not in _FORMATS:
+        raise ValueError(f"fmt must be one of {_FORMATS}, got {fmt!r}")
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(headers)]
+
+    def cells(values: Sequence[str]) -> list[str]:
+        return [v.rjust(w) if r else v.ljust(w) for v, w, r in zip(values, widths, right, strict=True)]
+
+    if fmt == "markdown":
+        rule = [("-" * (w - 1) + ":") if r else "-" * w for w, r in zip(widths, right, strict=True)]
+        lines = [cells(headers), rule, *(cells(row) for row in rows)]
+        return "\n".join("| " + " | ".join(line) + " |" for line in lines)
+    lines = [cells(headers), ["-" * w for w in widths], *(cells(row) for row in rows)]
+    return "\n".join("  ".join(line).rstrip() for line in lines)
+
+
+def _pct(value: float) -> str:
+    return f"{100.0 * value:.1f}"
+
+
+def summary_table(
+    records: Iterable[Mapping[str, Any] | SummaryRow], fmt: str = "markdown", by: Sequence[str] = _GROUP_KEYS
+) -> str:
+    """SR / SPL / SoftSPL (%) and episode counts per agent and split.
+
+    Takes result lines (summarised here, grouped `by`) or rows `summarize` already made.
+    """
+    items = list(records)
+    if items and all(isinstance(item, SummaryRow) for item in items):
+        rows: list[SummaryRow] = items  # type: ignore[assignment]
+    elif any(isinstance(item, SummaryRow) for item in items):
+        raise TypeError("summary_table takes result lines or SummaryRows, not a mix of both")
+    else:
+        rows = summarize(items, by=by)  # type: ignore[arg-type]
+    if not rows:
+        raise ValueError("summary_table needs at least one result line")
+    body = [[r.agent, r.split, str(r.episodes), _pct(r.sr), _pct(r.spl), _pct(r.soft_spl)] for r in rows]
+    headers = ["Agent", "Split", "Episodes", "SR", "SPL", "SoftSPL"]
+    return _render(headers, body, fmt, right=[False, False, True, True, True, True])
+
+
+def format_p_value(p: float) -> str:
+    """Four decimals, or "<0.0001" (the floor with 10,000 resamples and the +1 correction)."""
+    return "<0.0001" if p < 1e-4 else f"{p:.4f}"
+
+
+def comparison_table(comparison: Comparison, fmt: str = "markdown") -> str:
+    """Per metric: both means with their CIs, B−A with its CI, and the one-sided p-value.
+
+    Rates are in %, their differences in percentage points; other metrics in their own units.
+    A last line gives the episode count and the success overlap.
+    """
+    level = f"{round(100 * comparison.confidence)}%"
+    headers = [
+        "Metric",
+        f"A: {comparison.label_a} [{level} CI]",
+        f"B: {comparison.label_b} [{level} CI]",
+        "Δ (B−A)",
+        f"Δ {level} CI",
+        "p (B>A)",
+    ]
+    body = []
+    for name, m in comparison.metrics.items():
+        rate = name in RATE_METRICS or metric_field(name) in RATE_METRICS
+        scale, digits = (100.0, 1) if rate else (1.0, 3)
+
+        def num(value: float, signed: bool = False, scale: float = scale, digits: int = digits) -> str:
+            return f"{scale * value:{'+' if signed else ''}.{digits}f}"
+
+        def interval(ci: tuple[float, float], signed: bool = False) -> str:
+            return f"[{num(ci[0], signed)}, {num(ci[1], signed)}]"
+
+        body.append(
+            [
+                name.upper() if name in ("sr", "spl") else name,
+                f"{num(m.mean_a)} {interval(m.ci_a)}",
+                f"{num(m.mean_b)} {interval(m.ci_b)}",
+                num(m.delta, signed=True) + (" pp" if rate else ""),
+                interval(m.delta_ci, signed=True),
+                format_p_value(m.p_value),
+            ]
+        )
+    table = _render(headers, body, fmt, right=[False, True, True, True, True, True])
+    footer = (
+        f"n = {comparison.n} paired episodes; successes: both {comparison.shared_successes},"
+        f" only {comparison.label_a} {comparison.only_a}, only {comparison.label_b} {comparison.only_b},"
+        f" neither {comparison.neither}; paired bootstrap, {comparison.resamples} resamples, seed {comparison.seed}."
+    )
+    return f"{table}\n\n{footer}" if fmt == "markdown" else f"{table}\n{footer}"

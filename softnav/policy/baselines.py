@@ -1,0 +1,117 @@
+"""Baseline agents that need no learning: random actions, random and nearest frontier.
+
+The frontier baselines explore with the shared decision protocol and go to an object once a
+`recognise` function says it is the goal. Recognising objects is the scene encoder's job; until
+one is trained, the CLI passes a ground-truth recogniser (privileged, and named so), which
+makes these rows an exploration-only comparison: any gap to them is a gap in exploration.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from softnav.policy.protocol import AgentView, Observations
+from softnav.types import (
+    FRONTIER,
+    MOVE_FORWARD,
+    OBJECT,
+    STOP,
+    TURN_LEFT,
+    TURN_RIGHT,
+    Decision,
+    EpisodeSpec,
+    Frame,
+    SceneObject,
+)
+
+
+class Recogniser(Protocol):
+    """Says whether a bank object is an instance of the instruction's goal."""
+
+    def reset(self, episode: EpisodeSpec) -> None: ...
+    def __call__(self, obj: SceneObject, instruction: str) -> bool: ...
+
+
+def object_decision(obj: SceneObject, floor_y: float) -> Decision:
+    """Go to an object's box centre on the floor and stop there."""
+    center = obj.center
+    return Decision(
+        target=np.array([center[0], floor_y, center[2]]), kind=OBJECT, entity_id=obj.object_id, stop_at_target=True
+    )
+
+
+def frontier_decision(frontier_index: int, view: AgentView) -> Decision:
+    frontier = view.frontiers[frontier_index]
+    return Decision(
+        target=frontier.waypoint.copy(), kind=FRONTIER, entity_id=frontier.frontier_id, stop_at_target=False
+    )
+
+
+def rescue_decision(view: AgentView) -> Decision:
+    return Decision(target=view.position.copy(), kind=FRONTIER, entity_id=-1, stop_at_target=False, rescue=True)
+
+
+def recognised_goal(view: AgentView, recognise: Recogniser) -> SceneObject | None:
+    """The nearest object the recogniser accepts as the instruction's goal, if any."""
+    matches = [obj for obj in view.objects if recognise(obj, view.instruction)]
+    if not matches:
+        return None
+    return min(matches, key=lambda obj: float(np.linalg.norm(obj.center[[0, 2]] - view.position[[0, 2]])))
+
+
+class RandomAgent:
+    """Habitat's random baseline: a uniformly random navigation action every step."""
+
+    name = "random"
+    actions = (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT)
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, episode: EpisodeSpec) -> None:
+        self._rng = np.random.default_rng([self.seed, stable_hash(episode.episode_id)])
+
+    def act(self, observations: Observations) -> int:
+        return int(self._rng.choice(self.actions))
+
+
+class FrontierAgent:
+    """Explore frontiers (nearest first, or uniformly at random); go to a recognised goal."""
+
+    def __init__(self, choice: str, recognise: Recogniser, seed: int) -> None:
+        if choice not in ("nearest", "random"):
+            raise ValueError(f"frontier choice '{choice}': expected 'nearest' or 'random'")
+        self.choice = choice
+        self.name = f"{choice}-frontier"
+        self.recognise = recognise
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, episode: EpisodeSpec) -> None:
+        self._rng = np.random.default_rng([self.seed, stable_hash(episode.episode_id)])
+        self.recognise.reset(episode)
+
+    def observe(self, frame: Frame) -> None:
+        return None
+
+    def decide(self, view: AgentView) -> Decision:
+        goal = recognised_goal(view, self.recognise)
+        if goal is not None:
+            return object_decision(goal, float(view.position[1]))
+        if not view.frontiers:
+            return rescue_decision(view)
+        if self.choice == "random":
+            return frontier_decision(int(self._rng.integers(len(view.frontiers))), view)
+        distances = [float(np.linalg.norm(f.waypoint - view.position)) for f in view.frontiers]
+        return frontier_decision(int(np.argmin(distances)), view)
+
+
+def stable_hash(text: str) -> int:
+    """A process-independent hash (Python's `hash` of str is salted per process)."""
+    value = 0
+    for byte in text.encode("utf-8"):
+        value = (value * 1_000_003 + byte) % (2**61 - 1)
+    return value

@@ -1,0 +1,88 @@
+"""Configuration of the decision protocol and of the SoftNav policy's parts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class ProtocolConfig:
+    """The decision protocol every agent shares (MTU3D's and the paper's)."""
+
+    look_around_turns: int = 12  # 12 x 30 degrees at each decision
+    max_decisions: int = 60
+    max_steps_per_target: int = 80  # follower steps before the agent decides again
+    object_stop_radius: float = 0.2  # follower radius around the (snapped) object target, then STOP
+    frontier_reach_radius: float = 0.5  # a frontier target counts as reached within this
+    observe_while_driving: bool = True  # map every step on the way, not only when looking around
+
+
+@dataclass
+class ProjectorConfig:
+    """Scene-token projector (paper eq. 2): a config string in the style of LLaVA's builder."""
+
+    kind: str = "mlp2x_gelu_ln"  # "linear", "linear_ln", "mlp{N}x_gelu", "mlp{N}x_gelu_ln"
+    in_dim: int = 768
+    out_dim: int = 2048
+
+
+@dataclass
+class LMConfig:
+    """The causal LM. `tiny` is a random-initialised Qwen2; `qwen2_5_vl_3b` loads from `path`."""
+
+    preset: str = "tiny"  # "tiny" | "qwen2_5_vl_3b"
+    path: str = ""  # local directory of the paper preset's weights (never a hub id)
+    dtype: str = "float32"  # "float32" | "bfloat16" | "float16"
+    hidden_size: int = 256
+    num_layers: int = 4
+    num_heads: int = 4
+    num_kv_heads: int = 2
+    intermediate_size: int = 768
+    max_position_embeddings: int = 4096
+    rope_theta: float = 10000.0
+    tie_word_embeddings: bool = True
+    seed: int = 0
+
+
+@dataclass
+class LoRAConfig:
+    """LoRA on the language model's projections only (paper §IV-A: r 8, alpha 32)."""
+
+    r: int = 8
+    alpha: int = 32
+    dropout: float = 0.05
+    target_modules: list[str] = field(default_factory=lambda: ["q_proj", "v_proj", "up_proj", "down_proj"])
+
+
+@dataclass
+class PromptConfig:
+    """How a decision's inputs become one token sequence (see `softnav.policy.prompts`)."""
+
+    interface: str = "soft"  # "soft" | "text-hint" | "rich-text"
+    max_entities: int = 128  # frontiers + objects shown to the LM; see prompts.select_entities
+    instruction_template: str = "Find the {category}."
+    placeholder_token: str = "<|scene_token|>"  # one id for every injected vector (visual and scene)
+    delimiter_token: str = "<|coord_end|>"  # ends the answer; the label's last token
+    confidence_decimals: int = 2
+
+
+@dataclass
+class DecisionConfig:
+    """Decoding the LM's answer and snapping it to a candidate (paper §III-D)."""
+
+    max_new_tokens: int = 16
+    constrained: bool = False  # logits mask: only a well-formed coordinate, then the delimiter
+    ratio: float = 2.0  # frontier guardrail r: ineligible if > r x the nearest frontier's distance
+    ratio_floor: float = 0.5  # metres: the guardrail's reference distance is at least this
+    snap_to_objects: bool = True  # detected objects are candidates (choosing one = drive there and STOP)
+
+
+@dataclass
+class SelectorConfig:
+    """Optional instruction-conditioned top-K token selector (paper Table VI)."""
+
+    enabled: bool = False
+    k: int = 32
+    hidden_dim: int = 128
+    num_heads: int = 4
+    gradient: str = "straight_through"  # "straight_through" | "weight"

@@ -1,0 +1,337 @@
+"""From the LM's answer to a target: greedy decoding, optional constrained decoding, snapping.
+
+Decoding is greedy with a KV cache, from ``inputs_embeds``, until the delimiter token or
+`max_new_tokens`. With ``constrained=True`` a logits mask driven by `CoordinateGrammar` (a small
+state machine over characters, applied to each vocabulary entry's text) lets the LM emit only a
+well-formed coordinate (what `geometry.parse_coordinate` accepts) and then the delimiter.
+
+Snapping (paper §III-D, `snap_to_candidate`): the answer ``c`` (episode frame) goes to the
+nearest *eligible* candidate. A frontier ``f`` is eligible when its floor distance from the
+agent is at most ``ratio`` times the reference distance ``max(min_k d(f_k, agent), ratio_floor)``
+(the paper's guardrail, r = 2; the floor keeps a frontier at the agent's feet from making every
+other frontier ineligible). Detected objects are candidates too when `snap_to_objects` is on and
+are not subject to the guardrail; choosing one means drive to it and STOP. Ties go to frontiers.
+No frontier and no eligible object: a rescue decision (``rescue=True``, the agent's own
+position) and the caller re-triggers exploration. An unparseable answer falls back to the
+frontier nearest the agent (``parse_ok=False``), or to rescue when there is none: a broken
+answer is no evidence for stopping at any object.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from transformers import PreTrainedTokenizerBase
+
+from softnav.geometry import CoordinateParseError, EpisodeFrame, parse_coordinate
+from softnav.policy.config import DecisionConfig
+from softnav.policy.lm import lm_forward, output_cache, positions_from_mask
+from softnav.types import FRONTIER, OBJECT, Decision, Frontier, SceneObject
+
+# ----------------------------------------------------------------------------- grammar
+
+_START, _SIGN, _ZERO, _INT1, _INT2, _INT3, _DOT, _FRAC, _COMMA, _ACCEPT = range(10)
+_DIGITS = "0123456789"
+_ALPHABET = frozenset(_DIGITS + ".,- ")
+GrammarState = tuple[int, int]  # (which number: 0 or 1, phase)
+# Longest well-formed answer: "-999.9, -999.9" is 14 characters, then the delimiter.
+MIN_CONSTRAINED_TOKENS = 15
+
+
+class CoordinateGrammar:
+    """Character automaton for ``-?\\d{1,3}\\.\\d, -?\\d{1,3}\\.\\d`` without leading zeros."""
+
+    start: GrammarState = (0, _START)
+
+    @staticmethod
+    def step(state: GrammarState, char: str) -> GrammarState | None:
+        number, phase = state
+        digit = char in _DIGITS
+        if phase in (_START, _SIGN):
+            if char == "-" and phase == _START:
+                return (number, _SIGN)
+            if digit:
+                return (number, _ZERO if char == "0" else _INT1)
+        elif phase in (_ZERO, _INT1, _INT2, _INT3):
+            if char == ".":
+                return (number, _DOT)
+            if digit and phase in (_INT1, _INT2):
+                return (number, phase + 1)
+        elif phase == _DOT:
+            if digit:
+                return (number, _FRAC) if number == 0 else (number, _ACCEPT)
+        elif phase == _FRAC:
+            if char == ",":
+                return (number, _COMMA)
+        elif phase == _COMMA and char == " ":
+            return (1, _START)
+        return None
+
+    def advance(self, state: GrammarState, text: str) -> GrammarState | None:
+        for char in text:
+            next_state = self.step(state, char)
+            if next_state is None:
+                return None
+            state = next_state
+        return state
+
+    @staticmethod
+    def accepting(state: GrammarState) -> bool:
+        return state[1] == _ACCEPT
+
+
+class ConstrainedVocabulary:
+    """Which token ids may follow each grammar state, computed once per tokenizer and state."""
+
+    def __init__(self, tokenizer: PreTrainedTokenizerBase, delimiter_id: int, vocab_size: int) -> None:
+        self.grammar = CoordinateGrammar()
+        self.delimiter_id = delimiter_id
+        self.vocab_size = vocab_size
+        n = min(len(tokenizer), vocab_size)
+        texts = tokenizer.batch_decode([[i] for i in range(n)], skip_special_tokens=False)
+        special = set(tokenizer.all_special_ids)
+        self.texts = {
+            i: t for i, t in enumerate(texts) if t and i not in special and i != delimiter_id and set(t) <= _ALPHABET
+        }
+        self._allowed: dict[GrammarState, torch.Tensor] = {}
+
+    def allowed(self, state: GrammarState) -> torch.Tensor:
+        if state not in self._allowed:
+            if self.grammar.accepting(state):
+                ids = [self.delimiter_id]
+            else:
+                ids = [i for i, t in self.texts.items() if self.grammar.advance(state, t) is not None]
+            self._allowed[state] = torch.tensor(sorted(ids), dtype=torch.long)
+        return self._allowed[state]
+
+    def next_state(self, state: GrammarState, token_id: int) -> GrammarState:
+        if token_id == self.delimiter_id:
+            return state
+        next_state = self.grammar.advance(state, self.texts.get(token_id, "\x00"))
+        if next_state is None:
+            raise RuntimeError(f"constrained decoding emitted token {token_id} the grammar forbids in state {state}")
+        return next_state
+
+
+_VOCAB_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def constrained_vocabulary(
+    tokenizer: PreTrainedTokenizerBase, delimiter_id: int, vocab_size: int
+) -> ConstrainedVocabulary:
+    """One `ConstrainedVocabulary` per live tokenizer (decoding a 150k vocabulary once is enough)."""
+    per_tokenizer = _VOCAB_CACHE.setdefault(tokenizer, {})
+    key = (delimiter_id, vocab_size)
+    if key not in per_tokenizer:
+        per_tokenizer[key] = ConstrainedVocabulary(tokenizer, delimiter_id, vocab_size)
+    return per_tokenizer[key]
+
+
+# ----------------------------------------------------------------------------- generation
+
+
+@dataclass
+class Generation:
+    """Greedy answers of a batch: text before the delimiter, the raw ids, and whether it ended."""
+
+    texts: list[str]
+    token_ids: list[list[int]]
+    finished: list[bool]
+
+
+@torch.no_grad()
+def generate_from_embeds(
+    lm: nn.Module,
+    inputs_embeds: torch.Tensor,
+    attention_mask: torch.Tensor,
+    *,
+    tokenizer: PreTrainedTokenizerBase,
+    delimiter_id: int,
+    pad_id: int,
+    max_new_tokens: int = 16,
+    constrained: bool = False,
+) -> Generation:
+    """Greedy decoding with a KV cache from a left-padded batch of embeddings."""
+    if inputs_embeds.ndim != 3 or attention_mask.shape != inputs_embeds.shape[:2]:
+        raise ValueError(
+            f"expected inputs_embeds (B, L, D) and attention_mask (B, L), got {tuple(inputs_embeds.shape)}"
+            f" and {tuple(attention_mask.shape)}"
+        )
+    if not bool(attention_mask[:, -1].all()):
+        raise ValueError("generation needs a left-padded batch (collate with padding_side='left')")
+    if max_new_tokens < 1:
+        raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
+    if constrained and max_new_tokens < MIN_CONSTRAINED_TOKENS:
+        raise ValueError(
+            f"constrained decoding needs max_new_tokens >= {MIN_CONSTRAINED_TOKENS} to always finish a"
+            f" coordinate, got {max_new_tokens}"
+        )
+    batch = inputs_embeds.shape[0]
+    device = inputs_embeds.device
+    embed = lm.get_input_embeddings()
+    vocab = None
+    states: list[GrammarState] = [CoordinateGrammar.start] * batch
+    mask = attention_mask.long()
+    positions = positions_from_mask(mask)
+    out = lm_forward(lm, inputs_embeds, mask, positions, use_cache=True)
+    cache = output_cache(out)
+    finished = torch.zeros(batch, dtype=torch.bool, device=device)
+    tokens: list[list[int]] = [[] for _ in range(batch)]
+    for _ in range(max_new_tokens):
+        logits = out.logits[:, -1, :].float()
+        if constrained:
+            if vocab is None:
+                vocab = constrained_vocabulary(tokenizer, delimiter_id, logits.shape[-1])
+            allowed = torch.zeros_like(logits, dtype=torch.bool)
+            for row in range(batch):
+                allowed[row, vocab.allowed(states[row]).to(device)] = True
+            logits = logits.masked_fill(~allowed, float("-inf"))
+        next_ids = logits.argmax(dim=-1)
+        next_ids = torch.where(finished, torch.full_like(next_ids, pad_id), next_ids)
+        for row in range(batch):
+            if not finished[row]:
+                token = int(next_ids[row])
+                tokens[row].append(token)
+                if vocab is not None:
+                    states[row] = vocab.next_state(states[row], token)
+        finished = finished | (next_ids == delimiter_id)
+        if bool(finished.all()):
+            break
+        mask = torch.cat([mask, torch.ones((batch, 1), dtype=mask.dtype, device=device)], dim=1)
+        positions = positions[:, -1:] + 1
+        out = lm_forward(lm, embed(next_ids[:, None]), mask, positions, cache=cache, use_cache=True)
+        cache = output_cache(out)
+    texts = []
+    for ids in tokens:
+        body = ids[: ids.index(delimiter_id)] if delimiter_id in ids else ids
+        texts.append(tokenizer.decode(body, skip_special_tokens=False))
+    return Generation(texts, tokens, [delimiter_id in ids for ids in tokens])
+
+
+# ----------------------------------------------------------------------------- snapping
+
+
+def _floor_distance(points: np.ndarray, agent_position: np.ndarray) -> np.ndarray:
+    delta = np.asarray(points, dtype=np.float64).reshape(-1, 3) - np.asarray(agent_position, dtype=np.float64)
+    return np.hypot(delta[:, 0], delta[:, 2])
+
+
+def rescue_decision(agent_position: np.ndarray, raw_output: str = "", parse_ok: bool = True) -> Decision:
+    """No candidate: stay put and let the caller re-trigger exploration (paper Alg. 1, Rescue)."""
+    return Decision(
+        target=np.asarray(agent_position, dtype=np.float64).copy(),
+        kind=FRONTIER,
+        entity_id=-1,
+        stop_at_target=False,
+        raw_output=raw_output,
+        parse_ok=parse_ok,
+        rescue=True,
+    )
+
+
+def eligible_frontiers(
+    frontiers: Sequence[Frontier], agent_position: np.ndarray, ratio: float, ratio_floor: float = 0.5
+) -> np.ndarray:
+    """Boolean mask of frontiers that pass the distance-ratio guardrail."""
+    if ratio < 1.0:
+        raise ValueError(f"the guardrail ratio must be >= 1, got {ratio}")
+    if not frontiers:
+        return np.zeros(0, dtype=bool)
+    dist = _floor_distance(np.stack([f.waypoint for f in frontiers]), agent_position)
+    reference = max(float(dist.min()), ratio_floor)
+    return dist <= ratio * reference + 1e-9
+
+
+def _object_target(obj: SceneObject, agent_position: np.ndarray) -> np.ndarray:
+    center = np.asarray(obj.center, dtype=np.float64)
+    return np.array([center[0], float(agent_position[1]), center[2]])
+
+
+def snap_to_candidate(
+    xy_episode: tuple[float, float] | np.ndarray,
+    frontiers: Sequence[Frontier],
+    objects: Sequence[SceneObject],
+    agent_position: np.ndarray,
+    frame: EpisodeFrame,
+    ratio: float = 2.0,
+    *,
+    include_objects: bool = True,
+    ratio_floor: float = 0.5,
+    raw_output: str = "",
+) -> Decision:
+    """The nearest eligible candidate to an episode-frame answer (rule in the module docstring)."""
+    xy = np.asarray(xy_episode, dtype=np.float64).reshape(-1)
+    if xy.shape != (2,) or not np.all(np.isfinite(xy)):
+        raise ValueError(f"xy_episode must be two finite numbers, got {xy_episode!r}")
+    agent = np.asarray(agent_position, dtype=np.float64).reshape(3)
+    points: list[np.ndarray] = []
+    meta: list[tuple[int, int, np.ndarray]] = []  # kind, entity id, world target
+    ok = eligible_frontiers(frontiers, agent, ratio, ratio_floor)
+    for frontier, eligible in zip(frontiers, ok, strict=True):
+        if eligible:
+            target = np.asarray(frontier.waypoint, dtype=np.float64)
+            points.append(target)
+            meta.append((FRONTIER, int(frontier.frontier_id), target))
+    if include_objects:
+        for obj in objects:
+            target = _object_target(obj, agent)
+            points.append(target)
+            meta.append((OBJECT, int(obj.object_id), target))
+    if not points:
+        return rescue_decision(agent, raw_output)
+    distance = np.linalg.norm(frame.to_episode(np.stack(points)).reshape(-1, 2) - xy, axis=1)
+    kind, entity_id, target = meta[int(np.argmin(distance))]
+    return Decision(
+        target=target.copy(),
+        kind=kind,
+        entity_id=entity_id,
+        stop_at_target=kind == OBJECT,
+        raw_output=raw_output,
+    )
+
+
+def fallback_decision(frontiers: Sequence[Frontier], agent_position: np.ndarray, raw_output: str) -> Decision:
+    """An unparseable answer: the frontier nearest the agent, else rescue; parse_ok=False either way."""
+    agent = np.asarray(agent_position, dtype=np.float64).reshape(3)
+    if not frontiers:
+        return rescue_decision(agent, raw_output, parse_ok=False)
+    nearest = frontiers[int(np.argmin(_floor_distance(np.stack([f.waypoint for f in frontiers]), agent)))]
+    return Decision(
+        target=np.asarray(nearest.waypoint, dtype=np.float64).copy(),
+        kind=FRONTIER,
+        entity_id=int(nearest.frontier_id),
+        stop_at_target=False,
+        raw_output=raw_output,
+        parse_ok=False,
+    )
+
+
+def decide_from_text(
+    text: str,
+    frontiers: Sequence[Frontier],
+    objects: Sequence[SceneObject],
+    agent_position: np.ndarray,
+    frame: EpisodeFrame,
+    cfg: DecisionConfig,
+) -> Decision:
+    """Parse the LM's answer and snap it; the one entry point an agent needs after generation."""
+    try:
+        xy = parse_coordinate(text)
+    except CoordinateParseError:
+        return fallback_decision(frontiers, agent_position, text)
+    return snap_to_candidate(
+        xy,
+        frontiers,
+        objects,
+        agent_position,
+        frame,
+        cfg.ratio,
+        include_objects=cfg.snap_to_objects,
+        ratio_floor=cfg.ratio_floor,
+        raw_output=text,
+    )

@@ -1,0 +1,113 @@
+"""The embedded benchmark on disk: generated on first use, reused after, resumable.
+
+Layout of a data directory::
+
+    MANIFEST.json                      generator version, seed, the config it was made from
+    homes/<scene_id>.json              HomeSpec of every home (the mesh is rebuilt from it)
+    <split>/content/<scene_id>.json.gz OVON-layout episodes and goals of each home
+
+Homes and episodes depend only on the `homes` and `dataset` sections, the embodiment and the
+seed, so presets that differ only in sensor resolution share a benchmark. Generation writes
+one home at a time and skips homes whose files exist, so a killed run resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from tqdm import tqdm
+
+from softnav._configbase import to_dict
+from softnav.sim.config import SimConfig
+from softnav.sim.env import build_scene
+from softnav.sim.episode_files import content_path, read_split, write_scene_episodes
+from softnav.sim.episodes import scene_episodes
+from softnav.sim.homes import HomeSpec, generate_home
+from softnav.sim.vocabulary import SPLITS, goal_categories
+from softnav.types import EpisodeSpec
+
+if TYPE_CHECKING:
+    from softnav.config import Config
+
+GENERATOR_VERSION = 1
+EMBODIMENT_KEYS = ("camera_height", "agent_height", "agent_radius", "nav_cell")
+
+
+class BenchmarkMismatchError(RuntimeError):
+    """A data directory holds a benchmark made from another configuration."""
+
+
+def _identity(cfg: Config) -> dict:
+    sim: SimConfig = cfg.sim
+    return {
+        "generator_version": GENERATOR_VERSION,
+        "seed": cfg.seed,
+        "homes": to_dict(cfg.homes),
+        "dataset": to_dict(cfg.dataset),
+        "embodiment": {key: getattr(sim, key) for key in EMBODIMENT_KEYS},
+    }
+
+
+def default_data_dir(cfg: Config) -> Path:
+    digest = hashlib.sha256(json.dumps(_identity(cfg), sort_keys=True).encode()).hexdigest()[:8]
+    return Path("data") / f"benchmark-seed{cfg.seed}-{digest}"
+
+
+def scene_ids(cfg: Config, split: str) -> list[str]:
+    count = cfg.dataset.homes.get(split, 0)
+    prefix = {"train": "train", "val_seen": "seen", "val_seen_synonyms": "syn", "val_unseen": "unseen"}[split]
+    return [f"{prefix}-{index:03d}" for index in range(count)]
+
+
+def _home_seed(seed: int, split: str, index: int) -> int:
+    return int(np.random.SeedSequence([seed, SPLITS.index(split), index]).generate_state(1)[0])
+
+
+def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path:
+    """Generate whatever part of the benchmark is missing; check the rest matches `cfg`."""
+    data_dir = Path(data_dir)
+    manifest_path = data_dir / "MANIFEST.json"
+    identity = _identity(cfg)
+    if manifest_path.exists():
+        stored = json.loads(manifest_path.read_text())
+        if stored.get("identity") != identity:
+            raise BenchmarkMismatchError(
+                f"{data_dir} holds a benchmark made from another configuration (see {manifest_path});"
+                " pass another --data-dir or delete that directory"
+            )
+        if stored.get("complete"):
+            return data_dir
+    data_dir.mkdir(parents=True, exist_ok=True)
+    manifest_path.write_text(json.dumps({"identity": identity, "complete": False}, indent=2, sort_keys=True))
+    jobs = [(split, index, scene_id) for split in SPLITS for index, scene_id in enumerate(scene_ids(cfg, split))]
+    homes_dir = data_dir / "homes"
+    homes_dir.mkdir(exist_ok=True)
+    for split, index, scene_id in tqdm(jobs, desc="generating homes", unit="home", disable=not progress):
+        out = content_path(data_dir, split, scene_id)
+        if out.exists():
+            continue
+        seed = _home_seed(cfg.seed, split, index)
+        spec = generate_home(scene_id, split, seed, cfg.homes)
+        (homes_dir / f"{scene_id}.json").write_text(spec.to_json())
+        scene = build_scene(spec, cfg.sim)
+        episodes, goals = scene_episodes(scene, split, goal_categories(split), cfg.sim, cfg.dataset, seed)
+        write_scene_episodes(out, episodes, goals)
+    manifest_path.write_text(json.dumps({"identity": identity, "complete": True}, indent=2, sort_keys=True))
+    return data_dir
+
+
+def load_episodes(data_dir: Path, split: str) -> list[EpisodeSpec]:
+    if split not in SPLITS:
+        raise ValueError(f"unknown split '{split}': expected one of {', '.join(SPLITS)}")
+    return read_split(Path(data_dir), split)
+
+
+def load_home(data_dir: Path, scene_id: str) -> HomeSpec:
+    path = Path(data_dir) / "homes" / f"{scene_id}.json"
+    if not path.exists():
+        raise FileNotFoundError(f"scene '{scene_id}': no home file at {path}")
+    return HomeSpec.from_json(path.read_text())

@@ -1,0 +1,58 @@
+"""Configuration of the embedded simulator, its homes and its episode datasets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class SimConfig:
+    """Embodiment and sensors (DESIGN.md §3: OVON's Stretch config). Angles in degrees."""
+
+    width: int = 360
+    height: int = 640
+    hfov_deg: float = 42.0
+    camera_height: float = 1.31
+    agent_height: float = 1.41
+    agent_radius: float = 0.17
+    forward_step: float = 0.25
+    turn_deg: float = 30.0
+    tilt_deg: float = 30.0
+    max_tilt_deg: float = 60.0
+    min_depth: float = 0.0
+    max_depth: float = 10.0
+    max_steps: int = 500
+    success_distance: float = 0.25
+    nav_cell: float = 0.05
+
+
+@dataclass
+class HomeConfig:
+    """Procedural homes: how many rooms, how large, how furnished."""
+
+    min_rooms: int = 4
+    max_rooms: int = 9
+    wall_height: float = 2.6
+    wall_thickness: float = 0.1
+    door_width: float = 0.9
+    objects_per_room: tuple[int, int] = (4, 8)
+    door_height: float = 2.1
+    room_area: tuple[float, float] = (10.0, 17.0)  # mean room area is drawn from this range, m²
+    min_room_side: float = 2.0
+    clear_path: float = 0.6  # free corridor width kept between a room's doors and to each object
+    door_clearance: float = 0.8  # depth kept empty in front of each door opening, each side
+    goal_boost: float = 3.0  # evaluation homes: weight of goal-list categories vs distractors
+    min_goal_categories: int = 4  # evaluation homes hold at least this many goal categories
+
+
+@dataclass
+class DatasetConfig:
+    """How many homes and episodes each split holds (DESIGN.md §4)."""
+
+    homes: dict[str, int] = field(
+        default_factory=lambda: {"train": 40, "val_seen": 12, "val_seen_synonyms": 12, "val_unseen": 12}
+    )
+    episodes_per_home: int = 12
+    min_geodesic: float = 2.0
+    max_geodesic: float = 30.0
+    view_point_radius: float = 1.0

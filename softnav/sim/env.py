@@ -1,0 +1,245 @@
+"""The embedded environment: Habitat's reset/step contract over the generated homes.
+
+Observations use Habitat's keys (`rgb`, `depth`, `semantic`, `gps`, `compass`, `objectgoal`)
+plus `pose` (the camera-to-world matrix the mapping code needs). Frames are rendered only when
+asked for: `step(action, observe=False)` moves the agent and returns the cheap sensors alone, so
+an agent that is driving to a chosen target does not pay for pixels it ignores.
+
+Privileged state (the agent's true position, geodesics, the shortest-path follower) is reached
+only through the methods named `privileged_*`: the metrics, the teacher and the path follower
+use them; an agent's choice of target never does.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softnav.geometry import EpisodeFrame, Intrinsics, camera_to_world, wrap_angle
+from softnav.sim.config import SimConfig
+from softnav.sim.homes import HomeSpec
+from softnav.sim.mesh import build_mesh
+from softnav.sim.metrics import NavigationMetrics
+from softnav.sim.navigation import GreedyFollowerError, NavGrid, ShortestPathFollower
+from softnav.sim.render import Renderer
+from softnav.sim.scene_mesh import SceneMesh
+from softnav.types import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeSpec
+
+Observations = dict[str, Any]
+
+
+@dataclass
+class LoadedScene:
+    """Everything built once per home and shared by all its episodes."""
+
+    spec: HomeSpec
+    mesh: SceneMesh
+    renderer: Renderer
+    nav: NavGrid
+
+
+class SceneStore:
+    """Loads homes from `<data_dir>/homes/<scene_id>.json` and keeps the last few built."""
+
+    def __init__(self, homes_dir: Path, sim: SimConfig, capacity: int = 3, render_threads: int | None = None) -> None:
+        self.homes_dir = Path(homes_dir)
+        self.sim = sim
+        self.capacity = capacity
+        self.render_threads = render_threads
+        self._cache: OrderedDict[str, LoadedScene] = OrderedDict()
+
+    def get(self, scene_id: str) -> LoadedScene:
+        if scene_id in self._cache:
+            self._cache.move_to_end(scene_id)
+            return self._cache[scene_id]
+        path = self.homes_dir / f"{scene_id}.json"
+        if not path.exists():
+            raise FileNotFoundError(f"scene '{scene_id}': no home file at {path}")
+        scene = build_scene(HomeSpec.from_json(path.read_text()), self.sim, self.render_threads)
+        self._cache[scene_id] = scene
+        if len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)
+        return scene
+
+
+def build_scene(spec: HomeSpec, sim: SimConfig, render_threads: int | None = None) -> LoadedScene:
+    mesh = build_mesh(spec)
+    nav = NavGrid.from_mesh(mesh, cell=sim.nav_cell, agent_radius=sim.agent_radius, agent_height=sim.agent_height)
+    return LoadedScene(spec=spec, mesh=mesh, renderer=Renderer(mesh, threads=render_threads), nav=nav)
+
+
+class NavEnv:
+    """One agent in one home at a time; `reset(episode)` loads the episode's home."""
+
+    def __init__(self, sim: SimConfig, scenes: SceneStore) -> None:
+        self.sim = sim
+        self.scenes = scenes
+        self.intrinsics = Intrinsics(sim.width, sim.height, math.radians(sim.hfov_deg))
+        self._turn = math.radians(sim.turn_deg)
+        self._tilt_step = math.radians(sim.tilt_deg)
+        self._max_tilt = math.radians(sim.max_tilt_deg)
+        self.episode: EpisodeSpec | None = None
+        self.scene: LoadedScene | None = None
+        self._position = np.zeros(3)
+        self._yaw = 0.0
+        self._tilt = 0.0
+        self._steps = 0
+        self._stopped = False
+        self._collisions = 0
+        self._metrics: NavigationMetrics | None = None
+        self._goal_points = np.zeros((0, 3))
+        self._frame: EpisodeFrame | None = None
+        self._follower: tuple[tuple[int, float], ShortestPathFollower] | None = None
+
+    # -- Habitat's contract -------------------------------------------------------------------
+
+    def reset(self, episode: EpisodeSpec, observe: bool = True) -> Observations:
+        self.episode = episode
+        self.scene = self.scenes.get(episode.scene_id)
+        start = episode.start_pose
+        self._position = start.xyz.copy()
+        self._yaw = start.yaw
+        self._tilt = 0.0
+        self._steps = 0
+        self._stopped = False
+        self._collisions = 0
+        self._frame = EpisodeFrame(tuple(self._position), self._yaw)  # type: ignore[arg-type]
+        self._goal_points = np.concatenate([goal.view_points for goal in episode.goals])
+        nav = self.scene.nav
+        goal_points = self._goal_points
+        self._metrics = NavigationMetrics(
+            lambda p: nav.geodesic_distance(p, goal_points), success_distance=self.sim.success_distance
+        )
+        self._metrics.reset(self._position)
+        return self._observe(observe)
+
+    def step(self, action: int, observe: bool = True) -> Observations:
+        if self.episode is None:
+            raise RuntimeError("step() before reset()")
+        if self.episode_over:
+            raise RuntimeError(f"step({action}) after the episode ended (STOP called or {self.sim.max_steps} steps)")
+        if action not in range(len(ACTION_NAMES)):
+            raise ValueError(f"action {action!r} is not one of {dict(enumerate(ACTION_NAMES))}")
+        self._steps += 1
+        if action == STOP:
+            self._stopped = True
+        elif action == MOVE_FORWARD:
+            assert self.scene is not None
+            self._position, collided = self.scene.nav.try_forward(self._position, self._yaw, self.sim.forward_step)
+            self._collisions += int(collided)
+        elif action == TURN_LEFT:
+            self._yaw = wrap_angle(self._yaw + self._turn)
+        elif action == TURN_RIGHT:
+            self._yaw = wrap_angle(self._yaw - self._turn)
+        elif action == LOOK_UP:
+            self._tilt = min(self._max_tilt, self._tilt + self._tilt_step)
+        elif action == LOOK_DOWN:
+            self._tilt = max(-self._max_tilt, self._tilt - self._tilt_step)
+        assert self._metrics is not None
+        self._metrics.update(self._position, called_stop=action == STOP)
+        return self._observe(observe)
+
+    @property
+    def episode_over(self) -> bool:
+        return self._stopped or self._steps >= self.sim.max_steps
+
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    @property
+    def hfov(self) -> float:
+        return self.intrinsics.hfov
+
+    @property
+    def stop_called(self) -> bool:
+        return self._stopped
+
+    @property
+    def collisions(self) -> int:
+        return self._collisions
+
+    def get_metrics(self) -> dict[str, float]:
+        assert self._metrics is not None, "get_metrics() before reset()"
+        values = self._metrics.compute()
+        return {
+            "distance_to_goal": values.distance_to_goal,
+            "success": values.success,
+            "spl": values.spl,
+            "soft_spl": values.soft_spl,
+            "path_length": values.path_length,
+        }
+
+    def render(self, rgb: bool = True, depth: bool = True, semantic: bool = True) -> Observations:
+        """Render the current view without stepping (the look-around of a decision uses steps)."""
+        return self._render(rgb, depth, semantic)
+
+    # -- privileged access: metrics, teacher and the path follower only -------------------------
+
+    def privileged_state(self) -> tuple[np.ndarray, float]:
+        return self._position.copy(), self._yaw
+
+    def privileged_geodesic(self, position: np.ndarray, goals: np.ndarray | None = None) -> float:
+        """Geodesic distance from `position` to `goals` (default: the episode's view points)."""
+        assert self.scene is not None
+        return self.scene.nav.geodesic_distance(position, self._goal_points if goals is None else goals)
+
+    def privileged_follower_action(self, goal: np.ndarray, goal_radius: float) -> int:
+        """The next action of the shortest-path follower toward `goal` (snapped to navigable space).
+
+        Returns STOP when the goal is within `goal_radius` or unreachable; the caller decides
+        whether to send it to the environment.
+        """
+        assert self.scene is not None
+        nav = self.scene.nav
+        target = nav.snap(np.asarray(goal, dtype=np.float64))
+        key = (id(nav), round(goal_radius, 6))
+        if self._follower is None or self._follower[0] != key:
+            # one follower per scene and radius: it keeps the plan it commits to when no
+            # single move gets closer, which is what keeps it from oscillating
+            self._follower = (key, ShortestPathFollower(nav, self.sim.forward_step, self._turn, goal_radius))
+        try:
+            return self._follower[1].next_action_along(self._position, self._yaw, target)
+        except GreedyFollowerError:
+            return STOP
+
+    @property
+    def privileged_goal_points(self) -> np.ndarray:
+        return self._goal_points.copy()
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _render(self, rgb: bool, depth: bool, semantic: bool) -> Observations:
+        assert self.scene is not None
+        pose = camera_to_world(self._position, self._yaw, self._tilt, self.sim.camera_height)
+        out = self.scene.renderer.render(
+            pose,
+            self.intrinsics,
+            rgb=rgb,
+            depth=depth,
+            semantic=semantic,
+            min_depth=self.sim.min_depth,
+            max_depth=self.sim.max_depth,
+        )
+        out["pose"] = pose
+        return out
+
+    def _observe(self, render: bool) -> Observations:
+        assert self._frame is not None and self.episode is not None
+        xy = self._frame.to_episode(self._position)
+        obs: Observations = {
+            # Habitat's 2-d EpisodicGPSSensor returns [-z, x] of the start frame: [forward, right].
+            "gps": np.array([xy[1], xy[0]], dtype=np.float32),
+            "compass": np.array([wrap_angle(self._yaw - self._frame.yaw)], dtype=np.float32),
+            "objectgoal": self.episode.object_category,
+            "step": self._steps,
+            "pose": camera_to_world(self._position, self._yaw, self._tilt, self.sim.camera_height),
+        }
+        if render:
+            obs.update(self._render(True, True, True))
+        return obs

@@ -1,0 +1,266 @@
+"""The embedded benchmark's vocabulary: OVON's evaluation category names and where each lives.
+
+Goals come from OVON's own evaluation lists (`data/ovon_eval_categories.json`, DESIGN.md §4).
+The room priors below are curated by hand as one readable table, because a home is only a
+useful test of object search if things sit where a person would look for them: the stove in
+the kitchen, the toilet in the bathroom, the lamp on a table.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+
+SPLITS = ("train", "val_seen", "val_seen_synonyms", "val_unseen")
+ROOM_TYPES = ("bedroom", "bathroom", "kitchen", "living_room", "dining_room", "office", "hallway")
+
+# Placements. WALL: floor-standing with its back to a wall; FREE: free-standing on the floor;
+# MOUNTED: hung on a wall with its centre at a height; FLAT: flat on the floor (a rug);
+# ON: on top of a support furniture.
+WALL, FREE, MOUNTED, FLAT, ON = "wall", "free", "mounted", "flat", "on"
+PLACEMENTS = (WALL, FREE, MOUNTED, FLAT, ON)
+
+# Support tags: what the top of a support furniture can carry.
+SUPPORT_TAGS = ("surface", "table", "desk", "seat", "bed")
+
+_ROOM_ALIASES = {
+    "bed": "bedroom",
+    "bath": "bathroom",
+    "kit": "kitchen",
+    "liv": "living_room",
+    "din": "dining_room",
+    "off": "office",
+    "hall": "hallway",
+}
+
+# One row per category. rooms: room (alias) and weight; size: real-life width (along the wall),
+# depth and height in metres; extra: `at=H` centre height of a mounted object (`at=ceiling` spans
+# floor to ceiling), `on=TAGS` what it may stand on, `holds=TAGS` what its top carries, `ext`
+# only on an exterior wall.
+_TABLE = """
+# name                 | rooms                                  | place   | w    d    h    | extra
+basket                 | bath 1 bed 1 kit 1 liv 1               | free    | 0.40 0.30 0.30 |
+bath towel             | bath 5                                 | mounted | 0.60 0.05 0.80 | at=1.20
+bathroom cabinet       | bath 5                                 | wall    | 0.60 0.35 0.80 | holds=surface
+bathtub                | bath 4                                 | wall    | 1.60 0.75 0.55 |
+bed                    | bed 6                                  | wall    | 1.60 2.00 0.55 | holds=bed
+bench                  | hall 3 liv 1 din 1 bed 1               | wall    | 1.20 0.40 0.45 | holds=seat
+blanket                | bed 3 liv 1                            | on      | 0.90 0.70 0.06 | on=bed,seat
+board                  | off 3 kit 1 hall 1                     | mounted | 0.90 0.03 0.60 | at=1.50
+box                    | off 2 hall 2 bed 1 liv 1               | free    | 0.45 0.35 0.30 |
+cabinet                | kit 2 liv 2 off 2 din 1 hall 1 bed 1   | wall    | 0.80 0.45 0.90 | holds=surface
+case                   | bed 2 hall 2 off 1                     | free    | 0.50 0.25 0.70 |
+chair                  | din 3 off 2 liv 2 bed 1 kit 1          | free    | 0.45 0.50 0.90 |
+cloth                  | bath 2 kit 2 bed 1                     | on      | 0.40 0.30 0.03 | on=surface
+clothes                | bed 4 bath 1                           | on      | 0.50 0.40 0.12 | on=bed,seat,surface
+clothes dryer          | bath 2 kit 1 hall 1                    | wall    | 0.60 0.60 0.85 |
+container              | kit 3 off 1 bath 1                     | on      | 0.25 0.25 0.25 | on=surface
+couch                  | liv 6 off 1                            | wall    | 2.00 0.90 0.85 | holds=seat
+desk                   | off 6 bed 2                            | wall    | 1.20 0.60 0.75 | holds=surface,desk
+drawer                 | bed 3 off 2 liv 1                      | wall    | 0.60 0.45 0.70 | holds=surface
+fire extinguisher      | kit 3 hall 3 off 1                     | wall    | 0.18 0.18 0.55 |
+handbag                | bed 2 hall 2 liv 1                     | on      | 0.35 0.15 0.28 | on=surface,seat
+heater                 | liv 2 bed 2 bath 1 off 1               | wall    | 0.80 0.12 0.60 |
+kitchen lower cabinet  | kit 6                                  | wall    | 1.20 0.60 0.90 | holds=surface
+monitor                | off 5 bed 1                            | on      | 0.55 0.20 0.40 | on=desk
+oven                   | kit 6                                  | wall    | 0.60 0.60 0.90 |
+oven and stove         | kit 5                                  | wall    | 0.75 0.65 0.95 |
+rack                   | kit 1 bath 1 hall 2 off 1              | wall    | 0.80 0.35 1.40 |
+shower cabin           | bath 5                                 | wall    | 0.90 0.90 2.00 |
+sideboard              | din 4 liv 3                            | wall    | 1.60 0.45 0.80 | holds=surface
+sink                   | bath 4 kit 3                           | wall    | 0.60 0.45 0.85 |
+sink cabinet           | bath 4 kit 2                           | wall    | 0.80 0.50 0.85 | holds=surface
+stool                  | kit 3 bath 1 off 1 liv 1               | free    | 0.35 0.35 0.65 |
+storage shelving       | off 2 hall 2 kit 1 liv 1               | wall    | 1.00 0.40 1.80 |
+stove                  | kit 6                                  | wall    | 0.60 0.60 0.90 |
+support beam           | liv 2 hall 2 din 1 kit 1               | free    | 0.25 0.25 2.60 | at=ceiling
+table                  | din 4 liv 2 kit 2 off 1                | free    | 1.20 0.80 0.75 | holds=surface,table,desk
+toilet                 | bath 6                                 | wall    | 0.40 0.70 0.80 |
+towel                  | bath 5 kit 1                           | mounted | 0.45 0.05 0.60 | at=1.10
+tv                     | liv 5 bed 2                            | mounted | 1.10 0.08 0.65 | at=1.30
+wardrobe               | bed 6 hall 1                           | wall    | 1.20 0.60 2.00 |
+washing machine        | bath 3 kit 2 hall 1                    | wall    | 0.60 0.60 0.85 |
+window                 | bed 2 liv 2 kit 2 din 2 off 2 bath 1   | mounted | 1.00 0.08 1.20 | at=1.45 ext
+armchair               | liv 4 bed 1 off 1                      | free    | 0.85 0.85 0.90 | holds=seat
+backpack               | bed 2 hall 2 off 2                     | free    | 0.32 0.22 0.45 |
+bath cabinet           | bath 5                                 | wall    | 0.60 0.35 0.85 | holds=surface
+bathroom counter       | bath 4                                 | wall    | 1.20 0.55 0.85 | holds=surface
+bed sheet              | bed 4                                  | on      | 1.40 1.20 0.04 | on=bed
+bedside lamp           | bed 5                                  | on      | 0.25 0.25 0.45 | on=surface
+bicycle                | hall 4 liv 1                           | wall    | 1.70 0.50 1.00 |
+chest drawer           | bed 4 hall 1 liv 1                     | wall    | 0.80 0.45 0.90 | holds=surface
+chest of drawers       | bed 4 hall 1                           | wall    | 0.90 0.50 1.00 | holds=surface
+clothes rack           | bed 3 hall 2 bath 1                    | free    | 1.20 0.50 1.60 |
+coffee table           | liv 5                                  | free    | 1.10 0.60 0.45 | holds=surface,table
+computer desk          | off 5 bed 2                            | wall    | 1.30 0.65 0.75 | holds=surface,desk
+curtain                | liv 2 bed 2 din 1 off 1                | mounted | 1.20 0.06 2.20 | at=1.22 ext
+curtain rod            | liv 2 bed 2 din 1                      | mounted | 1.60 0.06 0.05 | at=2.30 ext
+cushion                | liv 5 bed 1                            | on      | 0.45 0.45 0.15 | on=seat,bed
+desk chair             | off 5 bed 1                            | free    | 0.60 0.60 1.00 |
+dining chair           | din 5 kit 2                            | free    | 0.45 0.50 0.95 |
+dining table           | din 6 kit 2                            | free    | 1.60 0.90 0.75 | holds=surface,table
+electric box           | hall 4 kit 1                           | mounted | 0.40 0.12 0.50 | at=1.60
+exercise equipment     | liv 1 off 2 bed 1                      | free    | 1.50 0.70 1.20 |
+fireplace              | liv 4 din 1                            | wall    | 1.40 0.50 1.10 | holds=surface
+furnace                | hall 2 kit 1                           | wall    | 0.60 0.70 1.50 |
+kitchen cabinet        | kit 6                                  | wall    | 1.00 0.60 0.90 | holds=surface
+kitchen counter        | kit 6                                  | wall    | 1.80 0.65 0.92 | holds=surface
+kitchen island         | kit 4                                  | free    | 1.80 0.90 0.92 | holds=surface
+lamp                   | liv 3 bed 2 off 2                      | free    | 0.40 0.40 1.60 |
+lamp table             | liv 3 bed 2                            | wall    | 0.50 0.50 0.60 | holds=surface
+railing                | hall 4 liv 1                           | wall    | 1.80 0.08 0.95 |
+refrigerator cabinet   | kit 5                                  | wall    | 0.80 0.65 2.00 |
+shelf                  | liv 2 off 3 bed 1 kit 1                | wall    | 0.90 0.35 1.80 |
+shower curtain         | bath 5                                 | mounted | 1.20 0.05 1.80 | at=1.20
+stairs railing         | hall 5                                 | wall    | 2.00 0.08 0.95 |
+table lamp             | liv 3 bed 2 off 2                      | on      | 0.30 0.30 0.50 | on=surface
+tablecloth             | din 4 kit 2                            | on      | 1.00 0.70 0.03 | on=table
+throw blanket          | liv 4 bed 2                            | on      | 0.80 0.60 0.06 | on=seat,bed
+tv stand               | liv 5 bed 1                            | wall    | 1.40 0.45 0.50 | holds=surface
+window curtain         | liv 2 bed 2 din 1 off 1                | mounted | 1.00 0.06 1.60 | at=1.50 ext
+window frame           | bed 2 liv 2 kit 2 din 2 off 2 bath 1   | mounted | 1.10 0.10 1.30 | at=1.45 ext
+bedframe               | bed 6                                  | wall    | 1.60 2.10 0.45 | holds=bed
+blinds                 | bed 2 off 2 liv 1 kit 1                | mounted | 1.00 0.05 1.20 | at=1.50 ext
+book                   | off 3 liv 2 bed 2                      | on      | 0.24 0.17 0.04 | on=surface
+carpet                 | liv 4 bed 2 off 1 hall 1               | flat    | 2.00 1.50 0.02 |
+clothes hanger rod     | bed 3 hall 1                           | mounted | 1.20 0.05 0.05 | at=1.70
+coffee machine         | kit 5                                  | on      | 0.25 0.35 0.35 | on=surface
+dishwasher             | kit 5                                  | wall    | 0.60 0.60 0.85 |
+dresser                | bed 5                                  | wall    | 1.20 0.50 0.85 | holds=surface
+exercise bike          | liv 1 off 2 bed 1                      | free    | 0.60 1.10 1.20 |
+flower vase            | liv 3 din 3                            | on      | 0.18 0.18 0.35 | on=surface
+flowerpot              | liv 3 kit 1 hall 1                     | free    | 0.35 0.35 0.40 |
+freezer                | kit 4                                  | wall    | 0.60 0.65 1.50 |
+glass                  | kit 3 din 3                            | on      | 0.08 0.08 0.12 | on=surface
+guitar                 | liv 3 bed 2 off 1                      | wall    | 0.40 0.12 1.00 |
+handrail               | hall 4 bath 1                          | mounted | 1.50 0.08 0.08 | at=0.90
+hanger                 | bed 3 hall 2                           | mounted | 0.40 0.05 0.25 | at=1.60
+hanging clothes        | bed 4 hall 1                           | mounted | 0.50 0.15 0.90 | at=1.30
+island                 | kit 5                                  | free    | 1.60 0.90 0.92 | holds=surface
+microwave              | kit 5                                  | on      | 0.50 0.38 0.30 | on=surface
+mirror                 | bath 4 bed 2 hall 2                    | mounted | 0.60 0.03 0.90 | at=1.45
+nightstand             | bed 6                                  | wall    | 0.50 0.40 0.55 | holds=surface
+ottoman                | liv 4 bed 1                            | free    | 0.60 0.60 0.45 | holds=seat
+photo                  | liv 2 bed 2 off 1 hall 1               | on      | 0.20 0.05 0.25 | on=surface
+picture                | liv 4 bed 2 din 2 hall 2 off 1         | mounted | 0.80 0.03 0.60 | at=1.50
+pillow                 | bed 5 liv 1                            | on      | 0.60 0.40 0.15 | on=bed,seat
+plant                  | liv 4 off 2 hall 1 din 1 kit 1         | free    | 0.50 0.50 1.10 |
+printer                | off 5                                  | on      | 0.45 0.40 0.25 | on=desk,surface
+refrigerator           | kit 6                                  | wall    | 0.80 0.70 1.80 |
+rug                    | liv 3 bed 3 din 2 hall 2 bath 1        | flat    | 1.60 1.00 0.02 |
+shower glass           | bath 5                                 | wall    | 1.00 0.05 1.90 |
+stair                  | hall 5 liv 1                           | wall    | 0.90 2.00 1.60 |
+statue                 | liv 3 hall 2 off 1                     | free    | 0.40 0.40 0.90 |
+vase                   | liv 3 din 2 hall 1                     | on      | 0.20 0.20 0.40 | on=surface
+"""
+
+
+@dataclass(frozen=True)
+class CategoryPrior:
+    """Where a category lives in a home and how it is placed there."""
+
+    name: str
+    rooms: dict[str, float]  # room type -> relative weight
+    placement: str  # one of PLACEMENTS
+    real_size: tuple[float, float, float]  # real-life (width x, height y, depth z), metres
+    mount_height: float | None = None  # centre height of a MOUNTED object; None = not mounted
+    full_height: bool = False  # spans floor to ceiling (a support beam)
+    on: tuple[str, ...] = ()  # support tags it may stand on (placement ON)
+    holds: tuple[str, ...] = ()  # support tags its top offers
+    exterior: bool = False  # only on an exterior wall (windows and their curtains)
+
+
+def _parse_row(line: str) -> CategoryPrior:
+    cells = [c.strip() for c in line.split("|")]
+    if len(cells) != 5:
+        raise ValueError(f"vocabulary table row has {len(cells)} cells, expected 5: {line!r}")
+    name, rooms_text, placement, size_text, extra = cells
+    words = rooms_text.split()
+    rooms = {_ROOM_ALIASES[words[i]]: float(words[i + 1]) for i in range(0, len(words), 2)}
+    w, d, h = (float(v) for v in size_text.split())
+    fields: dict = {"mount_height": None, "full_height": False, "on": (), "holds": (), "exterior": False}
+    for token in extra.split():
+        key, _, value = token.partition("=")
+        if key == "at" and value == "ceiling":
+            fields["full_height"] = True
+        elif key == "at":
+            fields["mount_height"] = float(value)
+        elif key in ("on", "holds"):
+            tags = tuple(value.split(","))
+            bad = [t for t in tags if t not in SUPPORT_TAGS]
+            if bad:
+                raise ValueError(f"vocabulary row {name!r}: unknown support tags {bad}, expected {SUPPORT_TAGS}")
+            fields[key] = tags
+        elif key == "ext":
+            fields["exterior"] = True
+        else:
+            raise ValueError(f"vocabulary row {name!r}: unknown extra {token!r}")
+    if placement not in PLACEMENTS:
+        raise ValueError(f"vocabulary row {name!r}: placement {placement!r}, expected one of {PLACEMENTS}")
+    if (placement == MOUNTED) != (fields["mount_height"] is not None):
+        raise ValueError(f"vocabulary row {name!r}: a mounted object needs at=H and only it may have one")
+    if (placement == ON) != bool(fields["on"]):
+        raise ValueError(f"vocabulary row {name!r}: an object placed on a support needs on=TAGS and only it")
+    return CategoryPrior(name=name, rooms=rooms, placement=placement, real_size=(w, h, d), **fields)
+
+
+@cache
+def _raw_splits() -> dict[str, list[str]]:
+    text = resources.files("softnav").joinpath("data/ovon_eval_categories.json").read_text(encoding="utf-8")
+    return json.loads(text)["splits"]
+
+
+@cache
+def category_priors() -> dict[str, CategoryPrior]:
+    """Every category's prior, by name; checks the table covers exactly OVON's 113 names."""
+    rows = [ln for ln in _TABLE.strip().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    priors = {p.name: p for p in map(_parse_row, rows)}
+    names = set(all_categories())
+    if set(priors) != names or len(priors) != len(rows):
+        raise RuntimeError(
+            f"vocabulary table disagrees with ovon_eval_categories.json: missing {sorted(names - set(priors))},"
+            f" extra {sorted(set(priors) - names)}, rows {len(rows)}"
+        )
+    return priors
+
+
+def all_categories() -> list[str]:
+    """The 113 evaluation category names: val_seen, then synonyms, then unseen."""
+    raw = _raw_splits()
+    return [*raw["val_seen"], *raw["val_seen_synonyms"], *raw["val_unseen"]]
+
+
+def _check_split(split: str) -> None:
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+
+
+def goal_categories(split: str) -> list[str]:
+    """The goal vocabulary of a split (DESIGN.md §4); `train` shares the val_seen names."""
+    _check_split(split)
+    raw = _raw_splits()
+    key = {"train": "val_seen", "val_seen": "val_seen", "val_seen_synonyms": "val_seen_synonyms"}.get(
+        split, "val_unseen"
+    )
+    return list(raw[key])
+
+
+def distractor_categories(split: str) -> list[str]:
+    """Non-goal categories a split's homes also hold: val_seen names in evaluation-only splits."""
+    _check_split(split)
+    return [] if split in ("train", "val_seen") else list(_raw_splits()["val_seen"])
+
+
+def home_categories(split: str) -> list[str]:
+    """Every category a home of this split may contain."""
+    return [*goal_categories(split), *distractor_categories(split)]
+
+
+def category_prior(name: str) -> CategoryPrior:
+    """The prior of one category; a clear error for a name outside OVON's vocabulary."""
+    priors = category_priors()
+    if name not in priors:
+        raise KeyError(f"unknown category {name!r}; expected one of the {len(priors)} OVON evaluation names")
+    return priors[name]

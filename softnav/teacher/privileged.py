@@ -1,0 +1,127 @@
+"""Privileged agents and helpers: they read the simulator's ground truth, and say so.
+
+- `GroundTruthRecogniser`: an object is the goal iff its instance is one of the episode's
+  goal instances (used by the frontier baselines until a scene encoder recognises objects).
+- `OracleAgent`: follows the shortest path to the nearest goal view point and stops — the
+  metric's own sanity check.
+- `TeacherAgent`: MTU3D's labelling policy: the frontier with the shortest geodesic path to the
+  goal (`best`), the nearest frontier (`closest`), or a seeded mix (`mixed`); it goes to the goal
+  as soon as an instance is in its bank. It exposes the labels of every decision for
+  collecting decision lists.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from softnav.policy.baselines import frontier_decision, object_decision, rescue_decision, stable_hash
+from softnav.policy.protocol import AgentView, Observations
+from softnav.types import Decision, EpisodeSpec, Frame, SceneObject
+
+STRATEGIES = ("best", "closest", "mixed")
+
+
+class PrivilegedEnv(Protocol):
+    def privileged_geodesic(self, position: np.ndarray, goals: np.ndarray | None = None) -> float: ...
+    def privileged_follower_action(self, goal: np.ndarray, goal_radius: float) -> int: ...
+    @property
+    def privileged_goal_points(self) -> np.ndarray: ...
+
+
+class GroundTruthRecogniser:
+    """Privileged: recognises exactly the episode's goal instances."""
+
+    def __init__(self) -> None:
+        self._goal_ids: set[int] = set()
+
+    def reset(self, episode: EpisodeSpec) -> None:
+        self._goal_ids = {goal.object_id for goal in episode.goals}
+
+    def __call__(self, obj: SceneObject, instruction: str) -> bool:
+        return obj.instance_key in self._goal_ids
+
+
+class OracleAgent:
+    """Privileged: shortest path to the nearest goal view point, then STOP."""
+
+    name = "oracle"
+
+    def __init__(self, env: PrivilegedEnv, goal_radius: float) -> None:
+        self.env = env
+        self.goal_radius = goal_radius
+        self._target: np.ndarray | None = None
+
+    def reset(self, episode: EpisodeSpec) -> None:
+        self._target = None
+
+    def act(self, observations: Observations) -> int:
+        if self._target is None:
+            position = np.asarray(observations["pose"])[:3, 3]
+            points = self.env.privileged_goal_points
+            distances = [self.env.privileged_geodesic(position, point[None]) for point in points]
+            self._target = points[int(np.argmin(distances))]
+        return self.env.privileged_follower_action(self._target, self.goal_radius)
+
+
+@dataclass
+class DecisionLabels:
+    """The teacher's view of one decision: what was right, whatever it chose."""
+
+    best_frontier: int  # index into the view's frontiers by shortest geodesic; -1 if none
+    frontier_geodesics: list[float]
+    goal_object: int  # index into the view's objects of the nearest goal instance; -1 if none
+    is_object_decision: bool
+
+
+class TeacherAgent:
+    """Privileged MTU3D-style teacher with strategies best / closest / mixed."""
+
+    def __init__(self, env: PrivilegedEnv, strategy: str = "best", seed: int = 0, mix_best_probability: float = 0.5):
+        if strategy not in STRATEGIES:
+            raise ValueError(f"teacher strategy '{strategy}': expected one of {STRATEGIES}")
+        self.env = env
+        self.strategy = strategy
+        self.name = "teacher" if strategy == "best" else f"teacher-{strategy}"
+        self.seed = seed
+        self.mix_best_probability = mix_best_probability
+        self._goal_ids: set[int] = set()
+        self._rng = np.random.default_rng(seed)
+        self.last_labels: DecisionLabels | None = None
+
+    def reset(self, episode: EpisodeSpec) -> None:
+        self._goal_ids = {goal.object_id for goal in episode.goals}
+        self._rng = np.random.default_rng([self.seed, stable_hash(episode.episode_id)])
+        self.last_labels = None
+
+    def observe(self, frame: Frame) -> None:
+        return None
+
+    def labels(self, view: AgentView) -> DecisionLabels:
+        geodesics = [self.env.privileged_geodesic(f.waypoint) for f in view.frontiers]
+        goal_indices = [i for i, obj in enumerate(view.objects) if obj.instance_key in self._goal_ids]
+        goal_object = -1
+        if goal_indices:
+            goal_object = min(
+                goal_indices,
+                key=lambda i: float(np.linalg.norm(view.objects[i].center[[0, 2]] - view.position[[0, 2]])),
+            )
+        finite = [g for g in geodesics if np.isfinite(g)]
+        best = int(np.argmin(geodesics)) if finite else -1
+        return DecisionLabels(best, geodesics, goal_object, goal_object >= 0)
+
+    def decide(self, view: AgentView) -> Decision:
+        labels = self.labels(view)
+        self.last_labels = labels
+        if labels.is_object_decision:
+            return object_decision(view.objects[labels.goal_object], float(view.position[1]))
+        if not view.frontiers:
+            return rescue_decision(view)
+        closest = int(np.argmin([float(np.linalg.norm(f.waypoint - view.position)) for f in view.frontiers]))
+        use_best = self.strategy == "best" or (
+            self.strategy == "mixed" and self._rng.random() < self.mix_best_probability
+        )
+        index = labels.best_frontier if use_best and labels.best_frontier >= 0 else closest
+        return frontier_decision(index, view)

@@ -1,0 +1,113 @@
+"""Configuration of SoftNav's SFT trainer and of the tiny preset's base-LM pretraining.
+
+`SFTConfig` defaults are the paper's recipe (§IV-A, DESIGN.md §5): frozen base LM, projector
+lr 1e-4 and LoRA lr 2e-5 in separate AdamW groups, 100 warmup steps then cosine, batch 4 ×
+accumulation 4, 6 epochs. It carries the policy's own part configs (LM, LoRA, projector, prompt,
+selector), so a trained output directory says everything needed to rebuild the policy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from softnav.policy.config import LMConfig, LoRAConfig, ProjectorConfig, PromptConfig, SelectorConfig
+
+
+@dataclass
+class SFTConfig:
+    """Supervised fine-tuning of projector + LoRA (+ selector) on teacher decisions."""
+
+    base_lm: str = ""  # directory of the base LM + tokenizer (tiny: train_base_lm's output; paper: lm.path)
+    epochs: int = 6
+    max_steps: int = 0  # optimizer steps; 0 = run all epochs
+    batch_size: int = 4  # samples per micro-batch per process
+    grad_accum: int = 4  # micro-batches per optimizer step
+    projector_lr: float = 1e-4
+    lora_lr: float = 2e-5
+    selector_lr: float = 1e-4
+    warmup_steps: int = 100  # linear warmup from 0, then cosine decay to min_lr_ratio x lr
+    min_lr_ratio: float = 0.0
+    weight_decay: float = 0.01
+    adam_beta1: float = 0.9
+    adam_beta2: float = 0.999
+    adam_eps: float = 1e-8
+    grad_clip: float = 1.0  # max global gradient norm; 0 = no clipping
+    save_every: int = 50  # optimizer steps between checkpoints (and one at the end); 0 = only at the end
+    keep_checkpoints: int = 2  # newest checkpoints kept on disk
+    val_fraction: float = 0.1  # share of scenes held out for validation
+    val_batch_size: int = 8
+    log_every: int = 1  # optimizer steps between metric lines
+    progress: bool = True  # tqdm bar
+    tensorboard: bool = True  # also log to TensorBoard when it is installed
+    mixed_precision: str = "no"  # accelerate's: "no" | "bf16" | "fp16"
+    seed: int = 0
+    lm: LMConfig = field(default_factory=LMConfig)
+    lora: LoRAConfig = field(default_factory=LoRAConfig)
+    projector: ProjectorConfig = field(default_factory=lambda: ProjectorConfig(in_dim=256, out_dim=256))
+    prompt: PromptConfig = field(default_factory=PromptConfig)
+    selector: SelectorConfig = field(default_factory=SelectorConfig)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first value out of range."""
+        positive = ("epochs", "batch_size", "grad_accum", "val_batch_size", "log_every")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"sft.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("max_steps", "warmup_steps", "save_every", "weight_decay", "grad_clip"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"sft.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("projector_lr", "lora_lr", "selector_lr"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"sft.{name} must be > 0, got {getattr(self, name)}")
+        if self.keep_checkpoints < 1:
+            raise ValueError(f"sft.keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"sft.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"sft.val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.mixed_precision not in ("no", "bf16", "fp16"):
+            raise ValueError(f"sft.mixed_precision must be 'no', 'bf16' or 'fp16', got {self.mixed_precision!r}")
+        if self.selector.enabled and self.prompt.interface != "soft":
+            raise ValueError(f"the token selector needs the soft interface, not {self.prompt.interface!r}")
+
+
+@dataclass
+class CorpusConfig:
+    """How many texts of each kind the base-LM corpus holds (see `teacher.corpus`)."""
+
+    arithmetic: int = 6000  # coordinate-format and spatial-arithmetic sentences (episode frame)
+    rooms: int = 1  # room-contents passages per train home
+    layouts: int = 4  # described-home passages per train home (a new start pose each)
+    questions_per_layout: int = 12
+
+
+@dataclass
+class BaseLMConfig:
+    """Pretraining of the tiny preset's base LM with next-token loss on the corpus."""
+
+    lm: LMConfig = field(default_factory=LMConfig)
+    corpus: CorpusConfig = field(default_factory=CorpusConfig)
+    vocab_size: int = 1024
+    seq_len: int = 128
+    batch_size: int = 16
+    steps: int = 400
+    lr: float = 1e-3
+    warmup_steps: int = 40
+    min_lr_ratio: float = 0.1
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    eval_fraction: float = 0.05  # held-out share of corpus blocks, for the loss before/after
+    progress: bool = True
+    placeholder_token: str = "<|scene_token|>"  # must match PromptConfig
+    delimiter_token: str = "<|coord_end|>"
+
+    def validate(self) -> None:
+        for name in ("vocab_size", "seq_len", "batch_size", "steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"base_lm.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise ValueError(f"base_lm.lr must be > 0, got {self.lr}")
+        if not 0.0 < self.eval_fraction < 0.5:
+            raise ValueError(f"base_lm.eval_fraction must be in (0, 0.5), got {self.eval_fraction}")
+        if self.lm.preset != "tiny":
+            raise ValueError(f"base-LM pretraining is for the tiny preset only, not {self.lm.preset!r}")

@@ -1,0 +1,142 @@
+"""SFT samples as LM batches: held-out split by scene, seeded epoch order, prompt building, collation.
+
+A sample becomes one `policy.prompts.build_inputs` prompt for the configured interface (``soft``
+injects the scene embeddings through the projector; ``text-hint`` / ``rich-text`` write the
+entities as text and inject only the visual memory). The label is the sample's `target_label`,
+re-parsed so the LM is trained on exactly what `format_coordinate` writes. With the token
+selector on, selection happens while the batch is built so that its gate carries gradient.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+from transformers import PreTrainedTokenizerBase
+
+from softnav.policy.config import PromptConfig
+from softnav.policy.injection import PromptBatch, collate
+from softnav.policy.prompts import PromptInputs, build_inputs, special_ids
+from softnav.policy.selector import TokenSelector, select_scene_tokens
+from softnav.teacher.sft_samples import SFTSample
+from softnav.types import SceneTokens
+
+InstructionEncoder = Callable[[list[str]], torch.Tensor]
+
+
+def split_by_scene(
+    samples: Sequence[SFTSample], val_fraction: float, seed: int
+) -> tuple[list[SFTSample], list[SFTSample]]:
+    """(train, val): a seeded share of scenes goes to val; at least one scene stays in train."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    scenes = sorted({s.scene_id for s in samples})
+    n_val = min(len(scenes) - 1, round(val_fraction * len(scenes))) if len(scenes) > 1 else 0
+    if val_fraction > 0 and len(scenes) > 1:
+        n_val = max(n_val, 1)
+    order = np.random.default_rng(seed).permutation(len(scenes))
+    val_scenes = {scenes[i] for i in order[:n_val]}
+    return [s for s in samples if s.scene_id not in val_scenes], [s for s in samples if s.scene_id in val_scenes]
+
+
+def epoch_order(n: int, epoch: int, seed: int) -> np.ndarray:
+    """The sample order of one epoch: a permutation fixed by (seed, epoch), so a resume can rebuild it."""
+    return np.random.default_rng([seed, epoch]).permutation(n)
+
+
+def visual_tensor(sample: SFTSample) -> torch.Tensor | None:
+    """The stored float16 visual memory as float32 (the LM's injection casts it to its own dtype)."""
+    return None if sample.visual is None else torch.as_tensor(np.asarray(sample.visual, dtype=np.float32))
+
+
+def sample_to_inputs(
+    sample: SFTSample,
+    tokenizer: PreTrainedTokenizerBase,
+    cfg: PromptConfig,
+    *,
+    scene: SceneTokens | None = None,
+    with_target: bool = True,
+) -> PromptInputs:
+    """One sample's prompt (and label when `with_target`); `scene` replaces the stored one (selector)."""
+    return build_inputs(
+        tokenizer,
+        cfg,
+        sample.scene if scene is None else scene,
+        instruction=sample.instruction,
+        agent_pose=sample.agent,
+        frame=sample.frame,
+        visual=visual_tensor(sample),
+        target_xy=sample.target_xy if with_target else None,
+    )
+
+
+class SFTDataset(torch.utils.data.Dataset):
+    """Indexable samples; prompts are built by `SFTCollator` (the selector must run at batch time)."""
+
+    def __init__(self, samples: Sequence[SFTSample]) -> None:
+        self.samples = list(samples)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> SFTSample:
+        return self.samples[index]
+
+
+class SFTCollator:
+    """Samples -> one padded `PromptBatch` for the configured interface."""
+
+    def __init__(
+        self,
+        tokenizer: PreTrainedTokenizerBase,
+        cfg: PromptConfig,
+        *,
+        padding_side: str = "right",
+        with_target: bool = True,
+        instruction_encoder: InstructionEncoder | None = None,
+    ) -> None:
+        self.tokenizer = tokenizer
+        self.cfg = cfg
+        self.ids = special_ids(tokenizer, cfg)
+        self.padding_side = padding_side
+        self.with_target = with_target
+        self.instruction_encoder = instruction_encoder
+
+    def instruction_embeddings(self, samples: Sequence[SFTSample]) -> list[torch.Tensor]:
+        """Stored instruction embeddings, or the encoder's where a sample has none."""
+        missing = [s.instruction for s in samples if s.instruction_embedding is None]
+        if missing and self.instruction_encoder is None:
+            raise ValueError(
+                f"the token selector needs instruction embeddings but {len(missing)} sample(s) carry none and no"
+                " instruction_encoder was given (e.g. softnav.encoders.text.TextEncoder().encode)"
+            )
+        encoded = iter(self.instruction_encoder(missing)) if missing else iter(())
+        out = []
+        for s in samples:
+            vector = next(encoded) if s.instruction_embedding is None else torch.as_tensor(s.instruction_embedding)
+            out.append(torch.as_tensor(vector, dtype=torch.float32).reshape(-1))
+        return out
+
+    def inputs(self, samples: Sequence[SFTSample], selector: TokenSelector | None = None) -> list[PromptInputs]:
+        if not samples:
+            raise ValueError("cannot build a batch from no samples")
+        if selector is None:
+            return [sample_to_inputs(s, self.tokenizer, self.cfg, with_target=self.with_target) for s in samples]
+        device = selector.query.weight.device
+        out = []
+        for sample, instruction in zip(samples, self.instruction_embeddings(samples), strict=True):
+            scene = sample.scene
+            tensor_scene = SceneTokens(
+                embeddings=torch.as_tensor(np.asarray(scene.embeddings, dtype=np.float32), device=device),
+                kinds=np.asarray(scene.kinds),
+                positions=np.asarray(scene.positions),
+                entity_ids=np.asarray(scene.entity_ids),
+                scores=None if scene.scores is None else np.asarray(scene.scores),
+            )
+            selected = select_scene_tokens(tensor_scene, selector, instruction.to(device))
+            out.append(sample_to_inputs(sample, self.tokenizer, self.cfg, scene=selected, with_target=self.with_target))
+        return out
+
+    def __call__(self, samples: Sequence[SFTSample], selector: TokenSelector | None = None) -> PromptBatch:
+        return collate(self.inputs(samples, selector), self.ids.pad, self.padding_side)

@@ -1,0 +1,235 @@
+"""Train the scene encoder's four heads from stored decision lists (no simulator).
+
+Validation holds out whole scenes (never decisions of a scene seen in training), so the figures
+say how the encoder does in homes it has not seen. Losses per batch:
+
+* grounding: BCE per object ("is it an instance of the goal category?") plus a listwise term,
+  -log of the softmax mass on the goal instances, for decisions that have one in view;
+* frontier choice: cross-entropy over the decision's frontiers toward the teacher's best one;
+* decision: BCE of "go to an object" against the teacher's choice;
+* open vocabulary: cross-entropy of each labelled object's cosines to the training vocabulary's
+  category-name embeddings (CLIP-style; val uses train + val names, so unseen names are scored).
+
+One JSON line per epoch goes to `out_dir/train_log.jsonl` (train losses; val accuracies and their
+chance levels); the encoder is saved with `save_pretrained(out_dir)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
+from softnav.encoders.features import collate
+from softnav.encoders.scene import SceneEncoder, SceneOutput
+from softnav.encoders.text import TextEncoder
+from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists
+
+LOG_NAME = "train_log.jsonl"
+SUMMARY_NAME = "train_summary.json"
+
+
+def split_by_scene(
+    records: list[DecisionRecord], val_fraction: float, seed: int
+) -> tuple[list[DecisionRecord], list[DecisionRecord]]:
+    """(train, val): a seeded share of scenes goes to val; at least one scene stays in train."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    scenes = sorted({r.scene_id for r in records})
+    n_val = min(len(scenes) - 1, round(val_fraction * len(scenes))) if len(scenes) > 1 else 0
+    if val_fraction > 0 and len(scenes) > 1:
+        n_val = max(n_val, 1)
+    order = np.random.default_rng(seed).permutation(len(scenes))
+    val_scenes = {scenes[i] for i in order[:n_val]}
+    return [r for r in records if r.scene_id not in val_scenes], [r for r in records if r.scene_id in val_scenes]
+
+
+def _vocabulary(records: list[DecisionRecord]) -> list[str]:
+    names = {c for r in records for c in r.object_categories if c} | {r.category for r in records}
+    return sorted(names)
+
+
+def _labels(
+    records: list[DecisionRecord], vocab: dict[str, int], n_obj: int, device: torch.device
+) -> dict[str, torch.Tensor]:
+    b = len(records)
+    goal = torch.zeros(b, n_obj, dtype=torch.bool)
+    category = torch.full((b, n_obj), -1, dtype=torch.long)
+    for i, r in enumerate(records):
+        for j, name in enumerate(r.object_categories):
+            goal[i, j] = name == r.category
+            category[i, j] = vocab.get(name, -1)
+        if r.target_object >= 0:
+            goal[i, r.target_object] = True
+    labels = {
+        "goal": goal,
+        "category": category,
+        "best_frontier": torch.tensor([r.best_frontier for r in records], dtype=torch.long),
+        "is_object": torch.tensor([float(r.is_object_decision) for r in records]),
+    }
+    return {key: value.to(device) for key, value in labels.items()}
+
+
+def _losses(
+    model: SceneEncoder, out: SceneOutput, labels: dict[str, torch.Tensor], names: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    zero = out.decision_logits.sum() * 0.0
+    obj_mask, goal = out.object_mask, labels["goal"]
+    losses = {}
+    if obj_mask.any():
+        bce = F.binary_cross_entropy_with_logits(out.grounding_logits[obj_mask], goal[obj_mask].float())
+        has_goal = goal.any(1)
+        listwise = zero
+        if has_goal.any():
+            logits = out.grounding_logits[has_goal]
+            pos = logits.masked_fill(~goal[has_goal], -1e4).logsumexp(1)
+            listwise = (logits.logsumexp(1) - pos).mean()
+        losses["grounding"] = bce + listwise
+    else:
+        losses["grounding"] = zero
+    has_fr = labels["best_frontier"] >= 0
+    losses["frontier"] = (
+        F.cross_entropy(out.frontier_logits[has_fr], labels["best_frontier"][has_fr]) if has_fr.any() else zero
+    )
+    losses["decision"] = F.binary_cross_entropy_with_logits(out.decision_logits, labels["is_object"])
+    known = labels["category"] >= 0
+    if known.any():
+        logits = model.open_vocab_logits(out, names)[known]
+        losses["open_vocab"] = F.cross_entropy(logits, labels["category"][known])
+    else:
+        losses["open_vocab"] = zero
+    return losses
+
+
+class _Tally:
+    """Counts of correct predictions and their chance levels over an evaluation pass."""
+
+    def __init__(self) -> None:
+        self.hits: dict[str, float] = {}
+        self.counts: dict[str, float] = {}
+        self.chance: dict[str, float] = {}
+
+    def add(self, key: str, hits: float, count: float, chance: float) -> None:
+        self.hits[key] = self.hits.get(key, 0.0) + hits
+        self.counts[key] = self.counts.get(key, 0.0) + count
+        self.chance[key] = self.chance.get(key, 0.0) + chance
+
+    def result(self) -> dict[str, float]:
+        out = {}
+        for key, count in self.counts.items():
+            if count:
+                out[key] = self.hits[key] / count
+                out[f"{key}_chance"] = self.chance[key] / count
+                out[f"{key}_n"] = count
+        return out
+
+
+@torch.no_grad()
+def evaluate_encoder(
+    model: SceneEncoder, records: list[DecisionRecord], vocab: list[str], batch_size: int = 32
+) -> dict[str, float]:
+    """Grounding / frontier-choice top-1, decision accuracy and open-vocab top-1 over `records`."""
+    model.eval()
+    index = {name: i for i, name in enumerate(vocab)}
+    device = next(model.parameters()).device
+    names = (model.text_encoder.encode(vocab) if vocab else torch.zeros(0, model.cfg.text_dim)).to(device)
+    tally = _Tally()
+    positives = sum(r.is_object_decision for r in records) / max(len(records), 1)
+    for start in range(0, len(records), batch_size):
+        chunk = records[start : start + batch_size]
+        out = model(
+            collate([r.features for r in chunk]).to(device), model.text_features([r.instruction for r in chunk])
+        )
+        labels = _labels(chunk, index, out.object_mask.shape[1], device)
+        has_goal = labels["goal"].any(1)
+        if has_goal.any():
+            top = out.grounding_logits.argmax(1)
+            hit = labels["goal"][torch.arange(len(chunk)), top] & has_goal
+            chance = (labels["goal"].sum(1).float() / out.object_mask.sum(1).clamp_min(1))[has_goal].sum()
+            tally.add("grounding_top1", float(hit.sum()), float(has_goal.sum()), float(chance))
+        has_fr = labels["best_frontier"] >= 0
+        if has_fr.any():
+            hit = (out.frontier_logits.argmax(1) == labels["best_frontier"]) & has_fr
+            chance = (1.0 / out.frontier_mask.sum(1).clamp_min(1).float())[has_fr].sum()
+            tally.add("frontier_top1", float(hit.sum()), float(has_fr.sum()), float(chance))
+        correct = (out.decision_logits > 0).float() == labels["is_object"]
+        tally.add("decision_acc", float(correct.sum()), len(chunk), max(positives, 1 - positives) * len(chunk))
+        known = labels["category"] >= 0
+        if known.any() and len(vocab):
+            pred = model.open_vocab_logits(out, names).argmax(-1)
+            hit = (pred == labels["category"]) & known
+            tally.add("open_vocab_top1", float(hit.sum()), float(known.sum()), float(known.sum()) / len(vocab))
+    return tally.result()
+
+
+def train_encoder(
+    decision_dir: str | Path,
+    out_dir: str | Path,
+    cfg: EncoderTrainConfig,
+    seed: int,
+    encoder_cfg: SceneEncoderConfig | None = None,
+    text_encoder: TextEncoder | None = None,
+) -> dict[str, float]:
+    """Train a scene encoder on a decision list; returns the final validation metrics."""
+    data = load_decision_lists(decision_dir)
+    if not data.records:
+        raise ValueError(f"decision list {decision_dir} holds no decisions to train on")
+    enc_cfg = dataclasses.replace(encoder_cfg or SceneEncoderConfig(), features=data.features, seed=seed)
+    train, val = split_by_scene(data.records, cfg.val_fraction, seed)
+    train_vocab = _vocabulary(train)
+    eval_vocab = sorted(set(train_vocab) | set(_vocabulary(val)))
+    out_path = Path(out_dir)
+    out_path.mkdir(parents=True, exist_ok=True)
+    log_path = out_path / LOG_NAME
+    log_path.write_text("")
+
+    torch.manual_seed(seed)
+    device = torch.device(cfg.device)
+    model = SceneEncoder(enc_cfg, text_encoder).to(device)
+    names = model.text_encoder.encode(train_vocab).to(device)
+    vocab_index = {name: i for i, name in enumerate(train_vocab)}
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    weights = {"grounding": cfg.loss_grounding, "frontier": cfg.loss_frontier, "decision": cfg.loss_decision,
+               "open_vocab": cfg.loss_open_vocab}  # fmt: skip
+    generator = torch.Generator().manual_seed(seed)
+    steps_per_epoch = (len(train) + cfg.batch_size - 1) // cfg.batch_size
+    bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="encoder", disable=not cfg.progress)
+    metrics: dict[str, float] = {}
+    for epoch in range(cfg.epochs):
+        model.train()
+        order = torch.randperm(len(train), generator=generator).tolist()
+        sums = dict.fromkeys(weights, 0.0)
+        for start in range(0, len(order), cfg.batch_size):
+            chunk = [train[i] for i in order[start : start + cfg.batch_size]]
+            batch = collate([r.features for r in chunk]).to(device)
+            out = model(batch, model.text_features([r.instruction for r in chunk]))
+            labels = _labels(chunk, vocab_index, out.object_mask.shape[1], device)
+            losses = _losses(model, out, labels, names)
+            total = sum(weights[k] * v for k, v in losses.items())
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            for key, value in losses.items():
+                sums[key] += float(value.detach()) / steps_per_epoch
+            bar.update(1)
+            bar.set_postfix(loss=f"{float(total.detach()):.3f}")
+        metrics = evaluate_encoder(model, val, eval_vocab) if val else {}
+        line = {"epoch": epoch + 1, "train_loss": sums, "val": metrics, "n_train": len(train), "n_val": len(val)}
+        with open(log_path, "a") as fh:
+            fh.write(json.dumps(line) + "\n")
+    bar.close()
+    model.eval().cpu()
+    model.save_pretrained(out_path)
+    summary = {
+        "seed": seed, "train_vocab": train_vocab, "eval_vocab": eval_vocab, "final_val": metrics,
+        "train_scenes": sorted({r.scene_id for r in train}), "val_scenes": sorted({r.scene_id for r in val}),
+    }  # fmt: skip
+    (out_path / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))
+    return metrics

@@ -1,0 +1,665 @@
+"""SoftNav SFT: train the projector and LoRA (and the optional token selector) on teacher decisions.
+
+The loop, in one sitting (nanoGPT-style): the base LM is frozen and wrapped with LoRA; the
+trainable parts form three AdamW groups (projector 1e-4, LoRA 2e-5, selector) under one
+schedule (linear warmup, then cosine). Each optimizer step accumulates `grad_accum` micro-batches
+of `batch_size` samples taken in a seeded per-epoch permutation, clips the global gradient norm,
+steps, and logs one JSON line (step, loss, lr per group, token accuracy). Everything runs through
+`accelerate.Accelerator`, so the same code runs on several GPUs (each process takes its slice of
+a micro-batch) or on the CPU.
+
+Checkpoints resume exactly (bit-for-bit on CPU): `checkpoints/step-NNNNNN/` holds the policy as
+`load_policy` reads it (projector safetensors, PEFT LoRA adapter, selector safetensors, tokenizer,
+config), the optimizer (tensors in safetensors, the rest in JSON), the scheduler (JSON), the
+python/numpy/torch RNG states and the data position (epoch, micro-batch within it). No pickle.
+A checkpoint is written to a ``.tmp`` directory and renamed, so a kill leaves either the whole
+checkpoint or none; on resume the newest whole one is used and stray ``.tmp`` ones are removed.
+
+At the end the held-out scenes are scored (teacher-forced loss and token accuracy; greedy
+decoding's coordinate error, parse rate, and how often the entity nearest the answer is the
+teacher's) and the policy is written to ``final/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import random
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from accelerate import Accelerator
+from peft import PeftModel, set_peft_model_state_dict
+from safetensors.torch import load_file
+from safetensors.torch import save as save_tensors
+from torch import nn
+from tqdm import tqdm
+from transformers import AutoModelForCausalLM, PreTrainedModel, PreTrainedTokenizerBase
+
+from softnav._configbase import ConfigError, from_dict, to_dict
+from softnav.geometry import CoordinateParseError, parse_coordinate
+from softnav.policy.config import SelectorConfig
+from softnav.policy.decision import generate_from_embeds
+from softnav.policy.injection import PromptBatch, embed_with_injection
+from softnav.policy.lm import apply_lora, lm_forward, load_paper_lm, load_tokenizer, torch_dtype
+from softnav.policy.projector import Projector, build_projector
+from softnav.policy.prompts import IGNORE_INDEX
+from softnav.policy.selector import TokenSelector
+from softnav.teacher.sft_samples import SFTSample, load_sft_samples
+from softnav.train.config import SFTConfig
+from softnav.train.data import InstructionEncoder, SFTCollator, epoch_order, split_by_scene
+
+POLICY_CONFIG = "policy_config.json"
+SELECTOR_CONFIG = "selector_config.json"
+SELECTOR_WEIGHTS = "selector.safetensors"
+METRICS_NAME = "metrics.jsonl"
+EVAL_NAME = "eval.json"
+TRAINER_STATE = "trainer_state.json"
+# Config keys a resumed run may change: they do not alter the numbers already computed.
+RESUMABLE_KEYS = (
+    "max_steps",
+    "progress",
+    "tensorboard",
+    "save_every",
+    "keep_checkpoints",
+    "log_every",
+    "val_batch_size",
+)
+
+
+# --------------------------------------------------------------------------- small pieces
+
+
+def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float = 0.0) -> float:
+    """LR multiplier: linear from 0 to 1 over `warmup` steps, then cosine down to `min_ratio` at `total`."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    span = max(1, total - warmup)
+    progress = min(1.0, (step - warmup) / span)
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def _write_durable(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    _write_durable(path, json.dumps(data, indent=1, sort_keys=True).encode())
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path} is missing") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+
+
+class PolicyModule(nn.Module):
+    """The LM with LoRA, the projector and the selector as one module, so DDP wraps every trainable part.
+
+    The forward builds the batch from samples itself (the selector's gate must be inside it).
+    """
+
+    def __init__(
+        self, lm: nn.Module, projector: Projector | None, selector: TokenSelector | None, collator: SFTCollator
+    ) -> None:
+        super().__init__()
+        self.lm, self.projector, self.selector = lm, projector, selector
+        self.collator = collator
+
+    def batch(self, samples: Sequence[SFTSample]) -> PromptBatch:
+        return self.collator(samples, self.selector).to(self.lm.device)
+
+    def embeddings(self, batch: PromptBatch) -> torch.Tensor:
+        vectors = batch.vectors(self.projector)
+        return embed_with_injection(self.lm, batch.input_ids, vectors, placeholder_id=self.collator.ids.placeholder)
+
+    def forward(self, samples: Sequence[SFTSample]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(loss, correct label tokens, label tokens) of one micro-batch."""
+        batch = self.batch(samples)
+        out = lm_forward(self.lm, self.embeddings(batch), batch.attention_mask, labels=batch.labels)
+        target = batch.labels[:, 1:]
+        mask = target != IGNORE_INDEX
+        correct = ((out.logits[:, :-1].argmax(-1) == target) & mask).sum()
+        return out.loss, correct, mask.sum()
+
+
+# --------------------------------------------------------------------------- building the policy
+
+
+def load_base_lm(cfg: SFTConfig) -> tuple[PreTrainedModel, PreTrainedTokenizerBase]:
+    """The frozen base LM and its tokenizer from a local directory (never a download)."""
+    if cfg.lm.preset == "tiny":
+        path = Path(cfg.base_lm)
+        if not cfg.base_lm or not (path / "config.json").is_file():
+            raise FileNotFoundError(
+                f"sft.base_lm {cfg.base_lm!r} holds no base LM (config.json); train one with"
+                " softnav.train.base_lm.train_base_lm and point sft.base_lm at its output"
+            )
+        model = AutoModelForCausalLM.from_pretrained(str(path), local_files_only=True, dtype=torch_dtype(cfg.lm.dtype))
+        return model, load_tokenizer(path)
+    if cfg.lm.preset == "qwen2_5_vl_3b":
+        path = Path(cfg.lm.path or cfg.base_lm)
+        return load_paper_lm(path, cfg.lm.dtype), load_tokenizer(path)
+    raise ValueError(f"LM preset {cfg.lm.preset!r} is unknown; expected 'tiny' or 'qwen2_5_vl_3b'")
+
+
+def _hidden_size(lm: nn.Module) -> int:
+    return int(lm.get_input_embeddings().embedding_dim)
+
+
+def build_trainables(
+    cfg: SFTConfig, lm: PreTrainedModel, entity_dim: int | None, instruction_dim: int | None
+) -> tuple[PeftModel, Projector | None, TokenSelector | None]:
+    """LoRA on the frozen LM, the projector (soft interface only) and the selector (when enabled)."""
+    peft_lm = apply_lora(lm, cfg.lora)
+    projector = selector = None
+    if cfg.prompt.interface == "soft":
+        hidden = _hidden_size(lm)
+        if cfg.projector.out_dim != hidden:
+            raise ValueError(f"sft.projector.out_dim is {cfg.projector.out_dim} but the LM's hidden size is {hidden}")
+        if entity_dim is not None and cfg.projector.in_dim != entity_dim:
+            raise ValueError(
+                f"sft.projector.in_dim is {cfg.projector.in_dim} but the samples' scene embeddings are {entity_dim}-d"
+            )
+        projector = build_projector(cfg.projector)
+    if cfg.selector.enabled:
+        if instruction_dim is None:
+            raise ValueError("the token selector needs the instruction embedding width (samples carry none)")
+        selector = TokenSelector(cfg.projector.in_dim, instruction_dim, cfg.selector)
+    return peft_lm, projector, selector
+
+
+def parameter_groups(module: PolicyModule, cfg: SFTConfig) -> list[dict[str, Any]]:
+    """AdamW groups by part, each split into decayed matrices and undecayed vectors (biases, norms)."""
+    parts = [("lora", module.lm, cfg.lora_lr), ("projector", module.projector, cfg.projector_lr)]
+    parts.append(("selector", module.selector, cfg.selector_lr))
+    groups = []
+    for name, part, lr in parts:
+        if part is None:
+            continue
+        params = [p for p in part.parameters() if p.requires_grad]
+        decay = [p for p in params if p.ndim >= 2]
+        flat = [p for p in params if p.ndim < 2]
+        if decay:
+            groups.append({"params": decay, "lr": lr, "weight_decay": cfg.weight_decay, "name": name})
+        if flat:
+            groups.append({"params": flat, "lr": lr, "weight_decay": 0.0, "name": f"{name}_no_decay"})
+    return groups
+
+
+def trainable_state(module: PolicyModule) -> dict[str, torch.Tensor]:
+    """Every trainable tensor by name (what an exact resume must reproduce)."""
+    return {name: p.detach().cpu().clone() for name, p in module.named_parameters() if p.requires_grad}
+
+
+# --------------------------------------------------------------------------- saving and loading
+
+
+def save_policy(directory: Path, module: PolicyModule, tokenizer: PreTrainedTokenizerBase, cfg: SFTConfig) -> None:
+    """The policy as `load_policy` reads it: config, tokenizer, LoRA (PEFT), projector, selector."""
+    directory.mkdir(parents=True, exist_ok=True)
+    _write_json(directory / POLICY_CONFIG, to_dict(cfg))
+    tokenizer.save_pretrained(str(directory / "tokenizer"))
+    module.lm.save_pretrained(str(directory / "lora"))
+    if module.projector is not None:
+        module.projector.save_pretrained(directory / "projector")
+    if module.selector is not None:
+        out = directory / "selector"
+        out.mkdir(exist_ok=True)
+        sel = module.selector
+        _write_json(out / SELECTOR_CONFIG, {"entity_dim": sel.entity_dim, "instruction_dim": sel.instruction_dim,
+                                            "selector": to_dict(sel.cfg)})  # fmt: skip
+        state = {k: v.detach().cpu().contiguous() for k, v in sel.state_dict().items()}
+        _write_durable(out / SELECTOR_WEIGHTS, save_tensors(state))
+
+
+def load_selector(directory: str | Path) -> TokenSelector | None:
+    """The trained token selector of a policy directory, or None when it was trained without one."""
+    path = Path(directory) / "selector"
+    if not path.is_dir():
+        return None
+    meta = _read_json(path / SELECTOR_CONFIG)
+    selector = TokenSelector(
+        int(meta["entity_dim"]), int(meta["instruction_dim"]), from_dict(SelectorConfig, meta["selector"])
+    )
+    selector.load_state_dict(load_file(str(path / SELECTOR_WEIGHTS)))
+    return selector.eval()
+
+
+def _load_config(directory: Path) -> SFTConfig:
+    try:
+        return from_dict(SFTConfig, _read_json(directory / POLICY_CONFIG), f"{directory / POLICY_CONFIG}")
+    except ConfigError as err:
+        raise ValueError(str(err)) from None
+
+
+def load_policy(directory: str | Path) -> tuple[PeftModel, Projector | None, PreTrainedTokenizerBase, SFTConfig]:
+    """(LM with LoRA, projector or None, tokenizer, config) of a trained policy (final or checkpoint dir)."""
+    path = Path(directory)
+    if not (path / POLICY_CONFIG).is_file():
+        raise FileNotFoundError(f"{path} holds no trained policy ({POLICY_CONFIG} is missing)")
+    cfg = _load_config(path)
+    lm, _ = load_base_lm(cfg)
+    tokenizer = load_tokenizer(path / "tokenizer")
+    peft_lm = PeftModel.from_pretrained(lm, str(path / "lora"), is_trainable=False)
+    projector = Projector.from_pretrained(path / "projector") if (path / "projector").is_dir() else None
+    if cfg.prompt.interface == "soft" and projector is None:
+        raise FileNotFoundError(f"{path} is a soft-interface policy but has no projector/ directory")
+    peft_lm.eval()
+    return peft_lm, None if projector is None else projector.eval(), tokenizer, cfg
+
+
+def _optimizer_files(optimizer: torch.optim.Optimizer) -> tuple[bytes, dict[str, Any]]:
+    state = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for index, entry in state["state"].items():
+        for key, value in entry.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"{index}.{key}"] = value.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(index), {})[key] = value
+    return save_tensors(tensors), {"param_groups": state["param_groups"], "scalars": scalars}
+
+
+def _load_optimizer(optimizer: torch.optim.Optimizer, directory: Path) -> None:
+    tensors = load_file(str(directory / "optimizer.safetensors"))
+    meta = _read_json(directory / "optimizer.json")
+    state: dict[int, dict[str, Any]] = {}
+    for name, tensor in tensors.items():
+        index, key = name.split(".", 1)
+        state.setdefault(int(index), {})[key] = tensor
+    for index, entries in meta["scalars"].items():
+        state.setdefault(int(index), {}).update(entries)
+    groups = meta["param_groups"]
+    for group in groups:
+        if "betas" in group:
+            group["betas"] = tuple(group["betas"])
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
+def _rng_state() -> tuple[bytes, dict[str, Any]]:
+    tensors = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"cuda{i}"] = s
+    version, keys, pos, has_gauss, gauss = np.random.get_state()
+    py_version, py_state, py_gauss = random.getstate()
+    meta = {
+        "numpy": {"version": version, "keys": keys.tolist(), "pos": pos, "has_gauss": has_gauss, "gauss": gauss},
+        "python": {"version": py_version, "state": list(py_state), "gauss": py_gauss},
+    }
+    return save_tensors(tensors), meta
+
+
+def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    torch.set_rng_state(tensors["torch"])
+    if torch.cuda.is_available():
+        cuda = [tensors[k] for k in sorted(tensors) if k.startswith("cuda")]
+        if cuda:
+            torch.cuda.set_rng_state_all(cuda)
+    n = meta["numpy"]
+    np.random.set_state((n["version"], np.asarray(n["keys"], dtype=np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    p = meta["python"]
+    random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
+
+
+@dataclass
+class Position:
+    """Where training stands: optimizer steps done, and the next micro-batch (epoch, index in it)."""
+
+    step: int = 0
+    epoch: int = 0
+    micro: int = 0
+
+
+def _checkpoint_dirs(out_dir: Path) -> list[Path]:
+    root = out_dir / "checkpoints"
+    if not root.is_dir():
+        return []
+    return sorted(
+        p for p in root.iterdir() if p.is_dir() and p.name.startswith("step-") and not p.name.endswith(".tmp")
+    )
+
+
+def save_checkpoint(
+    out_dir: Path,
+    module: PolicyModule,
+    tokenizer: PreTrainedTokenizerBase,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LambdaLR,
+    position: Position,
+    cfg: SFTConfig,
+    data_digest: str,
+) -> Path:
+    """Write everything an exact resume needs into a temporary directory, then rename it into place."""
+    root = out_dir / "checkpoints"
+    final = root / f"step-{position.step:06d}"
+    tmp = root / f"{final.name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    save_policy(tmp, module, tokenizer, cfg)
+    opt_bytes, opt_meta = _optimizer_files(optimizer)
+    _write_durable(tmp / "optimizer.safetensors", opt_bytes)
+    _write_json(tmp / "optimizer.json", opt_meta)
+    _write_json(tmp / "scheduler.json", scheduler.state_dict())
+    rng_bytes, rng_meta = _rng_state()
+    _write_durable(tmp / "rng.safetensors", rng_bytes)
+    state = {"position": dataclasses.asdict(position), "rng": rng_meta, "data_digest": data_digest}
+    _write_json(tmp / TRAINER_STATE, state)
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    for old in _checkpoint_dirs(out_dir)[: -cfg.keep_checkpoints]:
+        shutil.rmtree(old)
+    return final
+
+
+def _compatible(saved: SFTConfig, cfg: SFTConfig, where: Path) -> None:
+    a, b = to_dict(saved), to_dict(cfg)
+    for key in RESUMABLE_KEYS:
+        a.pop(key, None)
+        b.pop(key, None)
+    differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    if differ:
+        raise ValueError(f"{where} was written with a different config (keys {differ}); resume with the same config")
+
+
+def load_checkpoint(
+    directory: Path,
+    module: PolicyModule,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LambdaLR,
+    cfg: SFTConfig,
+    data_digest: str,
+) -> Position:
+    """Restore weights, optimizer, scheduler and RNG from a checkpoint; return its data position."""
+    _compatible(_load_config(directory), cfg, directory)
+    state = _read_json(directory / TRAINER_STATE)
+    if state["data_digest"] != data_digest:
+        raise ValueError(
+            f"{directory} was trained on different samples (digest {state['data_digest']}); resume needs the same"
+        )
+    adapter = load_file(str(directory / "lora" / "adapter_model.safetensors"))
+    result = set_peft_model_state_dict(module.lm, adapter)
+    if getattr(result, "unexpected_keys", None):
+        raise ValueError(f"{directory / 'lora'}: unexpected LoRA keys {result.unexpected_keys[:4]}")
+    missing_lora = [k for k in getattr(result, "missing_keys", []) if "lora_" in k]
+    if missing_lora:
+        raise ValueError(f"{directory / 'lora'}: LoRA weights missing for {missing_lora[:4]}")
+    if module.projector is not None:
+        module.projector.load_state_dict(load_file(str(directory / "projector" / "projector.safetensors")))
+    if module.selector is not None:
+        module.selector.load_state_dict(load_file(str(directory / "selector" / SELECTOR_WEIGHTS)))
+    _load_optimizer(optimizer, directory)
+    scheduler.load_state_dict(_read_json(directory / "scheduler.json"))
+    _set_rng_state(load_file(str(directory / "rng.safetensors")), state["rng"])
+    return Position(**state["position"])
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+@torch.no_grad()
+def evaluate_policy(
+    module: PolicyModule, samples: Sequence[SFTSample], batch_size: int, max_new_tokens: int = 16
+) -> dict[str, float]:
+    """Held-out scores: teacher-forced loss and token accuracy; greedy answers' coordinate error (metres,
+    episode frame), parse rate, and the share whose nearest entity is the teacher's target."""
+    if not samples:
+        return {"n": 0}
+    was_training = module.training
+    module.eval()
+    collator = module.collator
+    loss_sum = tokens = correct = 0.0
+    errors: list[float] = []
+    parsed = matched = with_target = 0
+    for start in range(0, len(samples), batch_size):
+        chunk = list(samples[start : start + batch_size])
+        loss, ok, n = module(chunk)
+        loss_sum, correct, tokens = loss_sum + float(loss) * float(n), correct + float(ok), tokens + float(n)
+        prompt = SFTCollator(collator.tokenizer, collator.cfg, padding_side="left", with_target=False,
+                             instruction_encoder=collator.instruction_encoder)  # fmt: skip
+        batch = prompt(chunk, module.selector).to(module.lm.device)
+        embeds = module.embeddings(batch)
+        gen = generate_from_embeds(module.lm, embeds, batch.attention_mask, tokenizer=collator.tokenizer,
+                                   delimiter_id=collator.ids.delimiter, pad_id=collator.ids.pad,
+                                   max_new_tokens=max_new_tokens)  # fmt: skip
+        for sample, text in zip(chunk, gen.texts, strict=True):
+            try:
+                xy = np.asarray(parse_coordinate(text))
+            except CoordinateParseError:
+                continue
+            parsed += 1
+            errors.append(float(np.linalg.norm(xy - np.asarray(sample.target_xy))))
+            if sample.target_index >= 0 and len(sample.scene.kinds):
+                entity_xy = sample.frame.to_episode(np.asarray(sample.scene.positions)).reshape(-1, 2)
+                with_target += 1
+                matched += int(np.argmin(np.linalg.norm(entity_xy - xy, axis=1)) == sample.target_index)
+    module.train(was_training)
+    return {
+        "n": len(samples),
+        "loss": loss_sum / max(tokens, 1.0),
+        "token_accuracy": correct / max(tokens, 1.0),
+        "parse_rate": parsed / len(samples),
+        "coordinate_error_mean": float(np.mean(errors)) if errors else float("nan"),
+        "coordinate_error_median": float(np.median(errors)) if errors else float("nan"),
+        "nearest_entity_is_target": matched / with_target if with_target else float("nan"),
+    }
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclass
+class SFTResult:
+    out_dir: Path
+    final_dir: Path
+    steps: int
+    last_loss: float
+    val: dict[str, float]
+    seconds: float
+
+
+def data_digest(samples: Sequence[SFTSample]) -> str:
+    """A short hash of which samples, in which order, a run trains on."""
+    keys = [f"{s.episode_id}/{s.step}/{s.target_label}" for s in samples]
+    return hashlib.sha256("\n".join(keys).encode()).hexdigest()[:16]
+
+
+def _instruction_encoder(cfg: SFTConfig, samples: Sequence[SFTSample]) -> InstructionEncoder | None:
+    if not cfg.selector.enabled or all(s.instruction_embedding is not None for s in samples):
+        return None
+    from softnav.encoders.text import TextEncoder
+
+    return TextEncoder().encode
+
+
+def _instruction_dim(samples: Sequence[SFTSample], encoder: InstructionEncoder | None) -> int | None:
+    for s in samples:
+        if s.instruction_embedding is not None:
+            return len(s.instruction_embedding)
+    return None if encoder is None or not samples else int(encoder([samples[0].instruction]).shape[-1])
+
+
+class _MetricLog:
+    """JSON lines (and TensorBoard when installed); a resumed run drops lines past its checkpoint."""
+
+    def __init__(self, out_dir: Path, resume_step: int, tensorboard: bool, enabled: bool) -> None:
+        self.path = out_dir / METRICS_NAME
+        self.enabled = enabled
+        self.tb = None
+        if not enabled:
+            return
+        if self.path.exists():
+            kept = [
+                ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= resume_step
+            ]
+            self.path.write_text("".join(f"{ln}\n" for ln in kept))
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                pass
+            else:
+                self.tb = SummaryWriter(str(out_dir / "tensorboard"))
+
+    def write(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as fh:
+            fh.write(json.dumps(record, sort_keys=True) + "\n")
+        if self.tb is not None:
+            for key, value in record.items():
+                if isinstance(value, (int, float)) and key != "step":
+                    self.tb.add_scalar(f"train/{key}", value, record["step"])
+            for key, value in record.get("lr", {}).items():
+                self.tb.add_scalar(f"lr/{key}", value, record["step"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def train_sft(
+    samples: str | Path | Sequence[SFTSample],
+    out_dir: str | Path,
+    cfg: SFTConfig,
+    *,
+    resume: bool = True,
+    on_step: Callable[[int], None] | None = None,
+    evaluate: bool = True,
+) -> SFTResult:
+    """Train the policy on SFT samples (a directory or a list) into `out_dir` (see the module docstring).
+
+    `resume` continues from the newest checkpoint in `out_dir`; `on_step(step)` is called after each
+    optimizer step (and its checkpoint, if one was due); `evaluate=False` skips the held-out scoring.
+    """
+    cfg.validate()
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    all_samples = load_sft_samples(samples) if isinstance(samples, (str, Path)) else list(samples)
+    train, val = split_by_scene(all_samples, cfg.val_fraction, cfg.seed)
+    if not train:
+        raise ValueError("no training samples: the sample set is empty (or every scene went to validation)")
+    digest = data_digest(train)
+
+    accelerator = Accelerator(mixed_precision=cfg.mixed_precision, cpu=not torch.cuda.is_available())
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    lm, tokenizer = load_base_lm(cfg)
+    encoder = _instruction_encoder(cfg, all_samples)
+    entity_dim = int(np.asarray(train[0].scene.embeddings).shape[1])
+    peft_lm, projector, selector = build_trainables(cfg, lm, entity_dim, _instruction_dim(all_samples, encoder))
+    collator = SFTCollator(tokenizer, cfg.prompt, instruction_encoder=encoder)
+    module = PolicyModule(peft_lm, projector, selector, collator).to(accelerator.device)
+    module.train()
+
+    world, rank = accelerator.num_processes, accelerator.process_index
+    per_micro = cfg.batch_size * world
+    n_micro = math.ceil(len(train) / per_micro)
+    steps_per_epoch = math.ceil(n_micro / cfg.grad_accum)
+    total = cfg.epochs * steps_per_epoch
+    if cfg.max_steps:
+        total = min(total, cfg.max_steps)
+    schedule_total = cfg.epochs * steps_per_epoch  # the cosine spans the whole run even when max_steps cuts it
+
+    optimizer = torch.optim.AdamW(
+        parameter_groups(module, cfg), betas=(cfg.adam_beta1, cfg.adam_beta2), eps=cfg.adam_eps, foreach=False
+    )
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: warmup_cosine(s, cfg.warmup_steps, schedule_total, cfg.min_lr_ratio)
+    )
+    position = Position()
+    checkpoints = _checkpoint_dirs(out) if resume else []
+    if resume and (out / "checkpoints").is_dir():
+        for stray in (out / "checkpoints").glob("step-*.tmp"):
+            shutil.rmtree(stray)
+    if checkpoints:
+        position = load_checkpoint(checkpoints[-1], module, optimizer, scheduler, cfg, digest)
+    model, optimizer = accelerator.prepare(module, optimizer)
+    main = accelerator.is_main_process
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+    log = _MetricLog(out, position.step, cfg.tensorboard, main)
+    bar = tqdm(total=total, initial=position.step, desc="sft", disable=not (cfg.progress and main))
+
+    last_loss = float("nan")
+    while position.step < total:
+        order = epoch_order(len(train), position.epoch, cfg.seed)
+        group = range(position.micro, min(position.micro + cfg.grad_accum, n_micro))
+        loss_sum = correct = tokens = 0.0
+        for j in group:
+            lo = j * per_micro + rank * cfg.batch_size
+            idx = order[lo : min(lo + cfg.batch_size, (j + 1) * per_micro, len(train))]
+            if len(idx) == 0:  # a short last micro-batch on several processes: repeat the first samples
+                idx = order[: cfg.batch_size]
+            sync = j == group[-1]
+            with accelerator.autocast(), accelerator.no_sync(model) if not sync else nullcontext():
+                loss, ok, n = model([train[i] for i in idx])
+                accelerator.backward(loss / len(group))
+            loss_sum, correct, tokens = loss_sum + float(loss), correct + float(ok), tokens + float(n)
+        if cfg.grad_clip > 0:
+            accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+
+        position.step += 1
+        position.micro = group[-1] + 1
+        epoch_done = position.epoch
+        if position.micro >= n_micro:
+            position.epoch, position.micro = position.epoch + 1, 0
+        last_loss = loss_sum / len(group)
+        if position.step % cfg.log_every == 0 or position.step == total:
+            log.write({"step": position.step, "epoch": epoch_done, "loss": last_loss, "lr": lrs,
+                       "token_accuracy": correct / max(tokens, 1.0)})  # fmt: skip
+        due = (cfg.save_every and position.step % cfg.save_every == 0) or position.step == total
+        if due:
+            accelerator.wait_for_everyone()
+            if main:
+                save_checkpoint(
+                    out, accelerator.unwrap_model(model), tokenizer, optimizer, scheduler, position, cfg, digest
+                )
+            accelerator.wait_for_everyone()
+        bar.update(1)
+        bar.set_postfix(loss=f"{last_loss:.3f}")
+        if on_step is not None:
+            on_step(position.step)
+    bar.close()
+    log.close()
+
+    unwrapped = accelerator.unwrap_model(model)
+    metrics = evaluate_policy(unwrapped, val, cfg.val_batch_size) if evaluate and main else {"n": len(val)}
+    final = out / "final"
+    if main:
+        tmp = out / "final.tmp"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        save_policy(tmp, unwrapped, tokenizer, cfg)
+        _write_json(tmp / EVAL_NAME, {"step": position.step, "val": metrics, "n_train": len(train)})
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    accelerator.wait_for_everyone()
+    return SFTResult(out, final, position.step, last_loss, metrics, time.perf_counter() - t0)

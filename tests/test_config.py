@@ -1,0 +1,38 @@
+import pytest
+
+from softnav._configbase import ConfigError
+from softnav.config import available_presets, load_config
+
+
+def test_presets_load_and_inherit():
+    assert {"micro", "tiny", "paper"} <= set(available_presets())
+    micro = load_config("micro")
+    tiny = load_config("tiny")
+    assert micro.sim.width == tiny.sim.width
+    assert sum(micro.dataset.homes.values()) < sum(tiny.dataset.homes.values())
+    assert load_config("paper").sim.width == 360
+
+
+def test_overrides_and_seed():
+    cfg = load_config("tiny", ["sim.width=90", "protocol.look_around_turns=6"], seed=7)
+    assert (cfg.sim.width, cfg.protocol.look_around_turns, cfg.seed) == (90, 6, 7)
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [("sim.widht=3", "unknown key"), ("sim.width=wide", "expected an integer"), ("sim", "KEY=VALUE")],
+)
+def test_bad_overrides_name_the_key(override, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config("tiny", [override])
+
+
+def test_unknown_preset_lists_the_known_ones():
+    with pytest.raises(ConfigError, match="expected one of"):
+        load_config("huge")
+
+
+def test_digest_tracks_the_sections_asked_for():
+    a, b = load_config("tiny"), load_config("tiny", ["sim.width=90"])
+    assert a.digest("dataset") == b.digest("dataset")
+    assert a.digest("sim") != b.digest("sim")

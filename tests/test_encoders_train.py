@@ -1,0 +1,64 @@
+"""Encoder training on synthetic decision lists: scene-split validation, accuracies above chance."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from test_encoders_synthetic import write_synthetic
+
+from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
+from softnav.encoders.scene import SceneEncoder
+from softnav.encoders.text import TextEncoder
+from softnav.teacher.decision_lists import load_decision_lists
+from softnav.train.encoder import LOG_NAME, split_by_scene, train_encoder
+
+SMALL = SceneEncoderConfig(embed_dim=64, num_layers=1, num_heads=4, point_hidden=32, crop_hidden=8)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("enc")
+    write_synthetic(root / "lists", n_scenes=8, decisions_per_scene=24, seed=1)
+    cfg = EncoderTrainConfig(epochs=8, batch_size=16, lr=2e-3, val_fraction=0.25, progress=False)
+    text = TextEncoder()
+    metrics = train_encoder(root / "lists", root / "out", cfg, seed=0, encoder_cfg=SMALL, text_encoder=text)
+    return root, metrics, text
+
+
+def test_split_is_by_scene(tmp_path) -> None:
+    write_synthetic(tmp_path, n_scenes=5, decisions_per_scene=2)
+    records = load_decision_lists(tmp_path).records
+    train, val = split_by_scene(records, 0.4, seed=3)
+    assert {r.scene_id for r in train}.isdisjoint({r.scene_id for r in val})
+    assert len({r.scene_id for r in val}) == 2 and len(train) + len(val) == len(records)
+    assert split_by_scene(records, 0.4, seed=3)[1] == val
+    with pytest.raises(ValueError, match="val_fraction"):
+        split_by_scene(records, 1.0, seed=0)
+
+
+def test_accuracies_rise_above_chance(trained) -> None:
+    _, metrics, _ = trained
+    for key, margin in (("grounding_top1", 0.3), ("frontier_top1", 0.3), ("open_vocab_top1", 0.3)):
+        assert metrics[key] > metrics[f"{key}_chance"] + margin, (key, metrics)
+    assert metrics["decision_acc"] > metrics["decision_acc_chance"], metrics
+
+
+def test_log_and_checkpoint(trained) -> None:
+    root, metrics, text = trained
+    lines = [json.loads(line) for line in (root / "out" / LOG_NAME).read_text().splitlines()]
+    assert [line["epoch"] for line in lines] == list(range(1, 9))
+    assert lines[-1]["val"] == metrics
+    assert lines[-1]["train_loss"]["frontier"] < lines[0]["train_loss"]["frontier"]
+    model = SceneEncoder.from_pretrained(root / "out", text)
+    record = load_decision_lists(root / "lists").records[0]
+    tokens, out = model.encode_features(record.features, record.instruction)
+    assert tokens.embeddings.shape == (record.features.n_frontiers + record.features.n_objects, 64)
+    assert torch.isfinite(out.decision_logits).all()
+
+
+def test_empty_list_is_an_error(tmp_path) -> None:
+    write_synthetic(tmp_path / "lists", n_scenes=0, decisions_per_scene=0)
+    with pytest.raises(ValueError, match="no decisions"):
+        train_encoder(tmp_path / "lists", tmp_path / "out", EncoderTrainConfig(progress=False), seed=0)

@@ -1,0 +1,126 @@
+"""Paired bootstrap on result sets whose answer is known."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from softnav.evaluate.results import append_result
+from softnav.evaluate.stats import PairingError, compare_files, paired_bootstrap
+
+
+def runs(success_a: np.ndarray, success_b: np.ndarray, spl_a=None, spl_b=None) -> tuple[list[dict], list[dict]]:
+    spl_a = success_a * 0.5 if spl_a is None else spl_a
+    spl_b = success_b * 0.5 if spl_b is None else spl_b
+    a = [
+        {"episode_id": f"ep{i}", "success": float(s), "spl": float(p)}
+        for i, (s, p) in enumerate(zip(success_a, spl_a, strict=True))
+    ]
+    b = [
+        {"episode_id": f"ep{i}", "success": float(s), "spl": float(p)}
+        for i, (s, p) in enumerate(zip(success_b, spl_b, strict=True))
+    ]
+    return a, b
+
+
+def test_identical_runs_give_zero_delta_and_p_one() -> None:
+    rng = np.random.default_rng(1)
+    success = (rng.random(80) < 0.6).astype(float)
+    a, _ = runs(success, success, spl_a=success * rng.random(80))
+    result = paired_bootstrap(a, list(reversed(a)), resamples=2000, seed=3)
+    for metric in ("sr", "spl"):
+        m = result.metrics[metric]
+        assert m.delta == 0.0 and m.delta_ci == (0.0, 0.0)
+        assert m.p_value == 1.0  # every resampled delta is 0, i.e. <= 0
+        assert m.mean_a == m.mean_b and m.ci_a == m.ci_b
+    assert result.only_a == result.only_b == 0
+    assert result.shared_successes == int(success.sum())
+
+
+def test_b_succeeding_wherever_a_fails_is_significant() -> None:
+    rng = np.random.default_rng(2)
+    success_a = (rng.random(100) < 0.5).astype(float)
+    result = paired_bootstrap(*runs(success_a, np.ones(100)), resamples=10_000, seed=0)
+    sr = result.metrics["sr"]
+    assert sr.p_value < 0.001
+    assert sr.p_value == pytest.approx(1 / 10_001)  # the +1 floor: no resample had delta <= 0
+    assert sr.delta == pytest.approx(1.0 - success_a.mean())
+    assert sr.delta_ci[0] > 0.0
+    assert result.only_b == int(100 - success_a.sum()) and result.only_a == 0
+
+
+def test_b_worse_gives_large_p() -> None:
+    rng = np.random.default_rng(4)
+    success_b = (rng.random(100) < 0.4).astype(float)
+    result = paired_bootstrap(*runs(np.ones(100), success_b), resamples=2000)
+    assert result.metrics["sr"].p_value > 0.999
+    assert result.metrics["sr"].delta_ci[1] < 0.0
+
+
+def test_confidence_intervals_cover_the_true_values_about_95_percent() -> None:
+    rng = np.random.default_rng(5)
+    trials, n = 150, 60
+    cover_mean = cover_delta = 0
+    for t in range(trials):
+        latent = rng.random(n)
+        a, b = runs((latent < 0.6).astype(float), (latent < 0.7).astype(float))  # true delta 0.1
+        m = paired_bootstrap(a, b, metrics=("sr",), resamples=1000, seed=t).metrics["sr"]
+        cover_mean += m.ci_a[0] <= 0.6 <= m.ci_a[1]
+        cover_delta += m.delta_ci[0] <= 0.1 <= m.delta_ci[1]
+    assert 0.88 <= cover_mean / trials <= 0.995
+    assert 0.85 <= cover_delta / trials <= 0.995
+
+
+def test_seeded_and_json_shaped() -> None:
+    rng = np.random.default_rng(6)
+    a, b = runs((rng.random(50) < 0.5).astype(float), (rng.random(50) < 0.6).astype(float))
+    one = paired_bootstrap(a, b, resamples=1000, seed=7).to_json()
+    two = paired_bootstrap(a, b, resamples=1000, seed=7).to_json()
+    assert one == two
+    json.dumps(one)
+    for metric in ("sr", "spl"):
+        assert set(one[metric]) == {"mean_a", "mean_b", "ci_a", "ci_b", "delta", "delta_ci", "p_value"}
+        assert one[metric]["ci_a"][0] <= one[metric]["mean_a"] <= one[metric]["ci_a"][1]
+    assert {"n", "shared_successes", "only_a", "only_b"} <= set(one)
+    assert one["n"] == 50
+    assert one["shared_successes"] + one["only_a"] + one["only_b"] + one["neither"] == 50
+
+
+def test_mismatched_runs_name_the_missing_ids() -> None:
+    a, b = runs(np.ones(5), np.ones(5))
+    with pytest.raises(PairingError, match=r"missing from B: \['ep4'\].*missing from A: \['ep9'\]"):
+        paired_bootstrap(a, [*b[:4], {"episode_id": "ep9", "success": 1.0, "spl": 0.5}])
+
+
+def test_generic_and_unknown_metrics() -> None:
+    a, b = runs(np.ones(10), np.ones(10))
+    for i, r in enumerate(b):
+        r["steps"] = 10 + i
+    for r in a:
+        r["steps"] = 10
+    result = paired_bootstrap(a, b, metrics=("steps",), resamples=500)
+    assert result.metrics["steps"].delta == pytest.approx(4.5)
+    with pytest.raises(ValueError, match="metric 'nope'"):
+        paired_bootstrap(a, b, metrics=("nope",), resamples=500)
+
+
+def _record(eid: str, split: str, success: float) -> dict:
+    return {
+        "episode_id": eid, "scene_id": "s", "split": split, "object_category": "chair", "success": success,
+        "spl": 0.5 * success, "soft_spl": 0.5, "distance_to_goal": 0.0, "path_length": 1.0,
+        "geodesic_distance": 1.0, "steps": 3, "decisions": 1, "agent": "x", "seed": 0,
+    }  # fmt: skip
+
+
+def test_compare_files_per_split(tmp_path: Path) -> None:
+    for name, success in (("a.jsonl", 0.0), ("b.jsonl", 1.0)):
+        for i in range(6):
+            append_result(tmp_path / name, _record(f"e{i}", "val_seen" if i < 4 else "val_unseen", success))
+    append_result(tmp_path / "a.jsonl", _record("extra", "val_unseen", 0.0))
+    result = compare_files(tmp_path / "a.jsonl", tmp_path / "b.jsonl", split="val_seen", resamples=500)
+    assert result.n == 4 and result.metrics["sr"].delta == 1.0
+    with pytest.raises(PairingError, match=r"missing from .*b\.jsonl: \['extra'\]"):
+        compare_files(tmp_path / "a.jsonl", tmp_path / "b.jsonl", split="val_unseen", resamples=500)

@@ -1,0 +1,208 @@
+"""Decoding and snapping: delimiter stops, constrained answers always parse, guardrail and rescue."""
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from softnav.geometry import CoordinateParseError, EpisodeFrame, parse_coordinate
+from softnav.policy.config import DecisionConfig, LMConfig, PromptConfig
+from softnav.policy.decision import (
+    CoordinateGrammar,
+    decide_from_text,
+    generate_from_embeds,
+    snap_to_candidate,
+)
+from softnav.policy.lm import build_tiny_lm, build_tokenizer, lm_forward
+from softnav.policy.prompts import special_ids
+from softnav.types import FRONTIER, OBJECT, Frontier, SceneObject
+
+CFG = PromptConfig()
+FRAME = EpisodeFrame((0.0, 0.0, 0.0), 0.0)  # episode x = world x, episode y = -world z
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    corpus = ["Answer:\n0.5, 3.2 -1.0, 12.5 frontier object 0.0, 0.0 ,, .. -- 10 11 99"] * 4
+    return build_tokenizer(corpus, 300, [CFG.placeholder_token, CFG.delimiter_token])
+
+
+class ScriptedLM(nn.Module):
+    """Emits a fixed token sequence, then keeps proposing `after`; counts its forward calls."""
+
+    def __init__(self, script: list[int], after: int, vocab: int) -> None:
+        super().__init__()
+        self.embed = nn.Embedding(vocab, 4)
+        self.script, self.after, self.vocab, self.calls = script, after, vocab, 0
+
+    def get_input_embeddings(self) -> nn.Module:
+        return self.embed
+
+    def forward(self, inputs_embeds, attention_mask, position_ids, use_cache, past_key_values=None):
+        token = self.script[self.calls] if self.calls < len(self.script) else self.after
+        self.calls += 1
+        logits = torch.zeros(inputs_embeds.shape[0], inputs_embeds.shape[1], self.vocab)
+        logits[:, -1, token] = 1.0
+        return type("Out", (), {"logits": logits, "past_key_values": "kv"})()
+
+
+def test_generation_stops_at_the_delimiter(tokenizer):
+    ids = special_ids(tokenizer, CFG)
+    script = [*tokenizer.encode("1.5, -2.0", add_special_tokens=False), ids.delimiter]
+    junk = tokenizer.encode("9", add_special_tokens=False)[0]
+    lm = ScriptedLM(script, junk, len(tokenizer))
+    out = generate_from_embeds(
+        lm,
+        torch.zeros(1, 3, 4),
+        torch.ones(1, 3, dtype=torch.long),
+        tokenizer=tokenizer,
+        delimiter_id=ids.delimiter,
+        pad_id=ids.pad,
+        max_new_tokens=40,
+    )
+    assert out.texts == ["1.5, -2.0"] and out.finished == [True]
+    assert out.token_ids[0] == script and lm.calls == len(script)
+
+
+def test_generation_without_delimiter_stops_at_max_new_tokens(tokenizer):
+    ids = special_ids(tokenizer, CFG)
+    lm = ScriptedLM([], tokenizer.encode("9", add_special_tokens=False)[0], len(tokenizer))
+    out = generate_from_embeds(
+        lm,
+        torch.zeros(1, 2, 4),
+        torch.ones(1, 2, dtype=torch.long),
+        tokenizer=tokenizer,
+        delimiter_id=ids.delimiter,
+        pad_id=ids.pad,
+        max_new_tokens=5,
+    )
+    assert out.texts == ["99999"] and out.finished == [False]
+    with pytest.raises(ValueError, match="left-padded"):
+        generate_from_embeds(
+            lm,
+            torch.zeros(1, 2, 4),
+            torch.tensor([[1, 0]]),
+            tokenizer=tokenizer,
+            delimiter_id=ids.delimiter,
+            pad_id=ids.pad,
+        )
+
+
+def test_cached_greedy_decoding_matches_full_recomputation(tokenizer):
+    ids = special_ids(tokenizer, CFG)
+    lm = build_tiny_lm(LMConfig(hidden_size=32, intermediate_size=64, num_layers=2, seed=4), len(tokenizer)).eval()
+    torch.manual_seed(0)
+    embeds = torch.randn(2, 6, 32)
+    mask = torch.tensor([[0, 0, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1]])
+    out = generate_from_embeds(
+        lm, embeds, mask, tokenizer=tokenizer, delimiter_id=ids.delimiter, pad_id=ids.pad, max_new_tokens=4
+    )
+    embed = lm.get_input_embeddings()
+    for row in range(2):
+        keep = mask[row].bool()
+        seq, tokens = embeds[row : row + 1, keep], []
+        for _ in range(len(out.token_ids[row])):
+            with torch.no_grad():
+                logits = lm_forward(lm, seq, torch.ones(seq.shape[:2], dtype=torch.long)).logits
+            tokens.append(int(logits[0, -1].argmax()))
+            seq = torch.cat([seq, embed(torch.tensor([[tokens[-1]]]))], dim=1)
+        assert tokens == out.token_ids[row]
+
+
+def test_grammar_accepts_what_the_formatter_writes_and_nothing_else():
+    grammar = CoordinateGrammar()
+    for good in ["0.5, 3.2", "-12.0, 999.9", "0.0, -0.1"]:
+        state = grammar.advance(grammar.start, good)
+        assert state is not None and grammar.accepting(state)
+    for bad in ["05.1, 1.0", "1.55, 2.0", "1.5,2.0", "1, 2", "--1.0, 1.0", "1234.0, 1.0"]:
+        state = grammar.advance(grammar.start, bad)
+        assert state is None or not grammar.accepting(state), bad
+
+
+def test_constrained_decoding_always_parses_on_random_lms(tokenizer):
+    ids = special_ids(tokenizer, CFG)
+    for seed in range(8):
+        lm = build_tiny_lm(LMConfig(hidden_size=32, intermediate_size=64, num_layers=1, seed=seed), len(tokenizer))
+        torch.manual_seed(seed)
+        embeds = torch.randn(4, 5, 32) * 3.0
+        mask = torch.ones(4, 5, dtype=torch.long)
+        out = generate_from_embeds(
+            lm,
+            embeds,
+            mask,
+            tokenizer=tokenizer,
+            delimiter_id=ids.delimiter,
+            pad_id=ids.pad,
+            max_new_tokens=15,
+            constrained=True,
+        )
+        assert all(out.finished)
+        for text in out.texts:
+            parse_coordinate(text)
+    free = generate_from_embeds(
+        lm, embeds, mask, tokenizer=tokenizer, delimiter_id=ids.delimiter, pad_id=ids.pad, max_new_tokens=15
+    )
+    with pytest.raises(CoordinateParseError):  # the same random LM, unconstrained, does not happen to parse
+        parse_coordinate(free.texts[0])
+    with pytest.raises(ValueError, match="max_new_tokens"):
+        generate_from_embeds(
+            lm,
+            embeds,
+            mask,
+            tokenizer=tokenizer,
+            delimiter_id=ids.delimiter,
+            pad_id=ids.pad,
+            max_new_tokens=8,
+            constrained=True,
+        )
+
+
+def frontier(fid: int, x: float, z: float) -> Frontier:
+    point = np.array([x, 0.0, z])
+    return Frontier(fid, point, point, 1.0, 1.0)
+
+
+def obj(oid: int, x: float, z: float) -> SceneObject:
+    center = np.array([x, 0.5, z])
+    return SceneObject(oid, oid, np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8), center - 0.2, center + 0.2)
+
+
+AGENT = np.array([0.0, 0.0, 0.0])
+
+
+def test_snapping_honours_the_distance_ratio_guardrail():
+    near, mid, far = frontier(1, 1.0, 0.0), frontier(2, 0.0, -1.9), frontier(3, 0.0, -5.0)
+    # The answer points straight at the far frontier, which is 5x the nearest distance: ineligible.
+    decision = snap_to_candidate((0.0, 5.0), [near, mid, far], [], AGENT, FRAME, ratio=2.0)
+    assert decision.kind == FRONTIER and decision.entity_id == 2 and not decision.rescue
+    assert np.allclose(decision.target, mid.waypoint) and not decision.stop_at_target
+    loose = snap_to_candidate((0.0, 5.0), [near, mid, far], [], AGENT, FRAME, ratio=6.0)
+    assert loose.entity_id == 3
+
+
+def test_objects_are_candidates_unless_disabled():
+    frontiers, objects = [frontier(1, 2.0, 0.0)], [obj(7, 0.0, -3.0)]
+    decision = snap_to_candidate((0.1, 2.9), frontiers, objects, AGENT, FRAME)
+    assert decision.kind == OBJECT and decision.entity_id == 7 and decision.stop_at_target
+    assert np.allclose(decision.target, [0.0, 0.0, -3.0])
+    no_objects = snap_to_candidate((0.1, 2.9), frontiers, objects, AGENT, FRAME, include_objects=False)
+    assert no_objects.kind == FRONTIER and no_objects.entity_id == 1
+
+
+def test_rescue_when_nothing_is_left_and_objects_alone_are_enough():
+    rescue = snap_to_candidate((1.0, 1.0), [], [], np.array([1.0, 0.0, 2.0]), FRAME)
+    assert rescue.rescue and rescue.entity_id == -1 and np.allclose(rescue.target, [1.0, 0.0, 2.0])
+    only_object = snap_to_candidate((1.0, 1.0), [], [obj(4, 1.0, -1.0)], AGENT, FRAME)
+    assert not only_object.rescue and only_object.kind == OBJECT
+    hidden = snap_to_candidate((1.0, 1.0), [], [obj(4, 1.0, -1.0)], AGENT, FRAME, include_objects=False)
+    assert hidden.rescue
+
+
+def test_unparseable_answer_falls_back_to_the_nearest_frontier():
+    cfg = DecisionConfig()
+    frontiers = [frontier(1, 4.0, 0.0), frontier(2, 0.0, 1.0)]
+    decision = decide_from_text("go left", frontiers, [obj(3, 0.0, -0.5)], AGENT, FRAME, cfg)
+    assert not decision.parse_ok and decision.entity_id == 2 and decision.raw_output == "go left"
+    assert decide_from_text("??", [], [obj(3, 0.0, -0.5)], AGENT, FRAME, cfg).rescue
+    parsed = decide_from_text("0.0, -1.0", frontiers, [], AGENT, FRAME, cfg)
+    assert parsed.parse_ok and parsed.entity_id == 2
