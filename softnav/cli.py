@@ -114,6 +114,33 @@ def agents() -> None:
 
 
 @app.command()
+def info(
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print JSON (keys projector, lora, trainable, total, ...).")
+    ] = False,
+) -> None:
+    """Parameter counts per part of the SoftNav agent, built on the meta device (no weights needed)."""
+    from softnav.policy.components import ComponentError, component_parameter_counts
+
+    cfg = _config(preset, sets, seed)
+    try:
+        counts = component_parameter_counts(cfg)
+    except (ComponentError, ValueError, OSError) as err:
+        _fail(str(err))
+        return
+    if as_json:
+        typer.echo(json.dumps(counts, indent=2))
+        return
+    width = max(len(k) for k in counts)
+    typer.echo(f"SoftNav parameters, preset {preset}:")
+    for key, value in counts.items():
+        typer.echo(f"  {key:<{width}}  {value:>15,}  ({value / 1e6:.2f} M)")
+
+
+@app.command()
 def table(
     files: Annotated[list[Path], typer.Argument(help="Results files (JSON lines).")],
     markdown: Annotated[bool, typer.Option("--markdown", help="Markdown instead of plain text.")] = False,
@@ -175,6 +202,80 @@ def show_home(
         return
     for path in written:
         typer.echo(str(path))
+
+
+train_app = typer.Typer(no_args_is_help=True, help="Train a part of SoftNav (and collect what it learns from).")
+app.add_typer(train_app, name="train")
+OutDir = Annotated[Path, typer.Option("--out", help="Output directory; rerun to resume, finished stages are skipped.")]
+
+
+@train_app.command("encoder")
+def train_encoder_command(
+    out: OutDir,
+    zero_shot: Annotated[
+        bool, typer.Option("--zero-shot/--no-zero-shot", help="Also measure zero-shot grounding on val homes.")
+    ] = False,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Collect teacher decision lists on train homes (if missing), train the scene encoder, print accuracies."""
+    from softnav.train.encoder_pipeline import ZERO_SHOT_SPLITS, format_metrics, run_encoder_pipeline
+
+    cfg = _config(preset, sets, seed)
+    try:
+        report = run_encoder_pipeline(
+            cfg, preset, sets or [], _data_dir(cfg, data_dir), out, ZERO_SHOT_SPLITS if zero_shot else ()
+        )
+    except (ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    for stage in report.skipped:
+        typer.echo(f"skipped {stage} (already done)")
+    for stage, seconds in report.seconds.items():
+        typer.echo(f"{stage}: {seconds:.0f} s")
+    typer.echo("validation (held-out train homes):")
+    for line in format_metrics(report.val_metrics):
+        typer.echo(f"  {line}")
+    for split, metrics in report.zero_shot.items():
+        typer.echo(f"zero-shot on {split} (names absent from training: {int(metrics['novel_names'])}):")
+        for line in format_metrics(metrics, ("novel_grounding_top1", "novel_open_vocab_top1")):
+            typer.echo(f"  {line}")
+    typer.echo(f"encoder in {out / 'encoder'}; use it with `softnav eval --agent 3d-policy --checkpoint {out}`")
+
+
+@train_app.command("decisions")
+def train_decisions_command(
+    out: OutDir,
+    split: Annotated[str, typer.Option("--split", help="train, or a val split (for measuring only).")] = "train",
+    episodes: Annotated[int | None, typer.Option("--episodes", help="How many episodes (default: all).")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", help="Processes (default: the preset's).")] = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Collect the privileged teacher's decision lists on a split (resumable)."""
+    from softnav.sim.benchmark import ensure_benchmark
+    from softnav.teacher.collect import collect_decision_lists
+
+    cfg = _config(preset, sets, seed)
+    path = _data_dir(cfg, data_dir)
+    try:
+        ensure_benchmark(path, cfg)
+        report = collect_decision_lists(
+            cfg, preset, sets or [], path, split, out, episodes,
+            strategies=tuple(cfg.encoder_training.collect_strategies),
+            workers=workers if workers is not None else cfg.encoder_training.collect_workers,
+        )  # fmt: skip
+    except (ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(
+        f"{report.requested} episodes in {out} ({report.already_done} resumed, {report.ran} run now,"
+        f" {report.decisions} decisions written)"
+    )
 
 
 def main() -> None:  # pragma: no cover - console entry for `python -m softnav.cli`

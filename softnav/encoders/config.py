@@ -89,3 +89,8 @@ class EncoderTrainConfig:
     loss_open_vocab: float = 0.5
     device: str = "cpu"
     progress: bool = True
+    # decision-list collection by `softnav train encoder` (teacher episodes on train homes)
+    collect_episodes: int = 80  # spread over all train homes (2 each); minutes on 2 idle cores
+    collect_strategies: list[str] = field(default_factory=lambda: ["best", "closest", "mixed"])
+    collect_workers: int = 2
+    zero_shot_episodes: int = 48  # per validation split, only to measure zero-shot grounding

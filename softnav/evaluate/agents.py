@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -12,8 +12,13 @@ from softnav.teacher.privileged import GroundTruthRecogniser, OracleAgent, Teach
 
 STEP_AGENTS = ("oracle", "random")
 DECISION_AGENTS = ("random-frontier", "nearest-frontier", "teacher", "teacher-closest", "teacher-mixed")
-AGENTS = STEP_AGENTS + DECISION_AGENTS
-NEEDS_CHECKPOINT: tuple[str, ...] = ()
+# MTU3D's rule on the frozen scene encoder (softnav.policy.agents): reads `softnav train encoder`'s --out.
+ENCODER_AGENTS = ("3d-policy",)
+RECOGNISERS = ("ground-truth", "encoder")
+# The SoftNav family (softnav.policy.softnav_agent.VARIANTS): each reads a checkpoint directory.
+SOFTNAV_AGENTS = ("softnav", "text-hint", "rich-text", "text-hint-lora", "softnav-select-32", "softnav-select-96")
+AGENTS = STEP_AGENTS + DECISION_AGENTS + ENCODER_AGENTS + SOFTNAV_AGENTS
+NEEDS_CHECKPOINT: tuple[str, ...] = ENCODER_AGENTS + SOFTNAV_AGENTS
 
 
 class AgentError(ValueError):
@@ -24,24 +29,85 @@ class AgentError(ValueError):
 class BuiltAgent:
     agent: Any
     steps_itself: bool  # True: the agent picks every action; False: it uses the decision protocol
+    extra: dict[str, Any] = field(default_factory=dict)  # copied into every result line's `extra`
 
 
-def check_agent(name: str, checkpoint: str | None) -> None:
+def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) -> None:
+    """Fail early, in the parent process, on what `build_agent` would fail on in every worker."""
     if name not in AGENTS:
         raise AgentError(f"unknown agent '{name}': expected one of {', '.join(AGENTS)}")
     if name in NEEDS_CHECKPOINT and checkpoint is None:
         raise AgentError(f"agent '{name}' needs --checkpoint DIR (a directory written by `softnav train`)")
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise AgentError(f"--checkpoint {checkpoint}: no such directory")
+    uses_encoder = name in ENCODER_AGENTS
+    if cfg is not None and name in ("random-frontier", "nearest-frontier"):
+        if cfg.eval.recogniser not in RECOGNISERS:
+            raise AgentError(f"eval.recogniser '{cfg.eval.recogniser}': expected one of {', '.join(RECOGNISERS)}")
+        uses_encoder = cfg.eval.recogniser == "encoder"
+        if uses_encoder and checkpoint is None:
+            raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
+    if uses_encoder and checkpoint is not None:
+        from softnav.policy.agents import resolve_encoder_dir
+
+        try:
+            resolve_encoder_dir(checkpoint)
+        except FileNotFoundError as err:
+            raise AgentError(str(err)) from None
 
 
 def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | None = None) -> BuiltAgent:
-    check_agent(name, checkpoint)
+    check_agent(name, checkpoint, cfg)
     if name == "oracle":
         return BuiltAgent(OracleAgent(env, goal_radius=cfg.sim.success_distance * 0.6), steps_itself=True)
     if name == "random":
         return BuiltAgent(RandomAgent(seed), steps_itself=True)
+    if name in SOFTNAV_AGENTS:
+        from softnav.policy.components import ComponentError
+        from softnav.policy.softnav_agent import AgentSetupError, build_softnav_agent
+
+        try:
+            return BuiltAgent(build_softnav_agent(name, cfg, str(checkpoint)), steps_itself=False)
+        except (ComponentError, AgentSetupError) as err:
+            raise AgentError(f"agent '{name}': {err}") from None
+    if name in ENCODER_AGENTS:
+        from softnav.policy.agents import ThreeDPolicyAgent
+
+        return BuiltAgent(ThreeDPolicyAgent(_frozen_encoder(str(checkpoint))), steps_itself=False)
     if name in ("random-frontier", "nearest-frontier"):
-        return BuiltAgent(FrontierAgent(name.split("-")[0], GroundTruthRecogniser(), seed), steps_itself=False)
+        recogniser, extra = _recogniser(cfg, checkpoint)
+        return BuiltAgent(FrontierAgent(name.split("-")[0], recogniser, seed), steps_itself=False, extra=extra)
     strategy = "best" if name == "teacher" else name.split("-")[1]
     return BuiltAgent(TeacherAgent(env, strategy=strategy, seed=seed), steps_itself=False)
+
+
+def _frozen_encoder(checkpoint: str) -> Any:
+    """The trained scene encoder, frozen; one torch thread (each eval worker is one process)."""
+    import torch
+
+    from softnav.policy.agents import load_frozen_encoder
+
+    torch.set_num_threads(1)
+    try:
+        return load_frozen_encoder(checkpoint)
+    except (FileNotFoundError, ValueError) as err:
+        raise AgentError(str(err)) from None
+
+
+def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any]]:
+    """`eval.recogniser`: the privileged ground truth, or the encoder's grounding head."""
+    kind = cfg.eval.recogniser
+    if kind not in RECOGNISERS:
+        raise AgentError(f"eval.recogniser '{kind}': expected one of {', '.join(RECOGNISERS)}")
+    if kind == "ground-truth":
+        return GroundTruthRecogniser(), {"recogniser": kind}
+    if checkpoint is None:
+        raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
+    from softnav.policy.agents import EncoderRecogniser
+
+    threshold = cfg.eval.recogniser_threshold
+    try:
+        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint), threshold)
+    except ValueError as err:
+        raise AgentError(f"eval.recogniser_threshold: {err}") from None
+    return recogniser, {"recogniser": kind, "recogniser_threshold": threshold, "checkpoint": checkpoint}

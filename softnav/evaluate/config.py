@@ -13,3 +13,5 @@ class EvalConfig:
     episodes_per_split: int = 120
     workers: int = 2
     figures: int = 0  # per-episode top-down figures to draw, from the first episodes
+    recogniser: str = "ground-truth"  # frontier baselines: "ground-truth" (privileged) | "encoder" (--checkpoint)
+    recogniser_threshold: float = 0.5  # encoder recogniser: least grounding probability of a goal

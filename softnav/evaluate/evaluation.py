@@ -76,6 +76,7 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
     record = result_record(
         episode, job.agent, job.seed, env.get_metrics(), counters, steps=env.steps, stop_called=env.stop_called
     )
+    record.extra.update(built.extra)
     if job.figures_dir and episode_id in job.figure_ids:
         draw_episode(
             env, episode, trace, Path(job.figures_dir) / f"{episode_id}.png", title=f"{job.agent}: {record.success:.0f}"
@@ -120,7 +121,7 @@ def evaluate(
     progress: bool = True,
 ) -> tuple[RunReport, list[dict[str, Any]]]:
     """Run (or resume) an evaluation; returns the report and this run's result lines."""
-    check_agent(agent, checkpoint)
+    check_agent(agent, checkpoint, cfg)
     ensure_benchmark(data_dir, cfg, progress=progress)
     all_episodes = load_episodes(data_dir, split)
     chosen = select_episodes(all_episodes, episodes)

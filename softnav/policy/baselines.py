@@ -28,10 +28,10 @@ from softnav.types import (
 
 
 class Recogniser(Protocol):
-    """Says whether a bank object is an instance of the instruction's goal."""
+    """Finds the instruction's goal among the objects an agent has seen, if it is there."""
 
     def reset(self, episode: EpisodeSpec) -> None: ...
-    def __call__(self, obj: SceneObject, instruction: str) -> bool: ...
+    def find_goal(self, view: AgentView) -> SceneObject | None: ...
 
 
 def object_decision(obj: SceneObject, floor_y: float) -> Decision:
@@ -53,12 +53,11 @@ def rescue_decision(view: AgentView) -> Decision:
     return Decision(target=view.position.copy(), kind=FRONTIER, entity_id=-1, stop_at_target=False, rescue=True)
 
 
-def recognised_goal(view: AgentView, recognise: Recogniser) -> SceneObject | None:
-    """The nearest object the recogniser accepts as the instruction's goal, if any."""
-    matches = [obj for obj in view.objects if recognise(obj, view.instruction)]
-    if not matches:
+def nearest_object(view: AgentView, objects: list[SceneObject]) -> SceneObject | None:
+    """The object nearest the agent in the floor plane, if any."""
+    if not objects:
         return None
-    return min(matches, key=lambda obj: float(np.linalg.norm(obj.center[[0, 2]] - view.position[[0, 2]])))
+    return min(objects, key=lambda obj: float(np.linalg.norm(obj.center[[0, 2]] - view.position[[0, 2]])))
 
 
 class RandomAgent:
@@ -98,7 +97,7 @@ class FrontierAgent:
         return None
 
     def decide(self, view: AgentView) -> Decision:
-        goal = recognised_goal(view, self.recognise)
+        goal = self.recognise.find_goal(view)
         if goal is not None:
             return object_decision(goal, float(view.position[1]))
         if not view.frontiers:

@@ -47,7 +47,7 @@ def show_episode(cfg: Config, data_dir: Path, split: str, index: int, out_dir: P
     fig, ax = plt.subplots(figsize=(7, 7))
     lo_x, lo_z = nav.grid.origin_x, nav.grid.origin_z
     hi_x, hi_z = lo_x + nav.grid.cols * nav.grid.resolution, lo_z + nav.grid.rows * nav.grid.resolution
-    ax.imshow(nav.navigable, cmap="Greys", vmin=-1, vmax=1.5, origin="lower", extent=(lo_x, hi_x, lo_z, hi_z))
+    ax.imshow(nav.navigable, cmap="gray", vmin=-0.8, vmax=1.0, origin="lower", extent=(lo_x, hi_x, lo_z, hi_z))
     for room in spec.rooms:
         x0, z0, x1, z1 = room.rect
         ax.add_patch(Rectangle((x0, z0), x1 - x0, z1 - z0, fill=False, lw=1.2, ec="#555"))

@@ -17,7 +17,7 @@ from typing import Protocol
 
 import numpy as np
 
-from softnav.policy.baselines import frontier_decision, object_decision, rescue_decision, stable_hash
+from softnav.policy.baselines import frontier_decision, nearest_object, object_decision, rescue_decision, stable_hash
 from softnav.policy.protocol import AgentView, Observations
 from softnav.types import Decision, EpisodeSpec, Frame, SceneObject
 
@@ -40,8 +40,8 @@ class GroundTruthRecogniser:
     def reset(self, episode: EpisodeSpec) -> None:
         self._goal_ids = {goal.object_id for goal in episode.goals}
 
-    def __call__(self, obj: SceneObject, instruction: str) -> bool:
-        return obj.instance_key in self._goal_ids
+    def find_goal(self, view: AgentView) -> SceneObject | None:
+        return nearest_object(view, [obj for obj in view.objects if obj.instance_key in self._goal_ids])
 
 
 class OracleAgent:

@@ -122,7 +122,7 @@ def train_base_lm(homes: Sequence[HomeSpec], out_dir: str | Path, cfg: BaseLMCon
             optimizer.step()
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
             log.write(json.dumps({"step": step + 1, "loss": losses[-1], "lr": lr}) + "\n")
     loss_after = block_loss(model, eval_blocks, cfg.batch_size)
 

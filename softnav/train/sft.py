@@ -187,6 +187,18 @@ def build_trainables(
     return peft_lm, projector, selector
 
 
+def build_policy(cfg: SFTConfig, samples: Sequence[SFTSample]) -> tuple[PolicyModule, PreTrainedTokenizerBase]:
+    """The trainable policy for these samples: frozen base LM + LoRA, projector, selector, collator."""
+    if not samples:
+        raise ValueError("cannot build a policy for an empty sample set")
+    lm, tokenizer = load_base_lm(cfg)
+    encoder = _instruction_encoder(cfg, samples)
+    entity_dim = int(np.asarray(samples[0].scene.embeddings).shape[1])
+    peft_lm, projector, selector = build_trainables(cfg, lm, entity_dim, _instruction_dim(samples, encoder))
+    collator = SFTCollator(tokenizer, cfg.prompt, instruction_encoder=encoder)
+    return PolicyModule(peft_lm, projector, selector, collator), tokenizer
+
+
 def parameter_groups(module: PolicyModule, cfg: SFTConfig) -> list[dict[str, Any]]:
     """AdamW groups by part, each split into decayed matrices and undecayed vectors (biases, norms)."""
     parts = [("lora", module.lm, cfg.lora_lr), ("projector", module.projector, cfg.projector_lr)]
@@ -539,6 +551,38 @@ class _MetricLog:
             self.tb.close()
 
 
+@dataclass
+class StepStats:
+    loss: float  # mean of the micro-batches' token-mean losses
+    token_accuracy: float  # argmax = label over every label token of the step
+    lrs: dict[str, float]  # the lr each parameter group stepped with
+
+
+def train_step(
+    accelerator: Accelerator,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    micro_batches: Sequence[Sequence[SFTSample]],
+    grad_clip: float,
+) -> StepStats:
+    """One optimizer step over accumulated micro-batches (gradients sync only on the last one)."""
+    loss_sum = correct = tokens = 0.0
+    for j, samples in enumerate(micro_batches):
+        sync = j == len(micro_batches) - 1
+        with accelerator.autocast(), accelerator.no_sync(model) if not sync else nullcontext():
+            loss, ok, n = model(samples)
+            accelerator.backward(loss / len(micro_batches))
+        loss_sum, correct, tokens = loss_sum + float(loss.detach()), correct + float(ok), tokens + float(n)
+    if grad_clip > 0:
+        accelerator.clip_grad_norm_(model.parameters(), grad_clip)
+    lrs = {g.get("name", str(i)): float(g["lr"]) for i, g in enumerate(optimizer.param_groups)}
+    optimizer.step()
+    scheduler.step()
+    optimizer.zero_grad(set_to_none=True)
+    return StepStats(loss_sum / len(micro_batches), correct / max(tokens, 1.0), lrs)
+
+
 def train_sft(
     samples: str | Path | Sequence[SFTSample],
     out_dir: str | Path,
@@ -566,12 +610,8 @@ def train_sft(
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    lm, tokenizer = load_base_lm(cfg)
-    encoder = _instruction_encoder(cfg, all_samples)
-    entity_dim = int(np.asarray(train[0].scene.embeddings).shape[1])
-    peft_lm, projector, selector = build_trainables(cfg, lm, entity_dim, _instruction_dim(all_samples, encoder))
-    collator = SFTCollator(tokenizer, cfg.prompt, instruction_encoder=encoder)
-    module = PolicyModule(peft_lm, projector, selector, collator).to(accelerator.device)
+    module, tokenizer = build_policy(cfg, all_samples)
+    module = module.to(accelerator.device)
     module.train()
 
     world, rank = accelerator.num_processes, accelerator.process_index
@@ -607,33 +647,24 @@ def train_sft(
     while position.step < total:
         order = epoch_order(len(train), position.epoch, cfg.seed)
         group = range(position.micro, min(position.micro + cfg.grad_accum, n_micro))
-        loss_sum = correct = tokens = 0.0
+        micro_batches = []
         for j in group:
             lo = j * per_micro + rank * cfg.batch_size
             idx = order[lo : min(lo + cfg.batch_size, (j + 1) * per_micro, len(train))]
             if len(idx) == 0:  # a short last micro-batch on several processes: repeat the first samples
                 idx = order[: cfg.batch_size]
-            sync = j == group[-1]
-            with accelerator.autocast(), accelerator.no_sync(model) if not sync else nullcontext():
-                loss, ok, n = model([train[i] for i in idx])
-                accelerator.backward(loss / len(group))
-            loss_sum, correct, tokens = loss_sum + float(loss), correct + float(ok), tokens + float(n)
-        if cfg.grad_clip > 0:
-            accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
-        optimizer.step()
-        scheduler.step()
-        optimizer.zero_grad(set_to_none=True)
+            micro_batches.append([train[i] for i in idx])
+        step = train_step(accelerator, model, optimizer, scheduler, micro_batches, cfg.grad_clip)
 
         position.step += 1
         position.micro = group[-1] + 1
         epoch_done = position.epoch
         if position.micro >= n_micro:
             position.epoch, position.micro = position.epoch + 1, 0
-        last_loss = loss_sum / len(group)
+        last_loss = step.loss
         if position.step % cfg.log_every == 0 or position.step == total:
-            log.write({"step": position.step, "epoch": epoch_done, "loss": last_loss, "lr": lrs,
-                       "token_accuracy": correct / max(tokens, 1.0)})  # fmt: skip
+            log.write({"step": position.step, "epoch": epoch_done, "loss": step.loss, "lr": step.lrs,
+                       "token_accuracy": step.token_accuracy})  # fmt: skip
         due = (cfg.save_every and position.step % cfg.save_every == 0) or position.step == total
         if due:
             accelerator.wait_for_everyone()

@@ -1,0 +1,161 @@
+"""SFT training speed and memory of the tiny preset on this machine (CPU unless --device cuda).
+
+A random-initialised tiny Qwen2 (the tiny preset's LMConfig: hidden 256, 4 layers) with a
+tokenizer trained on a small text, and synthetic samples shaped like the tiny preset's: 16
+frames x 15 visual tokens at the LM width, `--entities` scene tokens of the scene encoder's
+width (256) and the soft interface. Timed: optimizer steps of `train_step` (forward, backward,
+clip, AdamW) after one warm-up step; samples/s counts every sample of every micro-batch. Peak
+memory: the process's maximum resident set (resource.getrusage) before and after, and on CUDA
+torch's peak allocation. Weights are random: this measures speed, not learning.
+Usage: python benchmarks/train.py [--out FILE] [--steps N] [--batch-size B] [--grad-accum A]
+       [--entities N] [--interface soft|text-hint|rich-text] [--threads T] [--device cpu|cuda]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from accelerate import Accelerator
+
+from softnav.geometry import EpisodeFrame
+from softnav.policy.config import LMConfig, ProjectorConfig, PromptConfig
+from softnav.policy.lm import build_tiny_lm, build_tokenizer
+from softnav.teacher.sft_samples import SFTSample
+from softnav.train.config import SFTConfig
+from softnav.train.sft import build_policy, parameter_groups, train_step
+from softnav.types import FRONTIER, OBJECT, Pose, SceneTokens
+
+ENTITY_DIM = 256
+VISUAL_TOKENS = 16 * 15
+
+
+def _texts() -> list[str]:
+    rng = np.random.default_rng(0)
+    words = (
+        "Instruction: Find the chair. Visual memory: tokens, oldest frame first. Scene tokens: frontiers, then"
+        " objects. Frontiers: frontier Objects: object You are at heading degrees (0 = start heading, positive ="
+        " left). Coordinates are metres from the start: x to the right, y forward. Answer with the coordinate"
+        " to go to. Answer: ahead-left behind-right confidence"
+    )
+    return [words] + [f"{x:.1f}, {y:.1f}" for x, y in rng.uniform(-9, 9, (400, 2))]
+
+
+def _samples(n: int, entities: int, hidden: int, seed: int) -> list[SFTSample]:
+    rng = np.random.default_rng(seed)
+    out = []
+    n_f = max(1, entities // 4)
+    kinds = np.array([FRONTIER] * n_f + [OBJECT] * (entities - n_f))
+    for i in range(n):
+        positions = np.column_stack([rng.uniform(-8, 8, entities), np.zeros(entities), rng.uniform(-8, 8, entities)])
+        target = int(rng.integers(n_f))
+        out.append(
+            SFTSample(
+                episode_id=f"ep-{i}", scene_id=f"scene-{i % 8}", step=0, category="chair",
+                instruction="Find the chair.",
+                scene=SceneTokens(rng.normal(size=(entities, ENTITY_DIM)).astype(np.float32), kinds, positions,
+                                  np.arange(entities), rng.uniform(0, 1, entities).astype(np.float32)),
+                agent=Pose((0.0, 0.0, 0.0), 0.3), frame=EpisodeFrame((0.0, 0.0, 0.0), 0.0),
+                target_position=positions[target], target_kind=FRONTIER, target_index=target,
+                visual=rng.normal(size=(VISUAL_TOKENS, hidden)).astype(np.float16),
+            )
+        )  # fmt: skip
+    return out
+
+
+def _rss_mb() -> float:
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--grad-accum", type=int, default=4)
+    parser.add_argument("--entities", type=int, default=32)
+    parser.add_argument("--interface", default="soft", choices=("soft", "text-hint", "rich-text"))
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    lm_cfg = LMConfig()  # the tiny preset's LM
+    rss_start = _rss_mb()
+    with tempfile.TemporaryDirectory() as tmp:
+        prompt = PromptConfig(interface=args.interface)
+        tokenizer = build_tokenizer(_texts(), 512, [prompt.placeholder_token, prompt.delimiter_token])
+        build_tiny_lm(lm_cfg, len(tokenizer)).save_pretrained(tmp)
+        tokenizer.save_pretrained(tmp)
+        cfg = SFTConfig(
+            base_lm=tmp, batch_size=args.batch_size, grad_accum=args.grad_accum, lm=lm_cfg, prompt=prompt,
+            projector=ProjectorConfig(in_dim=ENTITY_DIM, out_dim=lm_cfg.hidden_size), progress=False,
+        )  # fmt: skip
+        per_step = args.batch_size * args.grad_accum
+        samples = _samples(per_step * (args.steps + 1), args.entities, lm_cfg.hidden_size, seed=0)
+        accelerator = Accelerator(cpu=args.device == "cpu")
+        torch.manual_seed(0)
+        module, _ = build_policy(cfg, samples)
+        module = module.to(accelerator.device).train()
+        optimizer = torch.optim.AdamW(parameter_groups(module, cfg))
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
+
+        def micro_batches(step: int) -> list[list[SFTSample]]:
+            chunk = samples[step * per_step : (step + 1) * per_step]
+            return [chunk[i : i + args.batch_size] for i in range(0, per_step, args.batch_size)]
+
+        seq_len = int(module.collator(samples[: args.batch_size]).input_ids.shape[1])
+        train_step(accelerator, module, optimizer, scheduler, micro_batches(0), cfg.grad_clip)  # warm-up
+        if args.device == "cuda":
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+        times = []
+        for step in range(1, args.steps + 1):
+            t0 = time.perf_counter()
+            stats = train_step(accelerator, module, optimizer, scheduler, micro_batches(step), cfg.grad_clip)
+            if args.device == "cuda":
+                torch.cuda.synchronize()
+            times.append(time.perf_counter() - t0)
+        trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
+        total = sum(p.numel() for p in module.parameters())
+    step_s = float(np.median(times))
+    result = {
+        "benchmark": "train_sft_tiny",
+        "device": str(accelerator.device),
+        "threads": torch.get_num_threads(),
+        "platform": platform.platform(),
+        "interface": args.interface,
+        "batch_size": args.batch_size,
+        "grad_accum": args.grad_accum,
+        "entities": args.entities,
+        "visual_tokens": VISUAL_TOKENS,
+        "sequence_length": seq_len,
+        "parameters": total,
+        "trainable_parameters": trainable,
+        "steps_timed": args.steps,
+        "optimizer_step_s": round(step_s, 4),
+        "samples_per_s": round(per_step / step_s, 3),
+        "last_loss": round(stats.loss, 4),
+        "peak_rss_mb": round(_rss_mb(), 1),
+        "rss_at_start_mb": round(rss_start, 1),
+    }
+    if args.device == "cuda":
+        result["cuda_peak_allocated_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
+    text = json.dumps(result)
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,318 @@
+"""The SoftNav agent: the paper's Algorithm 1 as a `DecisionAgent` on the shared protocol.
+
+`observe(frame)`: the frozen visual stream turns every observed RGB frame into 15 tokens and pushes
+them to a rolling `VisualMemory` of K frames (Alg. 1 lines 3-4). Every interface keeps it: the
+paper's Text-Hint and Rich-Text rows differ from SoftNav only in how the 3D information reaches
+the LM (Table III: "All rows share the same PQ3D backend and VLM"; eq. 3 puts M_t first).
+
+`decide(view)`: frozen scene encoder on the agent's own map → `SceneTokens`, frontiers first
+(line 5) → optional top-K selector → prompt for the interface (soft tokens, or the entities as
+text) → placeholders replaced at the embedding level (lines 6-7) → greedy decoding, constrained
+when `decision.constrained` (line 8) → parse and snap with the r = 2 guardrail, objects as
+candidates, rescue when nothing is eligible (lines 9-13). An unparseable answer takes
+`decision.fallback_decision` (the nearest frontier, else rescue) with ``parse_ok=False``, which the
+protocol counts. With no frontier and no object at all the LM is not run: the rescue rule decides.
+
+Snapping uses every frontier and object the agent has, not only those shown to the LM (with the
+selector or a budget the answer may name any of them). The scene encoder and the prompt read the
+same instruction sentence (`instruction_for`: "Find the toilet."); SFT samples must be collected
+with it.
+
+Timings: `last_timing` and `timings` (one `DecisionTiming` per decision) hold seconds per part;
+the latency benchmark reads them. Visual time is what `observe` spent since the previous
+decision. On CUDA every part is timed after a synchronize.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from softnav.encoders.visual import VisualMemory
+from softnav.policy.components import PolicyComponents
+from softnav.policy.config import DecisionConfig, PromptConfig
+from softnav.policy.decision import decide_from_text, generate_from_embeds, rescue_decision
+from softnav.policy.injection import collate, embed_with_injection
+from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, special_ids
+from softnav.policy.protocol import AgentView
+from softnav.policy.selector import select_scene_tokens
+from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneTokens
+
+
+class AgentSetupError(ValueError):
+    """The agent was asked for an interface its components were not trained for."""
+
+
+@dataclass
+class DecisionTiming:
+    """Seconds spent per part of one decision (`visual` covers the frames observed since the last)."""
+
+    visual: float = 0.0
+    visual_frames: int = 0
+    encoder: float = 0.0
+    selector: float = 0.0
+    prompt: float = 0.0  # tokenising and collating
+    projector: float = 0.0
+    injection: float = 0.0  # token embedding + masked_scatter
+    lm_prefill: float = 0.0  # the first forward over the whole prompt
+    lm_decode: float = 0.0  # every later step of greedy decoding (forwards, masking, argmax)
+    decode_tokens: int = 0
+    snap: float = 0.0
+    total: float = 0.0  # decide() from entry to return (visual excluded)
+    prompt_tokens: int = 0
+    scene_tokens: int = 0
+    visual_tokens: int = 0
+
+    def to_dict(self) -> dict[str, float | int]:
+        return dataclasses.asdict(self)
+
+
+class _Clock:
+    """perf_counter with a CUDA synchronize first, so GPU work is charged to the part that queued it."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+
+    def now(self) -> float:
+        if self.cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter()
+
+
+@dataclass
+class _ForwardLog:
+    """Start and end times of each forward of the LM (the first is the prefill)."""
+
+    clock: _Clock
+    spans: list[tuple[float, float]] = field(default_factory=list)
+    _start: float = 0.0
+
+    def before(self, module: Any, args: Any, kwargs: Any) -> None:
+        self._start = self.clock.now()
+
+    def after(self, module: Any, args: Any, kwargs: Any, output: Any) -> None:
+        self.spans.append((self._start, self.clock.now()))
+
+
+class SoftNavAgent:
+    """SoftNav (soft tokens), Text-Hint or Rich-Text, one code path; `interface` picks the prompt."""
+
+    def __init__(
+        self,
+        components: PolicyComponents,
+        cfg: Any,
+        interface: str = "soft",
+        *,
+        name: str | None = None,
+        use_visual_memory: bool = True,
+    ) -> None:
+        if interface not in INTERFACES:
+            raise AgentSetupError(f"interface {interface!r} is unknown; expected one of {INTERFACES}")
+        trained = components.trained_interface
+        if trained is not None and trained != interface:
+            raise AgentSetupError(
+                f"the policy was trained for the {trained!r} interface, not {interface!r}; load a checkpoint"
+                f" trained for {interface!r} or use the zero-shot base LM"
+            )
+        if interface == "soft" and components.projector is None:
+            raise AgentSetupError("the soft interface needs a projector; the components hold none")
+        self.components = components
+        self.name = name or {"soft": "softnav"}.get(interface, interface)
+        self.interface = interface
+        self.prompt_cfg: PromptConfig = dataclasses.replace(components.prompt, interface=interface)
+        self.decision_cfg: DecisionConfig = cfg.decision
+        self.use_visual_memory = use_visual_memory
+        self.memory = VisualMemory(cfg.visual.memory_frames)
+        self.ids = special_ids(components.tokenizer, self.prompt_cfg)
+        self._clock = _Clock(components.device)
+        self._pending_visual = 0.0
+        self._pending_frames = 0
+        self.timings: list[DecisionTiming] = []
+        self.last_timing: DecisionTiming | None = None
+        self.last_prompt_text = ""
+
+    # ------------------------------------------------------------------ protocol
+
+    def reset(self, episode: EpisodeSpec | None = None) -> None:
+        """A new episode: empty visual memory and timings."""
+        self.memory.reset()
+        self.timings = []
+        self.last_timing = None
+        self._pending_visual, self._pending_frames = 0.0, 0
+
+    @torch.no_grad()
+    def observe(self, frame: Frame) -> None:
+        """Encode one frame and push its tokens to the rolling visual memory."""
+        if not self.use_visual_memory:
+            return
+        rgb = np.asarray(frame.rgb)
+        if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"frame.rgb must be an (H, W, 3) uint8 image, got {rgb.dtype} {rgb.shape}")
+        start = self._clock.now()
+        self.memory.push(self.components.visual.encode_frames(rgb)[0])
+        self._pending_visual += self._clock.now() - start
+        self._pending_frames += 1
+
+    @torch.no_grad()
+    def decide(self, view: AgentView) -> Decision:
+        """One decision (module docstring); fills `last_timing`."""
+        clock = self._clock
+        timing = DecisionTiming(visual=self._pending_visual, visual_frames=self._pending_frames)
+        self._pending_visual, self._pending_frames = 0.0, 0
+        start = clock.now()
+        if not view.frontiers and not view.objects:
+            decision = rescue_decision(view.position)
+        else:
+            decision = self._decide_with_lm(view, timing)
+        timing.total = clock.now() - start
+        self.timings.append(timing)
+        self.last_timing = timing
+        return decision
+
+    # ------------------------------------------------------------------ parts
+
+    def instruction(self, category: str) -> str:
+        """The sentence the scene encoder and the prompt read ("Find the toilet.")."""
+        return instruction_for(category, self.prompt_cfg)
+
+    def encode_scene(self, view: AgentView) -> SceneTokens:
+        """The frozen scene encoder over the agent's own map, frontiers first."""
+        pose = Pose(tuple(float(v) for v in view.position), float(view.yaw))  # type: ignore[arg-type]
+        maps = np.stack([view.occupancy.obstacle, view.occupancy.explored])
+        return self.components.scene_encoder.encode(
+            view.frontiers, view.objects, maps, view.occupancy.grid, pose, self.instruction(view.instruction)
+        )
+
+    def _timed(self, fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
+        start = self._clock.now()
+        out = fn(*args)
+        return out, self._clock.now() - start
+
+    def _decide_with_lm(self, view: AgentView, timing: DecisionTiming) -> Decision:
+        c = self.components
+        instruction = self.instruction(view.instruction)
+        scene, timing.encoder = self._timed(self.encode_scene, view)
+        if c.selector is not None:
+            embedding = c.text_encoder.encode([instruction])[0].to(c.device)
+            scene, timing.selector = self._timed(select_scene_tokens, scene, c.selector, embedding)
+        visual = self.memory.tokens() if self.use_visual_memory and len(self.memory) else None
+
+        start = self._clock.now()
+        pose = Pose(tuple(float(v) for v in view.position), float(view.yaw))  # type: ignore[arg-type]
+        inputs = build_inputs(
+            c.tokenizer,
+            self.prompt_cfg,
+            scene,
+            instruction=instruction,
+            agent_pose=pose,
+            frame=view.frame,
+            visual=visual,
+        )
+        batch = collate([inputs], self.ids.pad, padding_side="left").to(c.device)
+        timing.prompt = self._clock.now() - start
+        timing.prompt_tokens = int(batch.input_ids.shape[1])
+        timing.scene_tokens = int(inputs.scene_embeddings.shape[0])
+        timing.visual_tokens = 0 if visual is None else int(visual.shape[0])
+
+        def project(queries: torch.Tensor) -> torch.Tensor:
+            assert c.projector is not None
+            out, timing.projector = self._timed(c.projector, queries)
+            return out
+
+        start = self._clock.now()
+        vectors = batch.vectors(project if c.projector is not None else None)
+        embeds = embed_with_injection(c.lm, batch.input_ids, vectors, placeholder_id=self.ids.placeholder)
+        timing.injection = self._clock.now() - start - timing.projector
+
+        log = _ForwardLog(self._clock)
+        hooks = [
+            c.lm.register_forward_pre_hook(log.before, with_kwargs=True),
+            c.lm.register_forward_hook(log.after, with_kwargs=True),
+        ]
+        try:
+            start = self._clock.now()
+            generation = generate_from_embeds(
+                c.lm,
+                embeds,
+                batch.attention_mask,
+                tokenizer=c.tokenizer,
+                delimiter_id=self.ids.delimiter,
+                pad_id=self.ids.pad,
+                max_new_tokens=self.decision_cfg.max_new_tokens,
+                constrained=self.decision_cfg.constrained,
+            )
+            end = self._clock.now()
+        finally:
+            for hook in hooks:
+                hook.remove()
+        prefill_end = log.spans[0][1] if log.spans else end
+        timing.lm_prefill = prefill_end - start
+        timing.lm_decode = end - prefill_end
+        timing.decode_tokens = len(generation.token_ids[0])
+        self.last_prompt_text = inputs.prompt_text
+
+        start = self._clock.now()
+        decision = decide_from_text(
+            generation.texts[0], view.frontiers, view.objects, view.position, view.frame, self.decision_cfg
+        )
+        timing.snap = self._clock.now() - start
+        return decision
+
+
+# --------------------------------------------------------------------------- variants for `softnav eval`
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the paper's ablations as an agent: its interface, and what it loads."""
+
+    interface: str
+    zero_shot: bool  # base LM without LoRA (no policy needed)
+    selector_k: int | None = None  # the policy must hold a selector keeping this many tokens
+
+
+VARIANTS: dict[str, Variant] = {
+    "softnav": Variant("soft", zero_shot=False),
+    "text-hint": Variant("text-hint", zero_shot=True),
+    "rich-text": Variant("rich-text", zero_shot=True),
+    "text-hint-lora": Variant("text-hint", zero_shot=False),
+    "softnav-select-32": Variant("soft", zero_shot=False, selector_k=32),
+    "softnav-select-96": Variant("soft", zero_shot=False, selector_k=96),
+}
+
+
+def check_variant(name: str, components: PolicyComponents) -> None:
+    """The loaded policy is the one the variant's name promises (selector or none, and its K)."""
+    variant = VARIANTS[name]
+    selector = components.selector
+    if variant.selector_k is None and selector is not None:
+        raise AgentSetupError(
+            f"agent {name!r} is the model without a token selector, but the checkpoint's policy has one"
+            f" (k={selector.cfg.k}); use softnav-select-{selector.cfg.k}"
+        )
+    if variant.selector_k is not None:
+        if selector is None:
+            raise AgentSetupError(f"agent {name!r} needs a policy trained with the token selector; this one has none")
+        if selector.cfg.k != variant.selector_k:
+            raise AgentSetupError(
+                f"agent {name!r} keeps {variant.selector_k} tokens but the checkpoint's selector keeps {selector.cfg.k}"
+            )
+
+
+def build_softnav_agent(name: str, cfg: Any, checkpoint: str, device: str | None = None) -> SoftNavAgent:
+    """A SoftNav-family agent from a checkpoint directory (layout in `policy.components`)."""
+    from softnav.policy.components import load_components
+
+    if name not in VARIANTS:
+        raise AgentSetupError(f"unknown SoftNav variant {name!r}; expected one of {', '.join(VARIANTS)}")
+    variant = VARIANTS[name]
+    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    components = load_components(checkpoint, cfg, zero_shot=variant.zero_shot, device=dev)
+    check_variant(name, components)
+    return SoftNavAgent(components, cfg, variant.interface, name=name)

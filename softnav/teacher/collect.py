@@ -1,0 +1,252 @@
+"""Collect decision lists: the privileged teacher explores, every decision is recorded.
+
+Privileged (it reads the simulator, and says so): the teacher picks targets by geodesic distance
+and each bank object's category is looked up by its instance id in the home's spec. The
+features, though, are the agent's own: its frontiers and object bank through `view_features`,
+exactly what the 3d-policy agent encodes at test time.
+
+Episodes run through the one decision loop (`run_decision_agent`), teacher strategies
+best / closest / mixed in turn (round-robin over the chosen episodes). Writing is resumable:
+one shard per episode by default, so a kill loses at most the episodes in flight, and a rerun
+skips complete ones. With `workers > 1`, episodes run in spawned processes (one torch and one
+ray-casting thread each) and are written in the fixed episode order, so the files do not
+depend on the number of workers.
+
+Decision lists on validation homes exist only to measure zero-shot grounding; never train on them.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import multiprocessing as mp
+import random
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from softnav.config import Config, load_config
+from softnav.encoders.config import FeatureConfig
+from softnav.policy.agents import view_features
+from softnav.policy.baselines import stable_hash
+from softnav.policy.protocol import AgentView, run_decision_agent
+from softnav.sim.benchmark import load_episodes
+from softnav.sim.env import NavEnv, SceneStore
+from softnav.teacher.decision_lists import MANIFEST, DecisionListWriter, DecisionRecord
+from softnav.teacher.privileged import STRATEGIES, TeacherAgent
+from softnav.types import Decision, EpisodeSpec, Frame
+
+
+@dataclass(frozen=True)
+class CollectJob:
+    """What a (worker) process needs to rebuild the collection: plain, picklable data."""
+
+    preset: str
+    overrides: tuple[str, ...]
+    seed: int
+    data_dir: str
+    split: str
+    render_threads: int | None = None
+
+    def config(self) -> Config:
+        return load_config(self.preset, list(self.overrides), seed=self.seed)
+
+
+@dataclass(frozen=True)
+class CollectReport:
+    """What one call to `collect_decision_lists` did."""
+
+    out_dir: Path
+    requested: int
+    already_done: int
+    ran: int
+    decisions: int  # written by this call
+
+
+class RecordingTeacher:
+    """The teacher, plus a `DecisionRecord` of the agent's view and the teacher's labels per decision."""
+
+    def __init__(
+        self, teacher: TeacherAgent, episode: EpisodeSpec, categories: dict[int, str], features: FeatureConfig
+    ) -> None:
+        self.teacher = teacher
+        self.name = teacher.name
+        self.episode = episode
+        self.categories = categories
+        self.features = features
+        self.records: list[DecisionRecord] = []
+
+    def reset(self, episode: EpisodeSpec) -> None:
+        if episode.episode_id != self.episode.episode_id:
+            raise ValueError(f"recorder made for {self.episode.episode_id!r}, reset with {episode.episode_id!r}")
+        self.records = []
+        self.teacher.reset(episode)
+
+    def observe(self, frame: Frame) -> None:
+        self.teacher.observe(frame)
+
+    def decide(self, view: AgentView) -> Decision:
+        decision = self.teacher.decide(view)
+        labels = self.teacher.last_labels
+        if labels is None:
+            raise RuntimeError("TeacherAgent.decide did not set last_labels")
+        self.records.append(
+            DecisionRecord(
+                episode_id=self.episode.episode_id,
+                scene_id=self.episode.scene_id,
+                step=int(view.step),
+                instruction=view.instruction,
+                category=self.episode.object_category,
+                strategy=self.teacher.strategy,
+                features=view_features(view, self.features),
+                best_frontier=int(labels.best_frontier),
+                target_object=int(labels.goal_object) if labels.is_object_decision else -1,
+                is_object_decision=bool(labels.is_object_decision),
+                object_categories=[self.categories.get(int(obj.instance_key), "") for obj in view.objects],
+                extra={"decision_index": int(view.decision_index), "rescue": bool(decision.rescue)},
+            )
+        )
+        return decision
+
+
+def strategy_for(index: int, strategies: tuple[str, ...] | list[str]) -> str:
+    """Round-robin teacher strategy of the `index`-th chosen episode."""
+    if not strategies:
+        raise ValueError("collect strategies: expected at least one of best, closest, mixed")
+    bad = [s for s in strategies if s not in STRATEGIES]
+    if bad:
+        raise ValueError(f"collect strategies {bad}: expected each to be one of {STRATEGIES}")
+    return strategies[index % len(strategies)]
+
+
+def choose_episodes(episodes: list[EpisodeSpec], n: int | None) -> list[EpisodeSpec]:
+    """`n` episodes spread over every home (one per home in turn), then grouped home by home so
+    each worker builds a home once."""
+    if n is not None and n <= 0:
+        raise ValueError(f"collect episodes {n}: expected a positive number")
+    by_scene: dict[str, list[EpisodeSpec]] = {}
+    for e in episodes:
+        by_scene.setdefault(e.scene_id, []).append(e)
+    queues = [list(v) for _, v in sorted(by_scene.items())]
+    picked: list[EpisodeSpec] = []
+    while any(queues) and (n is None or len(picked) < n):
+        for queue in queues:
+            if queue and (n is None or len(picked) < n):
+                picked.append(queue.pop(0))
+    if n is not None and n > len(picked):
+        raise ValueError(f"collect episodes {n}: the split has only {len(picked)} episodes")
+    order = {e.episode_id: i for i, e in enumerate(episodes)}
+    return sorted(picked, key=lambda e: (e.scene_id, order[e.episode_id]))
+
+
+_STATE: dict[str, Any] = {}
+
+
+def _seed_episode(episode_id: str, seed: int) -> None:
+    """Seed the global generators from the episode alone, so a record never depends on the worker."""
+    import torch
+
+    value = stable_hash(f"{seed}:{episode_id}") % (2**32)
+    random.seed(value)
+    np.random.seed(value)
+    torch.manual_seed(value)
+
+
+def _init(job: CollectJob) -> None:
+    import torch
+
+    if job.render_threads == 1:
+        torch.set_num_threads(1)
+    cfg = job.config()
+    _STATE.clear()
+    _STATE.update(
+        cfg=cfg,
+        env=NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=job.render_threads)),
+        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
+    )
+
+
+def collect_episode(env: NavEnv, cfg: Config, episode: EpisodeSpec, strategy: str, seed: int) -> list[DecisionRecord]:
+    """Run the teacher on one episode; its decisions as records (privileged labels)."""
+    spec = env.scenes.get(episode.scene_id).spec
+    categories = {obj.instance_id: obj.category for obj in spec.objects}
+    teacher = TeacherAgent(env, strategy=strategy, seed=seed, mix_best_probability=0.5)
+    agent = RecordingTeacher(teacher, episode, categories, cfg.scene_encoder.features)
+    run_decision_agent(env, agent, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height)
+    return agent.records
+
+
+def _run(job: CollectJob, item: tuple[str, str]) -> tuple[str, list[DecisionRecord]]:
+    if not _STATE:
+        _init(job)
+    episode_id, strategy = item
+    _seed_episode(episode_id, job.seed)
+    return episode_id, collect_episode(_STATE["env"], _STATE["cfg"], _STATE["episodes"][episode_id], strategy, job.seed)
+
+
+def _results(job: CollectJob, todo: list[tuple[str, str]], workers: int) -> Iterator[tuple[str, list[DecisionRecord]]]:
+    if workers == 1:
+        try:
+            _init(job)
+            for item in todo:
+                yield _run(job, item)
+        finally:
+            _STATE.clear()
+        return
+    worker_job = CollectJob(job.preset, job.overrides, job.seed, job.data_dir, job.split, render_threads=1)
+    with mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init, initargs=(worker_job,)) as pool:
+        yield from pool.imap(functools.partial(_run, worker_job), todo)
+
+
+def collect_decision_lists(
+    cfg: Config,
+    preset: str,
+    overrides: list[str],
+    data_dir: Path,
+    split: str,
+    out_dir: Path,
+    episodes: int | None,
+    strategies: tuple[str, ...] | list[str] = STRATEGIES,
+    workers: int = 1,
+    episodes_per_shard: int = 1,
+    progress: bool = True,
+) -> CollectReport:
+    """Collect (or resume collecting) the teacher's decisions on `episodes` episodes of `split`."""
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"collect workers {workers!r}: expected an integer >= 1")
+    chosen = choose_episodes(load_episodes(Path(data_dir), split), episodes)
+    items = [(e.episode_id, strategy_for(i, tuple(strategies))) for i, e in enumerate(chosen)]
+    writer = DecisionListWriter(out_dir, cfg.scene_encoder.features, episodes_per_shard=episodes_per_shard)
+    todo = [item for item in items if not writer.is_complete(item[0])]
+    already = len(items) - len(todo)
+    job = CollectJob(preset, tuple(overrides), cfg.seed, str(data_dir), split)
+    written = 0
+    bar = tqdm(total=len(items), initial=already, desc=f"collect {split}", unit="ep", disable=not progress)
+    try:
+        if todo:
+            for episode_id, records in _results(job, todo, workers):
+                for record in records:
+                    writer.add(record)
+                writer.end_episode(episode_id)
+                written += len(records)
+                bar.update(1)
+                bar.set_postfix(decisions=written)
+    finally:
+        writer.close()
+        bar.close()
+    return CollectReport(Path(out_dir), len(items), already, len(todo), written)
+
+
+def is_collected(out_dir: Path, split: str, data_dir: Path, episodes: int | None) -> bool:
+    """True when every chosen episode of `split` is listed complete in `out_dir`'s manifest."""
+    path = Path(out_dir) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+        done = {e for shard in manifest["shards"] for e in shard["episodes"]}
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
+        return False
+    return all(e.episode_id in done for e in choose_episodes(load_episodes(Path(data_dir), split), episodes))

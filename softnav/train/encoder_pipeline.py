@@ -1,0 +1,189 @@
+"""`softnav train encoder`: collect teacher decision lists if needed, train the scene encoder,
+optionally measure zero-shot grounding on validation homes. Each stage is skipped when done.
+
+Layout of the output directory::
+
+    decisions/train/         decision lists of `encoder_training.collect_episodes` train episodes
+    decisions/<val split>/   (zero-shot stage only) labelled lists on validation homes, never trained on
+    encoder/                 the trained encoder (`SceneEncoder.from_pretrained`), train_log.jsonl
+    pipeline.json            per stage: what it was made from, seconds taken, its figures
+
+The training stage is redone only when its inputs change (the encoder and training config, the
+seed, or the train decision lists); collection resumes episode by episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from softnav.config import Config
+from softnav.encoders.scene import WEIGHTS_NAME, SceneEncoder
+from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
+from softnav.teacher.collect import collect_decision_lists, is_collected
+from softnav.teacher.decision_lists import MANIFEST, DecisionRecord, load_decision_lists
+from softnav.train.encoder import SUMMARY_NAME, _vocabulary, evaluate_encoder, train_encoder
+
+PIPELINE_NAME = "pipeline.json"
+ZERO_SHOT_SPLITS = ("val_seen_synonyms", "val_unseen")
+METRICS = ("grounding_top1", "frontier_top1", "decision_acc", "open_vocab_top1")
+
+
+@dataclass
+class PipelineReport:
+    """What ran, what was skipped, and the figures (validation accuracies with chance levels)."""
+
+    out_dir: Path
+    ran: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    val_metrics: dict[str, float] = field(default_factory=dict)
+    zero_shot: dict[str, dict[str, float]] = field(default_factory=dict)
+
+
+def _read_state(out_dir: Path) -> dict[str, Any]:
+    path = out_dir / PIPELINE_NAME
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return {}
+
+
+def _write_state(out_dir: Path, state: dict[str, Any]) -> None:
+    tmp = out_dir / (PIPELINE_NAME + ".tmp")
+    tmp.write_text(json.dumps(state, indent=1, sort_keys=True))
+    tmp.replace(out_dir / PIPELINE_NAME)
+
+
+def _train_stamp(cfg: Config, decisions: Path) -> str:
+    """What the trained encoder depends on: its config, the training config, the seed, the data."""
+    manifest = (decisions / MANIFEST).read_bytes()
+    text = cfg.digest("scene_encoder", "encoder_training") + f":{cfg.seed}:" + hashlib.sha256(manifest).hexdigest()
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def format_metrics(metrics: dict[str, float], keys: tuple[str, ...] = METRICS) -> list[str]:
+    """One line per accuracy: value, chance level, how many it was measured on."""
+    lines = []
+    for key in keys:
+        if key in metrics:
+            chance, n = metrics[f"{key}_chance"], int(metrics[f"{key}_n"])
+            lines.append(f"{key:22s} {metrics[key]:.3f}  (chance {chance:.3f}, n={n})")
+    return lines
+
+
+def zero_shot_metrics(model: SceneEncoder, records: list[DecisionRecord], train_vocab: list[str]) -> dict[str, float]:
+    """Grounding and open-vocabulary top-1 on names the encoder never trained on.
+
+    Candidates for open vocabulary are the training names plus every name of the split, so an
+    unseen "armchair" must beat "chair". `novel_*` figures count only objects (open vocab) or
+    decisions (grounding: the instruction itself) whose category is absent from training.
+    """
+    if not records:
+        raise ValueError("zero-shot grounding needs at least one decision record")
+    split_names = set(_vocabulary(records))
+    known = set(train_vocab)
+    novel = split_names - known
+    vocab = sorted(known | split_names)
+    out = {f"all_{k}": v for k, v in evaluate_encoder(model, records, vocab).items()}
+    novel_goal = [r for r in records if r.category in novel]
+    if novel_goal:
+        scores = evaluate_encoder(model, novel_goal, vocab)
+        for key in ("grounding_top1", "decision_acc"):
+            for suffix in ("", "_chance", "_n"):
+                if key + suffix in scores:
+                    out[f"novel_{key}{suffix}"] = scores[key + suffix]
+    masked = [
+        dataclasses.replace(r, object_categories=[c if c in novel else "" for c in r.object_categories])
+        for r in records
+    ]
+    scores = evaluate_encoder(model, masked, vocab)
+    for suffix in ("", "_chance", "_n"):
+        if "open_vocab_top1" + suffix in scores:
+            out[f"novel_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
+    out["vocab_size"] = float(len(vocab))
+    out["novel_names"] = float(len(novel))
+    return out
+
+
+def run_encoder_pipeline(
+    cfg: Config,
+    preset: str,
+    overrides: list[str],
+    data_dir: Path,
+    out_dir: Path,
+    zero_shot_splits: tuple[str, ...] = (),
+    progress: bool = True,
+) -> PipelineReport:
+    """Collect → train → (zero-shot); returns what ran and the validation figures."""
+    from softnav.sim.benchmark import ensure_benchmark
+
+    tcfg = cfg.encoder_training
+    for split in zero_shot_splits:
+        if split == "train" or not split.startswith("val"):
+            raise ValueError(f"zero-shot split {split!r}: expected a validation split, never train")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ensure_benchmark(data_dir, cfg, progress=progress)
+    state = _read_state(out_dir)
+    report = PipelineReport(out_dir)
+    decisions = out_dir / "decisions" / "train"
+    encoder_dir = out_dir / ENCODER_SUBDIR
+
+    if is_collected(decisions, "train", data_dir, tcfg.collect_episodes):
+        report.skipped.append("collect")
+    else:
+        start = time.monotonic()
+        collect_decision_lists(
+            cfg, preset, overrides, data_dir, "train", decisions, tcfg.collect_episodes,
+            strategies=tuple(tcfg.collect_strategies), workers=tcfg.collect_workers, progress=progress,
+        )  # fmt: skip
+        report.ran.append("collect")
+        report.seconds["collect"] = time.monotonic() - start
+        state["collect"] = {"episodes": tcfg.collect_episodes, "seconds": report.seconds["collect"]}
+        _write_state(out_dir, state)
+
+    stamp = _train_stamp(cfg, decisions)
+    done = state.get("train", {})
+    if done.get("stamp") == stamp and (encoder_dir / WEIGHTS_NAME).is_file():
+        report.skipped.append("train")
+        report.val_metrics = done.get("val", {})
+    else:
+        start = time.monotonic()
+        train_cfg = dataclasses.replace(tcfg, progress=progress and tcfg.progress)
+        report.val_metrics = train_encoder(decisions, encoder_dir, train_cfg, cfg.seed, cfg.scene_encoder)
+        report.ran.append("train")
+        report.seconds["train"] = time.monotonic() - start
+        state["train"] = {"stamp": stamp, "val": report.val_metrics, "seconds": report.seconds["train"]}
+        state.pop("zero_shot", None)  # measured on an older encoder
+        _write_state(out_dir, state)
+
+    if zero_shot_splits:
+        model: SceneEncoder | None = None
+        train_vocab = json.loads((encoder_dir / SUMMARY_NAME).read_text())["train_vocab"]
+        stored = state.setdefault("zero_shot", {})
+        for split in zero_shot_splits:
+            split_dir = out_dir / "decisions" / split
+            if split in stored and is_collected(split_dir, split, data_dir, tcfg.zero_shot_episodes):
+                report.skipped.append(f"zero-shot {split}")
+                report.zero_shot[split] = stored[split]
+                continue
+            start = time.monotonic()
+            collect_decision_lists(
+                cfg, preset, overrides, data_dir, split, split_dir, tcfg.zero_shot_episodes,
+                strategies=tuple(tcfg.collect_strategies), workers=tcfg.collect_workers, progress=progress,
+            )  # fmt: skip
+            model = model or load_frozen_encoder(encoder_dir)
+            report.zero_shot[split] = zero_shot_metrics(model, load_decision_lists(split_dir).records, train_vocab)
+            report.ran.append(f"zero-shot {split}")
+            report.seconds[f"zero-shot {split}"] = time.monotonic() - start
+            stored[split] = report.zero_shot[split]
+            _write_state(out_dir, state)
+    return report

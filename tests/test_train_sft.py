@@ -1,0 +1,179 @@
+"""The SFT trainer: only projector/LoRA/selector move, exact resume (also after SIGKILL), text variants, loading."""
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from _train_helpers import make_base_lm, make_samples, one_thread, tiny_sft_config
+from accelerate import Accelerator
+from safetensors.torch import load_file
+
+from softnav.train.config import SFTConfig
+from softnav.train.sft import (
+    build_policy,
+    load_policy,
+    load_selector,
+    parameter_groups,
+    train_sft,
+    train_step,
+    warmup_cosine,
+)
+
+HERE = Path(__file__).parent
+POLICY_FILES = ("lora/adapter_model.safetensors", "projector/projector.safetensors", "selector/selector.safetensors")
+
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)
+
+
+@pytest.fixture(scope="module")
+def base_lm(tmp_path_factory):
+    return make_base_lm(tmp_path_factory.mktemp("base") / "lm")
+
+
+@pytest.fixture(scope="module")
+def samples():
+    return make_samples()
+
+
+def _policy_tensors(directory: Path) -> dict[str, torch.Tensor]:
+    out = {}
+    for name in POLICY_FILES:
+        if (directory / name).is_file():
+            out.update({f"{name}:{k}": v for k, v in load_file(str(directory / name)).items()})
+    return out
+
+
+def _assert_same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys() and a
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize(("interface", "selector"), [("soft", False), ("soft", True), ("text-hint", False)])
+def test_a_step_moves_only_projector_lora_and_selector(base_lm, samples, interface, selector):
+    cfg = tiny_sft_config(base_lm, interface=interface, selector=selector)
+    torch.manual_seed(0)
+    module, _ = build_policy(cfg, samples)
+    module.train()
+    before = {n: p.detach().clone() for n, p in module.named_parameters()}
+    trainable = {n for n, p in module.named_parameters() if p.requires_grad}
+    assert all(("lora_" in n) or n.startswith(("projector.", "selector.")) for n in trainable)
+    assert any(n.startswith("projector.") for n in trainable) == (interface == "soft")
+    assert any(n.startswith("selector.") for n in trainable) == selector
+    optimizer = torch.optim.AdamW(parameter_groups(module, cfg))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
+    stats = train_step(Accelerator(cpu=True), module, optimizer, scheduler, [samples[:2], samples[2:4]], 1.0)
+    assert math.isfinite(stats.loss) and 0.0 <= stats.token_accuracy <= 1.0
+    changed = {n for n, p in module.named_parameters() if not torch.equal(p, before[n])}
+    assert changed <= trainable
+    frozen = set(before) - trainable
+    assert frozen and not (changed & frozen)
+    assert any("lora_B" in n for n in changed)
+    assert any(n.startswith("projector.") for n in changed) == (interface == "soft")
+    assert any(n.startswith("selector.") for n in changed) == selector
+    names = {g["name"] for g in optimizer.param_groups}
+    assert "lora" in names and ("projector" in names) == (interface == "soft")
+    assert stats.lrs["lora"] == pytest.approx(cfg.lora_lr)
+
+
+def test_optimizer_groups_carry_the_paper_learning_rates():
+    cfg = SFTConfig()
+    assert (cfg.projector_lr, cfg.lora_lr, cfg.warmup_steps, cfg.batch_size, cfg.grad_accum, cfg.epochs) == (
+        1e-4, 2e-5, 100, 4, 4, 6,
+    )  # fmt: skip
+    assert warmup_cosine(0, 100, 1000) == pytest.approx(0.01)
+    assert warmup_cosine(99, 100, 1000) == pytest.approx(1.0)
+    assert warmup_cosine(550, 100, 1000) == pytest.approx(0.5)
+    assert warmup_cosine(1000, 100, 1000, 0.1) == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("selector", [False, True])
+def test_resume_from_a_checkpoint_reproduces_the_straight_run(base_lm, samples, tmp_path, selector):
+    cfg = tiny_sft_config(base_lm, selector=selector, epochs=3)
+    straight = train_sft(samples, tmp_path / "straight", cfg, evaluate=False)
+    assert straight.steps == 6
+    cut = tiny_sft_config(base_lm, selector=selector, epochs=3, max_steps=2)
+    train_sft(samples, tmp_path / "cut", cut, evaluate=False)  # stops at the step-2 checkpoint
+    resumed = train_sft(samples, tmp_path / "cut", cfg, evaluate=False)  # rebuilds everything from disk
+    assert resumed.steps == 6
+    a, b = _policy_tensors(straight.final_dir), _policy_tensors(resumed.final_dir)
+    _assert_same(a, b)
+    assert any(k.startswith("selector/") for k in a) == selector
+    assert (tmp_path / "straight" / "metrics.jsonl").read_text() == (tmp_path / "cut" / "metrics.jsonl").read_text()
+    other = train_sft(samples, tmp_path / "other", tiny_sft_config(base_lm, selector=selector, epochs=3, seed=1))
+    c = _policy_tensors(other.final_dir)
+    assert any(not torch.equal(a[k], c[k]) for k in a), "a different seed should give different weights"
+
+
+def test_resume_after_sigkill_reproduces_the_straight_run(base_lm, samples, tmp_path):
+    straight = train_sft(samples, tmp_path / "straight", tiny_sft_config(base_lm, epochs=3), evaluate=False)
+    run = tmp_path / "killed"
+    proc = subprocess.run(
+        [sys.executable, str(HERE / "train_kill_script.py"), str(base_lm), str(run), "3", "3"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step-000002"]
+    assert not (run / "final").exists()
+    # A checkpoint cut mid-write (as a kill during saving leaves it) must be ignored and removed.
+    shutil.copytree(run / "checkpoints" / "step-000002", run / "checkpoints" / "step-000004.tmp")
+    (run / "checkpoints" / "step-000004.tmp" / "optimizer.safetensors").write_bytes(b"torn")
+    resumed = train_sft(samples, run, tiny_sft_config(base_lm, epochs=3), evaluate=False)
+    assert not (run / "checkpoints" / "step-000004.tmp").exists()
+    _assert_same(_policy_tensors(straight.final_dir), _policy_tensors(resumed.final_dir))
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == list(range(1, 7))  # the killed run's step 3 line is not kept twice
+
+
+def test_resume_refuses_a_changed_config(base_lm, samples, tmp_path):
+    train_sft(samples, tmp_path, tiny_sft_config(base_lm, max_steps=2), evaluate=False)
+    with pytest.raises(ValueError, match=r"different config \(keys \['lora_lr'\]\)"):
+        train_sft(samples, tmp_path, tiny_sft_config(base_lm, lora_lr=1e-3), evaluate=False)
+
+
+@pytest.mark.parametrize("interface", ["text-hint", "rich-text"])
+def test_text_interfaces_train_without_a_projector_and_load(base_lm, samples, tmp_path, interface):
+    result = train_sft(samples, tmp_path, tiny_sft_config(base_lm, interface=interface))
+    assert not (result.final_dir / "projector").exists()
+    lm, projector, _tokenizer, cfg = load_policy(result.final_dir)
+    assert projector is None and cfg.prompt.interface == interface
+    assert any("lora_" in n for n, _ in lm.named_parameters())
+    assert result.val["n"] > 0 and math.isfinite(result.val["loss"])
+
+
+def test_final_policy_loads_with_its_trained_weights_and_scores(base_lm, samples, tmp_path):
+    result = train_sft(samples, tmp_path, tiny_sft_config(base_lm, selector=True))
+    lm, projector, tokenizer, cfg = load_policy(result.final_dir)
+    assert projector is not None and cfg.selector.enabled and load_selector(result.final_dir) is not None
+    saved = load_file(str(result.final_dir / "projector" / "projector.safetensors"))
+    for key, value in projector.state_dict().items():
+        assert torch.equal(value, saved[key])
+    lora = {n: p for n, p in lm.named_parameters() if "lora_B" in n}
+    assert lora and any(p.abs().sum() > 0 for p in lora.values())  # LoRA B starts at zero: it was trained
+    val = json.loads((result.final_dir / "eval.json").read_text())["val"]
+    expected = {"loss", "token_accuracy", "parse_rate", "coordinate_error_mean", "nearest_entity_is_target"}
+    assert expected <= set(val) and 0.0 <= val["parse_rate"] <= 1.0
+    assert len(tokenizer.encode(cfg.prompt.placeholder_token, add_special_tokens=False)) == 1
+    assert not list(tmp_path.rglob("*.bin")) and not list(tmp_path.rglob("*.pt")) and not list(tmp_path.rglob("*.pkl"))
+
+
+def test_bad_configs_and_inputs_give_clear_errors(base_lm, samples, tmp_path):
+    with pytest.raises(ValueError, match="selector needs the soft interface"):
+        tiny_sft_config(base_lm, interface="text-hint", selector=True).validate()
+    with pytest.raises(ValueError, match="grad_accum must be >= 1"):
+        tiny_sft_config(base_lm, grad_accum=0).validate()
+    with pytest.raises(FileNotFoundError, match="holds no base LM"):
+        train_sft(samples, tmp_path, tiny_sft_config(tmp_path / "missing"))
+    cfg = tiny_sft_config(base_lm)
+    cfg.projector.in_dim = 7
+    with pytest.raises(ValueError, match=r"projector\.in_dim is 7"):
+        train_sft(samples, tmp_path / "x", cfg)
+    with pytest.raises(FileNotFoundError, match="holds no trained policy"):
+        load_policy(tmp_path)
