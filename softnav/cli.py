@@ -181,6 +181,29 @@ def compare(
         typer.echo(comparison_table(comparison, fmt="text"))
 
 
+@app.command()
+def reproduce(
+    out: Annotated[Path, typer.Option("--out", help="Report directory (resumed if it exists).")] = Path("report"),
+    episodes: Annotated[int | None, typer.Option("--episodes", help="Episodes per split and agent.")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", help="Processes (default: the preset's).")] = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """The paper's experiments end to end: benchmark, encoder, base LM, SFT, variants, evaluation, report."""
+    from softnav.evaluate.reproduce import Reproduction
+
+    cfg = _config(preset, sets, seed)
+    rep = Reproduction(
+        cfg=cfg, preset=preset, overrides=sets or [], data_dir=_data_dir(cfg, data_dir), out=out,
+        episodes=episodes if episodes is not None else cfg.eval.episodes_per_split,
+        workers=workers if workers is not None else cfg.eval.workers, sft_samples=cfg.reproduce.sft_samples,
+    )  # fmt: skip
+    path = rep.run()
+    typer.echo(f"report written to {path / 'README.md'}")
+
+
 @app.command("show-home")
 def show_home(
     out: Annotated[Path, typer.Option("--out", help="Directory for the pictures and the GLB.")] = Path("home"),

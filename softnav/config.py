@@ -19,7 +19,7 @@ import yaml
 
 from softnav._configbase import ConfigError, from_dict, merge, to_dict
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig, VisualConfig
-from softnav.evaluate.config import EvalConfig
+from softnav.evaluate.config import EvalConfig, ReproduceConfig
 from softnav.mapping.config import MappingConfig
 from softnav.policy.config import (
     DecisionConfig,
@@ -31,6 +31,11 @@ from softnav.policy.config import (
     SelectorConfig,
 )
 from softnav.sim.config import DatasetConfig, HomeConfig, SimConfig
+from softnav.train.config import BaseLMConfig, SFTConfig
+
+# Sections of `sft` and `base_lm` that the top level owns: a trained directory stores the full
+# SFTConfig (so it rebuilds itself), but a preset sets these once, at the top.
+_SHARED_PARTS = {"sft": ("lm", "lora", "projector", "prompt", "selector"), "base_lm": ("lm",)}
 
 
 @dataclass
@@ -51,7 +56,25 @@ class Config:
     prompt: PromptConfig = field(default_factory=PromptConfig)
     decision: DecisionConfig = field(default_factory=DecisionConfig)
     selector: SelectorConfig = field(default_factory=SelectorConfig)
+    sft: SFTConfig = field(default_factory=SFTConfig)
+    base_lm: BaseLMConfig = field(default_factory=BaseLMConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
+
+    def sft_config(self, interface: str, selector_k: int | None = None, base_lm_dir: str = "") -> SFTConfig:
+        """The SFT recipe for one variant, with the policy's parts from the top-level sections."""
+        selector = dataclasses.replace(self.selector, enabled=selector_k is not None, k=selector_k or self.selector.k)
+        return dataclasses.replace(
+            self.sft, base_lm=base_lm_dir or self.sft.base_lm, seed=self.seed, lm=self.lm, lora=self.lora,
+            projector=self.projector, prompt=dataclasses.replace(self.prompt, interface=interface), selector=selector,
+        )  # fmt: skip
+
+    def base_lm_config(self) -> BaseLMConfig:
+        """The base-LM recipe with the LM architecture and special tokens of the top-level sections."""
+        return dataclasses.replace(
+            self.base_lm, lm=self.lm, placeholder_token=self.prompt.placeholder_token,
+            delimiter_token=self.prompt.delimiter_token,
+        )  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)
@@ -67,6 +90,11 @@ class Config:
         for name_a, a, name_b, b in pairs:
             if a != b:
                 raise ConfigError(f"{where}: {name_a} = {a} but {name_b} = {b}; they must be equal")
+        defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
+        for section, parts in _SHARED_PARTS.items():
+            for part in parts:
+                if getattr(getattr(self, section), part) != getattr(defaults[section], part):
+                    raise ConfigError(f"{where}: set '{part}' at the top level, not under '{section}.{part}'")
         return self
 
     def digest(self, *sections: str) -> str:

@@ -92,8 +92,8 @@ def test_optimizer_groups_carry_the_paper_learning_rates():
     assert warmup_cosine(1000, 100, 1000, 0.1) == pytest.approx(0.1)
 
 
-@pytest.mark.parametrize("selector", [False, True])
-def test_resume_from_a_checkpoint_reproduces_the_straight_run(base_lm, samples, tmp_path, selector):
+def test_resume_from_a_checkpoint_reproduces_the_straight_run(base_lm, samples, tmp_path):
+    selector = True  # projector, LoRA and selector all resume (the SIGKILL test covers the plain soft policy)
     cfg = tiny_sft_config(base_lm, selector=selector, epochs=3)
     straight = train_sft(samples, tmp_path / "straight", cfg, evaluate=False)
     assert straight.steps == 6
@@ -105,7 +105,9 @@ def test_resume_from_a_checkpoint_reproduces_the_straight_run(base_lm, samples, 
     _assert_same(a, b)
     assert any(k.startswith("selector/") for k in a) == selector
     assert (tmp_path / "straight" / "metrics.jsonl").read_text() == (tmp_path / "cut" / "metrics.jsonl").read_text()
-    other = train_sft(samples, tmp_path / "other", tiny_sft_config(base_lm, selector=selector, epochs=3, seed=1))
+    other = train_sft(
+        samples, tmp_path / "other", tiny_sft_config(base_lm, selector=selector, epochs=3, seed=1), evaluate=False
+    )
     c = _policy_tensors(other.final_dir)
     assert any(not torch.equal(a[k], c[k]) for k in a), "a different seed should give different weights"
 
@@ -150,8 +152,15 @@ def test_text_interfaces_train_without_a_projector_and_load(base_lm, samples, tm
 
 def test_final_policy_loads_with_its_trained_weights_and_scores(base_lm, samples, tmp_path):
     result = train_sft(samples, tmp_path, tiny_sft_config(base_lm, selector=True))
-    lm, projector, tokenizer, cfg = load_policy(result.final_dir)
-    assert projector is not None and cfg.selector.enabled and load_selector(result.final_dir) is not None
+    moved = tmp_path / "moved_base"
+    shutil.copytree(base_lm, moved)
+    lm, projector, tokenizer, cfg = load_policy(result.final_dir, base_lm=moved)
+    assert (
+        cfg.base_lm == str(moved)
+        and projector is not None
+        and cfg.selector.enabled
+        and load_selector(result.final_dir) is not None
+    )
     saved = load_file(str(result.final_dir / "projector" / "projector.safetensors"))
     for key, value in projector.state_dict().items():
         assert torch.equal(value, saved[key])
@@ -177,3 +186,11 @@ def test_bad_configs_and_inputs_give_clear_errors(base_lm, samples, tmp_path):
         train_sft(samples, tmp_path / "x", cfg)
     with pytest.raises(FileNotFoundError, match="holds no trained policy"):
         load_policy(tmp_path)
+
+
+def test_sft_loss_falls_on_the_training_samples(base_lm, samples, tmp_path):
+    cfg = tiny_sft_config(base_lm, epochs=10, grad_accum=1, save_every=0, val_fraction=0.0)
+    train_sft(samples, tmp_path, cfg, evaluate=False)
+    losses = [json.loads(x)["loss"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert len(losses) == 60
+    assert sum(losses[-6:]) / 6 < sum(losses[:3]) / 3 - 0.3

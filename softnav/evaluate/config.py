@@ -15,3 +15,10 @@ class EvalConfig:
     figures: int = 0  # per-episode top-down figures to draw, from the first episodes
     recogniser: str = "ground-truth"  # frontier baselines: "ground-truth" (privileged) | "encoder" (--checkpoint)
     recogniser_threshold: float = 0.5  # encoder recogniser: least grounding probability of a goal
+
+
+@dataclass
+class ReproduceConfig:
+    """`softnav reproduce`: how much SFT data to distil (the paper: ~1,200 samples)."""
+
+    sft_samples: int = 1200

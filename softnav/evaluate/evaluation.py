@@ -48,6 +48,10 @@ _STATE: dict[str, Any] = {}
 
 def _init(job: EvalJob) -> None:
     cfg = job.config()
+    if job.workers > 1:
+        import torch
+
+        torch.set_num_threads(1)  # two processes with two threads each oversubscribe two cores badly
     threads = 1 if job.workers > 1 else None  # one ray-casting thread per worker process
     env = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
     _STATE.clear()
@@ -78,9 +82,9 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
     )
     record.extra.update(built.extra)
     if job.figures_dir and episode_id in job.figure_ids:
-        draw_episode(
-            env, episode, trace, Path(job.figures_dir) / f"{episode_id}.png", title=f"{job.agent}: {record.success:.0f}"
-        )
+        outcome = "success" if record.success else "failure"
+        title = f"{job.agent} | {episode_id}: find the {episode.object_category} | {outcome}, SPL {record.spl:.2f}"
+        draw_episode(env, episode, trace, Path(job.figures_dir) / f"{episode_id}.png", title=title)
     return record.to_json_dict()
 
 
@@ -92,15 +96,24 @@ def draw_episode(env: NavEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png
     nav = env.scene.nav
     out_png.parent.mkdir(parents=True, exist_ok=True)
     path = np.asarray([episode.start_position, *trace.positions])
+    explored = None
+    if trace.occupancy is not None:  # the agent's explored map, resampled onto the home's grid
+        rows, cols = np.indices(nav.grid.shape)
+        cells = trace.occupancy.grid.world_to_cell(nav.grid.cell_to_world(np.stack([rows, cols], axis=-1)))
+        inside = trace.occupancy.grid.in_bounds(cells)
+        explored = np.zeros(nav.grid.shape, dtype=bool)
+        explored[inside] = trace.occupancy.explored[cells[inside][:, 0], cells[inside][:, 1]]
     plot_episode_topdown(
         navigable=nav.navigable,
         grid=nav.grid,
+        explored=explored,
+        frontier_grid=trace.occupancy.grid if trace.occupancy is not None else None,
         path=path,
         start=np.asarray(episode.start_position),
         goals=np.asarray([g.position for g in episode.goals]),
         out_png=out_png,
         frontiers=trace.frontiers or None,
-        targets=[d.target for d in trace.targets if not d.rescue] or None,
+        targets=np.asarray([d.target for d in trace.targets if not d.rescue]).reshape(-1, 3),
         title=title or f"{episode.episode_id}: find the {episode.object_category}",
     )
 

@@ -14,9 +14,10 @@ candidates, rescue when nothing is eligible (lines 9-13). An unparseable answer 
 protocol counts. With no frontier and no object at all the LM is not run: the rescue rule decides.
 
 Snapping uses every frontier and object the agent has, not only those shown to the LM (with the
-selector or a budget the answer may name any of them). The scene encoder and the prompt read the
-same instruction sentence (`instruction_for`: "Find the toilet."); SFT samples must be collected
-with it.
+selector or a budget the answer may name any of them). The scene encoder reads the goal category
+("toilet") through `policy.agents.view_features`, exactly as its decision lists were collected; the
+prompt and the selector read the instruction sentence (`instruction_for`: "Find the toilet."), which
+SFT samples must carry as their `instruction`.
 
 Timings: `last_timing` and `timings` (one `DecisionTiming` per decision) hold seconds per part;
 the latency benchmark reads them. Visual time is what `observe` spent since the previous
@@ -35,6 +36,7 @@ import numpy as np
 import torch
 
 from softnav.encoders.visual import VisualMemory
+from softnav.policy.agents import view_features
 from softnav.policy.components import PolicyComponents
 from softnav.policy.config import DecisionConfig, PromptConfig
 from softnav.policy.decision import decide_from_text, generate_from_embeds, rescue_decision
@@ -182,12 +184,9 @@ class SoftNavAgent:
         return instruction_for(category, self.prompt_cfg)
 
     def encode_scene(self, view: AgentView) -> SceneTokens:
-        """The frozen scene encoder over the agent's own map, frontiers first."""
-        pose = Pose(tuple(float(v) for v in view.position), float(view.yaw))  # type: ignore[arg-type]
-        maps = np.stack([view.occupancy.obstacle, view.occupancy.explored])
-        return self.components.scene_encoder.encode(
-            view.frontiers, view.objects, maps, view.occupancy.grid, pose, self.instruction(view.instruction)
-        )
+        """The frozen scene encoder over the agent's own map, frontiers first (read as it was trained)."""
+        encoder = self.components.scene_encoder
+        return encoder.encode_features(view_features(view, encoder.cfg.features), view.instruction)[0]
 
     def _timed(self, fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
         start = self._clock.now()
@@ -280,7 +279,7 @@ class Variant:
 VARIANTS: dict[str, Variant] = {
     "softnav": Variant("soft", zero_shot=False),
     "text-hint": Variant("text-hint", zero_shot=True),
-    "rich-text": Variant("rich-text", zero_shot=True),
+    "rich-text": Variant("rich-text", zero_shot=False),  # trained with LoRA like Text-Hint + LoRA (issue 6)
     "text-hint-lora": Variant("text-hint", zero_shot=False),
     "softnav-select-32": Variant("soft", zero_shot=False, selector_k=32),
     "softnav-select-96": Variant("soft", zero_shot=False, selector_k=96),

@@ -197,7 +197,7 @@ class NavEnv:
         """
         assert self.scene is not None
         nav = self.scene.nav
-        target = nav.snap(np.asarray(goal, dtype=np.float64))
+        target = nav.snap(np.asarray(goal, dtype=np.float64), island=nav.island_of(self._position) or None)
         key = (id(nav), round(goal_radius, 6))
         if self._follower is None or self._follower[0] != key:
             # one follower per scene and radius: it keeps the plan it commits to when no

@@ -18,9 +18,7 @@ from softnav.sim.config import DatasetConfig, SimConfig
 from softnav.sim.env import LoadedScene
 from softnav.types import Pose
 
-VIEW_POINT_STRIDE = 2  # sample candidate view points every 2 cells (10 cm)
-MAX_VIEW_POINTS = 64  # per goal instance, deterministically subsampled
-START_TRIES = 400
+VIEW_POINT_STRIDE = 2  # candidate view points every 2 cells (10 cm): no gap wider than the 0.25 m success radius
 
 
 def object_view_points(
@@ -52,11 +50,7 @@ def object_view_points(
         directions = target[None, :] - eyes
         hit = scene.renderer.cast(eyes, directions)
         visible |= hit == instance_id
-    points = points[visible]
-    if len(points) > MAX_VIEW_POINTS:
-        keep = np.linspace(0, len(points) - 1, MAX_VIEW_POINTS).round().astype(int)
-        points = points[keep]
-    return points
+    return points[visible]
 
 
 def _object_sample_points(center: np.ndarray, size: np.ndarray) -> np.ndarray:

@@ -204,16 +204,21 @@ class NavGrid:
         ok[inside] = self.navigable[cells[inside, 0], cells[inside, 1]]
         return bool(ok[0]) if np.ndim(points) == 1 else ok
 
-    def snap(self, point: np.ndarray) -> np.ndarray:
+    def snap(self, point: np.ndarray, island: int | None = None) -> np.ndarray:
         """The nearest navigable world point on the floor: the point itself if navigable, else the
-        centre of the nearest navigable cell."""
+        centre of the nearest navigable cell; with `island`, only cells of that island count (so a
+        target behind a wall snaps to the side the agent can reach)."""
         pts = _as_points(point, "point")
         if len(pts) != 1:
             raise ValueError(f"snap takes one point (3,), got {len(pts)} points")
         p = pts[0]
-        if self.is_navigable(p):
+        if self.is_navigable(p) and (island is None or self.island_of(p) == island):
             return np.array([p[0], self.floor_y, p[2]])
         free = self.free_cells()
+        if island is not None:
+            free = free[self.islands[free[:, 0], free[:, 1]] == island]
+            if len(free) == 0:
+                raise ValueError(f"NavGrid has no navigable cells on island {island}")
         centres = self.grid.cell_to_world(free, y=self.floor_y)
         nearest = int(np.argmin((centres[:, 0] - p[0]) ** 2 + (centres[:, 2] - p[2]) ** 2))
         return centres[nearest]

@@ -87,7 +87,7 @@ def train_base_lm(homes: Sequence[HomeSpec], out_dir: str | Path, cfg: BaseLMCon
     ids = tokenizer(docs, add_special_tokens=False)["input_ids"]
     blocks = token_blocks(ids, int(tokenizer.eos_token_id), cfg.seq_len)
     order = np.random.default_rng([seed, 1]).permutation(len(blocks))
-    n_eval = max(1, round(cfg.eval_fraction * len(blocks)))
+    n_eval = max(1, min(cfg.max_eval_blocks, round(cfg.eval_fraction * len(blocks))))
     if len(blocks) - n_eval < 1:
         raise ValueError(f"the corpus gives only {len(blocks)} blocks of {cfg.seq_len} tokens; too few to train on")
     eval_blocks, train_blocks = blocks[order[:n_eval]], blocks[order[n_eval:]]

@@ -41,7 +41,7 @@ class SFTConfig:
     tensorboard: bool = True  # also log to TensorBoard when it is installed
     mixed_precision: str = "no"  # accelerate's: "no" | "bf16" | "fp16"
     seed: int = 0
-    lm: LMConfig = field(default_factory=LMConfig)
+    lm: LMConfig = field(default_factory=LMConfig)  # tiny: only preset and dtype are read, the rest comes from base_lm
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     projector: ProjectorConfig = field(default_factory=lambda: ProjectorConfig(in_dim=256, out_dim=256))
     prompt: PromptConfig = field(default_factory=PromptConfig)
@@ -90,19 +90,20 @@ class BaseLMConfig:
     vocab_size: int = 1024
     seq_len: int = 128
     batch_size: int = 16
-    steps: int = 400
+    steps: int = 300  # about 5 minutes on two free cores; 2.7 s/step measured on a busy shared machine
     lr: float = 1e-3
     warmup_steps: int = 40
     min_lr_ratio: float = 0.1
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     eval_fraction: float = 0.05  # held-out share of corpus blocks, for the loss before/after
+    max_eval_blocks: int = 64  # at most this many held-out blocks are scored (keeps the two evaluations short)
     progress: bool = True
     placeholder_token: str = "<|scene_token|>"  # must match PromptConfig
     delimiter_token: str = "<|coord_end|>"
 
     def validate(self) -> None:
-        for name in ("vocab_size", "seq_len", "batch_size", "steps"):
+        for name in ("vocab_size", "seq_len", "batch_size", "steps", "max_eval_blocks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"base_lm.{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0:

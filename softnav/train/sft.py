@@ -217,11 +217,6 @@ def parameter_groups(module: PolicyModule, cfg: SFTConfig) -> list[dict[str, Any
     return groups
 
 
-def trainable_state(module: PolicyModule) -> dict[str, torch.Tensor]:
-    """Every trainable tensor by name (what an exact resume must reproduce)."""
-    return {name: p.detach().cpu().clone() for name, p in module.named_parameters() if p.requires_grad}
-
-
 # --------------------------------------------------------------------------- saving and loading
 
 
@@ -263,12 +258,20 @@ def _load_config(directory: Path) -> SFTConfig:
         raise ValueError(str(err)) from None
 
 
-def load_policy(directory: str | Path) -> tuple[PeftModel, Projector | None, PreTrainedTokenizerBase, SFTConfig]:
-    """(LM with LoRA, projector or None, tokenizer, config) of a trained policy (final or checkpoint dir)."""
+def load_policy(
+    directory: str | Path, base_lm: str | Path | None = None
+) -> tuple[PeftModel, Projector | None, PreTrainedTokenizerBase, SFTConfig]:
+    """(LM with LoRA, projector or None, tokenizer, config) of a trained policy (final or checkpoint dir).
+
+    The base LM comes from the config's `base_lm` (the path given at training time) unless `base_lm`
+    names another copy of it (e.g. after moving the run).
+    """
     path = Path(directory)
     if not (path / POLICY_CONFIG).is_file():
         raise FileNotFoundError(f"{path} holds no trained policy ({POLICY_CONFIG} is missing)")
     cfg = _load_config(path)
+    if base_lm is not None:
+        cfg = dataclasses.replace(cfg, base_lm=str(base_lm))
     lm, _ = load_base_lm(cfg)
     tokenizer = load_tokenizer(path / "tokenizer")
     peft_lm = PeftModel.from_pretrained(lm, str(path / "lora"), is_trainable=False)
@@ -433,7 +436,7 @@ def load_checkpoint(
 @torch.no_grad()
 def evaluate_policy(
     module: PolicyModule, samples: Sequence[SFTSample], batch_size: int, max_new_tokens: int = 16
-) -> dict[str, float]:
+) -> dict[str, float | None]:
     """Held-out scores: teacher-forced loss and token accuracy; greedy answers' coordinate error (metres,
     episode frame), parse rate, and the share whose nearest entity is the teacher's target."""
     if not samples:
@@ -467,14 +470,15 @@ def evaluate_policy(
                 with_target += 1
                 matched += int(np.argmin(np.linalg.norm(entity_xy - xy, axis=1)) == sample.target_index)
     module.train(was_training)
+    nan = None  # JSON has no NaN: a score with nothing to average is null
     return {
         "n": len(samples),
         "loss": loss_sum / max(tokens, 1.0),
         "token_accuracy": correct / max(tokens, 1.0),
         "parse_rate": parsed / len(samples),
-        "coordinate_error_mean": float(np.mean(errors)) if errors else float("nan"),
-        "coordinate_error_median": float(np.median(errors)) if errors else float("nan"),
-        "nearest_entity_is_target": matched / with_target if with_target else float("nan"),
+        "coordinate_error_mean": float(np.mean(errors)) if errors else nan,
+        "coordinate_error_median": float(np.median(errors)) if errors else nan,
+        "nearest_entity_is_target": matched / with_target if with_target else nan,
     }
 
 
@@ -487,7 +491,7 @@ class SFTResult:
     final_dir: Path
     steps: int
     last_loss: float
-    val: dict[str, float]
+    val: dict[str, float | None]
     seconds: float
 
 
@@ -512,6 +516,14 @@ def _instruction_dim(samples: Sequence[SFTSample], encoder: InstructionEncoder |
     return None if encoder is None or not samples else int(encoder([samples[0].instruction]).shape[-1])
 
 
+def _step_of(line: str) -> int | None:
+    """The step of a metrics line, or None for a line cut short by a kill."""
+    try:
+        return int(json.loads(line)["step"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        return None
+
+
 class _MetricLog:
     """JSON lines (and TensorBoard when installed); a resumed run drops lines past its checkpoint."""
 
@@ -522,9 +534,8 @@ class _MetricLog:
         if not enabled:
             return
         if self.path.exists():
-            kept = [
-                ln for ln in self.path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= resume_step
-            ]
+            lines = self.path.read_text().splitlines()
+            kept = [ln for ln in lines if (step := _step_of(ln)) is not None and step <= resume_step]
             self.path.write_text("".join(f"{ln}\n" for ln in kept))
         if tensorboard:
             try:
@@ -630,7 +641,11 @@ def train_sft(
         optimizer, lambda s: warmup_cosine(s, cfg.warmup_steps, schedule_total, cfg.min_lr_ratio)
     )
     position = Position()
-    checkpoints = _checkpoint_dirs(out) if resume else []
+    checkpoints = _checkpoint_dirs(out)
+    if checkpoints and not resume:
+        raise FileExistsError(
+            f"{out} already holds checkpoints {[p.name for p in checkpoints]}; resume, or use a new out_dir"
+        )
     if resume and (out / "checkpoints").is_dir():
         for stray in (out / "checkpoints").glob("step-*.tmp"):
             shutil.rmtree(stray)

@@ -1,0 +1,280 @@
+"""The report of `softnav reproduce`: every number recomputed from the per-episode result lines.
+
+Writes `OUT/README.md` with the OVON table, the representation-gap ablation, the paired-bootstrap
+significance table (SoftNav vs Text-Hint), token selection, the decision table on held-out SFT
+samples, and the figures: per-episode SPL (SoftNav vs Text-Hint), UMAP of raw / projected /
+text-serialised entity embeddings with K-means colours, a few trajectories, and per-decision
+latency by part; plus the exact configuration, seeds and software versions.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import platform
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from softnav.evaluate.results import read_results
+from softnav.evaluate.stats import paired_bootstrap
+from softnav.evaluate.tables import format_p_value, summarize
+
+if TYPE_CHECKING:
+    from softnav.evaluate.reproduce import Reproduction
+
+OVON_ROWS = ("random-frontier", "nearest-frontier", "3d-policy", "text-hint", "rich-text", "text-hint-lora", "softnav")
+ABLATION_ROWS = (("text-hint", "Text-Hint"), ("rich-text", "Rich-Text (dist.+dir.+conf.)"),
+                 ("text-hint-lora", "Text-Hint + LoRA"), ("softnav", "Soft tokens (SoftNav)"))  # fmt: skip
+SELECTION_ROWS = (("softnav", "all"), ("softnav-select-32", "32"), ("softnav-select-96", "96"))
+SPLIT_NAMES = {"val_seen": "Val Seen", "val_seen_synonyms": "Val Synonyms", "val_unseen": "Val Unseen"}
+PACKAGES = ("softnav", "torch", "transformers", "peft", "accelerate", "numpy", "scipy", "embreex", "scikit-fmm")
+
+
+def _lines(rep: Reproduction, agent: str, split: str) -> list[dict[str, Any]]:
+    path = rep.out / "results" / agent / f"{split}.jsonl"
+    return read_results(path) if path.exists() else []
+
+
+def _sr_spl(lines: list[dict[str, Any]]) -> str:
+    if not lines:
+        return "– | –"
+    row = summarize(lines, by=())[0]
+    return f"{100 * row.sr:.1f} | {100 * row.spl:.1f}"
+
+
+def _split_table(rep: Reproduction, rows: tuple[tuple[str, str], ...], first: str) -> list[str]:
+    head = f"| {first} | " + " | ".join(f"{SPLIT_NAMES[s]} SR | SPL" for s in SPLIT_NAMES) + " |"
+    out = [head, "|---|" + "---:|---:|" * len(SPLIT_NAMES)]
+    for agent, label in rows:
+        out.append(f"| {label} | " + " | ".join(_sr_spl(_lines(rep, agent, s)) for s in SPLIT_NAMES) + " |")
+    return out
+
+
+def _significance(rep: Reproduction, a: str, b: str) -> list[str]:
+    out = [
+        "| Split | Metric | Δ (B−A) | 95% CI | p (B>A) | n | both / only A / only B |",
+        "|---|---|---:|---|---:|---:|---|",
+    ]
+    for split in SPLIT_NAMES:
+        la, lb = _lines(rep, a, split), _lines(rep, b, split)
+        if not la or not lb:
+            continue
+        comp = paired_bootstrap(la, lb, seed=rep.cfg.seed, label_a=a, label_b=b).to_json()
+        for metric in ("sr", "spl"):
+            m = comp[metric]
+            out.append(
+                f"| {SPLIT_NAMES[split]} | Δ{metric.upper()} | {m['delta']:+.3f} | [{m['delta_ci'][0]:.3f},"
+                f" {m['delta_ci'][1]:.3f}] | {format_p_value(m['p_value'])} | {comp['n']} |"
+                f" {comp['shared_successes']} / {comp['only_a']} / {comp['only_b']} |"
+            )
+    return out
+
+
+def _decision_table(rep: Reproduction) -> list[str]:
+    from softnav.evaluate.reproduce import VARIANTS
+
+    out = [
+        "| Variant | held-out samples | parse rate | nearest entity = teacher's | coord. error mean (m) | median (m) |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for agent, _, _ in VARIANTS:
+        path = rep.checkpoint(agent) / "policy" / "final" / "eval.json"
+        if not path.exists():
+            continue
+        val = json.loads(path.read_text())
+        val = val.get("val", val)
+
+        def num(key: str, pct: bool = False, val: dict = val) -> str:
+            value = val.get(key)
+            return "–" if value is None else (f"{100 * value:.1f}%" if pct else f"{value:.2f}")
+
+        out.append(
+            f"| {agent} | {val.get('n', 0)} | {num('parse_rate', True)} | {num('nearest_entity_is_target', True)} |"
+            f" {num('coordinate_error_mean')} | {num('coordinate_error_median')} |"
+        )
+    return out
+
+
+def _versions() -> list[str]:
+    out = [f"- python {platform.python_version()} on {platform.platform()}"]
+    for name in PACKAGES:
+        try:
+            out.append(f"- {name} {importlib.metadata.version(name)}")
+        except importlib.metadata.PackageNotFoundError:
+            out.append(f"- {name}: not installed")
+    return out
+
+
+def _per_episode_figures(rep: Reproduction) -> list[str]:
+    from softnav.evaluate.figures import plot_per_episode_spl
+
+    out = []
+    for split in ("val_seen", "val_unseen"):
+        a, b = _lines(rep, "text-hint", split), _lines(rep, "softnav", split)
+        if not a or not b:
+            continue
+        name = f"per_episode_spl_{split}.png"
+        plot_per_episode_spl(a, b, rep.out / name, label_a="Text-Hint", label_b="SoftNav", title=SPLIT_NAMES[split])
+        out.append(f"![per-episode SPL, {split}]({name})")
+    return out
+
+
+def _umap_figure(rep: Reproduction) -> list[str]:
+    """UMAP of the entity embeddings: raw, through SoftNav's projector, and as Text-Hint text."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+    import umap
+    from sklearn.cluster import KMeans
+
+    from softnav.geometry import format_coordinate
+    from softnav.teacher.sft_samples import load_sft_samples
+    from softnav.train.sft import load_policy
+
+    policy_dir = rep.checkpoint("softnav") / "policy" / "final"
+    if not policy_dir.exists():
+        return []
+    samples = load_sft_samples(rep.out / "sft_samples")[:200]
+    raw = np.concatenate([np.asarray(s.scene.embeddings) for s in samples])[:2000]
+    texts = [
+        f"{'frontier' if k == 0 else 'object'}: {format_coordinate(*s.frame.to_episode(p))}"
+        for s in samples for k, p in zip(s.scene.kinds, s.scene.positions, strict=True)
+    ][: len(raw)]  # fmt: skip
+    lm, projector, tokenizer, _ = load_policy(policy_dir)
+    with torch.no_grad():
+        projected = projector(torch.as_tensor(raw, dtype=torch.float32)).numpy()
+        table = lm.get_input_embeddings().weight
+        serialised = np.stack([table[tokenizer(t)["input_ids"]].mean(0).float().numpy() for t in texts])
+    colours = KMeans(n_clusters=8, n_init=4, random_state=rep.cfg.seed).fit_predict(raw)
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.4))
+    for ax, (title, data) in zip(axes, (("raw scene tokens", raw), ("projected (SoftNav)", projected),
+                                        ("text-serialised (Text-Hint)", serialised)), strict=True):  # fmt: skip
+        xy = umap.UMAP(n_neighbors=15, min_dist=0.1, random_state=rep.cfg.seed).fit_transform(data)
+        ax.scatter(xy[:, 0], xy[:, 1], c=colours, cmap="tab10", s=4)
+        ax.set_title(f"{title}, {data.shape[1]}-d")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle("UMAP of entity embeddings; colours: K-means (k = 8) on the raw embeddings")
+    fig.tight_layout()
+    fig.savefig(rep.out / "umap_embeddings.png", dpi=110)
+    plt.close(fig)
+    return ["![UMAP of entity embeddings](umap_embeddings.png)"]
+
+
+def _trajectory_figures(rep: Reproduction) -> list[str]:
+    from softnav.config import load_config
+    from softnav.evaluate.evaluation import evaluate
+
+    figures = rep.out / "trajectories"
+    checkpoint = rep.checkpoint("softnav")
+    if not (checkpoint / "policy").exists():
+        return []
+    cfg = load_config(rep.preset, rep.overrides, seed=rep.cfg.seed)
+    evaluate(
+        cfg, rep.preset, rep.overrides, rep.data_dir, "val_unseen", "softnav", min(3, rep.episodes),
+        figures / "softnav-val_unseen.jsonl", workers=1, checkpoint=str(checkpoint), figures_dir=figures,
+        n_figures=3, progress=False,
+    )  # fmt: skip
+    return [f"![trajectory](trajectories/{p.name})" for p in sorted(figures.glob("*.png"))]
+
+
+def _latency_figure(rep: Reproduction) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from softnav.config import load_config
+    from softnav.policy.protocol import run_decision_agent
+    from softnav.policy.softnav_agent import build_softnav_agent
+    from softnav.sim.benchmark import load_episodes
+    from softnav.sim.env import NavEnv, SceneStore
+
+    checkpoint = rep.checkpoint("softnav")
+    if not (checkpoint / "policy").exists():
+        return []
+    cfg = load_config(rep.preset, rep.overrides, seed=rep.cfg.seed)
+    agent = build_softnav_agent("softnav", cfg, str(checkpoint))
+    env = NavEnv(cfg.sim, SceneStore(rep.data_dir / "homes", cfg.sim))
+    run_decision_agent(env, agent, load_episodes(rep.data_dir, "val_seen")[0], cfg.protocol, cfg.mapping,
+                       camera_height=cfg.sim.camera_height)  # fmt: skip
+    parts = ("visual", "encoder", "projector", "injection", "lm_prefill", "lm_decode", "snap")
+    means = {p: 1000 * float(np.mean([getattr(t, p) for t in agent.timings])) for p in parts}
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    ax.barh(list(means), list(means.values()), color="tab:red")
+    ax.set_xlabel("ms per decision (mean over one episode's decisions, this CPU)")
+    ax.invert_yaxis()
+    fig.tight_layout()
+    fig.savefig(rep.out / "latency.png", dpi=110)
+    plt.close(fig)
+    (rep.out / "latency.json").write_text(json.dumps({"decisions": len(agent.timings), "ms": means}, indent=2))
+    return ["![per-decision latency](latency.png)", "", "| part | ms |", "|---|---:|"] + [
+        f"| {p} | {v:.2f} |" for p, v in means.items()
+    ]
+
+
+def write_report(rep: Reproduction) -> Path:
+    stages = json.loads((rep.out / "stages.json").read_text())
+    lines = [
+        f"# SoftNav reproduction on the embedded benchmark (preset `{rep.preset}`, seed {rep.cfg.seed})",
+        "",
+        f"{rep.episodes} episodes per split and agent. Every number below is recomputed from the result lines"
+        " in `results/<agent>/<split>.jsonl`.",
+        "",
+        "## OVON table (SR, SPL in %)",
+        "",
+        *_split_table(rep, tuple((a, a) for a in OVON_ROWS), "Agent"),
+        "",
+        "`random-frontier` and `nearest-frontier` recognise goals with the same trained encoder as `3d-policy`.",
+        "",
+        "## Representation-gap ablation (same encoder and LM; only the interface differs)",
+        "",
+        *_split_table(rep, ABLATION_ROWS, "Input to the LM"),
+        "",
+        "## Significance: SoftNav (B) vs Text-Hint (A), paired bootstrap, 10,000 resamples",
+        "",
+        *_significance(rep, "text-hint", "softnav"),
+        "",
+        "Rich-Text (A) vs SoftNav (B):",
+        "",
+        *_significance(rep, "rich-text", "softnav"),
+        "",
+        "## Token selection (val_seen)",
+        "",
+        "| Variant | K | SR | SPL |",
+        "|---|---:|---:|---:|",
+        *[f"| {a} | {k} | {_sr_spl(_lines(rep, a, 'val_seen'))} |" for a, k in SELECTION_ROWS],
+        "",
+        "## Decisions on held-out SFT samples (train homes held out by scene)",
+        "",
+        *_decision_table(rep),
+        "",
+        "## Figures",
+        "",
+        *_per_episode_figures(rep),
+        "",
+        *_umap_figure(rep),
+        "",
+        *_trajectory_figures(rep),
+        "",
+        *_latency_figure(rep),
+        "",
+        "## Where the time went",
+        "",
+        "| stage | seconds |",
+        "|---|---:|",
+        *[f"| {name} | {info['seconds']:.0f} |" for name, info in stages.items()],
+        "",
+        "## Configuration, seeds and software",
+        "",
+        f"- preset `{rep.preset}`, overrides {rep.overrides or 'none'}, seed {rep.cfg.seed};"
+        " the full configuration is in `config.json`",
+        *_versions(),
+    ]
+    path = rep.out / "README.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path

@@ -1,0 +1,195 @@
+"""`softnav reproduce`: the paper's experiments on the embedded benchmark, end to end, resumable.
+
+Stages (each skipped when its output is complete, so a killed run resumes where it stopped):
+
+1. benchmark     homes and OVON-layout episodes of every split
+2. encoder       decision lists from the privileged teacher on train homes; the scene encoder
+3. base_lm       the tiny preset's base LM on a corpus of train homes (paper preset: skipped)
+4. sft_samples   the 3d-policy teacher's decisions in its successful train episodes
+5. variants      SoftNav, Text-Hint + LoRA, Rich-Text, SoftNav + selector (K = 32, 96)
+6. eval          every agent on the three validation splits
+7. report        tables and figures, recomputed from the per-episode result lines
+
+Output layout::
+
+    OUT/encoder/                 decision lists and the trained encoder (encoder/encoder/)
+    OUT/base_lm/                 base LM + tokenizer
+    OUT/sft_samples/             SFT samples
+    OUT/checkpoints/<agent>/     what `softnav eval --checkpoint` reads: encoder/, base_lm/, policy/
+    OUT/results/<agent>/<split>.jsonl
+    OUT/stages.json              seconds per stage (what takes the time)
+    OUT/README.md, OUT/*.png     the report
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from softnav.config import Config
+from softnav.evaluate.evaluation import evaluate
+from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
+
+# (agent, interface, selector K) of the trained variants, in the order they are trained
+VARIANTS = (
+    ("softnav", "soft", None),
+    ("text-hint-lora", "text-hint", None),
+    ("rich-text", "rich-text", None),
+    ("softnav-select-32", "soft", 32),
+    ("softnav-select-96", "soft", 96),
+)
+EVAL_AGENTS = (
+    "random-frontier", "nearest-frontier", "3d-policy", "text-hint", "rich-text", "text-hint-lora", "softnav",
+    "softnav-select-32", "softnav-select-96",
+)  # fmt: skip
+SPLITS = ("val_seen", "val_seen_synonyms", "val_unseen")
+
+
+@dataclass
+class Reproduction:
+    cfg: Config
+    preset: str
+    overrides: list[str]
+    data_dir: Path
+    out: Path
+    episodes: int
+    workers: int
+    sft_samples: int
+    progress: bool = True
+
+    # -- bookkeeping -------------------------------------------------------------------------
+
+    def _stages(self) -> dict[str, Any]:
+        path = self.out / "stages.json"
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    def _stage(self, name: str, run: Callable[[], Any]) -> None:
+        stages = self._stages()
+        if stages.get(name, {}).get("complete"):
+            self._say(f"[{name}] done already ({stages[name]['seconds']:.0f} s when it ran)")
+            return
+        self._say(f"[{name}] running")
+        began = time.perf_counter()
+        detail = run()
+        stages = self._stages()
+        stages[name] = {"complete": True, "seconds": round(time.perf_counter() - began, 1), "detail": detail}
+        tmp = self.out / "stages.json.tmp"
+        tmp.write_text(json.dumps(stages, indent=2, default=str))
+        os.replace(tmp, self.out / "stages.json")
+        self._say(f"[{name}] finished in {stages[name]['seconds']:.0f} s")
+
+    def _say(self, text: str) -> None:
+        if self.progress:
+            print(text, flush=True)
+
+    @property
+    def encoder_dir(self) -> Path:
+        return self.out / "encoder" / "encoder"
+
+    def checkpoint(self, agent: str) -> Path:
+        return self.out / "checkpoints" / agent
+
+    # -- stages ------------------------------------------------------------------------------
+
+    def run(self) -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
+        self._stage("benchmark", self.benchmark)
+        self._stage("encoder", self.encoder)
+        self._stage("base_lm", self.base_lm)
+        self._stage("sft_samples", self.sft)
+        for agent, interface, k in VARIANTS:
+            self._stage(f"train:{agent}", lambda a=agent, i=interface, k=k: self.train_variant(a, i, k))
+        for agent in EVAL_AGENTS:
+            for split in SPLITS:
+                self._stage(f"eval:{agent}:{split}", lambda a=agent, s=split: self.evaluate(a, s))
+        from softnav.evaluate.report import write_report
+
+        self._stage("report", lambda: str(write_report(self)))
+        return self.out
+
+    def benchmark(self) -> str:
+        return str(ensure_benchmark(self.data_dir, self.cfg, progress=self.progress))
+
+    def encoder(self) -> dict[str, Any]:
+        from softnav.train.encoder_pipeline import run_encoder_pipeline
+
+        report = run_encoder_pipeline(
+            self.cfg, self.preset, self.overrides, self.data_dir, self.out / "encoder",
+            zero_shot_splits=("val_seen_synonyms", "val_unseen"), progress=self.progress,
+        )  # fmt: skip
+        return {"val": report.val_metrics, "zero_shot": report.zero_shot}
+
+    def base_lm(self) -> dict[str, Any]:
+        if self.cfg.lm.preset != "tiny":
+            return {"skipped": f"the {self.cfg.lm.preset} preset is pretrained (lm.path)"}
+        import torch
+
+        from softnav.train.base_lm import train_base_lm
+
+        torch.set_num_threads(min(2, os.cpu_count() or 1))
+        homes = [load_home(self.data_dir, scene) for scene in scene_ids(self.cfg, "train")]
+        result = train_base_lm(homes, self.out / "base_lm", self.cfg.base_lm_config(), self.cfg.seed)
+        return {"eval_loss_before": result.eval_loss_before, "eval_loss_after": result.eval_loss_after}
+
+    def sft(self) -> dict[str, Any]:
+        from softnav.teacher.collect_sft import collect_sft_samples
+
+        report = collect_sft_samples(
+            self.cfg, self.preset, self.overrides, self.data_dir, self.encoder_dir, self.out / "sft_samples",
+            target_samples=self.sft_samples, workers=self.workers, progress=self.progress,
+        )  # fmt: skip
+        if report.samples == 0:
+            raise RuntimeError("the 3d-policy teacher succeeded in no train episode: no SFT samples to train on")
+        return {"samples": report.samples, "episodes": report.episodes_run, "successful": report.successful_episodes}
+
+    def _link_parts(self, agent: str) -> Path:
+        """A checkpoint directory that points at the shared encoder and base LM."""
+        root = self.checkpoint(agent)
+        root.mkdir(parents=True, exist_ok=True)
+        for name, target in (("encoder", self.encoder_dir), ("base_lm", self.out / "base_lm")):
+            link = root / name
+            if target.exists() and not link.exists():
+                link.symlink_to(os.path.relpath(target, root))
+        return root
+
+    def train_variant(self, agent: str, interface: str, k: int | None) -> dict[str, Any]:
+        import torch
+
+        from softnav.train.sft import train_sft
+
+        torch.set_num_threads(min(2, os.cpu_count() or 1))
+        root = self._link_parts(agent)
+        base = str(self.out / "base_lm") if self.cfg.lm.preset == "tiny" else self.cfg.lm.path
+        sft = self.cfg.sft_config(interface, selector_k=k, base_lm_dir=base)
+        sft.progress = self.progress
+        result = train_sft(self.out / "sft_samples", root / "policy", sft)
+        return {"steps": result.steps, "last_loss": result.last_loss, "val": result.val}
+
+    def evaluate(self, agent: str, split: str) -> dict[str, Any]:
+        checkpoint = None
+        if agent == "3d-policy":
+            checkpoint = str(self.out / "encoder")
+        elif agent == "text-hint":
+            checkpoint = str(self._link_parts(agent))
+        elif agent not in ("random-frontier", "nearest-frontier"):
+            checkpoint = str(self.checkpoint(agent))
+        overrides = list(self.overrides)
+        if agent in ("random-frontier", "nearest-frontier"):
+            # the same learned recognition as the 3d-policy, so the rows compare exploration
+            checkpoint = str(self.out / "encoder")
+            overrides.append("eval.recogniser=encoder")
+        from softnav.config import load_config
+
+        cfg = load_config(self.preset, overrides, seed=self.cfg.seed)
+        out = self.out / "results" / agent / f"{split}.jsonl"
+        _, lines = evaluate(
+            cfg, self.preset, overrides, self.data_dir, split, agent, self.episodes, out, self.workers,
+            checkpoint=checkpoint, progress=self.progress,
+        )  # fmt: skip
+        return {"episodes": len(lines), "sr": sum(r["success"] for r in lines) / max(len(lines), 1)}

@@ -1,0 +1,208 @@
+"""Collect SFT samples as the paper does: the 3D-policy teacher's decisions in its successful episodes.
+
+The teacher is the frozen scene encoder with MTU3D's rule (`ThreeDPolicyAgent`) — the system the
+paper distils from — run on `train` homes through the one decision loop. At every decision the
+recorder keeps what the SoftNav policy will see at that step: the encoder's `SceneTokens`
+(frontiers first), the visual-memory tokens of the last K frames, the instruction and its text
+embedding, the agent's pose and the episode frame; and the teacher's target as the label, with
+its kind and its row among the entities. Episodes that fail are run to the end and their
+decisions dropped (only successes teach), but they are marked done so a resumed collection does
+not run them again. Collection stops once `target_samples` samples are written.
+
+Privileged only in that success is read from the simulator's metrics to filter episodes.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import multiprocessing as mp
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from softnav.config import Config, load_config
+from softnav.encoders.scene import SceneEncoder
+from softnav.encoders.visual import VisualMemory, VisualStream
+from softnav.policy.agents import ThreeDPolicyAgent, load_frozen_encoder, view_features
+from softnav.policy.prompts import instruction_for
+from softnav.policy.protocol import AgentView, run_decision_agent
+from softnav.sim.benchmark import load_episodes
+from softnav.sim.env import NavEnv, SceneStore
+from softnav.teacher.collect import _seed_episode, choose_episodes
+from softnav.teacher.sft_samples import MANIFEST, SFTSample, SFTSampleWriter
+from softnav.types import Decision, EpisodeSpec, Frame, Pose
+
+
+@dataclass(frozen=True)
+class SFTCollectJob:
+    """What a (worker) process needs to rebuild the collection: plain, picklable data."""
+
+    preset: str
+    overrides: tuple[str, ...]
+    seed: int
+    data_dir: str
+    encoder_dir: str
+    workers: int = 1
+
+    def config(self) -> Config:
+        return load_config(self.preset, list(self.overrides), seed=self.seed)
+
+
+class RecordingPolicy:
+    """The 3D-policy teacher, plus one `SFTSample` per decision of the policy's own inputs."""
+
+    def __init__(self, teacher: ThreeDPolicyAgent, visual: VisualStream, memory_frames: int, cfg: Config) -> None:
+        self.teacher = teacher
+        self.name = teacher.name
+        self.visual = visual
+        self.memory = VisualMemory(memory_frames)
+        self.cfg = cfg
+        self.episode: EpisodeSpec | None = None
+        self.samples: list[SFTSample] = []
+
+    @property
+    def encoder(self) -> SceneEncoder:
+        return self.teacher.encoder
+
+    def reset(self, episode: EpisodeSpec) -> None:
+        self.episode = episode
+        self.samples = []
+        self.memory.reset()
+        self.teacher.reset(episode)
+
+    def observe(self, frame: Frame) -> None:
+        with torch.no_grad():
+            self.memory.push(self.visual.encode_frames(frame.rgb)[0])
+
+    def decide(self, view: AgentView) -> Decision:
+        assert self.episode is not None
+        decision = self.teacher.decide(view)
+        if decision.rescue:
+            return decision
+        with torch.no_grad():
+            tokens, _ = self.encoder.encode_features(view_features(view, self.encoder.cfg.features), view.instruction)
+        match = np.flatnonzero((tokens.kinds == decision.kind) & (tokens.entity_ids == decision.entity_id))
+        instruction = instruction_for(view.instruction, self.cfg.prompt)
+        embeddings = tokens.embeddings
+        tokens.embeddings = embeddings.detach().cpu().numpy() if torch.is_tensor(embeddings) else np.asarray(embeddings)
+        self.samples.append(
+            SFTSample(
+                episode_id=self.episode.episode_id,
+                scene_id=self.episode.scene_id,
+                step=int(view.step),
+                category=view.instruction,
+                instruction=instruction,
+                scene=tokens,
+                agent=Pose(tuple(float(v) for v in view.position), float(view.yaw)),  # type: ignore[arg-type]
+                frame=view.frame,
+                target_position=np.asarray(decision.target, dtype=np.float64),
+                target_kind=int(decision.kind),
+                target_index=int(match[0]) if len(match) else -1,
+                visual=self.memory.tokens().detach().cpu().numpy() if len(self.memory) else None,
+                instruction_embedding=self.encoder.text_encoder.encode([instruction])[0].cpu().numpy(),
+                extra={"decision_index": int(view.decision_index)},
+            )
+        )
+        return decision
+
+
+_STATE: dict[str, Any] = {}
+
+
+def _init(job: SFTCollectJob) -> None:
+    if job.workers > 1:
+        torch.set_num_threads(1)
+    cfg = job.config()
+    threads = 1 if job.workers > 1 else None
+    _STATE.clear()
+    _STATE.update(
+        cfg=cfg,
+        env=NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads)),
+        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), "train")},
+        recorder=RecordingPolicy(
+            ThreeDPolicyAgent(load_frozen_encoder(job.encoder_dir)),
+            VisualStream(cfg.visual).eval(),
+            cfg.visual.memory_frames,
+            cfg,
+        ),
+    )
+
+
+def _run(job: SFTCollectJob, episode_id: str) -> tuple[str, list[SFTSample]]:
+    if not _STATE:
+        _init(job)
+    cfg: Config = _STATE["cfg"]
+    env: NavEnv = _STATE["env"]
+    recorder: RecordingPolicy = _STATE["recorder"]
+    _seed_episode(episode_id, job.seed)
+    episode = _STATE["episodes"][episode_id]
+    run_decision_agent(env, recorder, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height)
+    return episode_id, recorder.samples if env.get_metrics()["success"] else []
+
+
+def _results(job: SFTCollectJob, todo: list[str]) -> Iterator[tuple[str, list[SFTSample]]]:
+    if job.workers == 1:
+        try:
+            _init(job)
+            for episode_id in todo:
+                yield _run(job, episode_id)
+        finally:
+            _STATE.clear()
+        return
+    with mp.get_context("spawn").Pool(min(job.workers, len(todo)), initializer=_init, initargs=(job,)) as pool:
+        yield from pool.imap(functools.partial(_run, job), todo)
+
+
+def samples_on_disk(out_dir: Path) -> int:
+    """Samples listed complete in a sample directory's manifest (0 when there is none)."""
+    path = Path(out_dir) / MANIFEST
+    if not path.exists():
+        return 0
+    return sum(int(shard["n_samples"]) for shard in json.loads(path.read_text())["shards"])
+
+
+@dataclass(frozen=True)
+class SFTCollectReport:
+    out_dir: Path
+    samples: int  # in the directory after this call
+    episodes_run: int
+    successful_episodes: int
+
+
+def collect_sft_samples(
+    cfg: Config, preset: str, overrides: list[str], data_dir: Path, encoder_dir: Path, out_dir: Path,
+    target_samples: int, workers: int = 1, progress: bool = True,
+) -> SFTCollectReport:  # fmt: skip
+    """Collect (or resume) until `out_dir` holds at least `target_samples` samples or train runs out."""
+    if target_samples <= 0:
+        raise ValueError(f"target_samples {target_samples}: expected a positive number")
+    writer = SFTSampleWriter(out_dir)
+    have = samples_on_disk(Path(out_dir))
+    chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), "train"), None)]
+    todo = [eid for eid in chosen if not writer.is_complete(eid)]
+    job = SFTCollectJob(preset, tuple(overrides), cfg.seed, str(data_dir), str(encoder_dir), workers)
+    bar = tqdm(total=target_samples, initial=min(have, target_samples), desc="SFT samples", disable=not progress)
+    ran = successes = 0
+    try:
+        if have < target_samples and todo:
+            for episode_id, samples in _results(job, todo):
+                for sample in samples:
+                    writer.add(sample)
+                writer.end_episode(episode_id)
+                ran += 1
+                successes += int(bool(samples))
+                have += len(samples)
+                bar.update(min(len(samples), max(0, target_samples - bar.n)))
+                bar.set_postfix(episodes=ran, successful=successes)
+                if have >= target_samples:
+                    break
+    finally:
+        writer.close()
+        bar.close()
+    return SFTCollectReport(Path(out_dir), have, ran, successes)

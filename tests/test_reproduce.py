@@ -1,0 +1,48 @@
+"""The whole `softnav reproduce` pipeline on a very small preset: every stage runs, the report is
+filled from real result lines, and a second run resumes with nothing left to do."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from softnav.config import load_config
+from softnav.evaluate.reproduce import EVAL_AGENTS, SPLITS, VARIANTS, Reproduction
+
+OVERRIDES = [
+    "dataset.homes={train: 2, val_seen: 1, val_seen_synonyms: 1, val_unseen: 1}",
+    "dataset.episodes_per_home=3",
+    "encoder_training.collect_episodes=4",
+    "encoder_training.zero_shot_episodes=2",
+    "encoder_training.epochs=2",
+    "base_lm.steps=4",
+    "reproduce.sft_samples=8",
+    "protocol.max_decisions=4",
+]
+
+
+@pytest.mark.slow
+def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
+    cfg = load_config("micro", OVERRIDES, seed=0)
+    rep = Reproduction(
+        cfg=cfg, preset="micro", overrides=OVERRIDES, data_dir=tmp_path / "data", out=tmp_path / "report",
+        episodes=1, workers=1, sft_samples=cfg.reproduce.sft_samples, progress=True,
+    )  # fmt: skip
+    rep.run()
+    stages = json.loads((rep.out / "stages.json").read_text())
+    expected = {"benchmark", "encoder", "base_lm", "sft_samples", "report"}
+    expected |= {f"train:{agent}" for agent, _, _ in VARIANTS}
+    expected |= {f"eval:{agent}:{split}" for agent in EVAL_AGENTS for split in SPLITS}
+    assert expected <= set(stages) and all(stage["complete"] for stage in stages.values())
+    for agent in EVAL_AGENTS:
+        for split in SPLITS:
+            lines = (rep.out / "results" / agent / f"{split}.jsonl").read_text().splitlines()
+            assert len(lines) == 1 and json.loads(lines[0])["agent"] == agent
+    report = (rep.out / "README.md").read_text()
+    for heading in ("OVON table", "Representation-gap ablation", "Significance", "Token selection", "Decisions on"):
+        assert heading in report
+    assert (rep.out / "umap_embeddings.png").exists() and (rep.out / "latency.png").exists()
+    capsys.readouterr()
+    rep.run()  # resumes: every stage is skipped
+    assert capsys.readouterr().out.count("done already") == len(stages)

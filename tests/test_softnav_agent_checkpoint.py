@@ -1,0 +1,112 @@
+"""Loading a SoftNav checkpoint (encoder/ + policy/ as softnav.train.sft writes it), the registry, `softnav info`."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from softnav.cli import app
+from softnav.config import load_config
+from softnav.evaluate.agents import SOFTNAV_AGENTS, AgentError, build_agent
+from softnav.geometry import EpisodeFrame, MapGrid
+from softnav.mapping.occupancy import OccupancyMap
+from softnav.policy.components import ComponentError, build_random_components, load_components
+from softnav.policy.lm import apply_lora
+from softnav.policy.protocol import AgentView
+from softnav.policy.softnav_agent import VARIANTS, SoftNavAgent
+from softnav.train.config import SFTConfig
+from softnav.train.data import SFTCollator
+from softnav.train.sft import PolicyModule, load_base_lm, save_policy
+from softnav.types import Frontier
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _view(cfg) -> AgentView:
+    grid = MapGrid.centered(np.zeros(3), cfg.mapping.resolution, cfg.mapping.size_cells)
+    explored = np.zeros(grid.shape, bool)
+    explored[300:340, 300:340] = True
+    occupancy = OccupancyMap.from_arrays(cfg.mapping, grid, 0.0, explored, np.zeros(grid.shape, bool))
+    frontiers = [
+        Frontier(i, np.array([2.0 * math.sin(a), 0.0, -2.0 * math.cos(a)]), np.zeros(3), 1.0, 1.0)
+        for i, a in enumerate((0.0, 1.5, 3.0))
+    ]
+    return AgentView(0, 0, "sofa", np.zeros(3), 0.0, EpisodeFrame((0.0, 0.0, 0.0), 0.0), occupancy, frontiers, [], [])
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
+    """A checkpoint with a random encoder, a random base LM and a policy saved by the SFT trainer's writer."""
+    cfg = load_config("micro", ["decision.constrained=true"])
+    root = tmp_path_factory.mktemp("ckpt")
+    parts = build_random_components(cfg, "soft", lora=False)
+    parts.scene_encoder.save_pretrained(root / "encoder")
+    parts.lm.save_pretrained(str(root / "base_lm"))
+    parts.tokenizer.save_pretrained(str(root / "base_lm"))
+    sft = SFTConfig(base_lm=str(root / "base_lm"), lm=cfg.lm, lora=cfg.lora, projector=cfg.projector, prompt=cfg.prompt)
+    lm, tokenizer = load_base_lm(sft)
+    module = PolicyModule(apply_lora(lm, cfg.lora), parts.projector, None, SFTCollator(tokenizer, cfg.prompt))
+    save_policy(root / "policy" / "final", module, tokenizer, sft)
+    return root, cfg
+
+
+def test_loaded_policy_decides_like_the_parts_it_was_saved_from(checkpoint) -> None:
+    root, cfg = checkpoint
+    loaded = load_components(root, cfg)
+    assert loaded.trained_interface == "soft" and loaded.projector is not None
+    assert not any(p.requires_grad for p in loaded.lm.parameters())
+    fresh = build_random_components(cfg, "soft", lora=False)  # same seeds: same encoder, projector, base LM
+    a = SoftNavAgent(loaded, cfg, "soft").decide(_view(cfg))
+    b = SoftNavAgent(fresh, cfg, "soft").decide(_view(cfg))
+    assert a.raw_output == b.raw_output and a.parse_ok  # LoRA starts at zero: the same answer
+    np.testing.assert_allclose(a.target, b.target)
+
+
+def test_zero_shot_loads_the_base_lm_without_lora(checkpoint) -> None:
+    root, cfg = checkpoint
+    components = load_components(root, cfg, zero_shot=True)
+    assert components.trained_interface is None and components.projector is None
+    assert not any("lora_" in name for name, _ in components.lm.named_parameters())
+    decision = SoftNavAgent(components, cfg, "rich-text").decide(_view(cfg))
+    assert decision.parse_ok
+
+
+def test_registry_builds_variants_and_refuses_mismatches(checkpoint, tmp_path: Path) -> None:
+    root, cfg = checkpoint
+    assert tuple(VARIANTS) == SOFTNAV_AGENTS
+    built = build_agent("softnav", None, cfg, 0, str(root))
+    assert isinstance(built.agent, SoftNavAgent) and not built.steps_itself and built.agent.name == "softnav"
+    with pytest.raises(AgentError, match="token selector"):
+        build_agent("softnav-select-32", None, cfg, 0, str(root))
+    with pytest.raises(AgentError, match="trained for the 'soft' interface"):
+        build_agent("text-hint-lora", None, cfg, 0, str(root))
+    with pytest.raises(AgentError, match="needs --checkpoint"):
+        build_agent("text-hint", None, cfg, 0, None)
+    with pytest.raises(ComponentError, match="no encoder/"):
+        load_components(tmp_path, cfg)
+
+
+def test_info_prints_parameter_counts() -> None:
+    result = CliRunner().invoke(app, ["info", "--preset", "paper", "--json"])
+    assert result.exit_code == 0, result.output
+    counts = json.loads(result.output)
+    assert counts["projector"] == 768 * 1408 + 1408 + 1408 * 2048 + 2048 + 2 * 2048  # the paper's ~4M
+    assert 9e6 < counts["lora"] < 14e6  # LoRA r=8 on the LM's q/v/up/down (paper: ~13M with more targets)
+    assert counts["trainable"] == counts["projector"] + counts["lora"]
+    parts = ("lm", "visual", "scene_encoder", "text_encoder", "projector", "lora")
+    assert counts["total"] == sum(counts[k] for k in parts)
+    assert 80e6 < counts["visual_backbone"] < 90e6  # DINOv3 ViT-B/16
+    tiny = CliRunner().invoke(app, ["info", "--preset", "tiny"])
+    assert tiny.exit_code == 0 and "projector" in tiny.output and "total" in tiny.output
