@@ -14,9 +14,10 @@ from typer.testing import CliRunner
 from softnav.cli import app
 from softnav.config import load_config
 from softnav.evaluate.agents import SOFTNAV_AGENTS, AgentError, build_agent
+from softnav.evaluate.checkpoints import load_components
 from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.mapping.occupancy import OccupancyMap
-from softnav.policy.components import ComponentError, build_random_components, load_components
+from softnav.policy.components import ComponentError, build_random_components
 from softnav.policy.lm import apply_lora
 from softnav.policy.protocol import AgentView
 from softnav.policy.softnav_agent import VARIANTS, SoftNavAgent

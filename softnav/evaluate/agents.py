@@ -63,8 +63,9 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
     if name == "random":
         return BuiltAgent(RandomAgent(seed), steps_itself=True)
     if name in SOFTNAV_AGENTS:
+        from softnav.evaluate.checkpoints import build_softnav_agent
         from softnav.policy.components import ComponentError
-        from softnav.policy.softnav_agent import AgentSetupError, build_softnav_agent
+        from softnav.policy.softnav_agent import AgentSetupError
 
         try:
             return BuiltAgent(build_softnav_agent(name, cfg, str(checkpoint)), steps_itself=False)

@@ -189,8 +189,8 @@ def _latency_figure(rep: Reproduction) -> list[str]:
     import matplotlib.pyplot as plt
 
     from softnav.config import load_config
+    from softnav.evaluate.checkpoints import build_softnav_agent
     from softnav.policy.protocol import run_decision_agent
-    from softnav.policy.softnav_agent import build_softnav_agent
     from softnav.sim.benchmark import load_episodes
     from softnav.sim.env import NavEnv, SceneStore
 

@@ -1,27 +1,16 @@
-"""Everything the SoftNav agent runs at a decision, frozen: built at random or loaded from a checkpoint.
+"""Everything the SoftNav agent runs at a decision, frozen: `PolicyComponents`.
 
-A checkpoint directory (what `softnav eval --agent softnav --checkpoint DIR` reads)::
-
-    DIR/encoder/     SceneEncoder.save_pretrained (the frozen 3D scene encoder)
-    DIR/policy/      softnav.train.sft output: either the policy itself (policy_config.json,
-                     tokenizer/, lora/, projector/, selector/) or a training run holding it in final/
-    DIR/visual/      optional VisualStream.save_pretrained; without it the stream is rebuilt
-                     from the config's seed, which gives the same weights bit for bit
-    DIR/base_lm/     optional base LM + tokenizer (train_base_lm output) for the zero-shot
-                     variants; without it: the policy's own base LM, else `lm.path`
-
-Zero-shot variants (Text-Hint, Rich-Text: the paper's base VLM "without LoRA or additional
-training") use the base LM and never read `DIR/policy/lora`; every other variant needs the policy.
-
-Random components (`build_random_components`) serve tests and the latency benchmark: latency does
-not depend on training. The paper preset's visual backbone there is DINOv3 ViT-B/16's architecture
-(random weights), since its real weights load from a local path only.
+`build_random_components` serves tests and the latency benchmark (latency does not depend on
+training); the paper preset's visual backbone there is DINOv3 ViT-B/16's architecture with
+random weights, since its real weights load from a local path only. Trained components are
+loaded from a checkpoint directory by `softnav.evaluate.checkpoints.load_components` (it reads
+the trainer's output format, which `policy` does not import). Zero-shot variants (Text-Hint:
+the paper's base VLM "without LoRA or additional training") use the base LM alone.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -31,7 +20,6 @@ import torch
 from torch import nn
 from transformers import AutoConfig, AutoModel, PreTrainedTokenizerBase
 
-from softnav._configbase import from_dict
 from softnav.encoders.config import VisualConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.text import TextEncoder, default_model_path
@@ -171,89 +159,6 @@ def build_random_components(
         tokenizer=tokenizer,
         prompt=prompt,
         trained_interface=interface if lora else None,
-        device=dev,
-    ).freeze()
-
-
-# --------------------------------------------------------------------------- loading a checkpoint
-
-
-def policy_directory(checkpoint_dir: str | Path) -> Path | None:
-    """Where the trained policy of a checkpoint lies (`policy/` or `policy/final/`), or None."""
-    from softnav.train.sft import POLICY_CONFIG
-
-    root = Path(checkpoint_dir) / "policy"
-    for candidate in (root, root / "final"):
-        if (candidate / POLICY_CONFIG).is_file():
-            return candidate
-    return None
-
-
-def _load_base_lm(checkpoint: Path, cfg: Any, policy_dir: Path | None) -> tuple[nn.Module, PreTrainedTokenizerBase]:
-    """The base LM without LoRA: DIR/base_lm, else the policy's own base, else `lm.path`."""
-    from softnav.train.config import SFTConfig
-    from softnav.train.sft import POLICY_CONFIG, load_base_lm
-
-    if (checkpoint / "base_lm" / "config.json").is_file():
-        sft = SFTConfig(base_lm=str(checkpoint / "base_lm"), lm=cfg.lm)
-    elif policy_dir is not None:
-        path = policy_dir / POLICY_CONFIG
-        sft = from_dict(SFTConfig, json.loads(path.read_text()), str(path))
-    elif cfg.lm.preset == "qwen2_5_vl_3b" and cfg.lm.path:
-        sft = SFTConfig(base_lm=cfg.lm.path, lm=cfg.lm)
-    else:
-        raise ComponentError(
-            f"{checkpoint} holds no base LM for a zero-shot agent: expected base_lm/ (train_base_lm output),"
-            " a policy/ directory, or lm.path set for the paper preset"
-        )
-    return load_base_lm(sft)
-
-
-def load_components(
-    checkpoint_dir: str | Path,
-    cfg: Any,
-    *,
-    zero_shot: bool = False,
-    device: str | torch.device = "cpu",
-) -> PolicyComponents:
-    """The frozen parts of a trained agent (layout in the module docstring).
-
-    `zero_shot=True` loads the base LM without LoRA, projector or selector (Text-Hint, Rich-Text).
-    """
-    from softnav.train.sft import load_policy, load_selector
-
-    root = Path(checkpoint_dir)
-    if not root.is_dir():
-        raise ComponentError(f"checkpoint {root} is not a directory")
-    if not (root / "encoder").is_dir():
-        raise ComponentError(f"checkpoint {root} has no encoder/ directory (SceneEncoder.save_pretrained output)")
-    dev = torch.device(device)
-    scene_encoder = SceneEncoder.from_pretrained(root / "encoder").to(dev)
-    visual = VisualStream.from_pretrained(root / "visual") if (root / "visual").is_dir() else VisualStream(cfg.visual)
-    policy_dir = policy_directory(root)
-    if zero_shot:
-        lm, tokenizer = _load_base_lm(root, cfg, policy_dir)
-        projector = selector = None
-        prompt, trained = cfg.prompt, None
-    else:
-        if policy_dir is None:
-            raise ComponentError(
-                f"checkpoint {root} has no trained policy: expected policy/policy_config.json or"
-                " policy/final/policy_config.json (softnav.train.sft output)"
-            )
-        lm, projector, tokenizer, sft_cfg = load_policy(policy_dir)
-        selector = load_selector(policy_dir)
-        prompt, trained = sft_cfg.prompt, sft_cfg.prompt.interface
-    _check_widths(scene_encoder, visual, projector, selector, lm, root)
-    return PolicyComponents(
-        visual=visual.to(dev),
-        scene_encoder=scene_encoder,
-        projector=None if projector is None else projector.to(dev),
-        selector=None if selector is None else selector.to(dev),
-        lm=lm.to(dev),
-        tokenizer=tokenizer,
-        prompt=prompt,
-        trained_interface=trained,
         device=dev,
     ).freeze()
 

@@ -302,16 +302,3 @@ def check_variant(name: str, components: PolicyComponents) -> None:
             raise AgentSetupError(
                 f"agent {name!r} keeps {variant.selector_k} tokens but the checkpoint's selector keeps {selector.cfg.k}"
             )
-
-
-def build_softnav_agent(name: str, cfg: Any, checkpoint: str, device: str | None = None) -> SoftNavAgent:
-    """A SoftNav-family agent from a checkpoint directory (layout in `policy.components`)."""
-    from softnav.policy.components import load_components
-
-    if name not in VARIANTS:
-        raise AgentSetupError(f"unknown SoftNav variant {name!r}; expected one of {', '.join(VARIANTS)}")
-    variant = VARIANTS[name]
-    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    components = load_components(checkpoint, cfg, zero_shot=variant.zero_shot, device=dev)
-    check_variant(name, components)
-    return SoftNavAgent(components, cfg, variant.interface, name=name)
