@@ -244,7 +244,7 @@ def train_encoder_command(
     data_dir: DataDir = None,
 ) -> None:
     """Collect teacher decision lists on train homes (if missing), train the scene encoder, print accuracies."""
-    from softnav.train.encoder_pipeline import ZERO_SHOT_SPLITS, format_metrics, run_encoder_pipeline
+    from softnav.evaluate.encoder_pipeline import ZERO_SHOT_SPLITS, format_metrics, run_encoder_pipeline
 
     cfg = _config(preset, sets, seed)
     try:

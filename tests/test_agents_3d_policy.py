@@ -109,6 +109,7 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
     run = str(tmp_path / "run")
     built = build_agent("3d-policy", None, cfg, seed=0, checkpoint=run)
     assert built.agent.name == "3d-policy" and not built.steps_itself
+    assert built.extra == {"recogniser": "encoder-heads", "checkpoint": run}
     assert not built.agent.encoder.training and not any(p.requires_grad for p in built.agent.encoder.parameters())
     assert load_frozen_encoder(tmp_path / "run" / "encoder").cfg.embed_dim == SMALL.embed_dim
     enc_cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, recogniser="encoder"))

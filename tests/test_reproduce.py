@@ -10,15 +10,23 @@ import pytest
 from softnav.config import load_config
 from softnav.evaluate.reproduce import EVAL_AGENTS, SPLITS, VARIANTS, Reproduction
 
+# Every stage at a size that only checks the plumbing: the numbers mean nothing. The privileged
+# teacher stands in for the 3d-policy when collecting SFT samples, as a barely trained encoder
+# succeeds in no episode.
 OVERRIDES = [
     "dataset.homes={train: 2, val_seen: 1, val_seen_synonyms: 1, val_unseen: 1}",
-    "dataset.episodes_per_home=3",
-    "encoder_training.collect_episodes=4",
-    "encoder_training.zero_shot_episodes=2",
-    "encoder_training.epochs=2",
-    "base_lm.steps=4",
-    "reproduce.sft_samples=8",
+    "dataset.episodes_per_home=2",
+    "sim.width=90",
+    "sim.height=160",
+    "encoder_training.collect_episodes=2",
+    "encoder_training.zero_shot_episodes=1",
+    "encoder_training.epochs=1",
+    "base_lm.steps=2",
+    "reproduce.sft_samples=4",
+    "reproduce.sft_teacher=privileged",
     "protocol.max_decisions=4",
+    "protocol.max_steps_per_target=25",
+    "prompt.max_entities=12",
 ]
 
 

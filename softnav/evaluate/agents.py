@@ -74,7 +74,8 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
     if name in ENCODER_AGENTS:
         from softnav.policy.agents import ThreeDPolicyAgent
 
-        return BuiltAgent(ThreeDPolicyAgent(_frozen_encoder(str(checkpoint))), steps_itself=False)
+        extra = {"recogniser": "encoder-heads", "checkpoint": str(checkpoint)}
+        return BuiltAgent(ThreeDPolicyAgent(_frozen_encoder(str(checkpoint))), steps_itself=False, extra=extra)
     if name in ("random-frontier", "nearest-frontier"):
         recogniser, extra = _recogniser(cfg, checkpoint)
         return BuiltAgent(FrontierAgent(name.split("-")[0], recogniser, seed), steps_itself=False, extra=extra)

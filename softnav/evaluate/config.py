@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 
 @dataclass
 class EvalConfig:
     """Defaults of `softnav eval`; every one can be overridden on the command line."""
 
-    splits: list[str] = field(default_factory=lambda: ["val_seen", "val_seen_synonyms", "val_unseen"])
-    episodes_per_split: int = 120
+    episodes_per_split: int = 120  # the paper's protocol
     workers: int = 2
-    figures: int = 0  # per-episode top-down figures to draw, from the first episodes
     recogniser: str = "ground-truth"  # frontier baselines: "ground-truth" (privileged) | "encoder" (--checkpoint)
     recogniser_threshold: float = 0.5  # encoder recogniser: least grounding probability of a goal
 
@@ -22,3 +20,4 @@ class ReproduceConfig:
     """`softnav reproduce`: how much SFT data to distil (the paper: ~1,200 samples)."""
 
     sft_samples: int = 1200
+    sft_teacher: str = "3d-policy"  # whose successful decisions are distilled: "3d-policy" (the paper) | "privileged"

@@ -117,7 +117,7 @@ class Reproduction:
         return str(ensure_benchmark(self.data_dir, self.cfg, progress=self.progress))
 
     def encoder(self) -> dict[str, Any]:
-        from softnav.train.encoder_pipeline import run_encoder_pipeline
+        from softnav.evaluate.encoder_pipeline import run_encoder_pipeline
 
         report = run_encoder_pipeline(
             self.cfg, self.preset, self.overrides, self.data_dir, self.out / "encoder",

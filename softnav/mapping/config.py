@@ -29,7 +29,6 @@ class MappingConfig:
     drops_are_obstacles: bool = True  # points more than floor_clearance below the floor block the way
     # Frontiers.
     frontier_unknown_radius: float = 1.0  # unknown cells within this distance of a frontier count as behind it
-    frontier_reach_tolerance: float = 0.4  # a frontier is reachable if a cell lies this close to reachable space
     frontier_match_radius: float = 1.0  # FrontierTracker: centroids this close keep the same id
     # Object bank.
     object_voxel_size: float = 0.02  # points are subsampled to one per voxel of this size

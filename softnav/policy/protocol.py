@@ -17,7 +17,6 @@ more; a second rescue in a row with nothing new ends the episode with STOP.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -281,11 +280,3 @@ def result_record(
         rescues=int(counters.get("rescues", 0)),
         stop_called=stop_called,
     )
-
-
-def heading_to(position: np.ndarray, target: np.ndarray) -> float:
-    """Yaw that faces `target` from `position` (for agents that reason about directions)."""
-    delta = np.asarray(target, dtype=np.float64) - np.asarray(position, dtype=np.float64)
-    if math.hypot(delta[0], delta[2]) < 1e-9:
-        return 0.0
-    return yaw_of_direction(delta)

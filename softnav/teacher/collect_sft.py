@@ -1,7 +1,9 @@
 """Collect SFT samples as the paper does: the 3D-policy teacher's decisions in its successful episodes.
 
 The teacher is the frozen scene encoder with MTU3D's rule (`ThreeDPolicyAgent`) — the system the
-paper distils from — run on `train` homes through the one decision loop. At every decision the
+paper distils from — run on `train` homes through the one decision loop
+(`reproduce.sft_teacher: privileged` swaps in the privileged geodesic teacher instead, for smoke
+tests whose barely trained encoder never succeeds). At every decision the
 recorder keeps what the SoftNav policy will see at that step: the encoder's `SceneTokens`
 (frontiers first), the visual-memory tokens of the last K frames, the instruction and its text
 embedding, the agent's pose and the episode frame; and the teacher's target as the label, with
@@ -35,6 +37,7 @@ from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
 from softnav.teacher.collect import _seed_episode, choose_episodes
+from softnav.teacher.privileged import TeacherAgent
 from softnav.teacher.sft_samples import MANIFEST, SFTSample, SFTSampleWriter
 from softnav.types import Decision, EpisodeSpec, Frame, Pose
 
@@ -55,20 +58,19 @@ class SFTCollectJob:
 
 
 class RecordingPolicy:
-    """The 3D-policy teacher, plus one `SFTSample` per decision of the policy's own inputs."""
+    """A teacher, plus one `SFTSample` per decision of the policy's own inputs."""
 
-    def __init__(self, teacher: ThreeDPolicyAgent, visual: VisualStream, memory_frames: int, cfg: Config) -> None:
+    def __init__(
+        self, teacher: Any, encoder: SceneEncoder, visual: VisualStream, memory_frames: int, cfg: Config
+    ) -> None:
         self.teacher = teacher
+        self.encoder = encoder
         self.name = teacher.name
         self.visual = visual
         self.memory = VisualMemory(memory_frames)
         self.cfg = cfg
         self.episode: EpisodeSpec | None = None
         self.samples: list[SFTSample] = []
-
-    @property
-    def encoder(self) -> SceneEncoder:
-        return self.teacher.encoder
 
     def reset(self, episode: EpisodeSpec) -> None:
         self.episode = episode
@@ -120,17 +122,20 @@ def _init(job: SFTCollectJob) -> None:
         torch.set_num_threads(1)
     cfg = job.config()
     threads = 1 if job.workers > 1 else None
+    env = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
+    encoder = load_frozen_encoder(job.encoder_dir)
+    if cfg.reproduce.sft_teacher == "3d-policy":
+        teacher: Any = ThreeDPolicyAgent(encoder)
+    elif cfg.reproduce.sft_teacher == "privileged":
+        teacher = TeacherAgent(env, strategy="best", seed=job.seed)
+    else:
+        raise ValueError(f"reproduce.sft_teacher {cfg.reproduce.sft_teacher!r}: expected '3d-policy' or 'privileged'")
     _STATE.clear()
     _STATE.update(
         cfg=cfg,
-        env=NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads)),
+        env=env,
         episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), "train")},
-        recorder=RecordingPolicy(
-            ThreeDPolicyAgent(load_frozen_encoder(job.encoder_dir)),
-            VisualStream(cfg.visual).eval(),
-            cfg.visual.memory_frames,
-            cfg,
-        ),
+        recorder=RecordingPolicy(teacher, encoder, VisualStream(cfg.visual).eval(), cfg.visual.memory_frames, cfg),
     )
 
 

@@ -9,7 +9,9 @@ Layout of the output directory::
     pipeline.json            per stage: what it was made from, seconds taken, its figures
 
 The training stage is redone only when its inputs change (the encoder and training config, the
-seed, or the train decision lists); collection resumes episode by episode.
+seed, or the train decision lists); collection resumes episode by episode. It lives in
+`evaluate` because it drives the simulator (collection) and the trainer together; `train` itself
+reads only the decision-list format.
 """
 
 from __future__ import annotations
