@@ -21,7 +21,7 @@ import functools
 import json
 import multiprocessing as mp
 import random
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -188,18 +188,33 @@ def _run(job: CollectJob, item: tuple[str, str]) -> tuple[str, list[DecisionReco
     return episode_id, collect_episode(_STATE["env"], _STATE["cfg"], _STATE["episodes"][episode_id], strategy, job.seed)
 
 
-def _results(job: CollectJob, todo: list[tuple[str, str]], workers: int) -> Iterator[tuple[str, list[DecisionRecord]]]:
+def ordered_in_workers(
+    init: Callable[[Any], None],
+    run: Callable[[Any, Any], Any],
+    job: Any,
+    items: list[Any],
+    workers: int,
+    state: dict[str, Any],
+) -> Iterator[Any]:
+    """`run(job, item)` for every item, yielded in item order: in this process (after `init(job)`,
+    clearing the module's `state` at the end) or in `workers` spawned processes that each run
+    `init(job)` once. `init` and `run` must be module-level functions so they pickle."""
     if workers == 1:
         try:
-            _init(job)
-            for item in todo:
-                yield _run(job, item)
+            init(job)
+            for item in items:
+                yield run(job, item)
         finally:
-            _STATE.clear()
+            state.clear()
         return
-    worker_job = CollectJob(job.preset, job.overrides, job.seed, job.data_dir, job.split, render_threads=1)
-    with mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init, initargs=(worker_job,)) as pool:
-        yield from pool.imap(functools.partial(_run, worker_job), todo)
+    with mp.get_context("spawn").Pool(min(workers, len(items)), initializer=init, initargs=(job,)) as pool:
+        yield from pool.imap(functools.partial(run, job), items)
+
+
+def _results(job: CollectJob, todo: list[tuple[str, str]], workers: int) -> Iterator[tuple[str, list[DecisionRecord]]]:
+    if workers > 1:  # one ray-casting thread per worker process
+        job = CollectJob(job.preset, job.overrides, job.seed, job.data_dir, job.split, render_threads=1)
+    return ordered_in_workers(_init, _run, job, todo, workers, _STATE)
 
 
 def collect_decision_lists(

@@ -16,9 +16,7 @@ Privileged only in that success is read from the simulator's metrics to filter e
 
 from __future__ import annotations
 
-import functools
 import json
-import multiprocessing as mp
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +34,7 @@ from softnav.policy.prompts import instruction_for
 from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
-from softnav.teacher.collect import _seed_episode, choose_episodes
+from softnav.teacher.collect import _seed_episode, choose_episodes, ordered_in_workers
 from softnav.teacher.privileged import TeacherAgent
 from softnav.teacher.sft_samples import MANIFEST, SFTSample, SFTSampleWriter
 from softnav.types import Decision, EpisodeSpec, Frame, Pose
@@ -152,16 +150,7 @@ def _run(job: SFTCollectJob, episode_id: str) -> tuple[str, list[SFTSample]]:
 
 
 def _results(job: SFTCollectJob, todo: list[str]) -> Iterator[tuple[str, list[SFTSample]]]:
-    if job.workers == 1:
-        try:
-            _init(job)
-            for episode_id in todo:
-                yield _run(job, episode_id)
-        finally:
-            _STATE.clear()
-        return
-    with mp.get_context("spawn").Pool(min(job.workers, len(todo)), initializer=_init, initargs=(job,)) as pool:
-        yield from pool.imap(functools.partial(_run, job), todo)
+    return ordered_in_workers(_init, _run, job, todo, job.workers, _STATE)
 
 
 def samples_on_disk(out_dir: Path) -> int:
