@@ -179,25 +179,27 @@ def run_decision_agent(
     agent.observe(first)
     consecutive_rescues = 0
 
-    def observe_step(action: int, render: bool) -> Observations:
+    def observe_step(action: int, render: bool) -> Frame | None:
+        """Step, record the position, and map the frame when one was rendered (returned)."""
         nonlocal obs
         obs = env.step(action, observe=render)
         position, _ = base_pose(obs, camera_height)
         trace.positions.append(position)
-        if render and "depth" in obs:
-            f = frame_from_observations(obs, env.hfov)
-            state.integrate(f)
-            agent.observe(f)
-        return obs
+        if not (render and "depth" in obs):
+            return None
+        f = frame_from_observations(obs, env.hfov)
+        state.integrate(f)
+        agent.observe(f)
+        return f
 
     while not env.episode_over and counters["decisions"] < protocol.max_decisions:
         recent: list[Frame] = []
         for _ in range(protocol.look_around_turns):
             if env.episode_over:
                 break
-            observe_step(TURN_LEFT, render=True)
-            if "depth" in obs:
-                recent.append(frame_from_observations(obs, env.hfov))
+            seen = observe_step(TURN_LEFT, render=True)
+            if seen is not None:
+                recent.append(seen)
         if env.episode_over:
             break
         position, yaw = base_pose(obs, camera_height)
