@@ -40,10 +40,16 @@ def test_generation_is_fast() -> None:
 def test_room_count_and_area(homes: list[HomeSpec]) -> None:
     for h in homes:
         assert CFG.min_rooms <= len(h.rooms) <= CFG.max_rooms
-        assert 40.0 <= h.area <= 170.0, h.area
+        assert 10.0 * CFG.min_rooms * 0.9 <= h.area <= 17.0 * CFG.max_rooms * 1.1, h.area
         assert len({r.type for r in h.rooms}) >= 4
         for r in h.rooms:
             assert min(r.rect[2] - r.rect[0], r.rect[3] - r.rect[1]) >= CFG.min_room_side - 1e-9
+
+
+def test_homes_of_more_rooms_than_room_types_repeat_types() -> None:
+    home = generate_home("big_home", "val_unseen", 3, HomeConfig(min_rooms=12, max_rooms=12))
+    assert len(home.rooms) == 12
+    assert {"living_room", "kitchen", "bathroom", "bedroom"} <= {r.type for r in home.rooms}
 
 
 def test_rooms_tile_without_overlap(homes: list[HomeSpec]) -> None:

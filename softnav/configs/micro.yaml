@@ -5,6 +5,8 @@ preset: micro
 dataset:
   homes: {train: 6, val_seen: 2, val_seen_synonyms: 2, val_unseen: 2}
   episodes_per_home: 6
+  min_geodesic: 3.0
+homes: {min_rooms: 4, max_rooms: 6}  # small homes: a demo in minutes
 encoder_training:
   collect_episodes: 12
   zero_shot_episodes: 6

@@ -77,9 +77,10 @@ class SceneEncoderConfig:
 class EncoderTrainConfig:
     """Training of the scene encoder's four heads from stored decision lists."""
 
-    epochs: int = 8
+    epochs: int = 24  # several hundred decisions: many passes, with a cosine schedule
     batch_size: int = 16
-    lr: float = 5e-4
+    lr: float = 1e-3
+    warmup_steps: int = 20
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     val_fraction: float = 0.2  # of scenes, not decisions
@@ -90,7 +91,7 @@ class EncoderTrainConfig:
     device: str = "cpu"
     progress: bool = True
     # decision-list collection by `softnav train encoder` (teacher episodes on train homes)
-    collect_episodes: int = 80  # spread over all train homes (2 each); minutes on 2 idle cores
+    collect_episodes: int = 200  # spread over all train homes (5 each); minutes on 2 idle cores
     collect_strategies: list[str] = field(default_factory=lambda: ["best", "closest", "mixed"])
     collect_workers: int = 2
     zero_shot_episodes: int = 48  # per validation split, only to measure zero-shot grounding

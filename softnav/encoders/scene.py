@@ -1,8 +1,8 @@
 """PQ3D-style 3D scene encoder with MTU3D's stage-2 heads (paper §III-B).
 
 Entities are the agent's frontiers and fused objects (from `features.py`, egocentric frame).
-Tokens: an object is a PointNet over its points (offsets from the box centre + RGB), max-pooled,
-joined with its box (centre, size, distance); a frontier is its scalars (waypoint, distance,
+Tokens: an object is a PointNet over its points (offsets from the box centre + RGB), max- and
+mean-pooled, joined with its box (centre, size, distance); a frontier is its scalars (waypoint, distance,
 extent, unknown area, centroid) joined with a small CNN over the occupancy crop around it. A
 type embedding marks the kind. Each layer then runs (pre-norm, residual):
 
@@ -17,7 +17,7 @@ grounding (per-object logit "this is the goal", plus a learned multiple of the c
 the object's open-vocabulary embedding and the instruction's sentence embedding), frontier
 choice (per-frontier logit, softmax over frontiers), decision (object vs frontier, from a masked
 mean/max pool of all queries, plus a learned multiple of the best grounding logit) and open vocabulary (each object's
-query mapped into MiniLM space; cosine against category-name embeddings, contrastive), which is
+query plus its own pre-context token mapped into MiniLM space; cosine against category-name embeddings, contrastive), which is
 what lets an unseen "armchair" land near "chair".
 """
 
@@ -83,15 +83,17 @@ class ObjectTokenizer(nn.Module):
         h = cfg.point_hidden
         self.scale = cfg.position_scale
         self.point_mlp = nn.Sequential(nn.Linear(POINT_DIM, h), nn.GELU(), nn.Linear(h, 2 * h), nn.GELU())
-        self.out = _mlp(2 * h + OBJECT_BOX_DIM, cfg.embed_dim, cfg.embed_dim)
+        self.out = _mlp(4 * h + OBJECT_BOX_DIM, cfg.embed_dim, cfg.embed_dim)
 
     def forward(self, points: torch.Tensor, point_mask: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
         per_point = self.point_mlp(points)  # (B, No, P, 2h)
-        per_point = per_point.masked_fill(~point_mask.unsqueeze(-1), _NEG)
-        pooled = per_point.max(dim=2).values
-        pooled = torch.where(point_mask.any(-1, keepdim=True), pooled, torch.zeros_like(pooled))
+        weights = point_mask.unsqueeze(-1).to(per_point.dtype)
+        # max pooling keeps extremes (shape); mean pooling keeps the typical colour, which max loses
+        mean = (per_point * weights).sum(2) / weights.sum(2).clamp_min(1.0)
+        peak = per_point.masked_fill(~point_mask.unsqueeze(-1), _NEG).max(dim=2).values
+        peak = torch.where(point_mask.any(-1, keepdim=True), peak, torch.zeros_like(peak))
         box = torch.cat([box[..., :3] / self.scale, box[..., 3:6], box[..., 6:7] / self.scale], dim=-1)
-        return self.out(torch.cat([pooled, box], dim=-1))
+        return self.out(torch.cat([peak, mean, box], dim=-1))
 
 
 class FrontierTokenizer(nn.Module):
@@ -176,6 +178,7 @@ class SceneEncoder(nn.Module):
             self.grounding_head = _mlp(d, d, 1)
             self.decision_head = _mlp(2 * d + 1, d, 1)
             self.open_vocab_head = _mlp(d, d, self.cfg.text_dim)
+            self.open_vocab_skip = nn.Linear(d, d)
             self.ground_text_scale = nn.Parameter(torch.tensor(5.0))
             self.decision_ground_scale = nn.Parameter(torch.tensor(1.0))
             self.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
@@ -213,7 +216,9 @@ class SceneEncoder(nn.Module):
         nf = fr.shape[1]
         q_fr, q_ob = x[:, :nf], x[:, nf:]
 
-        object_text = F.normalize(self.open_vocab_head(q_ob), dim=-1)
+        # what an object is depends on the object alone: the open-vocabulary embedding reads its own
+        # token as well as its contextual query, so recognition is not diluted by its neighbours
+        object_text = F.normalize(self.open_vocab_head(q_ob + self.open_vocab_skip(ob)), dim=-1)
         text_sim = (object_text * text.pooled[:, None, :]).sum(-1)
         grounding = self.grounding_head(q_ob).squeeze(-1) + self.ground_text_scale * text_sim
         grounding = grounding.masked_fill(~batch.object_mask, _NEG)

@@ -33,7 +33,7 @@ from softnav.types import EpisodeSpec
 if TYPE_CHECKING:
     from softnav.config import Config
 
-GENERATOR_VERSION = 2  # 2: dense view points (no cap)
+GENERATOR_VERSION = 3  # 2: dense view points (no cap); 3: homes of more than 10 rooms, mounted objects within reach
 EMBODIMENT_KEYS = ("camera_height", "agent_height", "agent_radius", "nav_cell")
 
 

@@ -30,8 +30,8 @@ class SimConfig:
 class HomeConfig:
     """Procedural homes: how many rooms, how large, how furnished."""
 
-    min_rooms: int = 4
-    max_rooms: int = 9
+    min_rooms: int = 6  # large enough that the order of exploration decides success in 500 steps
+    max_rooms: int = 11
     wall_height: float = 2.6
     wall_thickness: float = 0.1
     door_width: float = 0.9
@@ -53,6 +53,6 @@ class DatasetConfig:
         default_factory=lambda: {"train": 40, "val_seen": 12, "val_seen_synonyms": 12, "val_unseen": 12}
     )
     episodes_per_home: int = 12
-    min_geodesic: float = 2.0
+    min_geodesic: float = 5.0  # starts out of sight of the goal, typically rooms away
     max_geodesic: float = 30.0
     view_point_radius: float = 1.0

@@ -1,6 +1,6 @@
 """Procedural homes: rooms joined by door openings, furnished where things belong.
 
-A home is a rectangle cut into 4-9 rooms by recursive splits, joined by door openings along
+A home is a rectangle cut into `min_rooms`-`max_rooms` rooms (6-11 by default) by recursive splits, joined by door openings along
 shared walls into one connected layout, then furnished room by room from the hand-curated
 priors in `vocabulary.py` (a stove in the kitchen) with looks from `appearance.py`. Placement
 keeps what navigation needs: objects never overlap, never stand in front of a door, and every
@@ -369,7 +369,10 @@ def _assign_types(rng: np.random.Generator, rects: list[Rect]) -> list[str]:
     n = len(rects)
     extras = ["bedroom", "office", "dining_room", "hallway", "bathroom", "bedroom"]
     weights = np.array([3.0, 2.0, 2.0, 2.0, 1.5, 1.0])
-    picked = list(rng.choice(extras, size=n - 4, replace=False, p=weights / weights.sum())) if n > 4 else []
+    p = weights / weights.sum()
+    picked = list(rng.choice(extras, size=min(n - 4, len(extras)), replace=False, p=p)) if n > 4 else []
+    if n - 4 > len(extras):  # big homes: the extra room types repeat
+        picked += list(rng.choice(extras, size=n - 4 - len(extras), replace=True, p=p))
     wanted = ["living_room", "kitchen", "bathroom", "bedroom", *picked]
     free = list(range(n))
     types: list[str | None] = [None] * n
@@ -566,7 +569,12 @@ class _Room:
                 continue
             if _overlap((lo, hi), other.bounds(), GAP):
                 return False
-        if obj.placement == ON or lo[1] >= AGENT_HEIGHT:
+        if obj.placement == ON:
+            self.objects.append(obj)
+            return True
+        if lo[1] >= AGENT_HEIGHT:  # blocks nothing, but must still be within reach of the corridor
+            if not self.walkable(self.blocked, [*self.objects, obj]):
+                return False
             self.objects.append(obj)
             return True
         area = (fp[2] - fp[0]) * (fp[3] - fp[1]) if lo[1] < 0.05 else 0.0

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -168,6 +169,14 @@ def evaluate_encoder(
     return tally.result()
 
 
+def _lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warmup, then cosine decay to 10 %: long runs on little data settle instead of drifting."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(total - warmup, 1)
+    return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+
 def train_encoder(
     decision_dir: str | Path,
     out_dir: str | Path,
@@ -195,6 +204,9 @@ def train_encoder(
     names = model.text_encoder.encode(train_vocab).to(device)
     vocab_index = {name: i for i, name in enumerate(train_vocab)}
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    total_steps = cfg.epochs * ((len(train) + cfg.batch_size - 1) // cfg.batch_size)
+    warmup = min(cfg.warmup_steps, max(total_steps - 1, 0))
+    schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: _lr_factor(step, warmup, total_steps))
     weights = {"grounding": cfg.loss_grounding, "frontier": cfg.loss_frontier, "decision": cfg.loss_decision,
                "open_vocab": cfg.loss_open_vocab}  # fmt: skip
     generator = torch.Generator().manual_seed(seed)
@@ -216,6 +228,7 @@ def train_encoder(
             total.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
+            schedule.step()
             for key, value in losses.items():
                 sums[key] += float(value.detach()) / steps_per_epoch
             bar.update(1)
