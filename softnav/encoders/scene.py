@@ -16,9 +16,10 @@ The output is one D-dim query per entity, frontiers first (`types.SceneTokens`).
 grounding (per-object logit "this is the goal", plus a learned multiple of the cosine between
 the object's open-vocabulary embedding and the instruction's sentence embedding), frontier
 choice (per-frontier logit, softmax over frontiers), decision (object vs frontier, from a masked
-mean/max pool of all queries, plus a learned multiple of the best grounding logit) and open vocabulary (each object's
-query plus its own pre-context token mapped into MiniLM space; cosine against category-name embeddings, contrastive), which is
-what lets an unseen "armchair" land near "chair".
+mean/max pool of all queries, plus a learned multiple of the best grounding logit) and open
+vocabulary (each object's query plus its own pre-context token mapped into MiniLM space; cosine
+against category-name embeddings, contrastive), which is what lets an unseen "armchair" land
+near "chair".
 """
 
 from __future__ import annotations
