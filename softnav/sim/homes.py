@@ -1,8 +1,9 @@
 """Procedural homes: rooms joined by door openings, furnished where things belong.
 
 A home is a rectangle cut into `min_rooms`-`max_rooms` rooms (6-11 by default) by recursive
-splits, joined by door openings along shared walls into one connected layout, then furnished room by room from the hand-curated
-priors in `vocabulary.py` (a stove in the kitchen) with looks from `appearance.py`. Placement
+splits, joined by door openings along shared walls into one connected layout, then furnished
+room by room from the hand-curated priors in `vocabulary.py` (a stove in the kitchen) with looks
+from `appearance.py`. Placement
 keeps what navigation needs: objects never overlap, never stand in front of a door, and every
 room keeps a `clear_path`-wide corridor linking its doors and passing near each object.
 
