@@ -263,7 +263,9 @@ def train_encoder_command(
         typer.echo(f"  {line}")
     for split, metrics in report.zero_shot.items():
         typer.echo(f"zero-shot on {split} (names absent from training: {int(metrics['novel_names'])}):")
-        for line in format_metrics(metrics, ("novel_grounding_top1", "novel_open_vocab_top1")):
+        for line in format_metrics(
+            metrics, ("novel_grounding_top1", "novel_open_vocab_top1", "novel_only_open_vocab_top1")
+        ):
             typer.echo(f"  {line}")
     typer.echo(f"encoder in {out / 'encoder'}; use it with `softnav eval --agent 3d-policy --checkpoint {out}`")
 

@@ -62,3 +62,21 @@ def test_empty_list_is_an_error(tmp_path) -> None:
     write_synthetic(tmp_path / "lists", n_scenes=0, decisions_per_scene=0)
     with pytest.raises(ValueError, match="no decisions"):
         train_encoder(tmp_path / "lists", tmp_path / "out", EncoderTrainConfig(progress=False), seed=0)
+
+
+def test_zero_shot_metrics_score_novel_names_both_ways(trained) -> None:
+    from softnav.evaluate.encoder_pipeline import zero_shot_metrics
+
+    root, _, text = trained
+    model = SceneEncoder.from_pretrained(root / "out", text)
+    records = load_decision_lists(root / "lists").records
+    train_vocab = ["chair", "sofa", "bed", "toilet"]  # "sink" and "plant" are novel here
+    out = zero_shot_metrics(model, records, train_vocab)
+    novel_objects = sum(c in ("sink", "plant") for r in records for c in r.object_categories)
+    assert out["novel_names"] == 2.0
+    assert out["novel_open_vocab_top1_n"] == out["novel_only_open_vocab_top1_n"] == novel_objects
+    assert out["novel_open_vocab_top1_chance"] == pytest.approx(1 / 6)  # ranked among all six names
+    assert out["novel_only_open_vocab_top1_chance"] == pytest.approx(1 / 2)  # among the novel two
+    assert out["novel_only_open_vocab_top1"] >= out["novel_open_vocab_top1"]  # fewer rivals, never worse
+    novel_goals_in_view = sum(r.category in ("sink", "plant") and r.is_object_decision for r in records)
+    assert out["novel_grounding_top1_n"] == novel_goals_in_view

@@ -85,8 +85,11 @@ def zero_shot_metrics(model: SceneEncoder, records: list[DecisionRecord], train_
     """Grounding and open-vocabulary top-1 on names the encoder never trained on.
 
     Candidates for open vocabulary are the training names plus every name of the split, so an
-    unseen "armchair" must beat "chair". `novel_*` figures count only objects (open vocab) or
-    decisions (grounding: the instruction itself) whose category is absent from training.
+    unseen "armchair" must beat "chair" (generalised zero-shot). `novel_*` figures count only
+    objects (open vocab) or decisions (grounding: the instruction itself) whose category is absent
+    from training. `novel_only_open_vocab_top1` is the classic zero-shot protocol: the same novel
+    objects, ranked among the novel names alone, which separates "knows what it looks like" from
+    the bias toward training names that generalised zero-shot also measures.
     """
     if not records:
         raise ValueError("zero-shot grounding needs at least one decision record")
@@ -110,6 +113,11 @@ def zero_shot_metrics(model: SceneEncoder, records: list[DecisionRecord], train_
     for suffix in ("", "_chance", "_n"):
         if "open_vocab_top1" + suffix in scores:
             out[f"novel_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
+    if novel:
+        scores = evaluate_encoder(model, masked, sorted(novel))
+        for suffix in ("", "_chance", "_n"):
+            if "open_vocab_top1" + suffix in scores:
+                out[f"novel_only_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
     out["vocab_size"] = float(len(vocab))
     out["novel_names"] = float(len(novel))
     return out
