@@ -90,6 +90,9 @@ class Config:
         for name_a, a, name_b, b in pairs:
             if a != b:
                 raise ConfigError(f"{where}: {name_a} = {a} but {name_b} = {b}; they must be equal")
+        fbeta = self.encoder_training.decision_fbeta
+        if not isinstance(fbeta, (int, float)) or not 0.0 <= fbeta < float("inf"):
+            raise ConfigError(f"{where}: encoder_training.decision_fbeta = {fbeta!r}; expected a number >= 0")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
         for section, parts in _SHARED_PARTS.items():
             for part in parts:

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 from test_encoders_synthetic import write_synthetic
 
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
-from softnav.encoders.scene import SceneEncoder
+from softnav.encoders.scene import CALIBRATION_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.teacher.decision_lists import load_decision_lists
 from softnav.train.encoder import LOG_NAME, split_by_scene, train_encoder
@@ -80,3 +81,31 @@ def test_zero_shot_metrics_score_novel_names_both_ways(trained) -> None:
     assert out["novel_only_open_vocab_top1"] >= out["novel_open_vocab_top1"]  # fewer rivals, never worse
     novel_goals_in_view = sum(r.category in ("sink", "plant") and r.is_object_decision for r in records)
     assert out["novel_grounding_top1_n"] == novel_goals_in_view
+
+
+def test_decision_threshold_calibration_known_answer() -> None:
+    from softnav.train.encoder import calibrate_decision_threshold
+
+    logits = np.array([-3.0, -1.0, 0.5, 1.0, 2.0, 4.0])
+    labels = np.array([False, False, False, False, True, True])
+    out = calibrate_decision_threshold(logits, labels, beta=0.5)
+    assert out["decision_threshold"] == pytest.approx(1.5)  # the midpoint that keeps only the two positives
+    assert out["precision"] == out["recall"] == out["fbeta"] == 1.0
+    assert out["precision_at_0"] == pytest.approx(0.5) and out["recall_at_0"] == 1.0
+    assert calibrate_decision_threshold(logits, labels, beta=0.0)["decision_threshold"] == 0.0
+    assert calibrate_decision_threshold(logits, np.zeros(6, dtype=bool), beta=0.5)["decision_threshold"] == 0.0
+    with pytest.raises(ValueError, match="matching 1-D"):
+        calibrate_decision_threshold(logits, labels[:3], beta=0.5)
+
+
+def test_calibrated_threshold_is_saved_and_loaded(trained, tmp_path) -> None:
+    root, _, text = trained
+    summary = json.loads((root / "out" / "train_summary.json").read_text())
+    model = SceneEncoder.from_pretrained(root / "out", text)
+    assert model.decision_threshold == summary["decision_calibration"]["decision_threshold"]
+    model.decision_threshold = 1.25
+    model.save_pretrained(tmp_path / "copy")
+    assert SceneEncoder.from_pretrained(tmp_path / "copy", text).decision_threshold == 1.25
+    (tmp_path / "copy" / CALIBRATION_NAME).write_text('{"decision_threshold": "high"}')
+    with pytest.raises(ValueError, match="decision_threshold 'high' is not a finite number"):
+        SceneEncoder.from_pretrained(tmp_path / "copy", text)

@@ -94,4 +94,8 @@ class EncoderTrainConfig:
     collect_episodes: int = 200  # spread over all train homes (5 each); minutes on 2 idle cores
     collect_strategies: list[str] = field(default_factory=lambda: ["best", "closest", "mixed"])
     collect_workers: int = 2
-    zero_shot_episodes: int = 48  # per validation split, only to measure zero-shot grounding
+    zero_shot_episodes: int = 48
+    # the decision threshold is set on the held-out train homes to maximise F-beta of "go to an
+    # object": beta < 1 weighs precision more, because a false "object" ends the episode with a
+    # wrong STOP while a missed one costs only another look-around. 0 keeps the logit threshold 0.
+    decision_fbeta: float = 0.5  # per validation split, only to measure zero-shot grounding

@@ -52,6 +52,7 @@ from softnav.types import FRONTIER, OBJECT, Frontier, Pose, SceneObject, SceneTo
 
 CONFIG_NAME = "scene_encoder_config.json"
 WEIGHTS_NAME = "scene_encoder.safetensors"
+CALIBRATION_NAME = "decision_calibration.json"  # written by training; absent: threshold 0
 _NEG = -1e4  # finite "minus infinity" for masked logits (keeps softmax and max NaN-free)
 
 
@@ -184,6 +185,8 @@ class SceneEncoder(nn.Module):
             self.decision_ground_scale = nn.Parameter(torch.tensor(1.0))
             self.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
         self._text_encoder = text_encoder
+        # decision logits above this mean "go to an object"; calibrated on held-out train homes
+        self.decision_threshold = 0.0
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -279,6 +282,7 @@ class SceneEncoder(nn.Module):
         out.mkdir(parents=True, exist_ok=True)
         (out / CONFIG_NAME).write_text(json.dumps(to_dict(self.cfg), indent=2))
         save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(out / WEIGHTS_NAME))
+        (out / CALIBRATION_NAME).write_text(json.dumps({"decision_threshold": self.decision_threshold}, indent=2))
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, text_encoder: TextEncoder | None = None) -> SceneEncoder:
@@ -291,4 +295,9 @@ class SceneEncoder(nn.Module):
         missing, unexpected = model.load_state_dict(load_file(str(path / WEIGHTS_NAME)), strict=False)
         if missing or unexpected:
             raise ValueError(f"scene encoder checkpoint {str(path)!r}: missing {missing}, unexpected {unexpected}")
+        if (path / CALIBRATION_NAME).is_file():
+            threshold = json.loads((path / CALIBRATION_NAME).read_text()).get("decision_threshold")
+            if not isinstance(threshold, (int, float)) or not math.isfinite(threshold):
+                raise ValueError(f"{path / CALIBRATION_NAME}: decision_threshold {threshold!r} is not a finite number")
+            model.decision_threshold = float(threshold)
         return model.eval()

@@ -66,7 +66,7 @@ def freeze(model: SceneEncoder) -> SceneEncoder:
 class HeadReadout:
     """The heads' verdict on one decision, trimmed to the real entities."""
 
-    decision_logit: float  # > 0: "go to an object"
+    decision_logit: float  # > encoder.decision_threshold: "go to an object"
     frontier_logits: np.ndarray  # (Nf,)
     grounding_probs: np.ndarray  # (No,) sigmoid of the grounding logits
 
@@ -105,7 +105,7 @@ class ThreeDPolicyAgent:
             return rescue_decision(view)
         heads = read_heads(self.encoder, view)
         self.last_readout = heads
-        if view.objects and heads.decision_logit > 0:
+        if view.objects and heads.decision_logit > self.encoder.decision_threshold:
             return object_decision(view.objects[int(np.argmax(heads.grounding_probs))], float(view.position[1]))
         if view.frontiers:
             return frontier_decision(int(np.argmax(heads.frontier_logits)), view)
@@ -133,6 +133,6 @@ class EncoderRecogniser:
         heads = read_heads(self.encoder, view)
         self.last_readout = heads
         best = int(np.argmax(heads.grounding_probs))
-        if heads.decision_logit > 0 and heads.grounding_probs[best] >= self.threshold:
+        if heads.decision_logit > self.encoder.decision_threshold and heads.grounding_probs[best] >= self.threshold:
             return view.objects[best]
         return None

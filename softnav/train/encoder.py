@@ -11,7 +11,9 @@ say how the encoder does in homes it has not seen. Losses per batch:
   category-name embeddings (CLIP-style; val uses train + val names, so unseen names are scored).
 
 One JSON line per epoch goes to `out_dir/train_log.jsonl` (train losses; val accuracies and their
-chance levels); the encoder is saved with `save_pretrained(out_dir)`.
+chance levels). After the last epoch the decision head's threshold is calibrated on the same
+held-out homes (`calibrate_decision_threshold`, F-beta with `decision_fbeta`), and the encoder is
+saved with `save_pretrained(out_dir)`, threshold included.
 """
 
 from __future__ import annotations
@@ -169,6 +171,52 @@ def evaluate_encoder(
     return tally.result()
 
 
+@torch.no_grad()
+def decision_logits(model: SceneEncoder, records: list[DecisionRecord], batch_size: int = 32) -> np.ndarray:
+    """The decision head's logit for every record (eval mode)."""
+    model.eval()
+    device = next(model.parameters()).device
+    logits = []
+    for start in range(0, len(records), batch_size):
+        chunk = records[start : start + batch_size]
+        batch = collate([r.features for r in chunk]).to(device)
+        logits.append(model(batch, model.text_features([r.instruction for r in chunk])).decision_logits.cpu())
+    return torch.cat(logits).numpy().astype(np.float64) if logits else np.zeros(0)
+
+
+def calibrate_decision_threshold(logits: np.ndarray, is_object: np.ndarray, beta: float) -> dict[str, float]:
+    """The logit threshold with the best F-beta of "go to an object" (ties: the one nearest 0).
+
+    Candidates are 0 and the midpoints between consecutive distinct logits. With no positive
+    label, or `beta` 0, the threshold stays 0. Returns the threshold with its precision, recall
+    and F-beta, and the same figures at 0 for comparison.
+    """
+    logits, is_object = np.asarray(logits, dtype=np.float64), np.asarray(is_object, dtype=bool)
+    if logits.shape != is_object.shape or logits.ndim != 1:
+        raise ValueError(f"logits {logits.shape} and labels {is_object.shape} must be matching 1-D arrays")
+
+    def scores(t: float) -> tuple[float, float, float]:
+        pred = logits > t
+        tp = float((pred & is_object).sum())
+        precision = tp / max(float(pred.sum()), 1.0)
+        recall = tp / max(float(is_object.sum()), 1.0)
+        b2 = beta * beta
+        f = (1 + b2) * precision * recall / (b2 * precision + recall) if precision + recall > 0 else 0.0
+        return precision, recall, f
+
+    best = 0.0
+    if beta > 0 and is_object.any():
+        values = np.unique(logits)
+        candidates = [0.0, *((values[1:] + values[:-1]) / 2.0).tolist()]
+        best = max(candidates, key=lambda t: (round(scores(t)[2], 12), -abs(t)))
+    p, r, f = scores(best)
+    p0, r0, f0 = scores(0.0)
+    return {
+        "decision_threshold": float(best), "precision": p, "recall": r, "fbeta": f, "beta": float(beta),
+        "precision_at_0": p0, "recall_at_0": r0, "fbeta_at_0": f0, "n": float(len(logits)),
+    }  # fmt: skip
+
+
 def _lr_factor(step: int, warmup: int, total: int) -> float:
     """Linear warmup, then cosine decay to 10 %: long runs on little data settle instead of drifting."""
     if step < warmup:
@@ -238,10 +286,16 @@ def train_encoder(
         with open(log_path, "a") as fh:
             fh.write(json.dumps(line) + "\n")
     bar.close()
+    calibration: dict[str, float] = {}
+    if val:
+        labels = np.array([r.is_object_decision for r in val])
+        calibration = calibrate_decision_threshold(decision_logits(model, val), labels, cfg.decision_fbeta)
+        model.decision_threshold = calibration["decision_threshold"]
     model.eval().cpu()
     model.save_pretrained(out_path)
     summary = {
         "seed": seed, "train_vocab": train_vocab, "eval_vocab": eval_vocab, "final_val": metrics,
+        "decision_calibration": calibration,
         "train_scenes": sorted({r.scene_id for r in train}), "val_scenes": sorted({r.scene_id for r in val}),
     }  # fmt: skip
     (out_path / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))
