@@ -151,10 +151,11 @@ def table(
 
     try:
         lines = [line for path in files for line in read_results(path)]
-    except (ResultsFileError, FileNotFoundError) as err:
+        rows = summarize(lines)
+    except (ResultsFileError, FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
-    typer.echo(summary_table(summarize(lines), fmt="markdown" if markdown else "text"))
+    typer.echo(summary_table(rows, fmt="markdown" if markdown else "text"))
 
 
 @app.command()

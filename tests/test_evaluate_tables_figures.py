@@ -42,6 +42,19 @@ def test_summary_recomputes_means_per_agent_and_split() -> None:
     assert [(r.split, r.episodes) for r in pooled] == [("all", 5), ("all", 1)]
 
 
+def test_summary_keeps_recognisers_apart_and_refuses_duplicate_episodes() -> None:
+    gt = {**rec("e1", "nearest-frontier", "val_seen", 1.0, 0.5, 0.5), "extra": {"recogniser": "ground-truth"}}
+    enc = {**rec("e1", "nearest-frontier", "val_seen", 0.0, 0.0, 0.1), "extra": {"recogniser": "encoder"}}
+    rows = summarize([gt, enc])
+    assert [(r.agent, r.episodes, r.sr) for r in rows] == [
+        ("nearest-frontier", 1, 1.0),
+        ("nearest-frontier (encoder recogniser)", 1, 0.0),
+    ]
+    with pytest.raises(ValueError, match="'e1' appears twice for agent 'nearest-frontier' on split 'val_seen'"):
+        summarize([gt, gt])
+    assert summarize([gt, gt], by=("split",))[0].episodes == 2  # pooling on purpose is allowed
+
+
 def test_summary_table_markdown_and_text() -> None:
     markdown = summary_table(LINES, fmt="markdown")
     lines = markdown.splitlines()

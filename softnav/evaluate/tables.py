@@ -37,14 +37,41 @@ def _split_rank(split: str) -> tuple[int, str]:
     return (SPLIT_ORDER.index(split), "") if split in SPLIT_ORDER else (len(SPLIT_ORDER), split)
 
 
+def agent_label(record: Mapping[str, Any]) -> str:
+    """The agent's name, plus its recogniser when that is not the default ground truth.
+
+    A frontier baseline run with the encoder's recognition is a different agent from the same
+    baseline with ground truth, and must not be pooled with it into one row.
+    """
+    extra = record.get("extra") or {}
+    recogniser = extra.get("recogniser") if isinstance(extra, Mapping) else None
+    if recogniser and recogniser != "ground-truth":
+        return f"{record['agent']} ({recogniser} recogniser)"
+    return str(record["agent"])
+
+
 def summarize(records: Iterable[Mapping[str, Any]], by: Sequence[str] = _GROUP_KEYS) -> list[SummaryRow]:
-    """One row per (agent, split) group; a key left out of `by` is pooled and shown as "all"."""
+    """One row per (agent, split) group; a key left out of `by` is pooled and shown as "all".
+
+    Grouped by both, an episode that appears twice in one group is an error: two runs of the same
+    agent would otherwise be averaged into one row with twice the episodes.
+    """
     unknown = [key for key in by if key not in _GROUP_KEYS]
     if unknown:
         raise ValueError(f"summarize can group by {list(_GROUP_KEYS)}, got {unknown}")
     groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    seen: set[tuple[str, str, str]] = set()
     for record in records:
-        key = tuple(record[k] if k in by else "all" for k in _GROUP_KEYS)
+        values = {"agent": agent_label(record), "split": record["split"]}
+        key = tuple(values[k] if k in by else "all" for k in _GROUP_KEYS)
+        if len(by) == len(_GROUP_KEYS):
+            episode = (key[0], key[1], str(record["episode_id"]))
+            if episode in seen:
+                raise ValueError(
+                    f"episode {episode[2]!r} appears twice for agent {key[0]!r} on split {key[1]!r}: "
+                    "are these two runs of one agent? Table them separately"
+                )
+            seen.add(episode)
         groups.setdefault(key, []).append(record)  # type: ignore[arg-type]
     rows = []
     for (agent, split), members in groups.items():
