@@ -19,6 +19,9 @@ SPLIT_ORDER = ("train", "val_seen", "val_seen_synonyms", "val_unseen")
 RATE_METRICS = frozenset({"sr", "success", "spl", "soft_spl"})
 _GROUP_KEYS = ("agent", "split")
 _FORMATS = ("markdown", "text")
+# recognition an agent has by default is not named in its row: the frontier baselines' ground
+# truth, the 3d-policy's own heads; any other (`eval.recogniser=encoder`) is
+_OWN_RECOGNISERS = frozenset({"ground-truth", "encoder-heads"})
 
 
 @dataclass(frozen=True)
@@ -45,7 +48,7 @@ def agent_label(record: Mapping[str, Any]) -> str:
     """
     extra = record.get("extra") or {}
     recogniser = extra.get("recogniser") if isinstance(extra, Mapping) else None
-    if recogniser and recogniser != "ground-truth":
+    if recogniser and recogniser not in _OWN_RECOGNISERS:
         return f"{record['agent']} ({recogniser} recogniser)"
     return str(record["agent"])
 
