@@ -262,6 +262,14 @@ def train_encoder_command(
     typer.echo("validation (held-out train homes):")
     for line in format_metrics(report.val_metrics):
         typer.echo(f"  {line}")
+    summary_path = out / "encoder" / "train_summary.json"
+    calibration = json.loads(summary_path.read_text()).get("decision_calibration") if summary_path.is_file() else None
+    if calibration:
+        typer.echo(
+            f"  decision threshold     {calibration['decision_threshold']:.3f}  (best F{calibration['beta']:g} "
+            f"on held-out train homes: precision {calibration['precision']:.3f}, "
+            f"{calibration['precision_at_0']:.3f} at 0)"
+        )
     for split, metrics in report.zero_shot.items():
         typer.echo(f"zero-shot on {split} (names absent from training: {int(metrics['novel_names'])}):")
         for line in format_metrics(
