@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import platform
 import statistics
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _output import emit  # benchmarks/ is on sys.path when a script runs
 
 from softnav.encoders.config import FeatureConfig, SceneEncoderConfig, VisualConfig
 from softnav.encoders.features import collate, scene_features
@@ -125,11 +125,7 @@ def main() -> None:
             "input": f"{vcfg.image_height}x{vcfg.image_width}", "lm_width": vcfg.lm_width,
             "params_m": round(sum(p.numel() for p in stream.parameters()) / 1e6, 3), "ms_per_frame": round(t_frame, 2),
         }  # fmt: skip
-    line = json.dumps(result)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(line + "\n")
-    print(line)
+    emit(result, args.out)
 
 
 if __name__ == "__main__":

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import time
 from pathlib import Path
 
 import numpy as np
+from _output import emit  # benchmarks/ is on sys.path when a script runs
 
 from softnav.config import load_config
 from softnav.sim.env import NavEnv, build_scene
@@ -78,11 +78,7 @@ def main() -> None:
         results[f"{key}_steps_per_s"] = round(args.steps / elapsed, 1)
         results[f"{key}_ms_per_step"] = round(1000 * elapsed / args.steps, 2)
     results["load_average_1m_after"] = round(os.getloadavg()[0], 2)
-    line = json.dumps(results)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(line + "\n")
-    print(line)
+    emit(results, args.out)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,6 @@ The last line of output is one JSON object with the figures.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -29,6 +28,7 @@ from softnav.sim.config import SimConfig
 from softnav.sim.navigation import GreedyFollowerError, NavGrid, ShortestPathFollower
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _output import emit  # benchmarks/ is on sys.path when a script runs
 from render import six_room_home  # the sibling benchmark's scene loader
 
 
@@ -121,11 +121,7 @@ def main() -> None:
         "load_average_1m": round(os.getloadavg()[0], 2),
         **open_room_errors(),
     }
-    line = json.dumps(results)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(line + "\n")
-    print(line)
+    emit(results, args.out)
 
 
 if __name__ == "__main__":

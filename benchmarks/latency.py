@@ -19,7 +19,6 @@ a different token count (printed as `prompt_tokens`). The last line of output is
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import platform
 import statistics
@@ -30,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from _output import emit  # benchmarks/ is on sys.path when a script runs
 
 from softnav.config import load_config
 from softnav.geometry import EpisodeFrame, MapGrid
@@ -195,11 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                                   "reason": "no CUDA device is available on this machine"}  # fmt: skip
     else:
         result = measure(args)
-    text = json.dumps(result, sort_keys=False)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
-    print(text)
+    emit(result, args.out)
     return 0
 
 

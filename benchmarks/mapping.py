@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import platform
 import time
 from pathlib import Path
 
 import numpy as np
+from _output import emit  # benchmarks/ is on sys.path when a script runs
 
 from softnav import geometry
 from softnav.mapping.config import MappingConfig
@@ -134,10 +134,7 @@ def main() -> None:
         "python": platform.python_version(),
         "machine": platform.machine(),
     }
-    line = json.dumps(result)
-    if args.out is not None:
-        args.out.write_text(line + "\n")
-    print(line)
+    emit(result, args.out)
 
 
 if __name__ == "__main__":

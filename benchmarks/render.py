@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import math
 import os
 import platform
@@ -24,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _output import emit  # benchmarks/ is on sys.path when a script runs
 
 from softnav.geometry import Intrinsics, camera_to_world
 from softnav.sim.config import HomeConfig, SimConfig
@@ -104,11 +104,7 @@ def main() -> None:
     results.update(raycast_rates(mesh, poses[0], intrinsics, renderer.threads))
     results["load_average_1m_after"] = round(os.getloadavg()[0], 2)
     renderer.close()
-    line = json.dumps(results)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(line + "\n")
-    print(line)
+    emit(results, args.out)
 
 
 def raycast_rates(mesh: SceneMesh, pose: np.ndarray, intrinsics: Intrinsics, threads: int) -> dict[str, float]:

@@ -14,7 +14,6 @@ Usage: python benchmarks/train.py [--out FILE] [--steps N] [--batch-size B] [--g
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import resource
 import sys
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _output import emit  # benchmarks/ is on sys.path when a script runs
 from accelerate import Accelerator
 
 from softnav.geometry import EpisodeFrame
@@ -150,11 +150,7 @@ def main() -> None:
     }
     if args.device == "cuda":
         result["cuda_peak_allocated_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
-    text = json.dumps(result)
-    if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
-    print(text)
+    emit(result, args.out)
 
 
 if __name__ == "__main__":
