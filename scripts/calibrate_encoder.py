@@ -1,7 +1,7 @@
 """Calibrate the decision threshold of an encoder trained before calibration existed.
 
 `softnav train encoder` now calibrates at the end of training; this applies the same function
-(`train.encoder.calibrate_decision_threshold`) to the same held-out train homes of an older
+(`train.encoder.calibrate_encoder`) to the same held-out train homes of an older
 checkpoint, leaving its weights untouched, and records the result in its train_summary.json.
 
 Usage: python scripts/calibrate_encoder.py DIR   (DIR as given to `softnav train encoder --out`)
@@ -13,13 +13,12 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import load_decision_lists
-from softnav.train.encoder import SUMMARY_NAME, calibrate_decision_threshold, decision_logits, split_by_scene
+from softnav.train.encoder import SUMMARY_NAME, calibrate_encoder, split_by_scene
 
 
 def main(root: Path) -> None:
@@ -31,9 +30,7 @@ def main(root: Path) -> None:
     if sorted({r.scene_id for r in val}) != summary["val_scenes"]:
         raise SystemExit(f"{root}: the held-out homes differ from the ones the encoder was validated on")
     model = SceneEncoder.from_pretrained(encoder_dir)
-    labels = np.array([r.is_object_decision for r in val])
-    calibration = calibrate_decision_threshold(decision_logits(model, val), labels, cfg.decision_fbeta)
-    model.decision_threshold = calibration["decision_threshold"]
+    calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
     model.save_pretrained(encoder_dir)
     summary["decision_calibration"] = calibration
     (encoder_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +134,17 @@ class _Tally:
         return out
 
 
+def _batched_outputs(
+    model: SceneEncoder, records: list[DecisionRecord], batch_size: int
+) -> Iterator[tuple[list[DecisionRecord], SceneOutput]]:
+    """The model's outputs over `records`, `batch_size` decisions at a time (callers set eval/no-grad)."""
+    device = next(model.parameters()).device
+    for start in range(0, len(records), batch_size):
+        chunk = records[start : start + batch_size]
+        batch = collate([r.features for r in chunk]).to(device)
+        yield chunk, model(batch, model.text_features([r.instruction for r in chunk]))
+
+
 @torch.no_grad()
 def evaluate_encoder(
     model: SceneEncoder, records: list[DecisionRecord], vocab: list[str], batch_size: int = 32
@@ -144,11 +156,7 @@ def evaluate_encoder(
     names = (model.text_encoder.encode(vocab) if vocab else torch.zeros(0, model.cfg.text_dim)).to(device)
     tally = _Tally()
     positives = sum(r.is_object_decision for r in records) / max(len(records), 1)
-    for start in range(0, len(records), batch_size):
-        chunk = records[start : start + batch_size]
-        out = model(
-            collate([r.features for r in chunk]).to(device), model.text_features([r.instruction for r in chunk])
-        )
+    for chunk, out in _batched_outputs(model, records, batch_size):
         labels = _labels(chunk, index, out.object_mask.shape[1], device)
         has_goal = labels["goal"].any(1)
         if has_goal.any():
@@ -175,12 +183,7 @@ def evaluate_encoder(
 def decision_logits(model: SceneEncoder, records: list[DecisionRecord], batch_size: int = 32) -> np.ndarray:
     """The decision head's logit for every record (eval mode)."""
     model.eval()
-    device = next(model.parameters()).device
-    logits = []
-    for start in range(0, len(records), batch_size):
-        chunk = records[start : start + batch_size]
-        batch = collate([r.features for r in chunk]).to(device)
-        logits.append(model(batch, model.text_features([r.instruction for r in chunk])).decision_logits.cpu())
+    logits = [out.decision_logits.cpu() for _, out in _batched_outputs(model, records, batch_size)]
     return torch.cat(logits).numpy().astype(np.float64) if logits else np.zeros(0)
 
 
@@ -215,6 +218,14 @@ def calibrate_decision_threshold(logits: np.ndarray, is_object: np.ndarray, beta
         "decision_threshold": float(best), "precision": p, "recall": r, "fbeta": f, "beta": float(beta),
         "precision_at_0": p0, "recall_at_0": r0, "fbeta_at_0": f0, "n": float(len(logits)),
     }  # fmt: skip
+
+
+def calibrate_encoder(model: SceneEncoder, val: list[DecisionRecord], beta: float) -> dict[str, float]:
+    """Set `model.decision_threshold` from held-out decisions; returns the calibration figures."""
+    labels = np.array([r.is_object_decision for r in val])
+    calibration = calibrate_decision_threshold(decision_logits(model, val), labels, beta)
+    model.decision_threshold = calibration["decision_threshold"]
+    return calibration
 
 
 def _lr_factor(step: int, warmup: int, total: int) -> float:
@@ -288,9 +299,7 @@ def train_encoder(
     bar.close()
     calibration: dict[str, float] = {}
     if val:
-        labels = np.array([r.is_object_decision for r in val])
-        calibration = calibrate_decision_threshold(decision_logits(model, val), labels, cfg.decision_fbeta)
-        model.decision_threshold = calibration["decision_threshold"]
+        calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
     model.eval().cpu()
     model.save_pretrained(out_path)
     summary = {
