@@ -56,11 +56,11 @@ def _view(n_frontiers: int, n_objects: int) -> AgentView:
 
 def test_policy_follows_mtu3d_rule(text: TextEncoder) -> None:
     view = _view(4, 5)
-    goes = ThreeDPolicyAgent(_encoder(text, decision_bias=20.0))
+    goes = ThreeDPolicyAgent(_encoder(text, decision_bias=20.0), min_grounding=0.0)
     decision = goes.decide(view)
     best = int(np.argmax(goes.last_readout.grounding_probs))
     assert decision.kind == OBJECT and decision.stop_at_target and decision.entity_id == view.objects[best].object_id
-    explores = ThreeDPolicyAgent(_encoder(text, decision_bias=-20.0))
+    explores = ThreeDPolicyAgent(_encoder(text, decision_bias=-20.0), min_grounding=0.0)
     decision = explores.decide(view)
     best = int(np.argmax(explores.last_readout.frontier_logits))
     assert decision.kind == FRONTIER and not decision.stop_at_target
@@ -68,6 +68,21 @@ def test_policy_follows_mtu3d_rule(text: TextEncoder) -> None:
     np.testing.assert_allclose(decision.target, view.frontiers[best].waypoint)
     assert explores.decide(_view(0, 0)).rescue and explores.last_readout is None
     assert explores.decide(_view(0, 3)).rescue  # nothing is the goal and nothing is left to explore
+
+
+def test_policy_explores_past_a_weakly_grounded_object(text: TextEncoder) -> None:
+    view = _view(4, 5)
+    encoder = _encoder(text, decision_bias=20.0)  # the decision head says "object"
+    top = float(read_heads(encoder, view).grounding_probs.max())
+    stops = ThreeDPolicyAgent(encoder, min_grounding=top - 1e-6).decide(view)
+    assert stops.kind == OBJECT and stops.stop_at_target
+    agent = ThreeDPolicyAgent(encoder, min_grounding=min(1.0, top + 1e-6))
+    explores = agent.decide(view)
+    assert explores.kind == FRONTIER and not explores.stop_at_target
+    assert explores.entity_id == view.frontiers[int(np.argmax(agent.last_readout.frontier_logits))].frontier_id
+    for bad in (-0.1, 1.5, "high"):
+        with pytest.raises(ValueError, match="min_grounding"):
+            ThreeDPolicyAgent(encoder, min_grounding=bad)  # type: ignore[arg-type]
 
 
 def test_recogniser_obeys_its_threshold(text: TextEncoder) -> None:
@@ -109,7 +124,7 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
     run = str(tmp_path / "run")
     built = build_agent("3d-policy", None, cfg, seed=0, checkpoint=run)
     assert built.agent.name == "3d-policy" and not built.steps_itself
-    assert built.extra == {"recogniser": "encoder-heads", "checkpoint": run}
+    assert built.extra == {"recogniser": "encoder-heads", "recogniser_threshold": 0.5, "checkpoint": run}
     assert not built.agent.encoder.training and not any(p.requires_grad for p in built.agent.encoder.parameters())
     assert load_frozen_encoder(tmp_path / "run" / "encoder").cfg.embed_dim == SMALL.embed_dim
     enc_cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, recogniser="encoder"))

@@ -74,8 +74,13 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
     if name in ENCODER_AGENTS:
         from softnav.policy.agents import ThreeDPolicyAgent
 
-        extra = {"recogniser": "encoder-heads", "checkpoint": str(checkpoint)}
-        return BuiltAgent(ThreeDPolicyAgent(_frozen_encoder(str(checkpoint))), steps_itself=False, extra=extra)
+        threshold = cfg.eval.recogniser_threshold
+        extra = {"recogniser": "encoder-heads", "recogniser_threshold": threshold, "checkpoint": str(checkpoint)}
+        try:
+            agent = ThreeDPolicyAgent(_frozen_encoder(str(checkpoint)), min_grounding=threshold)
+        except ValueError as err:
+            raise AgentError(f"eval.recogniser_threshold: {err}") from None
+        return BuiltAgent(agent, steps_itself=False, extra=extra)
     if name in ("random-frontier", "nearest-frontier"):
         recogniser, extra = _recogniser(cfg, checkpoint)
         return BuiltAgent(FrontierAgent(name.split("-")[0], recogniser, seed), steps_itself=False, extra=extra)

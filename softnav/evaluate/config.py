@@ -12,7 +12,7 @@ class EvalConfig:
     episodes_per_split: int = 120  # the paper's protocol
     workers: int = 2
     recogniser: str = "ground-truth"  # frontier baselines: "ground-truth" (privileged) | "encoder" (--checkpoint)
-    recogniser_threshold: float = 0.5  # encoder recogniser: least grounding probability of a goal
+    recogniser_threshold: float = 0.5  # least grounding probability of a goal (encoder recogniser, 3d-policy)
 
 
 @dataclass

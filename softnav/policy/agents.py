@@ -85,12 +85,21 @@ def read_heads(encoder: SceneEncoder, view: AgentView) -> HeadReadout:
 
 
 class ThreeDPolicyAgent:
-    """MTU3D's navigation rule on the frozen encoder's decision, grounding and frontier heads."""
+    """MTU3D's navigation rule on the frozen encoder's decision, grounding and frontier heads.
+
+    MTU3D goes to the best-grounded object whenever the decision head says "object". Here that
+    object must also be grounded with probability at least `min_grounding` (the encoder
+    recogniser's threshold), so that a confident "object" decision about an object that is not
+    the goal explores on instead of stopping there; `min_grounding = 0` is MTU3D's rule.
+    """
 
     name = "3d-policy"
 
-    def __init__(self, encoder: SceneEncoder) -> None:
+    def __init__(self, encoder: SceneEncoder, min_grounding: float = 0.5) -> None:
+        if not isinstance(min_grounding, (int, float)) or not 0.0 <= float(min_grounding) <= 1.0:
+            raise ValueError(f"3d-policy min_grounding {min_grounding!r}: expected a probability in [0, 1]")
         self.encoder = freeze(encoder)
+        self.min_grounding = float(min_grounding)
         self.last_readout: HeadReadout | None = None
 
     def reset(self, episode: EpisodeSpec) -> None:
@@ -106,7 +115,9 @@ class ThreeDPolicyAgent:
         heads = read_heads(self.encoder, view)
         self.last_readout = heads
         if view.objects and heads.decision_logit > self.encoder.decision_threshold:
-            return object_decision(view.objects[int(np.argmax(heads.grounding_probs))], float(view.position[1]))
+            best = int(np.argmax(heads.grounding_probs))
+            if heads.grounding_probs[best] >= self.min_grounding:
+                return object_decision(view.objects[best], float(view.position[1]))
         if view.frontiers:
             return frontier_decision(int(np.argmax(heads.frontier_logits)), view)
         return rescue_decision(view)  # objects but none is the goal, and nothing left to explore

@@ -123,7 +123,7 @@ def _init(job: SFTCollectJob) -> None:
     env = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
     encoder = load_frozen_encoder(job.encoder_dir)
     if cfg.reproduce.sft_teacher == "3d-policy":
-        teacher: Any = ThreeDPolicyAgent(encoder)
+        teacher: Any = ThreeDPolicyAgent(encoder, min_grounding=cfg.eval.recogniser_threshold)
     elif cfg.reproduce.sft_teacher == "privileged":
         teacher = TeacherAgent(env, strategy="best", seed=job.seed)
     else:
