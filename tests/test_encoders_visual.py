@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from softnav.encoders.config import VisualConfig
-from softnav.encoders.visual import VisualMemory, VisualStream, preprocess_frames
+from softnav.encoders.visual import FrameMemory, VisualMemory, VisualStream, preprocess_frames
 
 
 @pytest.fixture(scope="module")
@@ -109,3 +109,22 @@ def test_local_backbone_path(tmp_path) -> None:
     assert torch.equal(VisualStream.from_pretrained(tmp_path / "stream").encode_frames(frames), tokens)
     with pytest.raises(FileNotFoundError, match="backbone_path"):
         VisualStream(VisualConfig(backbone_path=str(tmp_path / "none")))
+
+
+def test_frame_memory_encodes_only_what_it_keeps_and_matches_eager_encoding() -> None:
+    stream = VisualStream(VisualConfig(memory_frames=3))
+    frames = np.random.default_rng(0).integers(0, 256, size=(5, 64, 48, 3), dtype=np.uint8)
+    lazy = FrameMemory(stream, capacity=3)
+    assert lazy.tokens() is None
+    for frame in frames:
+        lazy.add(frame)
+    assert lazy.flush() == 3  # the two oldest frames left the memory unencoded
+    assert lazy.flush() == 0
+    eager = VisualMemory(3)
+    for frame in frames:
+        eager.push(stream.encode_frames(frame)[0])
+    torch.testing.assert_close(lazy.tokens(), eager.tokens(), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="uint8"):
+        lazy.add(frames[0].astype(np.float32))
+    lazy.reset()
+    assert lazy.tokens() is None

@@ -39,10 +39,10 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     )  # fmt: skip
     rep.run()
     stages = json.loads((rep.out / "stages.json").read_text())
-    expected = {"benchmark", "encoder", "base_lm", "sft_samples", "report"}
+    expected = {"benchmark", "encoder", "base_lm", "sft_samples", "eval", "report"}
     expected |= {f"train:{agent}" for agent, _, _ in VARIANTS}
-    expected |= {f"eval:{agent}:{split}" for agent in EVAL_AGENTS for split in SPLITS}
     assert expected <= set(stages) and all(stage["complete"] for stage in stages.values())
+    assert set(stages["eval"]["detail"]) == {f"{agent}:{split}" for agent in EVAL_AGENTS for split in SPLITS}
     for agent in EVAL_AGENTS:
         for split in SPLITS:
             lines = (rep.out / "results" / agent / f"{split}.jsonl").read_text().splitlines()
@@ -51,6 +51,7 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     for heading in ("OVON table", "Representation-gap ablation", "Significance", "Token selection", "Decisions on"):
         assert heading in report
     assert (rep.out / "umap_embeddings.png").exists() and (rep.out / "latency.png").exists()
+    assert list((rep.out / "trajectories").glob("*.png")), "SoftNav's val_unseen episode is drawn during eval"
     capsys.readouterr()
     rep.run()  # resumes: every stage is skipped
     assert capsys.readouterr().out.count("done already") == len(stages)

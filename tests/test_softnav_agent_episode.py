@@ -82,8 +82,9 @@ def test_agent_runs_a_real_episode(bench_dir: Path, interface: str, constrained:
     else:
         assert failures > 0  # a random LM writes no coordinate unless constrained: the fallback counts it
     first = agent.timings[0]
-    assert first.visual_frames == cfg.protocol.look_around_turns + 1  # the first frame and the look-around
-    assert first.visual_tokens == 15 * min(first.visual_frames, cfg.visual.memory_frames)
+    # the first frame and the look-around were seen; only the newest memory_frames of them are encoded
+    assert first.visual_frames == min(cfg.protocol.look_around_turns + 1, cfg.visual.memory_frames)
+    assert first.visual_tokens == 15 * first.visual_frames
     assert first.lm_prefill > 0 and first.lm_decode > 0 and first.encoder > 0
     assert marker in agent.last_prompt_text
     assert (first.scene_tokens > 0) == (interface == "soft")

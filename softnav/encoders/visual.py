@@ -237,3 +237,42 @@ class VisualMemory:
 
     def __len__(self) -> int:
         return len(self._frames)
+
+
+class FrameMemory:
+    """The visual memory of an agent: the last K frames, encoded only when their tokens are read.
+
+    A frame that leaves the memory before any decision reads it is never encoded, and the rest go
+    through the stream in one batch, so a decision every 30 steps costs K frames, not 30. The
+    tokens are those of encoding every frame as it arrives (the stream is frozen and per-frame).
+    """
+
+    def __init__(self, stream: VisualStream, capacity: int) -> None:
+        self.stream = stream
+        self.memory = VisualMemory(capacity)
+        self._pending: deque[np.ndarray] = deque(maxlen=capacity)
+
+    def add(self, rgb: np.ndarray) -> None:
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"frame.rgb must be an (H, W, 3) uint8 image, got {rgb.dtype} {rgb.shape}")
+        self._pending.append(rgb)
+
+    @torch.no_grad()
+    def flush(self) -> int:
+        """Encode the frames added since the last read; returns how many were encoded."""
+        count = len(self._pending)
+        if count:
+            for tokens in self.stream.encode_frames(np.stack(self._pending)):
+                self.memory.push(tokens)
+            self._pending.clear()
+        return count
+
+    def tokens(self) -> torch.Tensor | None:
+        """(T, D) tokens of the frames held, oldest first; None before the first frame."""
+        self.flush()
+        return self.memory.tokens() if len(self.memory) else None
+
+    def reset(self) -> None:
+        self.memory.reset()
+        self._pending.clear()

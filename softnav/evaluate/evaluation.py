@@ -1,13 +1,16 @@
-"""`softnav eval`: one agent over one split of the embedded benchmark, resumable and parallel.
+"""`softnav eval`: agents over splits of the embedded benchmark, resumable and parallel.
 
-Each worker process builds its environment and agent once (`_init`), then runs episodes by id
-(`_run`); the parent appends one line per finished episode (`runner.run_episodes`). Every
-episode is seeded from its own id, so lines do not depend on which process ran them.
+Each worker process builds the environment and agent of an `EvalJob` on its first episode of
+that job and keeps them (`_job_state`), then runs episodes by id (`_run`); the parent appends one
+line per finished episode (`runner.run_batches`). `evaluate_jobs` runs many jobs (agents and
+splits) through one pool; `evaluate` is one job. Every episode is seeded from its own id, so
+lines do not depend on which process ran them, nor on which other jobs shared the pool.
 """
 
 from __future__ import annotations
 
 import functools
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +20,7 @@ import numpy as np
 from softnav.config import Config, load_config
 from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
 from softnav.evaluate.results import read_results
-from softnav.evaluate.runner import RunReport, episode_seed, run_episodes, seed_everything
+from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import ensure_benchmark, load_episodes
 from softnav.sim.env import NavEnv, SceneStore
@@ -43,34 +46,47 @@ class EvalJob:
         return load_config(self.preset, list(self.overrides), seed=self.seed)
 
 
-_STATE: dict[str, Any] = {}
+_ENVS: dict[tuple[str, str], NavEnv] = {}  # per process: (data dir, sim digest) -> env with its scene cache
+_JOBS: OrderedDict[EvalJob, dict[str, Any]] = OrderedDict()  # per process: the newest jobs' agents
+_KEEP_JOBS = 2  # jobs arrive in order, so a worker rarely goes back further than the previous one
 
 
-def _init(job: EvalJob) -> None:
-    cfg = job.config()
-    if job.workers > 1:
+def _init_worker(workers: int) -> None:
+    if workers > 1:
         import torch
 
         torch.set_num_threads(1)  # two processes with two threads each oversubscribe two cores badly
-    threads = 1 if job.workers > 1 else None  # one ray-casting thread per worker process
-    env = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
-    _STATE.clear()
-    _STATE.update(
+
+
+def _job_state(job: EvalJob) -> dict[str, Any]:
+    """The config, environment, agent and episodes of `job`, built in this process on first use."""
+    if job in _JOBS:
+        _JOBS.move_to_end(job)
+        return _JOBS[job]
+    cfg = job.config()
+    env_key = (job.data_dir, cfg.digest("sim"))
+    if env_key not in _ENVS:
+        threads = 1 if job.workers > 1 else None  # one ray-casting thread per worker process
+        _ENVS[env_key] = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
+    env = _ENVS[env_key]
+    _JOBS[job] = dict(
         cfg=cfg,
         env=env,
         built=build_agent(job.agent, env, cfg, job.seed, job.checkpoint),
         episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
     )
+    while len(_JOBS) > _KEEP_JOBS:
+        _JOBS.popitem(last=False)
+    return _JOBS[job]
 
 
 def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
-    if not _STATE:
-        _init(job)
-    cfg: Config = _STATE["cfg"]
-    env: NavEnv = _STATE["env"]
-    built: BuiltAgent = _STATE["built"]
-    episode: EpisodeSpec = _STATE["episodes"][episode_id]
-    seed_everything(episode_seed(episode_id, job.seed))
+    state = _job_state(job)
+    cfg: Config = state["cfg"]
+    env: NavEnv = state["env"]
+    built: BuiltAgent = state["built"]
+    episode: EpisodeSpec = state["episodes"][episode_id]
+    seed_everything(episode_seed(episode_id, job.seed))  # again: building the job may have drawn numbers
     if built.steps_itself:
         counters, trace = run_step_agent(env, built.agent, episode)
     else:
@@ -118,6 +134,58 @@ def draw_episode(env: NavEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png
     )
 
 
+@dataclass(frozen=True)
+class PlannedEval:
+    """One job, the episode ids it runs, and the results file they go to."""
+
+    job: EvalJob
+    episode_ids: tuple[str, ...]
+    out: Path
+
+
+def plan_eval(
+    cfg: Config,
+    preset: str,
+    overrides: list[str],
+    data_dir: Path,
+    split: str,
+    agent: str,
+    episodes: int | None,
+    out: Path,
+    workers: int,
+    checkpoint: str | None = None,
+    figures_dir: Path | None = None,
+    n_figures: int = 0,
+) -> PlannedEval:
+    """Check the agent and choose the episodes; nothing runs yet (the benchmark must exist)."""
+    check_agent(agent, checkpoint, cfg)
+    ids = [e.episode_id for e in select_episodes(load_episodes(data_dir, split), episodes)]
+    job = EvalJob(
+        preset=preset,
+        overrides=tuple(overrides),
+        data_dir=str(data_dir),
+        split=split,
+        agent=agent,
+        seed=cfg.seed,
+        workers=workers,
+        checkpoint=checkpoint,
+        figures_dir=str(figures_dir) if figures_dir else None,
+        figure_ids=tuple(ids[:n_figures]),
+    )
+    return PlannedEval(job, tuple(ids), out)
+
+
+def evaluate_jobs(plans: list[PlannedEval], workers: int, progress: bool = True) -> list[RunReport]:
+    """Run (or resume) several planned evaluations through one pool; one report per plan."""
+    if len({plan.job.workers for plan in plans}) > 1:
+        raise ValueError("every planned evaluation of one pool must be planned with the same number of workers")
+    for plan in plans:
+        plan.out.parent.mkdir(parents=True, exist_ok=True)
+    batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job) for plan in plans]
+    seed = plans[0].job.seed if plans else 0
+    return run_batches(batches, _run, workers, functools.partial(_init_worker, workers), progress, seed)
+
+
 def evaluate(
     cfg: Config,
     preset: str,
@@ -133,33 +201,14 @@ def evaluate(
     n_figures: int = 0,
     progress: bool = True,
 ) -> tuple[RunReport, list[dict[str, Any]]]:
-    """Run (or resume) an evaluation; returns the report and this run's result lines."""
+    """Run (or resume) one evaluation; returns the report and this run's result lines."""
     check_agent(agent, checkpoint, cfg)
     ensure_benchmark(data_dir, cfg, progress=progress)
-    all_episodes = load_episodes(data_dir, split)
-    chosen = select_episodes(all_episodes, episodes)
-    ids = [e.episode_id for e in chosen]
-    job = EvalJob(
-        preset=preset,
-        overrides=tuple(overrides),
-        data_dir=str(data_dir),
-        split=split,
-        agent=agent,
-        seed=cfg.seed,
-        checkpoint=checkpoint,
-        figures_dir=str(figures_dir) if figures_dir else None,
-        figure_ids=tuple(ids[:n_figures]),
+    plan = plan_eval(
+        cfg, preset, overrides, data_dir, split, agent, episodes, out, workers, checkpoint, figures_dir, n_figures
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    report = run_episodes(
-        ids,
-        functools.partial(_run, job),
-        out,
-        workers=workers,
-        worker_init=functools.partial(_init, job),
-        progress=progress,
-    )
-    wanted = set(ids)
+    (report,) = evaluate_jobs([plan], workers, progress)
+    wanted = set(plan.episode_ids)
     lines = [r for r in read_results(out) if r["episode_id"] in wanted]
     return report, lines
 

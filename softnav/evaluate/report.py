@@ -166,20 +166,23 @@ def _umap_figure(rep: Reproduction) -> list[str]:
 
 
 def _trajectory_figures(rep: Reproduction) -> list[str]:
-    from softnav.config import load_config
-    from softnav.evaluate.evaluation import evaluate
+    """The SoftNav episodes drawn during the evaluation stage (no episode is run again here)."""
+    return [f"![trajectory](trajectories/{p.name})" for p in sorted((rep.out / "trajectories").glob("*.png"))]
 
-    figures = rep.out / "trajectories"
-    checkpoint = rep.checkpoint("softnav")
-    if not (checkpoint / "policy").exists():
-        return []
-    cfg = load_config(rep.preset, rep.overrides, seed=rep.cfg.seed)
-    evaluate(
-        cfg, rep.preset, rep.overrides, rep.data_dir, "val_unseen", "softnav", min(3, rep.episodes),
-        figures / "softnav-val_unseen.jsonl", workers=1, checkpoint=str(checkpoint), figures_dir=figures,
-        n_figures=3, progress=False,
-    )  # fmt: skip
-    return [f"![trajectory](trajectories/{p.name})" for p in sorted(figures.glob("*.png"))]
+
+def _time_table(stages: dict[str, Any]) -> list[str]:
+    """Seconds per stage, and the evaluation's episode time per agent (summed over workers)."""
+    out = ["| stage | seconds |", "|---|---:|", *[f"| {n} | {i['seconds']:.0f} |" for n, i in stages.items()]]
+    per_split = (stages.get("eval") or {}).get("detail") or {}
+    if per_split:
+        by_agent: dict[str, float] = {}
+        for key, info in per_split.items():
+            agent = key.split(":")[0]
+            by_agent[agent] = by_agent.get(agent, 0.0) + float(info.get("episode_seconds_now", 0.0))
+        out += ["", "Evaluation, episode seconds per agent over the three splits (both workers' time added up;"
+                " 0 where the lines came from an earlier, resumed run):", "", "| agent | episode seconds |",
+                "|---|---:|", *[f"| {a} | {s:.0f} |" for a, s in by_agent.items()]]  # fmt: skip
+    return out
 
 
 def _latency_figure(rep: Reproduction) -> list[str]:
@@ -265,9 +268,7 @@ def write_report(rep: Reproduction) -> Path:
         "",
         "## Where the time went",
         "",
-        "| stage | seconds |",
-        "|---|---:|",
-        *[f"| {name} | {info['seconds']:.0f} |" for name, info in stages.items()],
+        *_time_table(stages),
         "",
         "## Configuration, seeds and software",
         "",

@@ -7,7 +7,7 @@ Stages (each skipped when its output is complete, so a killed run resumes where 
 3. base_lm       the tiny preset's base LM on a corpus of train homes (paper preset: skipped)
 4. sft_samples   the 3d-policy teacher's decisions in its successful train episodes
 5. variants      SoftNav, Text-Hint + LoRA, Rich-Text, SoftNav + selector (K = 32, 96)
-6. eval          every agent on the three validation splits
+6. eval          every agent on the three validation splits, through one pool of workers
 7. report        tables and figures, recomputed from the per-episode result lines
 
 Output layout::
@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any
 
 from softnav.config import Config
-from softnav.evaluate.evaluation import evaluate
+from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval
+from softnav.evaluate.results import read_results
 from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
 
 # (agent, interface, selector K) of the trained variants, in the order they are trained
@@ -48,6 +49,7 @@ EVAL_AGENTS = (
     "softnav-select-32", "softnav-select-96",
 )  # fmt: skip
 SPLITS = ("val_seen", "val_seen_synonyms", "val_unseen")
+TRAJECTORY_FIGURES = 3  # SoftNav episodes on val_unseen drawn on the top-down map
 
 
 @dataclass
@@ -105,9 +107,7 @@ class Reproduction:
         self._stage("sft_samples", self.sft)
         for agent, interface, k in VARIANTS:
             self._stage(f"train:{agent}", lambda a=agent, i=interface, k=k: self.train_variant(a, i, k))
-        for agent in EVAL_AGENTS:
-            for split in SPLITS:
-                self._stage(f"eval:{agent}:{split}", lambda a=agent, s=split: self.evaluate(a, s))
+        self._stage("eval", self.evaluate)
         from softnav.evaluate.report import write_report
 
         self._stage("report", lambda: str(write_report(self)))
@@ -171,7 +171,8 @@ class Reproduction:
         result = train_sft(self.out / "sft_samples", root / "policy", sft)
         return {"steps": result.steps, "last_loss": result.last_loss, "val": result.val}
 
-    def evaluate(self, agent: str, split: str) -> dict[str, Any]:
+    def plan(self, agent: str, split: str) -> PlannedEval:
+        """One agent on one split, as the report names it; SoftNav's val_unseen run draws trajectories."""
         checkpoint = None
         if agent == "3d-policy":
             checkpoint = str(self.out / "encoder")
@@ -187,9 +188,23 @@ class Reproduction:
         from softnav.config import load_config
 
         cfg = load_config(self.preset, overrides, seed=self.cfg.seed)
-        out = self.out / "results" / agent / f"{split}.jsonl"
-        _, lines = evaluate(
-            cfg, self.preset, overrides, self.data_dir, split, agent, self.episodes, out, self.workers,
-            checkpoint=checkpoint, progress=self.progress,
+        drawn = agent == "softnav" and split == "val_unseen"
+        return plan_eval(
+            cfg, self.preset, overrides, self.data_dir, split, agent, self.episodes,
+            self.out / "results" / agent / f"{split}.jsonl", self.workers, checkpoint=checkpoint,
+            figures_dir=self.out / "trajectories" if drawn else None, n_figures=TRAJECTORY_FIGURES if drawn else 0,
         )  # fmt: skip
-        return {"episodes": len(lines), "sr": sum(r["success"] for r in lines) / max(len(lines), 1)}
+
+    def evaluate(self) -> dict[str, Any]:
+        """Every agent on every split in one pool, so workers start and load the shared parts once."""
+        plans = [self.plan(agent, split) for agent in EVAL_AGENTS for split in SPLITS]
+        reports = evaluate_jobs(plans, self.workers, self.progress)
+        detail: dict[str, Any] = {}
+        for plan, report in zip(plans, reports, strict=True):
+            lines = read_results(plan.out)
+            detail[f"{plan.job.agent}:{plan.job.split}"] = {
+                "episodes": len(lines),
+                "sr": round(sum(r["success"] for r in lines) / max(len(lines), 1), 4),
+                "episode_seconds_now": round(report.episode_seconds, 1),
+            }
+        return detail

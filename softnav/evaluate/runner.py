@@ -1,9 +1,12 @@
 """Resumable parallel episode runner.
 
-Episodes run in worker processes started with the 'spawn' context (torch and forked threads do
-not mix); each process builds its heavy state once through `worker_init`. Only the parent
-writes the results file, one whole line per finished episode, so a kill at any moment loses at
-most the episodes in flight, and a restart runs exactly those that have no line yet.
+One call runs one or more batches, each a results file and the episode ids it must hold
+(`softnav reproduce` gives all its agents and splits to one pool, so worker processes start
+and import torch once, not once per agent and split). Episodes run in worker processes
+started with the 'spawn' context (torch and forked threads do not mix); each process builds
+its heavy state once through `worker_init`. Only the parent writes the results files, one
+whole line per finished episode, so a kill at any moment loses at most the episodes in
+flight, and a restart runs exactly those that have no line yet.
 
 Each episode is seeded from its own id (`episode_seed`) just before it runs, so the content of
 a line never depends on which process ran it or in what order; only the order of lines does.
@@ -12,6 +15,7 @@ a line never depends on which process ran it or in what order; only the order of
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import multiprocessing as mp
 import os
@@ -20,8 +24,9 @@ import random
 import signal
 import sys
 import threading
+import time
 import traceback
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -34,6 +39,7 @@ from tqdm import tqdm
 from softnav.evaluate.results import append_result, completed_ids
 
 Worker = Callable[[str], dict[str, Any]]
+BatchWorker = Callable[[Hashable, str], dict[str, Any]]  # (batch key, episode id) -> record
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
@@ -43,13 +49,23 @@ class EpisodeFailedError(RuntimeError):
 
 
 @dataclass(frozen=True)
+class EpisodeBatch:
+    """The episodes one results file must hold; `key` tells the worker which run they belong to."""
+
+    out_path: Path
+    episode_ids: Sequence[str]
+    key: Hashable = None
+
+
+@dataclass(frozen=True)
 class RunReport:
-    """What one call to `run_episodes` did."""
+    """What one run did for one results file."""
 
     out_path: Path
     requested: int
     already_done: int
     ran: int
+    episode_seconds: float = 0.0  # summed over the episodes run now, in whichever process ran them
 
 
 def episode_seed(episode_id: str, base_seed: int = 0) -> int:
@@ -100,18 +116,27 @@ def _init_process(worker: Worker, worker_init: Callable[[], Any] | None, parent_
         _STATE["init_error"] = traceback.format_exc()
 
 
-def _run_one(episode_id: str) -> tuple[str, dict[str, Any] | None, str | None]:
+_Outcome = tuple[int, str, "dict[str, Any] | None", "str | None", float]  # batch, id, record, error, seconds
+
+
+def _run_one(batch: int, key: Hashable, episode_id: str) -> _Outcome:
     """Run one episode in a worker; a failure comes back as its traceback text, not an exception."""
     if "init_error" in _STATE:
-        return episode_id, None, "worker_init failed in this worker process:\n" + _STATE["init_error"]
+        return batch, episode_id, None, "worker_init failed in this worker process:\n" + _STATE["init_error"], 0.0
     seed_everything(episode_seed(episode_id, _STATE["seed"]))
+    began = time.perf_counter()
     try:
-        return episode_id, _STATE["worker"](episode_id), None
+        record = _STATE["worker"](key, episode_id)
+        return batch, episode_id, record, None, time.perf_counter() - began
     except Exception:
-        return episode_id, None, traceback.format_exc()
+        return batch, episode_id, None, traceback.format_exc(), 0.0
 
 
-def _check_inputs(episode_ids: Sequence[str], worker: Worker, workers: int) -> None:
+def _keyless(worker: Worker, key: Hashable, episode_id: str) -> dict[str, Any]:
+    return worker(episode_id)
+
+
+def _check_ids(episode_ids: Sequence[str]) -> None:
     if isinstance(episode_ids, str):
         raise TypeError("episode_ids must be a list of episode id strings, got a single string")
     bad = [eid for eid in episode_ids if not isinstance(eid, str) or not eid]
@@ -121,6 +146,14 @@ def _check_inputs(episode_ids: Sequence[str], worker: Worker, workers: int) -> N
     duplicates = sorted({eid for eid in episode_ids if eid in seen or seen.add(eid)})
     if duplicates:
         raise ValueError(f"episode_ids lists some ids more than once: {duplicates[:10]}")
+
+
+def _check_inputs(batches: Sequence[EpisodeBatch], worker: Callable[..., Any], workers: int) -> None:
+    for batch in batches:
+        _check_ids(batch.episode_ids)
+    paths = [Path(batch.out_path).resolve() for batch in batches]
+    if len(set(paths)) != len(paths):
+        raise ValueError("two batches write the same results file; give each batch its own out_path")
     if not callable(worker):
         raise TypeError(f"worker must be callable (episode_id -> record dict), got {type(worker).__name__}")
     if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
@@ -137,21 +170,26 @@ def _check_picklable(name: str, fn: Callable[..., Any] | None) -> None:
         ) from err
 
 
-def _serial(todo: list[str], worker: Worker, worker_init: Callable[[], Any] | None, seed: int) -> Iterator[tuple]:
+_Task = tuple[int, Hashable, str]  # batch index, batch key, episode id
+
+
+def _serial(
+    todo: list[_Task], worker: BatchWorker, worker_init: Callable[[], Any] | None, seed: int
+) -> Iterator[_Outcome]:
     seed_everything(episode_seed("__worker_init__", seed))
     if worker_init is not None:
         worker_init()
     _STATE.update(worker=worker, seed=seed)
     try:
-        for episode_id in todo:
-            yield _run_one(episode_id)
+        for task in todo:
+            yield _run_one(*task)
     finally:
         _STATE.clear()
 
 
-def _as_completed(pool: ProcessPoolExecutor, todo: list[str]) -> Iterator[tuple]:
+def _as_completed(pool: ProcessPoolExecutor, todo: list[_Task]) -> Iterator[_Outcome]:
     """Results as episodes finish; a worker process that dies is an error, never a hang."""
-    pending: dict[Future, str] = {pool.submit(_run_one, episode_id): episode_id for episode_id in todo}
+    pending: dict[Future, str] = {pool.submit(_run_one, *task): task[2] for task in todo}
     for future in as_completed(pending):
         try:
             yield future.result()
@@ -200,24 +238,59 @@ def run_episodes(
     `episode_seed(episode_id, seed)`; with `workers == 1` that reseeds this process's globals.
     A worker exception stops the run with `EpisodeFailedError`; finished lines are kept.
     """
-    _check_inputs(episode_ids, worker, workers)
+    if not callable(worker):
+        raise TypeError(f"worker must be callable (episode_id -> record dict), got {type(worker).__name__}")
+    batch = EpisodeBatch(Path(out_path), episode_ids)
+    _check_ids(episode_ids)  # before the list is copied, so a single string is refused as one
+    return run_batches([batch], functools.partial(_keyless, worker), workers, worker_init, progress, seed)[0]
+
+
+def run_batches(
+    batches: Sequence[EpisodeBatch],
+    worker: BatchWorker,
+    workers: int = 1,
+    worker_init: Callable[[], Any] | None = None,
+    progress: bool = True,
+    seed: int = 0,
+) -> list[RunReport]:
+    """`run_episodes` for several results files through one pool of worker processes.
+
+    `worker(batch.key, episode_id)` returns the record of an episode of that batch; a worker
+    builds what a key needs on first use and keeps it. Reports come back in batch order.
+    """
+    _check_inputs(batches, worker, workers)
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise TypeError(f"seed must be an integer, got {seed!r}")
-    out_path = Path(out_path)
-    done = completed_ids(out_path)
-    todo = [eid for eid in episode_ids if eid not in done]
-    already = len(episode_ids) - len(todo)
+    done = [completed_ids(Path(batch.out_path)) for batch in batches]
+    todo: list[_Task] = [
+        (index, batch.key, eid) for index, batch in enumerate(batches) for eid in batch.episode_ids
+        if eid not in done[index]
+    ]  # fmt: skip
+    requested = sum(len(batch.episode_ids) for batch in batches)
+    missing = [0] * len(batches)
+    for index, _, _ in todo:
+        missing[index] += 1
+    already = [len(batch.episode_ids) - missing[i] for i, batch in enumerate(batches)]
+    ran = [0] * len(batches)
+    seconds = [0.0] * len(batches)
+
+    def reports() -> list[RunReport]:
+        return [
+            RunReport(Path(batch.out_path), len(batch.episode_ids), already[i], ran[i], seconds[i])
+            for i, batch in enumerate(batches)
+        ]
+
     if not todo:
-        return RunReport(out_path, len(episode_ids), already, 0)
+        return reports()
 
     in_main_thread = threading.current_thread() is threading.main_thread()
     previous_handler = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
-    bar = tqdm(total=len(episode_ids), initial=already, disable=not progress, desc="episodes", unit="ep")
-    ran, successes = 0, 0.0
+    bar = tqdm(total=requested, initial=requested - len(todo), disable=not progress, desc="episodes", unit="ep")
+    successes = 0.0
     pool: ProcessPoolExecutor | None = None
     try:
         if workers == 1:
-            results: Iterator[tuple] = _serial(todo, worker, worker_init, seed)
+            results: Iterator[_Outcome] = _serial(todo, worker, worker_init, seed)
         else:
             _check_picklable("worker", worker)
             _check_picklable("worker_init", worker_init)
@@ -228,7 +301,7 @@ def run_episodes(
                 initargs=(worker, worker_init, os.getpid(), seed),
             )
             results = _as_completed(pool, todo)
-        for episode_id, record, error in results:
+        for index, episode_id, record, error, elapsed in results:
             if error is not None:
                 raise EpisodeFailedError(f"episode {episode_id!r} failed in its worker:\n{error}")
             if not isinstance(record, dict) or record.get("episode_id") != episode_id:
@@ -237,11 +310,12 @@ def run_episodes(
                     f"worker returned a record for {got!r} when asked for episode {episode_id!r};"
                     " it must return a dict whose episode_id is the one it was given"
                 )
-            append_result(out_path, record)
-            ran += 1
+            append_result(Path(batches[index].out_path), record)
+            ran[index] += 1
+            seconds[index] += elapsed
             successes += float(record["success"])
             bar.update(1)
-            bar.set_postfix(sr=f"{successes / ran:.2f}")
+            bar.set_postfix(sr=f"{successes / sum(ran):.2f}")
         if pool is not None:
             pool.shutdown(wait=True)
             pool = None
@@ -251,4 +325,4 @@ def run_episodes(
         bar.close()
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous_handler if previous_handler is not None else signal.SIG_DFL)
-    return RunReport(out_path, len(episode_ids), already, ran)
+    return reports()

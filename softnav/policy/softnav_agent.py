@@ -32,10 +32,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import torch
 
-from softnav.encoders.visual import VisualMemory
+from softnav.encoders.visual import FrameMemory
 from softnav.policy.agents import view_features
 from softnav.policy.components import PolicyComponents
 from softnav.policy.config import DecisionConfig, PromptConfig
@@ -53,7 +52,7 @@ class AgentSetupError(ValueError):
 
 @dataclass
 class DecisionTiming:
-    """Seconds spent per part of one decision (`visual` covers the frames observed since the last)."""
+    """Seconds spent per part of one decision (`visual`: encoding the frames kept since the last one)."""
 
     visual: float = 0.0
     visual_frames: int = 0
@@ -130,11 +129,9 @@ class SoftNavAgent:
         self.prompt_cfg: PromptConfig = dataclasses.replace(components.prompt, interface=interface)
         self.decision_cfg: DecisionConfig = cfg.decision
         self.use_visual_memory = use_visual_memory
-        self.memory = VisualMemory(cfg.visual.memory_frames)
+        self.memory = FrameMemory(components.visual, cfg.visual.memory_frames)
         self.ids = special_ids(components.tokenizer, self.prompt_cfg)
         self._clock = _Clock(components.device)
-        self._pending_visual = 0.0
-        self._pending_frames = 0
         self.timings: list[DecisionTiming] = []
         self.last_timing: DecisionTiming | None = None
         self.last_prompt_text = ""
@@ -146,27 +143,21 @@ class SoftNavAgent:
         self.memory.reset()
         self.timings = []
         self.last_timing = None
-        self._pending_visual, self._pending_frames = 0.0, 0
 
-    @torch.no_grad()
     def observe(self, frame: Frame) -> None:
-        """Encode one frame and push its tokens to the rolling visual memory."""
+        """Keep one frame for the rolling visual memory (encoded at the next decision)."""
         if not self.use_visual_memory:
             return
-        rgb = np.asarray(frame.rgb)
-        if rgb.ndim != 3 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"frame.rgb must be an (H, W, 3) uint8 image, got {rgb.dtype} {rgb.shape}")
-        start = self._clock.now()
-        self.memory.push(self.components.visual.encode_frames(rgb)[0])
-        self._pending_visual += self._clock.now() - start
-        self._pending_frames += 1
+        self.memory.add(frame.rgb)
 
     @torch.no_grad()
     def decide(self, view: AgentView) -> Decision:
         """One decision (module docstring); fills `last_timing`."""
         clock = self._clock
-        timing = DecisionTiming(visual=self._pending_visual, visual_frames=self._pending_frames)
-        self._pending_visual, self._pending_frames = 0.0, 0
+        timing = DecisionTiming()
+        start = clock.now()
+        timing.visual_frames = self.memory.flush()
+        timing.visual = clock.now() - start
         start = clock.now()
         if not view.frontiers and not view.objects:
             decision = rescue_decision(view.position)
@@ -200,7 +191,7 @@ class SoftNavAgent:
         if c.selector is not None:
             embedding = c.text_encoder.encode([instruction])[0].to(c.device)
             scene, timing.selector = self._timed(select_scene_tokens, scene, c.selector, embedding)
-        visual = self.memory.tokens() if self.use_visual_memory and len(self.memory) else None
+        visual = self.memory.tokens() if self.use_visual_memory else None
 
         start = self._clock.now()
         pose = Pose(tuple(float(v) for v in view.position), float(view.yaw))  # type: ignore[arg-type]

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from softnav.config import Config, load_config
 from softnav.encoders.scene import SceneEncoder
-from softnav.encoders.visual import VisualMemory, VisualStream
+from softnav.encoders.visual import FrameMemory, VisualStream
 from softnav.policy.agents import ThreeDPolicyAgent, load_frozen_encoder, view_features
 from softnav.policy.prompts import instruction_for
 from softnav.policy.protocol import AgentView, run_decision_agent
@@ -64,8 +64,7 @@ class RecordingPolicy:
         self.teacher = teacher
         self.encoder = encoder
         self.name = teacher.name
-        self.visual = visual
-        self.memory = VisualMemory(memory_frames)
+        self.memory = FrameMemory(visual, memory_frames)
         self.cfg = cfg
         self.episode: EpisodeSpec | None = None
         self.samples: list[SFTSample] = []
@@ -77,8 +76,7 @@ class RecordingPolicy:
         self.teacher.reset(episode)
 
     def observe(self, frame: Frame) -> None:
-        with torch.no_grad():
-            self.memory.push(self.visual.encode_frames(frame.rgb)[0])
+        self.memory.add(frame.rgb)
 
     def decide(self, view: AgentView) -> Decision:
         assert self.episode is not None
@@ -87,6 +85,7 @@ class RecordingPolicy:
             return decision
         with torch.no_grad():
             tokens, _ = self.encoder.encode_features(view_features(view, self.encoder.cfg.features), view.instruction)
+        visual = self.memory.tokens()
         match = np.flatnonzero((tokens.kinds == decision.kind) & (tokens.entity_ids == decision.entity_id))
         instruction = instruction_for(view.instruction, self.cfg.prompt)
         embeddings = tokens.embeddings
@@ -104,7 +103,7 @@ class RecordingPolicy:
                 target_position=np.asarray(decision.target, dtype=np.float64),
                 target_kind=int(decision.kind),
                 target_index=int(match[0]) if len(match) else -1,
-                visual=self.memory.tokens().detach().cpu().numpy() if len(self.memory) else None,
+                visual=None if visual is None else visual.detach().cpu().numpy(),
                 instruction_embedding=self.encoder.text_encoder.encode([instruction])[0].cpu().numpy(),
                 extra={"decision_index": int(view.decision_index)},
             )
