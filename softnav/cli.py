@@ -187,6 +187,13 @@ def reproduce(
     out: Annotated[Path, typer.Option("--out", help="Report directory (resumed if it exists).")] = Path("report"),
     episodes: Annotated[int | None, typer.Option("--episodes", help="Episodes per split and agent.")] = None,
     workers: Annotated[int | None, typer.Option("--workers", help="Processes (default: the preset's).")] = None,
+    encoder: Annotated[
+        Path | None,
+        typer.Option(
+            "--encoder",
+            help="Start from a `softnav train encoder --out` dir (copied; parts made from other inputs are redone).",
+        ),
+    ] = None,
     preset: Preset = "tiny",
     seed: Seed = 0,
     sets: Sets = None,
@@ -200,6 +207,7 @@ def reproduce(
         cfg=cfg, preset=preset, overrides=sets or [], data_dir=_data_dir(cfg, data_dir), out=out,
         episodes=episodes if episodes is not None else cfg.eval.episodes_per_split,
         workers=workers if workers is not None else cfg.eval.workers, sft_samples=cfg.reproduce.sft_samples,
+        reuse_encoder=encoder,
     )  # fmt: skip
     path = rep.run()
     typer.echo(f"report written to {path / 'README.md'}")

@@ -7,9 +7,12 @@ dataset:
   episodes_per_home: 6
   min_geodesic: 3.0
 homes: {min_rooms: 4, max_rooms: 6}  # small homes: a demo in minutes
+sim: {width: 90, height: 160, max_steps: 300}  # quarter-size sensors; small homes need fewer steps
+prompt: {max_entities: 32}  # short text serialisations: the text variants train and decide in seconds
+decision: {constrained: true}  # a 20-step base LM rarely writes a coordinate unaided; the grammar makes it
 encoder_training:
   collect_episodes: 12
-  zero_shot_episodes: 6
+  zero_shot_episodes: 2
   epochs: 4
 base_lm:
   steps: 20
@@ -22,5 +25,8 @@ visual:
   memory_frames: 4
 reproduce:
   sft_samples: 40
+  # a micro encoder (12 teacher episodes) is too weak for its 3d-policy to succeed often (4 of 36
+  # train episodes when measured), so the demo distils the privileged teacher instead
+  sft_teacher: privileged
 eval:
   episodes_per_split: 2

@@ -18,6 +18,9 @@ scene_encoder:
   embed_dim: 256
 visual:
   lm_width: 256
+  # K = 4 frames (60 tokens) instead of the paper's 16 (240): at 16 the visual memory is 2/3 of a
+  # soft prompt and sets the CPU cost of SFT and of every LM decision (docs/deviations.md)
+  memory_frames: 4
 projector:
   in_dim: 256
   out_dim: 256

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -63,6 +64,7 @@ class Reproduction:
     workers: int
     sft_samples: int
     progress: bool = True
+    reuse_encoder: Path | None = None  # a `softnav train encoder --out` directory to start the encoder stage from
 
     # -- bookkeeping -------------------------------------------------------------------------
 
@@ -117,13 +119,23 @@ class Reproduction:
         return str(ensure_benchmark(self.data_dir, self.cfg, progress=self.progress))
 
     def encoder(self) -> dict[str, Any]:
-        from softnav.evaluate.encoder_pipeline import run_encoder_pipeline
+        from softnav.evaluate.encoder_pipeline import PIPELINE_NAME, run_encoder_pipeline
+
+        target = self.out / "encoder"
+        if self.reuse_encoder is not None and not target.exists():
+            # copied, not linked: the stage may redo a part whose stamp differs, and must not write there
+            if not (self.reuse_encoder / PIPELINE_NAME).is_file():
+                raise FileNotFoundError(
+                    f"--encoder {self.reuse_encoder}: no {PIPELINE_NAME}; expected a `softnav train encoder --out` dir"
+                )
+            shutil.copytree(self.reuse_encoder, target)
 
         report = run_encoder_pipeline(
-            self.cfg, self.preset, self.overrides, self.data_dir, self.out / "encoder",
+            self.cfg, self.preset, self.overrides, self.data_dir, target,
             zero_shot_splits=("val_seen_synonyms", "val_unseen"), progress=self.progress,
         )  # fmt: skip
-        return {"val": report.val_metrics, "zero_shot": report.zero_shot}
+        reused = str(self.reuse_encoder) if self.reuse_encoder is not None else None
+        return {"val": report.val_metrics, "zero_shot": report.zero_shot, "reused": reused, "skipped": report.skipped}
 
     def base_lm(self) -> dict[str, Any]:
         if self.cfg.lm.preset != "tiny":
