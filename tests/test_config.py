@@ -8,7 +8,8 @@ def test_presets_load_and_inherit():
     assert {"micro", "tiny", "paper"} <= set(available_presets())
     micro = load_config("micro")
     tiny = load_config("tiny")
-    assert micro.sim.width == tiny.sim.width
+    assert micro.sim.hfov_deg == tiny.sim.hfov_deg and micro.lm.hidden_size == tiny.lm.hidden_size  # inherited
+    assert micro.sim.width < tiny.sim.width  # and overridden
     assert sum(micro.dataset.homes.values()) < sum(tiny.dataset.homes.values())
     assert load_config("paper").sim.width == 360
 
