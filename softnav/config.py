@@ -67,6 +67,7 @@ class Config:
         return dataclasses.replace(
             self.sft, base_lm=base_lm_dir or self.sft.base_lm, seed=self.seed, lm=self.lm, lora=self.lora,
             projector=self.projector, prompt=dataclasses.replace(self.prompt, interface=interface), selector=selector,
+            val_constrained=self.decision.constrained,
         )  # fmt: skip
 
     def base_lm_config(self) -> BaseLMConfig:

@@ -194,3 +194,11 @@ def test_sft_loss_falls_on_the_training_samples(base_lm, samples, tmp_path):
     losses = [json.loads(x)["loss"] for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert len(losses) == 60
     assert sum(losses[-6:]) / 6 < sum(losses[:3]) / 3 - 0.3
+
+
+def test_held_out_decisions_follow_the_agents_decoding(base_lm, samples, tmp_path):
+    """With `val_constrained` the held-out answers are decoded under the coordinate grammar, as the
+    agent decodes them with `decision.constrained`: every answer parses, trained or not."""
+    result = train_sft(samples, tmp_path, tiny_sft_config(base_lm, max_steps=1, val_constrained=True))
+    assert result.val["n"] > 0 and result.val["parse_rate"] == 1.0
+    assert result.val["coordinate_error_mean"] is not None

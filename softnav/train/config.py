@@ -36,6 +36,7 @@ class SFTConfig:
     keep_checkpoints: int = 2  # newest checkpoints kept on disk
     val_fraction: float = 0.1  # share of scenes held out for validation
     val_batch_size: int = 8
+    val_constrained: bool = False  # decode held-out answers under the coordinate grammar (decision.constrained)
     log_every: int = 1  # optimizer steps between metric lines
     progress: bool = True  # tqdm bar
     tensorboard: bool = True  # also log to TensorBoard when it is installed

@@ -435,10 +435,15 @@ def load_checkpoint(
 
 @torch.no_grad()
 def evaluate_policy(
-    module: PolicyModule, samples: Sequence[SFTSample], batch_size: int, max_new_tokens: int = 16
+    module: PolicyModule,
+    samples: Sequence[SFTSample],
+    batch_size: int,
+    max_new_tokens: int = 16,
+    constrained: bool = False,
 ) -> dict[str, float | None]:
     """Held-out scores: teacher-forced loss and token accuracy; greedy answers' coordinate error (metres,
-    episode frame), parse rate, and the share whose nearest entity is the teacher's target."""
+    episode frame), parse rate, and the share whose nearest entity is the teacher's target.
+    `constrained` decodes under the coordinate grammar, as the agent does with `decision.constrained`."""
     if not samples:
         return {"n": 0}
     was_training = module.training
@@ -457,7 +462,7 @@ def evaluate_policy(
         embeds = module.embeddings(batch)
         gen = generate_from_embeds(module.lm, embeds, batch.attention_mask, tokenizer=collator.tokenizer,
                                    delimiter_id=collator.ids.delimiter, pad_id=collator.ids.pad,
-                                   max_new_tokens=max_new_tokens)  # fmt: skip
+                                   max_new_tokens=max_new_tokens, constrained=constrained)  # fmt: skip
         for sample, text in zip(chunk, gen.texts, strict=True):
             try:
                 xy = np.asarray(parse_coordinate(text))
@@ -696,7 +701,11 @@ def train_sft(
     log.close()
 
     unwrapped = accelerator.unwrap_model(model)
-    metrics = evaluate_policy(unwrapped, val, cfg.val_batch_size) if evaluate and main else {"n": len(val)}
+    metrics = (
+        evaluate_policy(unwrapped, val, cfg.val_batch_size, constrained=cfg.val_constrained)
+        if evaluate and main
+        else {"n": len(val)}
+    )
     final = out / "final"
     if main:
         tmp = out / "final.tmp"
