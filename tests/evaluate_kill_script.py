@@ -74,6 +74,20 @@ def failing_init() -> None:
     raise RuntimeError("no weights at /nowhere")
 
 
+def collect_init(job: str) -> None:
+    """`teacher.collect.ordered_in_workers`'s per-process init."""
+    _STATE["initialised"] = job == "job"
+
+
+def collect_item(job: str, item: str) -> tuple[int, str]:
+    """Dies like an OOM-killed process on the item named 'die'; else the item and this pid."""
+    if item == "die":
+        os._exit(3)
+    if not _STATE["initialised"]:
+        raise RuntimeError("init did not run in this process before its first item")
+    return os.getpid(), item
+
+
 if __name__ == "__main__":
     out, n, workers = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
     report = run_episodes(episode_ids(n), dummy_worker, out, workers=workers, worker_init=dummy_init, progress=False)

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from softnav.sim.benchmark import load_episodes, load_home
 from softnav.sim.env import NavEnv, SceneStore
-from softnav.teacher.collect import choose_episodes, collect_decision_lists, collect_episode, is_collected, strategy_for
+from softnav.teacher.collect import (
+    CollectionError,
+    choose_episodes,
+    collect_decision_lists,
+    collect_episode,
+    is_collected,
+    ordered_in_workers,
+    strategy_for,
+)
 from softnav.teacher.decision_lists import load_decision_lists
 
 FEATURE_KEYS = ("object_points", "object_box", "object_ids", "frontier_feats", "frontier_crops", "frontier_ids")
@@ -84,3 +94,14 @@ def test_choices_and_strategies_reject_bad_input(micro_benchmark) -> None:
         choose_episodes(episodes, 0)
     with pytest.raises(ValueError, match="one of"):
         strategy_for(0, ("greedy",))
+
+
+def test_collection_workers_keep_order_and_a_dead_one_is_an_error_not_a_hang(monkeypatch) -> None:
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    import evaluate_kill_script as script
+
+    items = [f"i{k}" for k in range(8)]
+    out = list(ordered_in_workers(script.collect_init, script.collect_item, "job", items, 2, {}))
+    assert [item for _, item in out] == items and len({pid for pid, _ in out}) <= 2
+    with pytest.raises(CollectionError, match="worker process died"):
+        list(ordered_in_workers(script.collect_init, script.collect_item, "job", ["a", "die", "b"], 2, {}))

@@ -14,10 +14,8 @@ a line never depends on which process ran it or in what order; only the order of
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import hashlib
-import multiprocessing as mp
 import os
 import pickle
 import random
@@ -37,11 +35,10 @@ import numpy as np
 from tqdm import tqdm
 
 from softnav.evaluate.results import append_result, completed_ids
+from softnav.workers import spawn_pool, stop_pool
 
 Worker = Callable[[str], dict[str, Any]]
 BatchWorker = Callable[[Hashable, str], dict[str, Any]]  # (batch key, episode id) -> record
-
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 class EpisodeFailedError(RuntimeError):
@@ -90,22 +87,7 @@ def seed_everything(seed: int) -> None:
 _STATE: dict[str, Any] = {}
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Ask Linux to kill this worker when the parent dies, so a SIGKILLed run leaves no orphans."""
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
-        os._exit(1)
-
-
-def _init_process(worker: Worker, worker_init: Callable[[], Any] | None, parent_pid: int, seed: int) -> None:
-    _die_with_parent(parent_pid)
-    # A worker only computes; Ctrl-C goes to the parent, which terminates the pool.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _init_process(worker: Worker, worker_init: Callable[[], Any] | None, seed: int) -> None:
     _STATE.update(worker=worker, seed=seed)
     seed_everything(episode_seed("__worker_init__", seed))
     try:
@@ -200,17 +182,6 @@ def _as_completed(pool: ProcessPoolExecutor, todo: list[_Task]) -> Iterator[_Out
             ) from err
 
 
-def _stop(pool: ProcessPoolExecutor) -> None:
-    """Cancel queued episodes and end the worker processes now, not after their current episode."""
-    processes = list(getattr(pool, "_processes", {}).values())  # no public API to reach them
-    pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        if process.is_alive():
-            process.terminate()
-    for process in processes:
-        process.join(timeout=5)
-
-
 class _Terminated(SystemExit):
     """SIGTERM in the parent, raised as an exception so the pool's workers are terminated."""
 
@@ -294,12 +265,7 @@ def run_batches(
         else:
             _check_picklable("worker", worker)
             _check_picklable("worker_init", worker_init)
-            pool = ProcessPoolExecutor(
-                max_workers=min(workers, len(todo)),
-                mp_context=mp.get_context("spawn"),
-                initializer=_init_process,
-                initargs=(worker, worker_init, os.getpid(), seed),
-            )
+            pool = spawn_pool(min(workers, len(todo)), _init_process, (worker, worker_init, seed))
             results = _as_completed(pool, todo)
         for index, episode_id, record, error, elapsed in results:
             if error is not None:
@@ -321,7 +287,7 @@ def run_batches(
             pool = None
     finally:
         if pool is not None:
-            _stop(pool)
+            stop_pool(pool)
         bar.close()
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous_handler if previous_handler is not None else signal.SIG_DFL)

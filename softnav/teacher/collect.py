@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import functools
 import json
-import multiprocessing as mp
 import random
 from collections.abc import Callable, Iterator
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +39,7 @@ from softnav.sim.env import NavEnv, SceneStore
 from softnav.teacher.decision_lists import MANIFEST, DecisionListWriter, DecisionRecord
 from softnav.teacher.privileged import STRATEGIES, TeacherAgent
 from softnav.types import Decision, EpisodeSpec, Frame
+from softnav.workers import spawn_pool, stop_pool
 
 
 @dataclass(frozen=True)
@@ -188,6 +189,10 @@ def _run(job: CollectJob, item: tuple[str, str]) -> tuple[str, list[DecisionReco
     return episode_id, collect_episode(_STATE["env"], _STATE["cfg"], _STATE["episodes"][episode_id], strategy, job.seed)
 
 
+class CollectionError(RuntimeError):
+    """A collection could not go on; everything written so far is kept for a resume."""
+
+
 def ordered_in_workers(
     init: Callable[[Any], None],
     run: Callable[[Any, Any], Any],
@@ -198,7 +203,8 @@ def ordered_in_workers(
 ) -> Iterator[Any]:
     """`run(job, item)` for every item, yielded in item order: in this process (after `init(job)`,
     clearing the module's `state` at the end) or in `workers` spawned processes that each run
-    `init(job)` once. `init` and `run` must be module-level functions so they pickle."""
+    `init(job)` once and die with this one. `init` and `run` must be module-level functions so
+    they pickle. A worker that dies raises `CollectionError` instead of hanging the collection."""
     if workers == 1:
         try:
             init(job)
@@ -207,8 +213,16 @@ def ordered_in_workers(
         finally:
             state.clear()
         return
-    with mp.get_context("spawn").Pool(min(workers, len(items)), initializer=init, initargs=(job,)) as pool:
-        yield from pool.imap(functools.partial(run, job), items)
+    pool = spawn_pool(min(workers, len(items)), init, (job,))
+    try:
+        yield from pool.map(functools.partial(run, job), items)
+    except BrokenProcessPool as err:
+        raise CollectionError(
+            "a collection worker process died (killed, out of memory, or a crash in native code); what was"
+            " written is kept, rerun to resume"
+        ) from err
+    finally:  # also when the caller stops early (enough samples): queued episodes are cancelled
+        stop_pool(pool)
 
 
 def _results(job: CollectJob, todo: list[tuple[str, str]], workers: int) -> Iterator[tuple[str, list[DecisionRecord]]]:
