@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from softnav._hf import quiet_weight_loading
 from softnav.encoders.config import TextEncoderConfig
 
 
@@ -51,7 +52,8 @@ class TextEncoder:
         if not (path / "config.json").is_file():
             raise FileNotFoundError(f"text encoder model_path {str(path)!r} has no config.json; expected a MiniLM dir")
         self.tokenizer = AutoTokenizer.from_pretrained(str(path), local_files_only=True)
-        self.model = AutoModel.from_pretrained(str(path), local_files_only=True).eval()
+        with quiet_weight_loading():
+            self.model = AutoModel.from_pretrained(str(path), local_files_only=True).eval()
         self.model.requires_grad_(False)
         width = int(self.model.config.hidden_size)
         if width != self.cfg.embed_dim:

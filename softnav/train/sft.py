@@ -47,6 +47,7 @@ from tqdm import tqdm
 from transformers import AutoModelForCausalLM, PreTrainedModel, PreTrainedTokenizerBase
 
 from softnav._configbase import ConfigError, from_dict, to_dict
+from softnav._hf import quiet_weight_loading
 from softnav.geometry import CoordinateParseError, parse_coordinate
 from softnav.policy.config import SelectorConfig
 from softnav.policy.decision import generate_from_embeds
@@ -153,7 +154,10 @@ def load_base_lm(cfg: SFTConfig) -> tuple[PreTrainedModel, PreTrainedTokenizerBa
                 f"sft.base_lm {cfg.base_lm!r} holds no base LM (config.json); train one with"
                 " softnav.train.base_lm.train_base_lm and point sft.base_lm at its output"
             )
-        model = AutoModelForCausalLM.from_pretrained(str(path), local_files_only=True, dtype=torch_dtype(cfg.lm.dtype))
+        with quiet_weight_loading():  # the tiny base LM: a few MB
+            model = AutoModelForCausalLM.from_pretrained(
+                str(path), local_files_only=True, dtype=torch_dtype(cfg.lm.dtype)
+            )
         return model, load_tokenizer(path)
     if cfg.lm.preset == "qwen2_5_vl_3b":
         path = Path(cfg.lm.path or cfg.base_lm)
