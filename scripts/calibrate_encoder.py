@@ -1,8 +1,10 @@
-"""Calibrate the decision threshold of an encoder trained before calibration existed.
+"""Calibrate the decision threshold of an encoder trained before calibration existed, and record
+the category names it was trained on (`vocabulary.json`, what the naming gate needs).
 
-`softnav train encoder` now calibrates at the end of training; this applies the same function
-(`train.encoder.calibrate_encoder`) to the same held-out train homes of an older
-checkpoint, leaving its weights untouched, and records the result in its train_summary.json.
+`softnav train encoder` now does both at the end of training; this applies the same function
+(`train.encoder.calibrate_encoder`) to the same held-out train homes of an older checkpoint, and
+takes the vocabulary from the same training part of its decision lists, leaving its weights
+untouched; the calibration is recorded in its train_summary.json.
 
 Usage: python scripts/calibrate_encoder.py DIR   (DIR as given to `softnav train encoder --out`)
 """
@@ -18,7 +20,7 @@ import torch
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import load_decision_lists
-from softnav.train.encoder import SUMMARY_NAME, calibrate_encoder, split_by_scene
+from softnav.train.encoder import SUMMARY_NAME, _vocabulary, calibrate_encoder, split_by_scene
 
 
 def main(root: Path) -> None:
@@ -26,11 +28,12 @@ def main(root: Path) -> None:
     summary = json.loads((encoder_dir / SUMMARY_NAME).read_text())
     cfg = EncoderTrainConfig()
     records = load_decision_lists(root / "decisions" / "train").records
-    _, val = split_by_scene(records, cfg.val_fraction, summary["seed"])
+    train, val = split_by_scene(records, cfg.val_fraction, summary["seed"])
     if sorted({r.scene_id for r in val}) != summary["val_scenes"]:
         raise SystemExit(f"{root}: the held-out homes differ from the ones the encoder was validated on")
     model = SceneEncoder.from_pretrained(encoder_dir)
     calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
+    model.vocabulary = _vocabulary(train)
     model.save_pretrained(encoder_dir)
     summary["decision_calibration"] = calibration
     (encoder_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))

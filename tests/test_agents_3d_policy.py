@@ -16,7 +16,14 @@ from softnav.evaluate.agents import AgentError, build_agent, check_agent
 from softnav.geometry import EpisodeFrame
 from softnav.mapping.config import MappingConfig
 from softnav.mapping.occupancy import OccupancyMap
-from softnav.policy.agents import EncoderRecogniser, ThreeDPolicyAgent, load_frozen_encoder, read_heads
+from softnav.policy.agents import (
+    EncoderRecogniser,
+    StopRule,
+    ThreeDPolicyAgent,
+    load_frozen_encoder,
+    read_heads,
+    view_features,
+)
 from softnav.policy.protocol import AgentView, MapState, run_decision_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
@@ -33,8 +40,13 @@ def text() -> TextEncoder:
     return TextEncoder()
 
 
+MTU3D_RULE = StopRule(min_grounding=0.0, min_naming=0.0)
+CATEGORIES = ["chair", "table", "sink", "bed", "lamp", "sofa"]
+
+
 def _encoder(text: TextEncoder, decision_bias: float | None = None) -> SceneEncoder:
     model = SceneEncoder(SMALL, text)
+    model.vocabulary = list(CATEGORIES)
     if decision_bias is not None:  # force the decision head's verdict
         with torch.no_grad():
             model.decision_head[2].bias.fill_(decision_bias)
@@ -56,11 +68,11 @@ def _view(n_frontiers: int, n_objects: int) -> AgentView:
 
 def test_policy_follows_mtu3d_rule(text: TextEncoder) -> None:
     view = _view(4, 5)
-    goes = ThreeDPolicyAgent(_encoder(text, decision_bias=20.0), min_grounding=0.0)
+    goes = ThreeDPolicyAgent(_encoder(text, decision_bias=20.0), MTU3D_RULE)
     decision = goes.decide(view)
     best = int(np.argmax(goes.last_readout.grounding_probs))
     assert decision.kind == OBJECT and decision.stop_at_target and decision.entity_id == view.objects[best].object_id
-    explores = ThreeDPolicyAgent(_encoder(text, decision_bias=-20.0), min_grounding=0.0)
+    explores = ThreeDPolicyAgent(_encoder(text, decision_bias=-20.0), MTU3D_RULE)
     decision = explores.decide(view)
     best = int(np.argmax(explores.last_readout.frontier_logits))
     assert decision.kind == FRONTIER and not decision.stop_at_target
@@ -70,34 +82,53 @@ def test_policy_follows_mtu3d_rule(text: TextEncoder) -> None:
     assert explores.decide(_view(0, 3)).rescue  # nothing is the goal and nothing is left to explore
 
 
-def test_policy_explores_past_a_weakly_grounded_object(text: TextEncoder) -> None:
+def test_policy_explores_past_an_object_the_stop_rule_rejects(text: TextEncoder) -> None:
     view = _view(4, 5)
     encoder = _encoder(text, decision_bias=20.0)  # the decision head says "object"
-    top = float(read_heads(encoder, view).grounding_probs.max())
-    stops = ThreeDPolicyAgent(encoder, min_grounding=top - 1e-6).decide(view)
-    assert stops.kind == OBJECT and stops.stop_at_target
-    agent = ThreeDPolicyAgent(encoder, min_grounding=min(1.0, top + 1e-6))
-    explores = agent.decide(view)
-    assert explores.kind == FRONTIER and not explores.stop_at_target
-    assert explores.entity_id == view.frontiers[int(np.argmax(agent.last_readout.frontier_logits))].frontier_id
-    for bad in (-0.1, 1.5, "high"):
-        with pytest.raises(ValueError, match="min_grounding"):
-            ThreeDPolicyAgent(encoder, min_grounding=bad)  # type: ignore[arg-type]
+    heads = read_heads(encoder, view, naming=True)
+    best = int(np.argmax(heads.grounding_probs))
+    top, named = float(heads.grounding_probs[best]), float(heads.naming_probs[best])
+    assert 0.0 < named < 1.0 and heads.naming_probs.shape == heads.grounding_probs.shape
+    stops = ThreeDPolicyAgent(encoder, StopRule(top - 1e-6, named - 1e-6)).decide(view)
+    assert stops.kind == OBJECT and stops.stop_at_target and stops.entity_id == view.objects[best].object_id
+    for rule in (StopRule(min(1.0, top + 1e-6), 0.0), StopRule(0.0, min(1.0, named + 1e-6))):
+        agent = ThreeDPolicyAgent(encoder, rule)
+        explores = agent.decide(view)
+        assert explores.kind == FRONTIER and not explores.stop_at_target
+        assert explores.entity_id == view.frontiers[int(np.argmax(agent.last_readout.frontier_logits))].frontier_id
+    for bad in ({"min_grounding": -0.1}, {"min_naming": 1.5}, {"min_grounding": "high"}):
+        with pytest.raises(ValueError, match="expected a probability"):
+            StopRule(**bad)  # type: ignore[arg-type]
 
 
-def test_recogniser_obeys_its_threshold(text: TextEncoder) -> None:
+def test_naming_ranks_a_new_name_against_every_training_name(text: TextEncoder) -> None:
+    view = _view(2, 4)
+    encoder = _encoder(text)
+    _, out = encoder.encode_features(view_features(view, encoder.cfg.features), "chair")
+    logits = encoder.open_vocab_logits(out, text.encode(CATEGORIES))
+    torch.testing.assert_close(encoder.naming_probs(out, "chair"), torch.softmax(logits, -1)[..., 0])
+    logits = encoder.open_vocab_logits(out, text.encode([*CATEGORIES, "armchair"]))
+    torch.testing.assert_close(encoder.naming_probs(out, "armchair"), torch.softmax(logits, -1)[..., -1])
+    encoder.vocabulary = []
+    with pytest.raises(ValueError, match="no training vocabulary"):
+        encoder.naming_probs(out, "chair")
+    with pytest.raises(ValueError, match=r"vocabulary\.json"):
+        ThreeDPolicyAgent(encoder)  # the default rule names objects: an encoder without names is refused
+
+
+def test_recogniser_follows_the_same_stop_rule(text: TextEncoder) -> None:
     view = _view(3, 6)
     encoder = _encoder(text, decision_bias=20.0)
     top = float(read_heads(encoder, view).grounding_probs.max())
-    found = EncoderRecogniser(encoder, threshold=top - 1e-6).find_goal(view)
+    found = EncoderRecogniser(encoder, StopRule(top - 1e-6, 0.0)).find_goal(view)
     assert found is not None and found is view.objects[int(np.argmax(read_heads(encoder, view).grounding_probs))]
-    assert EncoderRecogniser(encoder, threshold=min(1.0, top + 1e-6)).find_goal(view) is None
-    # the decision head must agree as well: "frontier" means no goal, whatever the threshold
-    assert EncoderRecogniser(_encoder(text, decision_bias=-20.0), threshold=0.0).find_goal(view) is None
-    assert EncoderRecogniser(encoder, threshold=0.0).find_goal(_view(2, 0)) is None
-    for bad in (-0.1, 1.5, "high"):
-        with pytest.raises(ValueError, match="threshold"):
-            EncoderRecogniser(encoder, threshold=bad)  # type: ignore[arg-type]
+    assert EncoderRecogniser(encoder, StopRule(min(1.0, top + 1e-6), 0.0)).find_goal(view) is None
+    heads = read_heads(encoder, view, naming=True)
+    named = float(heads.naming_probs[int(np.argmax(heads.grounding_probs))])
+    assert EncoderRecogniser(encoder, StopRule(0.0, min(1.0, named + 1e-6))).find_goal(view) is None
+    # the decision head must agree as well: "frontier" means no goal, whatever the thresholds
+    assert EncoderRecogniser(_encoder(text, decision_bias=-20.0), MTU3D_RULE).find_goal(view) is None
+    assert EncoderRecogniser(encoder, MTU3D_RULE).find_goal(_view(2, 0)) is None
 
 
 def test_policy_runs_an_episode_encoding_once_per_decision(micro_benchmark, text: TextEncoder) -> None:
@@ -106,7 +137,7 @@ def test_policy_runs_an_episode_encoding_once_per_decision(micro_benchmark, text
     calls = []
     original = encoder.encode_features
     encoder.encode_features = lambda *a, **k: calls.append(1) or original(*a, **k)  # type: ignore[method-assign]
-    agent = ThreeDPolicyAgent(encoder)
+    agent = ThreeDPolicyAgent(encoder, MTU3D_RULE)
     assert not any(p.requires_grad for p in encoder.parameters()) and not encoder.training
     env = NavEnv(cfg.sim, SceneStore(data_dir / "homes", cfg.sim))
     episode = load_episodes(data_dir, "val_seen")[0]
@@ -122,9 +153,15 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
     cfg, _ = micro_benchmark
     SceneEncoder(SMALL, text).save_pretrained(tmp_path / "run" / "encoder")
     run = str(tmp_path / "run")
+    with pytest.raises(AgentError, match="naming_threshold=0"):  # saved without a vocabulary
+        build_agent("3d-policy", None, cfg, seed=0, checkpoint=run)
+    named = _encoder(text)
+    named.save_pretrained(tmp_path / "run" / "encoder")
+    assert load_frozen_encoder(run).vocabulary == sorted(CATEGORIES)
     built = build_agent("3d-policy", None, cfg, seed=0, checkpoint=run)
     assert built.agent.name == "3d-policy" and not built.steps_itself
-    assert built.extra == {"recogniser": "encoder-heads", "recogniser_threshold": 0.5, "checkpoint": run}
+    expected = {"recogniser_threshold": 0.5, "naming_threshold": 0.5, "checkpoint": run}
+    assert built.extra == {"recogniser": "encoder-heads", **expected}
     assert not built.agent.encoder.training and not any(p.requires_grad for p in built.agent.encoder.parameters())
     assert load_frozen_encoder(tmp_path / "run" / "encoder").cfg.embed_dim == SMALL.embed_dim
     enc_cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, recogniser="encoder"))

@@ -53,6 +53,7 @@ from softnav.types import FRONTIER, OBJECT, Frontier, Pose, SceneObject, SceneTo
 CONFIG_NAME = "scene_encoder_config.json"
 WEIGHTS_NAME = "scene_encoder.safetensors"
 CALIBRATION_NAME = "decision_calibration.json"  # written by training; absent: threshold 0
+VOCABULARY_NAME = "vocabulary.json"  # the category names trained on; absent: no naming probabilities
 _NEG = -1e4  # finite "minus infinity" for masked logits (keeps softmax and max NaN-free)
 
 
@@ -187,6 +188,9 @@ class SceneEncoder(nn.Module):
         self._text_encoder = text_encoder
         # decision logits above this mean "go to an object"; calibrated on held-out train homes
         self.decision_threshold = 0.0
+        # the category names the open-vocabulary head was trained against (set by training)
+        self.vocabulary: list[str] = []
+        self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -241,6 +245,24 @@ class SceneEncoder(nn.Module):
         names = F.normalize(name_embeddings, dim=-1)
         return self.logit_scale.exp().clamp(max=100.0) * output.object_text @ names.T
 
+    @torch.no_grad()
+    def naming_probs(self, output: SceneOutput, name: str) -> torch.Tensor:
+        """(B, No) probability that each object is a `name`, by the open-vocabulary head's softmax over
+        the training vocabulary plus `name`: a new name must win against every name it was trained on."""
+        if not self.vocabulary:
+            raise ValueError("this encoder has no training vocabulary (vocabulary.json): it cannot name objects")
+        key = tuple(self.vocabulary)
+        if self._vocabulary_embeddings is None or self._vocabulary_embeddings[0] != key:
+            self._vocabulary_embeddings = (key, self.text_encoder.encode(list(key)))
+        names = list(key)
+        embeddings = self._vocabulary_embeddings[1]
+        if name not in names:
+            names.append(name)
+            embeddings = torch.cat([embeddings, self.text_encoder.encode([name])])
+        device = output.object_text.device
+        probs = torch.softmax(self.open_vocab_logits(output, embeddings.to(device)), dim=-1)
+        return probs[..., names.index(name)]
+
     def text_features(self, instructions: list[str]) -> TextFeatures:
         device = next(self.parameters()).device
         return self.text_encoder.encode_features(instructions).to(device)
@@ -283,6 +305,8 @@ class SceneEncoder(nn.Module):
         (out / CONFIG_NAME).write_text(json.dumps(to_dict(self.cfg), indent=2))
         save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(out / WEIGHTS_NAME))
         (out / CALIBRATION_NAME).write_text(json.dumps({"decision_threshold": self.decision_threshold}, indent=2))
+        if self.vocabulary:
+            (out / VOCABULARY_NAME).write_text(json.dumps(sorted(self.vocabulary), indent=0))
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, text_encoder: TextEncoder | None = None) -> SceneEncoder:
@@ -300,4 +324,9 @@ class SceneEncoder(nn.Module):
             if not isinstance(threshold, (int, float)) or not math.isfinite(threshold):
                 raise ValueError(f"{path / CALIBRATION_NAME}: decision_threshold {threshold!r} is not a finite number")
             model.decision_threshold = float(threshold)
+        if (path / VOCABULARY_NAME).is_file():
+            names = json.loads((path / VOCABULARY_NAME).read_text())
+            if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+                raise ValueError(f"{path / VOCABULARY_NAME}: expected a JSON list of category names")
+            model.vocabulary = names
         return model.eval()

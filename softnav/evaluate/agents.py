@@ -74,13 +74,14 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
     if name in ENCODER_AGENTS:
         from softnav.policy.agents import ThreeDPolicyAgent
 
-        threshold = cfg.eval.recogniser_threshold
-        extra = {"recogniser": "encoder-heads", "recogniser_threshold": threshold, "checkpoint": str(checkpoint)}
+        rule, extra = _stop_rule(cfg)
         try:
-            agent = ThreeDPolicyAgent(_frozen_encoder(str(checkpoint)), min_grounding=threshold)
+            agent = ThreeDPolicyAgent(_frozen_encoder(str(checkpoint)), rule)
         except ValueError as err:
-            raise AgentError(f"eval.recogniser_threshold: {err}") from None
-        return BuiltAgent(agent, steps_itself=False, extra=extra)
+            raise AgentError(f"--checkpoint {checkpoint}: {err}") from None
+        return BuiltAgent(
+            agent, steps_itself=False, extra={"recogniser": "encoder-heads", **extra, "checkpoint": str(checkpoint)}
+        )
     if name in ("random-frontier", "nearest-frontier"):
         recogniser, extra = _recogniser(cfg, checkpoint)
         return BuiltAgent(FrontierAgent(name.split("-")[0], recogniser, seed), steps_itself=False, extra=extra)
@@ -112,9 +113,21 @@ def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any
         raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
     from softnav.policy.agents import EncoderRecogniser
 
-    threshold = cfg.eval.recogniser_threshold
+    rule, extra = _stop_rule(cfg)
     try:
-        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint), threshold)
+        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint), rule)
     except ValueError as err:
-        raise AgentError(f"eval.recogniser_threshold: {err}") from None
-    return recogniser, {"recogniser": kind, "recogniser_threshold": threshold, "checkpoint": checkpoint}
+        raise AgentError(f"--checkpoint {checkpoint}: {err}") from None
+    return recogniser, {"recogniser": kind, **extra, "checkpoint": checkpoint}
+
+
+def _stop_rule(cfg: Config) -> tuple[Any, dict[str, Any]]:
+    """The encoder agents' shared `StopRule` from `eval.recogniser_threshold` and `eval.naming_threshold`."""
+    from softnav.policy.agents import StopRule
+
+    grounding, naming = cfg.eval.recogniser_threshold, cfg.eval.naming_threshold
+    try:
+        rule = StopRule(min_grounding=grounding, min_naming=naming)
+    except ValueError as err:
+        raise AgentError(f"eval.recogniser_threshold / eval.naming_threshold: {err}") from None
+    return rule, {"recogniser_threshold": grounding, "naming_threshold": naming}

@@ -6,8 +6,11 @@ stage-2 heads and never read privileged state:
 * `ThreeDPolicyAgent` is MTU3D's rule: the decision head says "object" → go to the object with
   the highest grounding logit and stop there; otherwise the frontier with the highest
   frontier-choice logit; nothing to choose → the protocol's rescue.
-* `EncoderRecogniser` lets the frontier baselines recognise goals with the same encoder: the
-  decision head says "object" and the best grounding probability reaches a threshold.
+* `EncoderRecogniser` lets the frontier baselines recognise goals with the same encoder.
+
+Both ask one `StopRule` whether the best-grounded object is the goal: the decision head says
+"object", its grounding probability reaches a threshold, and (by default) the open-vocabulary
+head names it the instruction's category.
 
 `view_features` is the one place a view becomes encoder features, so the decision lists the
 teacher writes and what these agents see at test time are the same arrays.
@@ -69,37 +72,84 @@ class HeadReadout:
     decision_logit: float  # > encoder.decision_threshold: "go to an object"
     frontier_logits: np.ndarray  # (Nf,)
     grounding_probs: np.ndarray  # (No,) sigmoid of the grounding logits
+    naming_probs: np.ndarray | None = None  # (No,) P(object is the instruction's name), open-vocabulary head
 
 
-def read_heads(encoder: SceneEncoder, view: AgentView) -> HeadReadout:
-    """One forward pass of the frozen encoder over the view (no gradients)."""
+def read_heads(encoder: SceneEncoder, view: AgentView, naming: bool = False) -> HeadReadout:
+    """One forward pass of the frozen encoder over the view (no gradients); `naming` adds the
+    open-vocabulary head's probability that each object is what the instruction names."""
     feats = view_features(view, encoder.cfg.features)
     with torch.no_grad():
         _, out = encoder.encode_features(feats, view.instruction)
     nf, no = feats.n_frontiers, feats.n_objects
+    names = encoder.naming_probs(out, view.instruction)[0, :no].cpu().numpy().astype(np.float64) if naming else None
     return HeadReadout(
         decision_logit=float(out.decision_logits[0]),
         frontier_logits=out.frontier_logits[0, :nf].cpu().numpy().astype(np.float64),
         grounding_probs=torch.sigmoid(out.grounding_logits[0, :no]).cpu().numpy().astype(np.float64),
+        naming_probs=names,
     )
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """When the encoder's verdict on a view is "the goal is this object" (shared by the 3d-policy and
+    the encoder recogniser, so the two differ only in how they explore).
+
+    The decision head must say "object" (logit above the encoder's calibrated threshold), the best
+    grounded object must be grounded at least `min_grounding`, and, with `min_naming` > 0, the
+    open-vocabulary head must name it the instruction's category with at least that probability
+    against every training name: a second, independent head, trained on every object seen rather
+    than on the few decisions with the goal in view, vetoes most confident false stops.
+    """
+
+    min_grounding: float = 0.5
+    min_naming: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("min_grounding", "min_naming"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
+                raise ValueError(f"stop rule {name} {value!r}: expected a probability in [0, 1]")
+
+    def check(self, encoder: SceneEncoder) -> None:
+        if self.min_naming > 0 and not encoder.vocabulary:
+            raise ValueError(
+                "the naming gate (eval.naming_threshold > 0) needs the encoder's training vocabulary"
+                " (vocabulary.json, written by `softnav train encoder`; scripts/calibrate_encoder.py adds it to"
+                " an older checkpoint); or set eval.naming_threshold=0"
+            )
+
+    def read(self, encoder: SceneEncoder, view: AgentView) -> HeadReadout:
+        return read_heads(encoder, view, naming=self.min_naming > 0)
+
+    def goal_index(self, encoder: SceneEncoder, heads: HeadReadout) -> int | None:
+        """The index of the object that is the goal, or None."""
+        if not len(heads.grounding_probs) or heads.decision_logit <= encoder.decision_threshold:
+            return None
+        best = int(np.argmax(heads.grounding_probs))
+        if heads.grounding_probs[best] < self.min_grounding:
+            return None
+        if heads.naming_probs is not None and heads.naming_probs[best] < self.min_naming:
+            return None
+        return best
 
 
 class ThreeDPolicyAgent:
     """MTU3D's navigation rule on the frozen encoder's decision, grounding and frontier heads.
 
-    MTU3D goes to the best-grounded object whenever the decision head says "object". Here that
-    object must also be grounded with probability at least `min_grounding` (the encoder
-    recogniser's threshold), so that a confident "object" decision about an object that is not
-    the goal explores on instead of stopping there; `min_grounding = 0` is MTU3D's rule.
+    MTU3D goes to the best-grounded object whenever the decision head says "object". Here the
+    `StopRule` decides whether that object is the goal (by default: also grounded at least 0.5,
+    the encoder recogniser's rule), so that a confident "object" decision about an object that is
+    not the goal explores on instead of stopping there; `StopRule(0, 0)` is MTU3D's rule.
     """
 
     name = "3d-policy"
 
-    def __init__(self, encoder: SceneEncoder, min_grounding: float = 0.5) -> None:
-        if not isinstance(min_grounding, (int, float)) or not 0.0 <= float(min_grounding) <= 1.0:
-            raise ValueError(f"3d-policy min_grounding {min_grounding!r}: expected a probability in [0, 1]")
+    def __init__(self, encoder: SceneEncoder, stop_rule: StopRule | None = None) -> None:
+        self.stop_rule = stop_rule or StopRule()
+        self.stop_rule.check(encoder)
         self.encoder = freeze(encoder)
-        self.min_grounding = float(min_grounding)
         self.last_readout: HeadReadout | None = None
 
     def reset(self, episode: EpisodeSpec) -> None:
@@ -112,26 +162,23 @@ class ThreeDPolicyAgent:
         if not view.frontiers and not view.objects:
             self.last_readout = None
             return rescue_decision(view)
-        heads = read_heads(self.encoder, view)
+        heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
-        if view.objects and heads.decision_logit > self.encoder.decision_threshold:
-            best = int(np.argmax(heads.grounding_probs))
-            if heads.grounding_probs[best] >= self.min_grounding:
-                return object_decision(view.objects[best], float(view.position[1]))
+        goal = self.stop_rule.goal_index(self.encoder, heads) if view.objects else None
+        if goal is not None:
+            return object_decision(view.objects[goal], float(view.position[1]))
         if view.frontiers:
             return frontier_decision(int(np.argmax(heads.frontier_logits)), view)
         return rescue_decision(view)  # objects but none is the goal, and nothing left to explore
 
 
 class EncoderRecogniser:
-    """The goal is the best-grounded object when the decision head says "object" and its
-    grounding probability is at least `threshold`."""
+    """The goal is the object the `StopRule` accepts (frontier baselines with learned recognition)."""
 
-    def __init__(self, encoder: SceneEncoder, threshold: float = 0.5) -> None:
-        if not isinstance(threshold, (int, float)) or not 0.0 <= float(threshold) <= 1.0:
-            raise ValueError(f"recogniser threshold {threshold!r}: expected a probability in [0, 1]")
+    def __init__(self, encoder: SceneEncoder, stop_rule: StopRule | None = None) -> None:
+        self.stop_rule = stop_rule or StopRule()
+        self.stop_rule.check(encoder)
         self.encoder = freeze(encoder)
-        self.threshold = float(threshold)
         self.last_readout: HeadReadout | None = None
 
     def reset(self, episode: EpisodeSpec) -> None:
@@ -141,9 +188,7 @@ class EncoderRecogniser:
         if not view.objects:
             self.last_readout = None
             return None
-        heads = read_heads(self.encoder, view)
+        heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
-        best = int(np.argmax(heads.grounding_probs))
-        if heads.decision_logit > self.encoder.decision_threshold and heads.grounding_probs[best] >= self.threshold:
-            return view.objects[best]
-        return None
+        goal = self.stop_rule.goal_index(self.encoder, heads)
+        return None if goal is None else view.objects[goal]

@@ -301,6 +301,7 @@ def train_encoder(
     if val:
         calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
     model.eval().cpu()
+    model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
     model.save_pretrained(out_path)
     summary = {
         "seed": seed, "train_vocab": train_vocab, "eval_vocab": eval_vocab, "final_val": metrics,
