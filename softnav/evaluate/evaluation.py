@@ -202,7 +202,7 @@ def evaluate(
     progress: bool = True,
 ) -> tuple[RunReport, list[dict[str, Any]]]:
     """Run (or resume) one evaluation; returns the report and this run's result lines."""
-    check_agent(agent, checkpoint, cfg)
+    check_agent(agent, checkpoint, cfg)  # before generating a benchmark: a bad agent fails at once
     ensure_benchmark(data_dir, cfg, progress=progress)
     plan = plan_eval(
         cfg, preset, overrides, data_dir, split, agent, episodes, out, workers, checkpoint, figures_dir, n_figures

@@ -213,7 +213,8 @@ class Reproduction:
         reports = evaluate_jobs(plans, self.workers, self.progress)
         detail: dict[str, Any] = {}
         for plan, report in zip(plans, reports, strict=True):
-            lines = read_results(plan.out)
+            wanted = set(plan.episode_ids)
+            lines = [r for r in read_results(plan.out) if r["episode_id"] in wanted]
             detail[f"{plan.job.agent}:{plan.job.split}"] = {
                 "episodes": len(lines),
                 "sr": round(sum(r["success"] for r in lines) / max(len(lines), 1), 4),
