@@ -113,7 +113,7 @@ def test_naming_ranks_a_new_name_against_every_training_name(text: TextEncoder) 
     with pytest.raises(ValueError, match="no training vocabulary"):
         encoder.naming_probs(out, "chair")
     with pytest.raises(ValueError, match=r"vocabulary\.json"):
-        ThreeDPolicyAgent(encoder)  # the default rule names objects: an encoder without names is refused
+        ThreeDPolicyAgent(encoder, StopRule(min_naming=0.5))  # naming needs the names it was trained on
 
 
 def test_recogniser_follows_the_same_stop_rule(text: TextEncoder) -> None:
@@ -153,15 +153,16 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
     cfg, _ = micro_benchmark
     SceneEncoder(SMALL, text).save_pretrained(tmp_path / "run" / "encoder")
     run = str(tmp_path / "run")
-    with pytest.raises(AgentError, match="naming_threshold=0"):  # saved without a vocabulary
-        build_agent("3d-policy", None, cfg, seed=0, checkpoint=run)
-    named = _encoder(text)
-    named.save_pretrained(tmp_path / "run" / "encoder")
-    assert load_frozen_encoder(run).vocabulary == sorted(CATEGORIES)
     built = build_agent("3d-policy", None, cfg, seed=0, checkpoint=run)
     assert built.agent.name == "3d-policy" and not built.steps_itself
-    expected = {"recogniser_threshold": 0.5, "naming_threshold": 0.5, "checkpoint": run}
+    expected = {"recogniser_threshold": 0.5, "naming_threshold": 0.0, "checkpoint": run}
     assert built.extra == {"recogniser": "encoder-heads", **expected}
+    naming = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, naming_threshold=0.5))
+    with pytest.raises(AgentError, match="naming_threshold=0"):  # saved without a vocabulary
+        build_agent("3d-policy", None, naming, seed=0, checkpoint=run)
+    _encoder(text).save_pretrained(tmp_path / "run" / "encoder")
+    assert load_frozen_encoder(run).vocabulary == sorted(CATEGORIES)
+    assert build_agent("3d-policy", None, naming, seed=0, checkpoint=run).agent.stop_rule.min_naming == 0.5
     assert not built.agent.encoder.training and not any(p.requires_grad for p in built.agent.encoder.parameters())
     assert load_frozen_encoder(tmp_path / "run" / "encoder").cfg.embed_dim == SMALL.embed_dim
     enc_cfg = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, recogniser="encoder"))

@@ -14,8 +14,8 @@ class EvalConfig:
     recogniser: str = "ground-truth"  # frontier baselines: "ground-truth" (privileged) | "encoder" (--checkpoint)
     recogniser_threshold: float = 0.5  # least grounding probability of a goal (encoder recogniser, 3d-policy)
     # least open-vocabulary probability that the goal is the instruction's name, against every training
-    # name (encoder recogniser, 3d-policy); 0 = no naming gate. Chosen on held-out train homes (docs/deviations.md)
-    naming_threshold: float = 0.5
+    # name (encoder recogniser, 3d-policy); 0 = no naming gate: chosen on held-out train homes (docs/deviations.md §5)
+    naming_threshold: float = 0.0
 
 
 @dataclass

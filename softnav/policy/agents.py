@@ -9,7 +9,7 @@ stage-2 heads and never read privileged state:
 * `EncoderRecogniser` lets the frontier baselines recognise goals with the same encoder.
 
 Both ask one `StopRule` whether the best-grounded object is the goal: the decision head says
-"object", its grounding probability reaches a threshold, and (by default) the open-vocabulary
+"object", its grounding probability reaches a threshold, and (optionally) the open-vocabulary
 head names it the instruction's category.
 
 `view_features` is the one place a view becomes encoder features, so the decision lists the
@@ -100,11 +100,12 @@ class StopRule:
     grounded object must be grounded at least `min_grounding`, and, with `min_naming` > 0, the
     open-vocabulary head must name it the instruction's category with at least that probability
     against every training name: a second, independent head, trained on every object seen rather
-    than on the few decisions with the goal in view, vetoes most confident false stops.
+    than on the few decisions with the goal in view, that vetoes most false stops but also many
+    right ones (off by default: docs/deviations.md §5 says how that was chosen).
     """
 
     min_grounding: float = 0.5
-    min_naming: float = 0.5
+    min_naming: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("min_grounding", "min_naming"):
