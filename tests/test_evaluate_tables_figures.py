@@ -53,6 +53,10 @@ def test_summary_keeps_recognisers_apart_and_refuses_duplicate_episodes() -> Non
     with pytest.raises(ValueError, match="'e1' appears twice for agent 'nearest-frontier' on split 'val_seen'"):
         summarize([gt, gt])
     assert summarize([gt, gt], by=("split",))[0].episodes == 2  # pooling on purpose is allowed
+    rule = {"recogniser": "encoder-heads", "recogniser_threshold": 0.5, "naming_threshold": 0.0}
+    default = {**rec("e1", "3d-policy", "val_seen", 1.0, 0.5, 0.5), "extra": rule}
+    named = {**rec("e1", "3d-policy", "val_seen", 0.0, 0.0, 0.1), "extra": {**rule, "naming_threshold": 0.5}}
+    assert [r.agent for r in summarize([default, named])] == ["3d-policy", "3d-policy [naming_threshold=0.5]"]
 
 
 def test_summary_table_markdown_and_text() -> None:

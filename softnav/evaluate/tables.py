@@ -40,17 +40,25 @@ def _split_rank(split: str) -> tuple[int, str]:
     return (SPLIT_ORDER.index(split), "") if split in SPLIT_ORDER else (len(SPLIT_ORDER), split)
 
 
+_STOP_RULE_DEFAULTS = {"recogniser_threshold": 0.5, "naming_threshold": 0.0}  # EvalConfig's
+
+
 def agent_label(record: Mapping[str, Any]) -> str:
-    """The agent's name, plus its recogniser when that is not the default ground truth.
+    """The agent's name, plus its recogniser when that is not the default ground truth, plus any
+    stop-rule threshold that is not the default.
 
     A frontier baseline run with the encoder's recognition is a different agent from the same
-    baseline with ground truth, and must not be pooled with it into one row.
+    baseline with ground truth, and a 3d-policy with another stop rule is another agent: neither
+    may be pooled into one row with the default.
     """
     extra = record.get("extra") or {}
-    recogniser = extra.get("recogniser") if isinstance(extra, Mapping) else None
+    extra = extra if isinstance(extra, Mapping) else {}
+    label = str(record["agent"])
+    recogniser = extra.get("recogniser")
     if recogniser and recogniser not in _OWN_RECOGNISERS:
-        return f"{record['agent']} ({recogniser} recogniser)"
-    return str(record["agent"])
+        label += f" ({recogniser} recogniser)"
+    changed = [f"{k}={extra[k]:g}" for k, v in _STOP_RULE_DEFAULTS.items() if k in extra and extra[k] != v]
+    return label + (f" [{', '.join(changed)}]" if changed else "")
 
 
 def summarize(records: Iterable[Mapping[str, Any]], by: Sequence[str] = _GROUP_KEYS) -> list[SummaryRow]:
