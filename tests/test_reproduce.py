@@ -55,3 +55,14 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     rep.run()  # resumes: every stage is skipped
     assert capsys.readouterr().out.count("done already") == len(stages)
+
+
+def test_reuse_encoder_needs_a_train_encoder_directory(tmp_path):
+    cfg = load_config("micro", OVERRIDES, seed=0)
+    rep = Reproduction(
+        cfg=cfg, preset="micro", overrides=OVERRIDES, data_dir=tmp_path / "data", out=tmp_path / "report",
+        episodes=1, workers=1, sft_samples=4, progress=False, reuse_encoder=tmp_path / "not-an-encoder",
+    )  # fmt: skip
+    with pytest.raises(FileNotFoundError, match=r"no pipeline\.json; expected a `softnav train encoder --out` dir"):
+        rep.encoder()
+    assert not (rep.out / "encoder").exists()
