@@ -11,7 +11,11 @@ def test_presets_load_and_inherit():
     assert micro.sim.hfov_deg == tiny.sim.hfov_deg and micro.lm.hidden_size == tiny.lm.hidden_size  # inherited
     assert micro.sim.width < tiny.sim.width  # and overridden
     assert sum(micro.dataset.homes.values()) < sum(tiny.dataset.homes.values())
-    assert load_config("paper").sim.width == 360
+    paper = load_config("paper")
+    assert paper.sim.width == 360
+    # what tiny changes for the CPU must not leak into the paper's recipe through `extends`
+    assert paper.visual.memory_frames == 16 and not paper.decision.constrained
+    assert (paper.sft.epochs, paper.reproduce.sft_samples, paper.prompt.max_entities) == (6, 1200, 128)
 
 
 def test_overrides_and_seed():

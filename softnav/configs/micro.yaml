@@ -9,7 +9,6 @@ dataset:
 homes: {min_rooms: 4, max_rooms: 6}  # small homes: a demo in minutes
 sim: {width: 90, height: 160, max_steps: 300}  # quarter-size sensors; small homes need fewer steps
 prompt: {max_entities: 32}  # short text serialisations: the text variants train and decide in seconds
-decision: {constrained: true}  # a 20-step base LM rarely writes a coordinate unaided; the grammar makes it
 encoder_training:
   collect_episodes: 12
   zero_shot_episodes: 2

@@ -17,6 +17,7 @@ visual:
   compression_channels: 512
   compression_blocks: 2
   lm_width: 2048
+  memory_frames: 16  # the paper's K (tiny keeps 4)
 projector:
   in_dim: 768
   out_dim: 2048
@@ -28,3 +29,5 @@ lm:
 prompt:
   placeholder_token: "<|vision_pad|>"
   delimiter_token: "<|im_end|>"
+decision:
+  constrained: false  # the 3B VLM writes coordinates unaided (tiny decodes under the grammar)

@@ -27,3 +27,8 @@ projector:
 lm:
   preset: tiny
   hidden_size: 256
+# After SFT on 300 samples the tiny LM wrote no parseable coordinate on the held-out SFT samples
+# (train homes; parse rate 0.0), so every LM decision fell back to the nearest frontier. Under the
+# coordinate grammar the LM still chooses the numbers; the paper's 3B VLM needs no grammar.
+decision:
+  constrained: true
