@@ -1,4 +1,5 @@
-"""Helper for tests/test_evaluate_runner.py: runs `run_episodes` with a dummy worker.
+"""Helper for tests/test_evaluate_runner.py (and the worker functions of the collection-pool test
+in tests/test_collect_decision_lists.py): runs `run_episodes` with a dummy worker.
 
 Started as a subprocess so the test can SIGKILL or SIGTERM it mid-run and restart it.
 Usage: python tests/evaluate_kill_script.py OUT_PATH N_EPISODES WORKERS
