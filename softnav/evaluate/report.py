@@ -153,7 +153,11 @@ def _umap_figure(rep: Reproduction) -> list[str]:
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.4))
     for ax, (title, data) in zip(axes, (("raw scene tokens", raw), ("projected (SoftNav)", projected),
                                         ("text-serialised (Text-Hint)", serialised)), strict=True):  # fmt: skip
-        xy = umap.UMAP(n_neighbors=15, min_dist=0.1, random_state=rep.cfg.seed).fit_transform(data)
+        # seeded, hence one job; the layout pinned so a umap-learn upgrade does not silently change the figure
+        projection = umap.UMAP(
+            n_neighbors=15, min_dist=0.1, random_state=rep.cfg.seed, n_jobs=1, compatibility_layout=True
+        )
+        xy = projection.fit_transform(data)
         ax.scatter(xy[:, 0], xy[:, 1], c=colours, cmap="tab10", s=4)
         ax.set_title(f"{title}, {data.shape[1]}-d")
         ax.set_xticks([])
