@@ -46,7 +46,7 @@ def main() -> None:
         job = EvalJob("tiny", overrides, str(data_dir), "train", "3d-policy", cfg.seed, args.workers,
                       str(args.encoder_dir.resolve()))  # fmt: skip
         plans.append(PlannedEval(job, ids, args.out / f"naming-{value:g}.jsonl"))
-    evaluate_jobs(plans, args.workers)
+    evaluate_jobs(plans)
     for plan in plans:
         row = summarize(read_results(plan.out), by=())[0]
         print(f"{plan.job.overrides[0]}: SR {100 * row.sr:.1f}  SPL {100 * row.spl:.1f}  ({len(ids)} episodes)")

@@ -76,27 +76,24 @@ def eval_command(
     data_dir: DataDir = None,
 ) -> None:
     """Evaluate an agent on a split; print SR / SPL / SoftSPL. Killed and rerun, it resumes."""
-    from softnav.evaluate.agents import AgentError
-    from softnav.evaluate.evaluation import evaluate
+    from softnav.evaluate.agents import AgentError, check_agent
+    from softnav.evaluate.evaluation import evaluate, plan_eval
     from softnav.evaluate.tables import summarize, summary_table
+    from softnav.sim.benchmark import ensure_benchmark
 
     cfg = _config(preset, sets, seed)
     out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
+    root = _data_dir(cfg, data_dir)
     try:
-        report, lines = evaluate(
-            cfg,
-            preset,
-            sets or [],
-            _data_dir(cfg, data_dir),
-            split,
-            agent,
-            episodes if episodes is not None else cfg.eval.episodes_per_split,
-            out,
+        check_agent(agent, checkpoint, cfg)  # before generating a benchmark: a bad agent fails at once
+        ensure_benchmark(root, cfg)
+        plan = plan_eval(
+            cfg, preset, sets or [], root, split, agent,
+            episodes if episodes is not None else cfg.eval.episodes_per_split, out,
             workers if workers is not None else cfg.eval.workers,
-            checkpoint=checkpoint,
-            figures_dir=figures,
-            n_figures=n_figures if figures else 0,
-        )
+            checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0,
+        )  # fmt: skip
+        report, lines = evaluate(plan)
     except (AgentError, ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return

@@ -3,7 +3,7 @@
 Each worker process builds the environment and agent of an `EvalJob` on its first episode of
 that job and keeps them (`_job_state`), then runs episodes by id (`_run`); the parent appends one
 line per finished episode (`runner.run_batches`). `evaluate_jobs` runs many jobs (agents and
-splits) through one pool; `evaluate` is one job. Every episode is seeded from its own id, so
+splits) through one pool; `evaluate` is one planned job. Every episode is seeded from its own id, so
 lines do not depend on which process ran them, nor on which other jobs shared the pool.
 """
 
@@ -22,7 +22,7 @@ from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
 from softnav.evaluate.results import read_results
 from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
-from softnav.sim.benchmark import ensure_benchmark, load_episodes
+from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
 from softnav.types import EpisodeSpec
 
@@ -175,42 +175,23 @@ def plan_eval(
     return PlannedEval(job, tuple(ids), out)
 
 
-def evaluate_jobs(plans: list[PlannedEval], workers: int, progress: bool = True) -> list[RunReport]:
-    """Run (or resume) several planned evaluations through one pool; one report per plan."""
+def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunReport]:
+    """Run (or resume) several planned evaluations through one pool of the workers they were
+    planned for; one report per plan."""
     if len({plan.job.workers for plan in plans}) > 1:
         raise ValueError("every planned evaluation of one pool must be planned with the same number of workers")
     for plan in plans:
         plan.out.parent.mkdir(parents=True, exist_ok=True)
     batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job) for plan in plans]
-    seed = plans[0].job.seed if plans else 0
+    workers, seed = (plans[0].job.workers, plans[0].job.seed) if plans else (1, 0)
     return run_batches(batches, _run, workers, functools.partial(_init_worker, workers), progress, seed)
 
 
-def evaluate(
-    cfg: Config,
-    preset: str,
-    overrides: list[str],
-    data_dir: Path,
-    split: str,
-    agent: str,
-    episodes: int | None,
-    out: Path,
-    workers: int,
-    checkpoint: str | None = None,
-    figures_dir: Path | None = None,
-    n_figures: int = 0,
-    progress: bool = True,
-) -> tuple[RunReport, list[dict[str, Any]]]:
-    """Run (or resume) one evaluation; returns the report and this run's result lines."""
-    check_agent(agent, checkpoint, cfg)  # before generating a benchmark: a bad agent fails at once
-    ensure_benchmark(data_dir, cfg, progress=progress)
-    plan = plan_eval(
-        cfg, preset, overrides, data_dir, split, agent, episodes, out, workers, checkpoint, figures_dir, n_figures
-    )
-    (report,) = evaluate_jobs([plan], workers, progress)
+def evaluate(plan: PlannedEval, progress: bool = True) -> tuple[RunReport, list[dict[str, Any]]]:
+    """Run (or resume) one planned evaluation; returns the report and this run's result lines."""
+    (report,) = evaluate_jobs([plan], progress)
     wanted = set(plan.episode_ids)
-    lines = [r for r in read_results(out) if r["episode_id"] in wanted]
-    return report, lines
+    return report, [r for r in read_results(plan.out) if r["episode_id"] in wanted]
 
 
 def select_episodes(episodes: list[EpisodeSpec], n: int | None) -> list[EpisodeSpec]:

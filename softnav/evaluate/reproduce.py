@@ -210,7 +210,7 @@ class Reproduction:
     def evaluate(self) -> dict[str, Any]:
         """Every agent on every split in one pool, so workers start and load the shared parts once."""
         plans = [self.plan(agent, split) for agent in EVAL_AGENTS for split in SPLITS]
-        reports = evaluate_jobs(plans, self.workers, self.progress)
+        reports = evaluate_jobs(plans, self.progress)
         detail: dict[str, Any] = {}
         for plan, report in zip(plans, reports, strict=True):
             wanted = set(plan.episode_ids)

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from softnav.evaluate.config import EvalConfig
 from softnav.evaluate.stats import Comparison, metric_field
 
 # Splits in the paper's order; any other split follows, alphabetically.
@@ -40,7 +41,7 @@ def _split_rank(split: str) -> tuple[int, str]:
     return (SPLIT_ORDER.index(split), "") if split in SPLIT_ORDER else (len(SPLIT_ORDER), split)
 
 
-_STOP_RULE_DEFAULTS = {"recogniser_threshold": 0.5, "naming_threshold": 0.0}  # EvalConfig's
+_STOP_RULE_DEFAULTS = {name: getattr(EvalConfig(), name) for name in ("recogniser_threshold", "naming_threshold")}
 
 
 def agent_label(record: Mapping[str, Any]) -> str:
