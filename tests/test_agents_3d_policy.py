@@ -155,7 +155,12 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
     run = str(tmp_path / "run")
     built = build_agent("3d-policy", None, cfg, seed=0, checkpoint=run)
     assert built.agent.name == "3d-policy" and not built.steps_itself
-    expected = {"recogniser_threshold": 0.5, "naming_threshold": 0.0, "checkpoint": run}
+    expected = {
+        "recogniser_threshold": 0.5,
+        "naming_threshold": 0.0,
+        "frontier_distance_weight": 0.0,
+        "checkpoint": run,
+    }
     assert built.extra == {"recogniser": "encoder-heads", **expected}
     naming = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, naming_threshold=0.5))
     with pytest.raises(AgentError, match="naming_threshold=0"):  # saved without a vocabulary
@@ -179,3 +184,30 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
     bad = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, recogniser="oracle"))
     with pytest.raises(AgentError, match="expected one of"):
         check_agent("nearest-frontier", None, bad)
+    weighted = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, frontier_distance_weight=0.5))
+    assert build_agent("3d-policy", None, weighted, seed=0, checkpoint=run).agent.distance_weight == 0.5
+    negative = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, frontier_distance_weight=-1.0))
+    with pytest.raises(AgentError, match=r"frontier_distance_weight -1\.0: expected a number >= 0"):
+        build_agent("3d-policy", None, negative, seed=0, checkpoint=run)
+
+
+def test_frontier_distance_weight_runs_from_mtu3d_argmax_to_nearest_frontier(text: TextEncoder) -> None:
+    """0 is the frontier head's argmax; a weight that swamps the logits is nearest-frontier's choice."""
+    view = _view(4, 0)  # frontier i lies i + 1 m away
+    encoder = _encoder(text, decision_bias=-20.0)
+    heads = read_heads(encoder, view)
+    assert ThreeDPolicyAgent(encoder, MTU3D_RULE).choose_frontier(heads, view) == int(np.argmax(heads.frontier_logits))
+    metres = [float(np.linalg.norm(f.waypoint - view.position)) for f in view.frontiers]
+    spread = float(np.ptp(heads.frontier_logits))
+    nearest = ThreeDPolicyAgent(encoder, MTU3D_RULE, distance_weight=10 * spread + 1).choose_frontier(heads, view)
+    assert nearest == int(np.argmin(metres))
+    # a frontier 1 m further wins only if its logit is ahead by more than the weight
+    pair = heads.frontier_logits[[0, 1]]
+    gap_per_metre = float(pair[1] - pair[0]) / (metres[1] - metres[0])
+    for weight in (max(gap_per_metre, 0) * 0.5, max(gap_per_metre, 0) * 2 + 1e-3):
+        agent = ThreeDPolicyAgent(encoder, MTU3D_RULE, distance_weight=weight)
+        scores = heads.frontier_logits - weight * np.asarray(metres)
+        assert agent.choose_frontier(heads, view) == int(np.argmax(scores))
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="expected a number >= 0"):
+            ThreeDPolicyAgent(encoder, MTU3D_RULE, distance_weight=bad)

@@ -57,6 +57,9 @@ def test_summary_keeps_recognisers_apart_and_refuses_duplicate_episodes() -> Non
     default = {**rec("e1", "3d-policy", "val_seen", 1.0, 0.5, 0.5), "extra": rule}
     named = {**rec("e1", "3d-policy", "val_seen", 0.0, 0.0, 0.1), "extra": {**rule, "naming_threshold": 0.5}}
     assert [r.agent for r in summarize([default, named])] == ["3d-policy", "3d-policy [naming_threshold=0.5]"]
+    # a line from before the stop rule existed ran MTU3D's rule: never pooled with today's default
+    mtu3d = {**rec("e1", "3d-policy", "val_seen", 0.0, 0.0, 0.1), "extra": {"recogniser": "encoder-heads"}}
+    assert [r.agent for r in summarize([default, mtu3d])] == ["3d-policy", "3d-policy [recogniser_threshold=0]"]
 
 
 def test_summary_table_markdown_and_text() -> None:

@@ -189,6 +189,18 @@ def test_objects_are_candidates_unless_disabled():
     assert no_objects.kind == FRONTIER and no_objects.entity_id == 1
 
 
+def test_an_object_radius_keeps_a_far_answer_from_stopping_at_the_nearest_object():
+    frontiers, objects = [frontier(1, 2.0, 0.0)], [obj(7, 0.0, -3.0)]
+    answer = (0.6, 2.2)  # nearer the object (about 1 m) than the frontier, but not at it
+    assert snap_to_candidate(answer, frontiers, objects, AGENT, FRAME).kind == OBJECT
+    assert snap_to_candidate(answer, frontiers, objects, AGENT, FRAME, object_radius=0.5).entity_id == 1
+    assert snap_to_candidate(answer, frontiers, objects, AGENT, FRAME, object_radius=1.5).entity_id == 7
+    assert snap_to_candidate(answer, [], objects, AGENT, FRAME, object_radius=0.5).rescue  # nothing near: explore
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="object_radius must be a finite number"):
+            snap_to_candidate(answer, frontiers, objects, AGENT, FRAME, object_radius=bad)
+
+
 def test_rescue_when_nothing_is_left_and_objects_alone_are_enough():
     rescue = snap_to_candidate((1.0, 1.0), [], [], np.array([1.0, 0.0, 2.0]), FRAME)
     assert rescue.rescue and rescue.entity_id == -1 and np.allclose(rescue.target, [1.0, 0.0, 2.0])

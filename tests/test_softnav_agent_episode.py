@@ -129,3 +129,5 @@ def test_object_answers_stop_and_interface_mismatch_is_refused() -> None:
         SoftNavAgent(components, cfg, "text-hint")
     with pytest.raises(AgentSetupError, match="unknown"):
         SoftNavAgent(components, cfg, "pictures")
+    with pytest.raises(AgentSetupError, match=r"decision.object_snap_radius -1\.0: expected metres >= 0"):
+        SoftNavAgent(components, load_config("micro", ["decision.object_snap_radius=-1"]), "soft")

@@ -72,13 +72,18 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
         except (ComponentError, AgentSetupError) as err:
             raise AgentError(f"agent '{name}': {err}") from None
     if name in ENCODER_AGENTS:
-        from softnav.policy.agents import ThreeDPolicyAgent
+        from softnav.policy.agents import three_d_policy
 
-        rule, extra = _stop_rule(cfg)
+        _, extra = _stop_rule(cfg)
+        weight = cfg.eval.frontier_distance_weight
+        if not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
+            raise AgentError(f"eval.frontier_distance_weight {weight!r}: expected a number >= 0 (logit per metre)")
+        encoder = _frozen_encoder(str(checkpoint))
         try:
-            agent = ThreeDPolicyAgent(_frozen_encoder(str(checkpoint)), rule)
+            agent = three_d_policy(encoder, cfg.eval)
         except ValueError as err:
             raise AgentError(f"--checkpoint {checkpoint}: {err}") from None
+        extra |= {"frontier_distance_weight": weight}
         return BuiltAgent(
             agent, steps_itself=False, extra={"recogniser": "encoder-heads", **extra, "checkpoint": str(checkpoint)}
         )

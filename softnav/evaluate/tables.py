@@ -41,16 +41,21 @@ def _split_rank(split: str) -> tuple[int, str]:
     return (SPLIT_ORDER.index(split), "") if split in SPLIT_ORDER else (len(SPLIT_ORDER), split)
 
 
-_STOP_RULE_DEFAULTS = {name: getattr(EvalConfig(), name) for name in ("recogniser_threshold", "naming_threshold")}
+_RULE_KEYS = ("recogniser_threshold", "naming_threshold", "frontier_distance_weight")
+_RULE_DEFAULTS = {name: getattr(EvalConfig(), name) for name in _RULE_KEYS}
+# a 3d-policy line written before a setting existed ran with this value (MTU3D's rule throughout),
+# whatever the default is now
+_RULE_BEFORE_KEY = {"recogniser_threshold": 0.0, "naming_threshold": 0.0, "frontier_distance_weight": 0.0}
 
 
 def agent_label(record: Mapping[str, Any]) -> str:
     """The agent's name, plus its recogniser when that is not the default ground truth, plus any
-    stop-rule threshold that is not the default.
+    stop-rule threshold or frontier distance weight that is not the default.
 
     A frontier baseline run with the encoder's recognition is a different agent from the same
     baseline with ground truth, and a 3d-policy with another stop rule is another agent: neither
-    may be pooled into one row with the default.
+    may be pooled into one row with the default. A 3d-policy line that predates a setting is
+    read with the value it ran with, so a later change of default cannot relabel it.
     """
     extra = record.get("extra") or {}
     extra = extra if isinstance(extra, Mapping) else {}
@@ -58,7 +63,9 @@ def agent_label(record: Mapping[str, Any]) -> str:
     recogniser = extra.get("recogniser")
     if recogniser and recogniser not in _OWN_RECOGNISERS:
         label += f" ({recogniser} recogniser)"
-    changed = [f"{k}={extra[k]:g}" for k, v in _STOP_RULE_DEFAULTS.items() if k in extra and extra[k] != v]
+    if recogniser == "encoder-heads":
+        extra = {**_RULE_BEFORE_KEY, **extra}
+    changed = [f"{k}={extra[k]:g}" for k, v in _RULE_DEFAULTS.items() if k in extra and extra[k] != v]
     return label + (f" [{', '.join(changed)}]" if changed else "")
 
 

@@ -5,7 +5,8 @@ stage-2 heads and never read privileged state:
 
 * `ThreeDPolicyAgent` is MTU3D's rule: the decision head says "object" → go to the object with
   the highest grounding logit and stop there; otherwise the frontier with the highest
-  frontier-choice logit; nothing to choose → the protocol's rescue.
+  frontier-choice logit, less `distance_weight` per metre away when that weight is set;
+  nothing to choose → the protocol's rescue.
 * `EncoderRecogniser` lets the frontier baselines recognise goals with the same encoder.
 
 Both ask one `StopRule` whether the best-grounded object is the goal: the decision head says
@@ -28,6 +29,7 @@ from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures, scene_features
 from softnav.encoders.scene import CONFIG_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
+from softnav.evaluate.config import EvalConfig
 from softnav.policy.baselines import frontier_decision, object_decision, rescue_decision
 from softnav.policy.protocol import AgentView
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneObject
@@ -143,14 +145,22 @@ class ThreeDPolicyAgent:
     `StopRule` decides whether that object is the goal (by default: also grounded at least 0.5,
     the encoder recogniser's rule), so that a confident "object" decision about an object that is
     not the goal explores on instead of stopping there; `StopRule(0, 0)` is MTU3D's rule.
+
+    `distance_weight` (logit per metre, Euclidean as for nearest-frontier) trades the frontier
+    head's preference against the walk to it: 0 is MTU3D's argmax, a large weight is
+    nearest-frontier. The frontier head is trained on one decision at a time and knows nothing
+    of the cost of crossing the home back and forth between decisions (docs/deviations.md §5).
     """
 
     name = "3d-policy"
 
-    def __init__(self, encoder: SceneEncoder, stop_rule: StopRule | None = None) -> None:
+    def __init__(self, encoder: SceneEncoder, stop_rule: StopRule | None = None, distance_weight: float = 0.0) -> None:
+        if not isinstance(distance_weight, (int, float)) or not np.isfinite(distance_weight) or distance_weight < 0:
+            raise ValueError(f"frontier distance weight {distance_weight!r}: expected a number >= 0 (logit per metre)")
         self.stop_rule = stop_rule or StopRule()
         self.stop_rule.check(encoder)
         self.encoder = freeze(encoder)
+        self.distance_weight = float(distance_weight)
         self.last_readout: HeadReadout | None = None
 
     def reset(self, episode: EpisodeSpec) -> None:
@@ -169,8 +179,21 @@ class ThreeDPolicyAgent:
         if goal is not None:
             return object_decision(view.objects[goal], float(view.position[1]))
         if view.frontiers:
-            return frontier_decision(int(np.argmax(heads.frontier_logits)), view)
+            return frontier_decision(self.choose_frontier(heads, view), view)
         return rescue_decision(view)  # objects but none is the goal, and nothing left to explore
+
+    def choose_frontier(self, heads: HeadReadout, view: AgentView) -> int:
+        scores = heads.frontier_logits
+        if self.distance_weight:
+            metres = np.array([np.linalg.norm(f.waypoint - view.position) for f in view.frontiers])
+            scores = scores - self.distance_weight * metres
+        return int(np.argmax(scores))
+
+
+def three_d_policy(encoder: SceneEncoder, eval_cfg: EvalConfig) -> ThreeDPolicyAgent:
+    """The 3d-policy as configured (`eval.*`): the agent evaluated and the SFT teacher are one."""
+    rule = StopRule(min_grounding=eval_cfg.recogniser_threshold, min_naming=eval_cfg.naming_threshold)
+    return ThreeDPolicyAgent(encoder, rule, eval_cfg.frontier_distance_weight)
 
 
 class EncoderRecogniser:

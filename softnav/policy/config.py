@@ -75,6 +75,7 @@ class DecisionConfig:
     ratio: float = 2.0  # frontier guardrail r: ineligible if > r x the nearest frontier's distance
     ratio_floor: float = 0.5  # metres: the guardrail's reference distance is at least this
     snap_to_objects: bool = True  # detected objects are candidates (choosing one = drive there and STOP)
+    object_snap_radius: float = 0.0  # metres; > 0: an object is a candidate only within this of the answer
 
 
 @dataclass

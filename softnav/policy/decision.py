@@ -10,7 +10,11 @@ nearest *eligible* candidate. A frontier ``f`` is eligible when its floor distan
 agent is at most ``ratio`` times the reference distance ``max(min_k d(f_k, agent), ratio_floor)``
 (the paper's guardrail, r = 2; the floor keeps a frontier at the agent's feet from making every
 other frontier ineligible). Detected objects are candidates too when `snap_to_objects` is on and
-are not subject to the guardrail; choosing one means drive to it and STOP. Ties go to frontiers.
+are not subject to the guardrail; choosing one means drive to it and STOP. With
+``object_radius`` > 0 an object is a candidate only when the answer lies within that many metres
+of it, so an answer that is merely nearer some object than any frontier does not end the
+episode there (objects outnumber frontiers, and a weak LM's answer is most often nearest one).
+Ties go to frontiers.
 No frontier and no eligible object: a rescue decision (``rescue=True``, the agent's own
 position) and the caller re-triggers exploration. An unparseable answer falls back to the
 frontier nearest the agent (``parse_ok=False``), or to rescue when there is none: a broken
@@ -262,6 +266,7 @@ def snap_to_candidate(
     *,
     include_objects: bool = True,
     ratio_floor: float = 0.5,
+    object_radius: float = 0.0,
     raw_output: str = "",
 ) -> Decision:
     """The nearest eligible candidate to an episode-frame answer (rule in the module docstring)."""
@@ -277,9 +282,13 @@ def snap_to_candidate(
             target = np.asarray(frontier.waypoint, dtype=np.float64)
             points.append(target)
             meta.append((FRONTIER, int(frontier.frontier_id), target))
+    if object_radius < 0 or not np.isfinite(object_radius):
+        raise ValueError(f"object_radius must be a finite number of metres >= 0 (0: no radius), got {object_radius}")
     if include_objects:
         for obj in objects:
             target = _object_target(obj, agent)
+            if object_radius and np.linalg.norm(frame.to_episode(target[None]).reshape(2) - xy) > object_radius:
+                continue
             points.append(target)
             meta.append((OBJECT, int(obj.object_id), target))
     if not points:
@@ -333,5 +342,6 @@ def decide_from_text(
         cfg.ratio,
         include_objects=cfg.snap_to_objects,
         ratio_floor=cfg.ratio_floor,
+        object_radius=cfg.object_snap_radius,
         raw_output=text,
     )

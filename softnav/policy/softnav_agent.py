@@ -127,6 +127,9 @@ class SoftNavAgent:
         self.name = name or {"soft": "softnav"}.get(interface, interface)
         self.interface = interface
         self.prompt_cfg: PromptConfig = dataclasses.replace(components.prompt, interface=interface)
+        radius = cfg.decision.object_snap_radius
+        if not isinstance(radius, (int, float)) or not 0 <= radius < float("inf"):
+            raise AgentSetupError(f"decision.object_snap_radius {radius!r}: expected metres >= 0 (0: no radius)")
         self.decision_cfg: DecisionConfig = cfg.decision
         self.use_visual_memory = use_visual_memory
         self.memory = FrameMemory(components.visual, cfg.visual.memory_frames)

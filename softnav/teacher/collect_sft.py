@@ -29,7 +29,7 @@ from tqdm import tqdm
 from softnav.config import Config, load_config
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.visual import FrameMemory, VisualStream
-from softnav.policy.agents import StopRule, ThreeDPolicyAgent, load_frozen_encoder, view_features
+from softnav.policy.agents import load_frozen_encoder, three_d_policy, view_features
 from softnav.policy.prompts import instruction_for
 from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.sim.benchmark import load_episodes
@@ -122,8 +122,7 @@ def _init(job: SFTCollectJob) -> None:
     env = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
     encoder = load_frozen_encoder(job.encoder_dir)
     if cfg.reproduce.sft_teacher == "3d-policy":
-        rule = StopRule(cfg.eval.recogniser_threshold, cfg.eval.naming_threshold)
-        teacher: Any = ThreeDPolicyAgent(encoder, rule)
+        teacher: Any = three_d_policy(encoder, cfg.eval)
     elif cfg.reproduce.sft_teacher == "privileged":
         teacher = TeacherAgent(env, strategy="best", seed=job.seed)
     else:
