@@ -2,7 +2,7 @@
 
 Runs the 3d-policy on train-split episodes of the homes the encoder was validated on (its
 train_summary.json names them: the encoder never trained on any decision there), once per
-candidate value of one `eval.*` setting, and, with `--baseline`, nearest-frontier with the same
+candidate value of one setting (`eval.*` or `protocol.*`), and, with `--baseline`, nearest-frontier with the same
 encoder's recogniser on the same episodes (once per candidate when the setting is part of the
 stop rule both agents share). Prints SR / SPL per run; the result lines go to
 OUT/<setting>-<value>.jsonl and OUT/nearest-frontier[-<setting>-<value>].jsonl (resumable, like
@@ -25,7 +25,7 @@ from softnav.evaluate.results import read_results
 from softnav.evaluate.tables import summarize
 from softnav.sim.benchmark import default_data_dir, ensure_benchmark, load_episodes
 
-SHARED_STOP_RULE = ("eval.recogniser_threshold", "eval.naming_threshold")  # policy.agents.StopRule
+SHARED_STOP_RULE = ("eval.recogniser_threshold", "eval.naming_threshold")  # how both encoder agents stop
 
 
 def main() -> None:
@@ -38,8 +38,8 @@ def main() -> None:
     parser.add_argument("--baseline", action="store_true", help="also nearest-frontier (encoder recogniser)")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
-    if not args.setting.startswith("eval."):
-        parser.error(f"--setting {args.setting!r}: expected an eval.* setting of the encoder agents")
+    if not args.setting.startswith(("eval.", "protocol.")):
+        parser.error(f"--setting {args.setting!r}: expected an eval.* or protocol.* setting of the encoder agents")
     summary = json.loads((args.encoder_dir / "encoder" / "train_summary.json").read_text())
     held_out = set(summary["val_scenes"])
     cfg = load_config("tiny")
@@ -56,13 +56,13 @@ def main() -> None:
         job = EvalJob("tiny", overrides, str(data_dir), "train", agent, cfg.seed, args.workers, encoder)
         return PlannedEval(job, ids, args.out / f"{name}.jsonl")
 
-    key = args.setting.removeprefix("eval.")
-    values = [float(v) for v in args.candidates.split(",")]
-    plans = [plan("3d-policy", (f"{args.setting}={v:g}",), f"{key}-{v:g}") for v in values]
+    key = args.setting.split(".", 1)[1]
+    values = args.candidates.split(",")
+    plans = [plan("3d-policy", (f"{args.setting}={v}",), f"{key}-{v}") for v in values]
     if args.baseline and args.setting in SHARED_STOP_RULE:
         for v in values:
-            overrides = ("eval.recogniser=encoder", f"{args.setting}={v:g}")
-            plans.append(plan("nearest-frontier", overrides, f"nearest-frontier-{key}-{v:g}"))
+            overrides = ("eval.recogniser=encoder", f"{args.setting}={v}")
+            plans.append(plan("nearest-frontier", overrides, f"nearest-frontier-{key}-{v}"))
     elif args.baseline:
         plans.append(plan("nearest-frontier", ("eval.recogniser=encoder",), "nearest-frontier"))
     evaluate_jobs(plans)

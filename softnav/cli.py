@@ -317,6 +317,59 @@ def train_decisions_command(
     )
 
 
+@train_app.command("sft")
+def train_sft_command(
+    agent: Annotated[
+        str, typer.Option("--agent", help="softnav, text-hint-lora, rich-text, softnav-select-32 or softnav-select-96.")
+    ],
+    samples: Annotated[Path, typer.Option("--samples", help="SFT samples (a reproduction's sft_samples/).")],
+    encoder: Annotated[Path, typer.Option("--encoder", help="The frozen scene encoder (train encoder --out).")],
+    out: OutDir,
+    base_lm: Annotated[
+        Path | None, typer.Option("--base-lm", help="The tiny preset's base LM (a reproduction's base_lm/).")
+    ] = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+) -> None:
+    """Train one variant on SFT samples into a checkpoint for `softnav eval --checkpoint OUT` (resumable)."""
+    from softnav.evaluate.checkpoints import link_parts
+    from softnav.evaluate.reproduce import VARIANTS
+    from softnav.policy.agents import resolve_encoder_dir
+    from softnav.train.sft import train_sft
+
+    variants = {name: (interface, k) for name, interface, k in VARIANTS}
+    if agent not in variants:
+        _fail(f"--agent {agent!r}: expected one of {', '.join(variants)} (the others are not trained)")
+    cfg = _config(preset, sets, seed)
+    if cfg.lm.preset == "tiny" and base_lm is None:
+        _fail("the tiny LM needs --base-lm DIR (the base stage's output, e.g. a reproduction's base_lm/)")
+    for name, path in (("--samples", samples), ("--base-lm", base_lm)):
+        if path is not None and not path.is_dir():
+            _fail(f"{name} {path}: not a directory")
+    try:
+        encoder_dir = resolve_encoder_dir(encoder)
+    except FileNotFoundError as err:
+        _fail(str(err).replace("--checkpoint", "--encoder"))
+        return
+    interface, k = variants[agent]
+    sft = cfg.sft_config(interface, selector_k=k, base_lm_dir=str(base_lm.resolve()) if base_lm else cfg.lm.path)
+    root = link_parts(out, encoder_dir.resolve(), base_lm.resolve() if base_lm else None)
+    try:
+        result = train_sft(samples, root / "policy", sft)
+    except (ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(f"{result.steps} optimizer steps in {result.seconds:.0f} s, last loss {result.last_loss:.4f}")
+    if not result.val.get("n"):
+        typer.echo("no held-out SFT samples: every scene went to training (sft.val_fraction)")
+    else:
+        typer.echo("held-out SFT samples (train homes the trainer kept aside):")
+        for key, value in result.val.items():
+            typer.echo(f"  {key:26s} {value if value is None or isinstance(value, int) else f'{value:.4f}'}")
+    typer.echo(f"checkpoint {out}; evaluate with `softnav eval --agent {agent} --checkpoint {out}`")
+
+
 def main() -> None:  # pragma: no cover - console entry for `python -m softnav.cli`
     app(prog_name="softnav")
 

@@ -102,9 +102,20 @@ class Config:
         return self
 
     def digest(self, *sections: str) -> str:
-        """A short hash of some sections, to tell whether stored outputs match this config."""
+        """A short hash of some sections, to tell whether stored outputs match this config. A
+        setting in `ADDED_LATER` at the value that reproduces earlier outputs is left out, so that
+        adding a setting does not invalidate what was stored before it existed."""
         data = {name: to_dict(getattr(self, name)) for name in (sections or [f.name for f in dataclasses.fields(self)])}
+        for key, neutral in ADDED_LATER.items():
+            section, name = key.split(".", 1)
+            if section in data and data[section].get(name) == neutral:
+                del data[section][name]
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# settings added after outputs keyed by `Config.digest` were stored, with the value each had
+# implicitly before (section.name: value)
+ADDED_LATER: dict[str, Any] = {"encoder_training.relabel_fraction": 0.0}
 
 
 def available_presets() -> list[str]:

@@ -13,7 +13,7 @@ from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
 from softnav.encoders.scene import CALIBRATION_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.teacher.decision_lists import load_decision_lists
-from softnav.train.encoder import LOG_NAME, split_by_scene, train_encoder
+from softnav.train.encoder import LOG_NAME, relabel, split_by_scene, train_encoder
 
 SMALL = SceneEncoderConfig(embed_dim=64, num_layers=1, num_heads=4, point_hidden=32, crop_hidden=8)
 
@@ -57,6 +57,30 @@ def test_log_and_checkpoint(trained) -> None:
     tokens, out = model.encode_features(record.features, record.instruction)
     assert tokens.embeddings.shape == (record.features.n_frontiers + record.features.n_objects, 64)
     assert torch.isfinite(out.decision_logits).all()
+
+
+def test_relabelling_names_another_object_in_view(tmp_path) -> None:
+    write_synthetic(tmp_path, n_scenes=2, decisions_per_scene=6, seed=4)
+    rng = np.random.default_rng(0)
+    for record in load_decision_lists(tmp_path).records:
+        others = {c for c in record.object_categories if c and c != record.category}
+        new = relabel(record, rng)
+        if not others:
+            assert new is None
+            continue
+        assert new is not None and new.instruction == new.category and new.category in others
+        assert new.object_categories[new.target_object] == new.category and new.is_object_decision
+        assert new.best_frontier == -1 and new.features is record.features  # no frontier label; same view
+        new.validate()
+    one = load_decision_lists(tmp_path).records[0]
+    assert relabel(one, np.random.default_rng(5)) == relabel(one, np.random.default_rng(5))
+
+
+def test_relabelling_share_is_checked(tmp_path) -> None:
+    write_synthetic(tmp_path / "lists", n_scenes=2, decisions_per_scene=2)
+    cfg = EncoderTrainConfig(epochs=1, progress=False, relabel_fraction=1.5)
+    with pytest.raises(ValueError, match=r"relabel_fraction 1\.5: expected a share in \[0, 1\]"):
+        train_encoder(tmp_path / "lists", tmp_path / "out", cfg, seed=0, encoder_cfg=SMALL)
 
 
 def test_empty_list_is_an_error(tmp_path) -> None:

@@ -6,8 +6,11 @@ from __future__ import annotations
 import json
 
 import pytest
+from typer.testing import CliRunner
 
+from softnav.cli import app
 from softnav.config import load_config
+from softnav.evaluate.checkpoints import build_softnav_agent
 from softnav.evaluate.reproduce import EVAL_AGENTS, SPLITS, VARIANTS, Reproduction
 
 # Every stage at a size that only checks the plumbing: the numbers mean nothing. The privileged
@@ -55,6 +58,33 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     rep.run()  # resumes: every stage is skipped
     assert capsys.readouterr().out.count("done already") == len(stages)
+
+    # `softnav train sft` trains one variant from the same parts into a checkpoint `softnav eval` loads
+    sets = [arg for item in OVERRIDES for arg in ("--set", item)]
+    parts = ["--samples", str(rep.out / "sft_samples"), "--encoder", str(rep.out / "encoder")]
+    out = tmp_path / "cli-softnav"
+    args = ["train", "sft", "--agent", "softnav", *parts, "--base-lm", str(rep.out / "base_lm"), "--out", str(out)]
+    trained = CliRunner().invoke(app, [*args, "--preset", "micro", *sets])
+    assert trained.exit_code == 0, trained.output
+    assert "optimizer steps" in trained.output and "held-out SFT samples" in trained.output
+    agent = build_softnav_agent("softnav", cfg, str(out))
+    assert agent.name == "softnav" and (out / "encoder").is_symlink()
+    no_base = CliRunner().invoke(app, ["train", "sft", "--agent", "softnav", *parts, "--out", str(out), *sets])
+    assert no_base.exit_code == 2 and "needs --base-lm" in no_base.output
+
+
+def test_train_sft_names_a_bad_agent_or_directory(tmp_path):
+    def run(*args: str) -> str:
+        result = CliRunner().invoke(app, ["train", "sft", *args, "--out", str(tmp_path / "out")])
+        assert result.exit_code == 2 and "Traceback" not in result.output
+        return result.output
+
+    common = ["--samples", str(tmp_path), "--encoder", str(tmp_path), "--base-lm", str(tmp_path)]
+    assert "expected one of softnav, text-hint-lora" in run("--agent", "text-hint", *common)
+    assert "no scene encoder there" in run("--agent", "softnav", *common)
+    missing = ["--samples", str(tmp_path / "nowhere"), "--encoder", str(tmp_path), "--base-lm", str(tmp_path)]
+    message = run("--agent", "softnav", *missing)
+    assert "--samples" in message and "not a directory" in message
 
 
 def test_reuse_encoder_needs_a_train_encoder_directory(tmp_path):

@@ -88,6 +88,11 @@ class EncoderTrainConfig:
     loss_frontier: float = 1.0
     loss_decision: float = 1.0
     loss_open_vocab: float = 0.5
+    # hindsight relabelling: this share of training decisions is shown, per batch, with the
+    # instruction changed to the name of an object in view (goal: that object; decision: object;
+    # no frontier label). Grounding positives are otherwise only the decisions with the real goal
+    # in view (about 1 in 5); 0 = off (docs/deviations.md §9)
+    relabel_fraction: float = 0.0
     device: str = "cpu"
     progress: bool = True
     # decision-list collection by `softnav train encoder` (teacher episodes on train homes)

@@ -14,6 +14,7 @@ It lives in `evaluate` because it reads the trainer's output format (`softnav.tr
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +29,17 @@ from softnav.policy.components import ComponentError, PolicyComponents, _check_w
 from softnav.policy.softnav_agent import VARIANTS, AgentSetupError, SoftNavAgent, check_variant
 from softnav.train.config import SFTConfig
 from softnav.train.sft import POLICY_CONFIG, load_base_lm, load_policy, load_selector
+
+
+def link_parts(root: Path, encoder_dir: Path, base_lm_dir: Path | None) -> Path:
+    """Make `root` a checkpoint directory whose encoder/ and base_lm/ point (relative links) at
+    the shared frozen parts, so that five variants do not hold five copies; returns `root`."""
+    root.mkdir(parents=True, exist_ok=True)
+    for name, target in (("encoder", encoder_dir), ("base_lm", base_lm_dir)):
+        link = root / name
+        if target is not None and target.exists() and not link.exists():
+            link.symlink_to(os.path.relpath(target, root))
+    return root
 
 
 def policy_directory(checkpoint_dir: str | Path) -> Path | None:

@@ -161,14 +161,9 @@ class Reproduction:
         return {"samples": report.samples, "episodes": report.episodes_run, "successful": report.successful_episodes}
 
     def _link_parts(self, agent: str) -> Path:
-        """A checkpoint directory that points at the shared encoder and base LM."""
-        root = self.checkpoint(agent)
-        root.mkdir(parents=True, exist_ok=True)
-        for name, target in (("encoder", self.encoder_dir), ("base_lm", self.out / "base_lm")):
-            link = root / name
-            if target.exists() and not link.exists():
-                link.symlink_to(os.path.relpath(target, root))
-        return root
+        from softnav.evaluate.checkpoints import link_parts
+
+        return link_parts(self.checkpoint(agent), self.encoder_dir, self.out / "base_lm")
 
     def train_variant(self, agent: str, interface: str, k: int | None) -> dict[str, Any]:
         import torch

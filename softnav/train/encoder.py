@@ -10,6 +10,10 @@ say how the encoder does in homes it has not seen. Losses per batch:
 * open vocabulary: cross-entropy of each labelled object's cosines to the training vocabulary's
   category-name embeddings (CLIP-style; val uses train + val names, so unseen names are scored).
 
+With `relabel_fraction` > 0 a seeded share of each batch's decisions is replaced by a hindsight
+relabelling (`relabel`): the instruction becomes the name of another object in view, which is
+then the goal. Validation and calibration always see the real decisions.
+
 One JSON line per epoch goes to `out_dir/train_log.jsonl` (train losses; val accuracies and their
 chance levels). After the last epoch the decision head's threshold is calibrated on the same
 held-out homes (`calibrate_decision_threshold`, F-beta with `decision_fbeta`), and the encoder is
@@ -57,6 +61,32 @@ def split_by_scene(
 def _vocabulary(records: list[DecisionRecord]) -> list[str]:
     names = {c for r in records for c in r.object_categories if c} | {r.category for r in records}
     return sorted(names)
+
+
+def relabel(record: DecisionRecord, rng: np.random.Generator) -> DecisionRecord | None:
+    """The decision as if the instruction had named another object in view (None: nothing to name).
+
+    The right decision is then "go to an object" of that name; which frontier is best for it is
+    unknown, so the relabelled decision carries no frontier label."""
+    names = sorted({c for c in record.object_categories if c and c != record.category})
+    if not names:
+        return None
+    name = names[int(rng.integers(len(names)))]
+    return dataclasses.replace(
+        record,
+        instruction=name,
+        category=name,
+        target_object=record.object_categories.index(name),
+        is_object_decision=True,
+        best_frontier=-1,
+        extra={**record.extra, "relabelled_from": record.category},
+    )
+
+
+def _relabelled(chunk: list[DecisionRecord], fraction: float, rng: np.random.Generator) -> list[DecisionRecord]:
+    if fraction <= 0:
+        return chunk
+    return [(relabel(r, rng) or r) if rng.random() < fraction else r for r in chunk]
 
 
 def _labels(
@@ -269,6 +299,9 @@ def train_encoder(
     weights = {"grounding": cfg.loss_grounding, "frontier": cfg.loss_frontier, "decision": cfg.loss_decision,
                "open_vocab": cfg.loss_open_vocab}  # fmt: skip
     generator = torch.Generator().manual_seed(seed)
+    relabel_rng = np.random.default_rng([seed, 7])
+    if not 0.0 <= cfg.relabel_fraction <= 1.0:
+        raise ValueError(f"encoder_training.relabel_fraction {cfg.relabel_fraction}: expected a share in [0, 1]")
     steps_per_epoch = (len(train) + cfg.batch_size - 1) // cfg.batch_size
     bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="encoder", disable=not cfg.progress)
     metrics: dict[str, float] = {}
@@ -277,7 +310,8 @@ def train_encoder(
         order = torch.randperm(len(train), generator=generator).tolist()
         sums = dict.fromkeys(weights, 0.0)
         for start in range(0, len(order), cfg.batch_size):
-            chunk = [train[i] for i in order[start : start + cfg.batch_size]]
+            chunk = _relabelled([train[i] for i in order[start : start + cfg.batch_size]], cfg.relabel_fraction,
+                                relabel_rng)  # fmt: skip
             batch = collate([r.features for r in chunk]).to(device)
             out = model(batch, model.text_features([r.instruction for r in chunk]))
             labels = _labels(chunk, vocab_index, out.object_mask.shape[1], device)
