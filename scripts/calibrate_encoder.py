@@ -6,7 +6,8 @@ the category names it was trained on (`vocabulary.json`, what the naming gate ne
 takes the vocabulary from the same training part of its decision lists, leaving its weights
 untouched; the calibration is recorded in its train_summary.json.
 
-Usage: python scripts/calibrate_encoder.py DIR   (DIR as given to `softnav train encoder --out`)
+Usage: python scripts/calibrate_encoder.py DIR [FBETA]   (DIR as given to `softnav train encoder --out`;
+       FBETA defaults to encoder_training.decision_fbeta)
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from softnav.teacher.decision_lists import load_decision_lists
 from softnav.train.encoder import SUMMARY_NAME, _vocabulary, calibrate_encoder, split_by_scene
 
 
-def main(root: Path) -> None:
+def main(root: Path, fbeta: float | None = None) -> None:
     encoder_dir = root / "encoder"
     summary = json.loads((encoder_dir / SUMMARY_NAME).read_text())
     cfg = EncoderTrainConfig()
@@ -32,7 +33,7 @@ def main(root: Path) -> None:
     if sorted({r.scene_id for r in val}) != summary["val_scenes"]:
         raise SystemExit(f"{root}: the held-out homes differ from the ones the encoder was validated on")
     model = SceneEncoder.from_pretrained(encoder_dir)
-    calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
+    calibration = calibrate_encoder(model, val, cfg.decision_fbeta if fbeta is None else fbeta)
     model.vocabulary = _vocabulary(train)
     model.save_pretrained(encoder_dir)
     summary["decision_calibration"] = calibration
@@ -41,7 +42,7 @@ def main(root: Path) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
+    if len(sys.argv) not in (2, 3):
         raise SystemExit(__doc__)
     torch.set_num_threads(1)
-    main(Path(sys.argv[1]))
+    main(Path(sys.argv[1]), float(sys.argv[2]) if len(sys.argv) == 3 else None)

@@ -91,8 +91,8 @@ class EncoderTrainConfig:
     # hindsight relabelling: this share of training decisions is shown, per batch, with the
     # instruction changed to the name of an object in view (goal: that object; decision: object;
     # no frontier label). Grounding positives are otherwise only the decisions with the real goal
-    # in view (about 1 in 5); 0 = off (docs/deviations.md §9)
-    relabel_fraction: float = 0.0
+    # in view (about 1 in 5); 0 = off, as MTU3D trains (docs/deviations.md §9)
+    relabel_fraction: float = 0.5
     device: str = "cpu"
     progress: bool = True
     # decision-list collection by `softnav train encoder` (teacher episodes on train homes)
@@ -101,6 +101,7 @@ class EncoderTrainConfig:
     collect_workers: int = 2
     zero_shot_episodes: int = 48
     # the decision threshold is set on the held-out train homes to maximise F-beta of "go to an
-    # object": beta < 1 weighs precision more, because a false "object" ends the episode with a
-    # wrong STOP while a missed one costs only another look-around. 0 keeps the logit threshold 0.
-    decision_fbeta: float = 0.5  # per validation split, only to measure zero-shot grounding
+    # object" (beta < 1 weighs precision, > 1 recall); 0 keeps the logit threshold 0. F1: with the
+    # relabelled encoder, F0.5's threshold missed most right stops (SR 45.0 against 62.5 at F1 on
+    # 40 held-out train episodes; docs/deviations.md §6)
+    decision_fbeta: float = 1.0  # per validation split, only to measure zero-shot grounding

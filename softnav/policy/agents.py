@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -29,7 +30,6 @@ from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures, scene_features
 from softnav.encoders.scene import CONFIG_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
-from softnav.evaluate.config import EvalConfig
 from softnav.policy.baselines import frontier_decision, object_decision, rescue_decision
 from softnav.policy.protocol import AgentView
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneObject
@@ -190,10 +190,18 @@ class ThreeDPolicyAgent:
         return int(np.argmax(scores))
 
 
-def three_d_policy(encoder: SceneEncoder, eval_cfg: EvalConfig) -> ThreeDPolicyAgent:
-    """The 3d-policy as configured (`eval.*`): the agent evaluated and the SFT teacher are one."""
-    rule = StopRule(min_grounding=eval_cfg.recogniser_threshold, min_naming=eval_cfg.naming_threshold)
-    return ThreeDPolicyAgent(encoder, rule, eval_cfg.frontier_distance_weight)
+class ThreeDPolicySettings(Protocol):
+    """The `eval.*` settings of the 3d-policy (`evaluate.config.EvalConfig` has them)."""
+
+    recogniser_threshold: float
+    naming_threshold: float
+    frontier_distance_weight: float
+
+
+def three_d_policy(encoder: SceneEncoder, settings: ThreeDPolicySettings) -> ThreeDPolicyAgent:
+    """The 3d-policy as configured: the agent evaluated and the SFT teacher are built here alike."""
+    rule = StopRule(min_grounding=settings.recogniser_threshold, min_naming=settings.naming_threshold)
+    return ThreeDPolicyAgent(encoder, rule, settings.frontier_distance_weight)
 
 
 class EncoderRecogniser:

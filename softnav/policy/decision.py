@@ -273,6 +273,8 @@ def snap_to_candidate(
     xy = np.asarray(xy_episode, dtype=np.float64).reshape(-1)
     if xy.shape != (2,) or not np.all(np.isfinite(xy)):
         raise ValueError(f"xy_episode must be two finite numbers, got {xy_episode!r}")
+    if object_radius < 0 or not np.isfinite(object_radius):
+        raise ValueError(f"object_radius must be a finite number of metres >= 0 (0: no radius), got {object_radius}")
     agent = np.asarray(agent_position, dtype=np.float64).reshape(3)
     points: list[np.ndarray] = []
     meta: list[tuple[int, int, np.ndarray]] = []  # kind, entity id, world target
@@ -282,8 +284,6 @@ def snap_to_candidate(
             target = np.asarray(frontier.waypoint, dtype=np.float64)
             points.append(target)
             meta.append((FRONTIER, int(frontier.frontier_id), target))
-    if object_radius < 0 or not np.isfinite(object_radius):
-        raise ValueError(f"object_radius must be a finite number of metres >= 0 (0: no radius), got {object_radius}")
     if include_objects:
         for obj in objects:
             target = _object_target(obj, agent)
