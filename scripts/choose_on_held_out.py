@@ -19,6 +19,7 @@ import argparse
 import json
 from pathlib import Path
 
+from softnav._configbase import ConfigError
 from softnav.config import load_config
 from softnav.evaluate.evaluation import EvalJob, PlannedEval, evaluate_jobs
 from softnav.evaluate.results import read_results
@@ -40,8 +41,16 @@ def main() -> None:
     args = parser.parse_args()
     if not args.setting.startswith(("eval.", "protocol.")):
         parser.error(f"--setting {args.setting!r}: expected an eval.* or protocol.* setting of the encoder agents")
-    summary = json.loads((args.encoder_dir / "encoder" / "train_summary.json").read_text())
-    held_out = set(summary["val_scenes"])
+    summary_path = args.encoder_dir / "encoder" / "train_summary.json"
+    if not summary_path.is_file():
+        parser.error(f"{args.encoder_dir}: no encoder/train_summary.json (a `softnav train encoder --out` directory?)")
+    held_out = set(json.loads(summary_path.read_text())["val_scenes"])
+    values = args.candidates.split(",")
+    try:
+        for v in values:  # a bad value fails here, not inside a worker process
+            load_config("tiny", [f"{args.setting}={v}"])
+    except ConfigError as err:
+        parser.error(str(err))
     cfg = load_config("tiny")
     data_dir = default_data_dir(cfg).resolve()
     ensure_benchmark(data_dir, cfg)
@@ -57,7 +66,6 @@ def main() -> None:
         return PlannedEval(job, ids, args.out / f"{name}.jsonl")
 
     key = args.setting.split(".", 1)[1]
-    values = args.candidates.split(",")
     plans = [plan("3d-policy", (f"{args.setting}={v}",), f"{key}-{v}") for v in values]
     if args.baseline and args.setting in SHARED_STOP_RULE:
         for v in values:

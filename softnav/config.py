@@ -94,6 +94,9 @@ class Config:
         fbeta = self.encoder_training.decision_fbeta
         if not isinstance(fbeta, (int, float)) or not 0.0 <= fbeta < float("inf"):
             raise ConfigError(f"{where}: encoder_training.decision_fbeta = {fbeta!r}; expected a number >= 0")
+        share = self.encoder_training.relabel_fraction
+        if not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
+            raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
         for section, parts in _SHARED_PARTS.items():
             for part in parts:

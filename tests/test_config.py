@@ -1,7 +1,11 @@
+import dataclasses
+import hashlib
+import json
+
 import pytest
 
-from softnav._configbase import ConfigError
-from softnav.config import available_presets, load_config
+from softnav._configbase import ConfigError, to_dict
+from softnav.config import ADDED_LATER, available_presets, load_config
 
 
 def test_presets_load_and_inherit():
@@ -41,3 +45,15 @@ def test_digest_tracks_the_sections_asked_for():
     a, b = load_config("tiny"), load_config("tiny", ["sim.width=90"])
     assert a.digest("dataset") == b.digest("dataset")
     assert a.digest("sim") != b.digest("sim")
+
+
+def test_a_setting_added_later_keeps_old_digests_at_its_neutral_value():
+    off = load_config("tiny", ["encoder_training.relabel_fraction=0"])
+    before = to_dict(off.encoder_training)
+    del before["relabel_fraction"]  # what the section looked like before the setting existed
+    old = hashlib.sha256(json.dumps({"encoder_training": before}, sort_keys=True).encode()).hexdigest()[:16]
+    assert off.digest("encoder_training") == old and ADDED_LATER["encoder_training.relabel_fraction"] == 0.0
+    assert load_config("tiny").digest("encoder_training") != old  # the default (0.5) is another training
+    assert dataclasses.asdict(off.encoder_training)["relabel_fraction"] == 0.0  # the config itself keeps it
+    with pytest.raises(ConfigError, match=r"relabel_fraction = 2\.0; expected a share in \[0, 1\]"):
+        load_config("tiny", ["encoder_training.relabel_fraction=2"])
