@@ -348,9 +348,9 @@ def train_sft_command(
         if path is not None and not path.is_dir():
             _fail(f"{name} {path}: not a directory")
     try:
-        encoder_dir = resolve_encoder_dir(encoder)
+        encoder_dir = resolve_encoder_dir(encoder, "--encoder")
     except FileNotFoundError as err:
-        _fail(str(err).replace("--checkpoint", "--encoder"))
+        _fail(str(err))
         return
     interface, k = variants[agent]
     sft = cfg.sft_config(interface, selector_k=k, base_lm_dir=str(base_lm.resolve()) if base_lm else cfg.lm.path)

@@ -190,8 +190,13 @@ def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunRe
 def evaluate(plan: PlannedEval, progress: bool = True) -> tuple[RunReport, list[dict[str, Any]]]:
     """Run (or resume) one planned evaluation; returns the report and this run's result lines."""
     (report,) = evaluate_jobs([plan], progress)
+    return report, planned_lines(plan)
+
+
+def planned_lines(plan: PlannedEval) -> list[dict[str, Any]]:
+    """The result lines of the plan's episodes; a file may hold more, from a longer earlier run."""
     wanted = set(plan.episode_ids)
-    return report, [r for r in read_results(plan.out) if r["episode_id"] in wanted]
+    return [r for r in read_results(plan.out) if r["episode_id"] in wanted]
 
 
 def select_episodes(episodes: list[EpisodeSpec], n: int | None) -> list[EpisodeSpec]:

@@ -33,8 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from softnav.config import Config
-from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval
-from softnav.evaluate.results import read_results
+from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval, planned_lines
 from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
 
 # (agent, interface, selector K) of the trained variants, in the order they are trained
@@ -208,8 +207,7 @@ class Reproduction:
         reports = evaluate_jobs(plans, self.progress)
         detail: dict[str, Any] = {}
         for plan, report in zip(plans, reports, strict=True):
-            wanted = set(plan.episode_ids)
-            lines = [r for r in read_results(plan.out) if r["episode_id"] in wanted]
+            lines = planned_lines(plan)
             detail[f"{plan.job.agent}:{plan.job.split}"] = {
                 "episodes": len(lines),
                 "sr": round(sum(r["success"] for r in lines) / max(len(lines), 1), 4),

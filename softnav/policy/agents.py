@@ -30,7 +30,7 @@ from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures, scene_features
 from softnav.encoders.scene import CONFIG_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
-from softnav.policy.baselines import frontier_decision, object_decision, rescue_decision
+from softnav.policy.baselines import frontier_decision, frontier_distances, object_decision, rescue_decision
 from softnav.policy.protocol import AgentView
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneObject
 
@@ -44,14 +44,15 @@ def view_features(view: AgentView, cfg: FeatureConfig) -> SceneFeatures:
     return scene_features(view.frontiers, view.objects, maps, view.occupancy.grid, pose, cfg)
 
 
-def resolve_encoder_dir(checkpoint: str | Path) -> Path:
-    """A scene-encoder checkpoint directory: `checkpoint` itself or its `encoder/` subdirectory."""
+def resolve_encoder_dir(checkpoint: str | Path, option: str = "--checkpoint") -> Path:
+    """A scene-encoder checkpoint directory: `checkpoint` itself or its `encoder/` subdirectory;
+    `option` is the command-line option the path came from, for the error."""
     path = Path(checkpoint)
     for candidate in (path, path / ENCODER_SUBDIR):
         if (candidate / CONFIG_NAME).is_file():
             return candidate
     raise FileNotFoundError(
-        f"--checkpoint {path}: no scene encoder there (expected {CONFIG_NAME} in it or in {ENCODER_SUBDIR}/;"
+        f"{option} {path}: no scene encoder there (expected {CONFIG_NAME} in it or in {ENCODER_SUBDIR}/;"
         " write one with `softnav train encoder --out DIR`)"
     )
 
@@ -185,8 +186,7 @@ class ThreeDPolicyAgent:
     def choose_frontier(self, heads: HeadReadout, view: AgentView) -> int:
         scores = heads.frontier_logits
         if self.distance_weight:
-            metres = np.array([np.linalg.norm(f.waypoint - view.position) for f in view.frontiers])
-            scores = scores - self.distance_weight * metres
+            scores = scores - self.distance_weight * frontier_distances(view)
         return int(np.argmax(scores))
 
 

@@ -49,6 +49,11 @@ def frontier_decision(frontier_index: int, view: AgentView) -> Decision:
     )
 
 
+def frontier_distances(view: AgentView) -> np.ndarray:
+    """Straight-line metres from the agent to each frontier's waypoint (what "nearest" means here)."""
+    return np.array([float(np.linalg.norm(f.waypoint - view.position)) for f in view.frontiers])
+
+
 def rescue_decision(view: AgentView) -> Decision:
     return Decision(target=view.position.copy(), kind=FRONTIER, entity_id=-1, stop_at_target=False, rescue=True)
 
@@ -104,8 +109,7 @@ class FrontierAgent:
             return rescue_decision(view)
         if self.choice == "random":
             return frontier_decision(int(self._rng.integers(len(view.frontiers))), view)
-        distances = [float(np.linalg.norm(f.waypoint - view.position)) for f in view.frontiers]
-        return frontier_decision(int(np.argmin(distances)), view)
+        return frontier_decision(int(np.argmin(frontier_distances(view))), view)
 
 
 def stable_hash(text: str) -> int:

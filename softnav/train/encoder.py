@@ -275,6 +275,8 @@ def train_encoder(
     text_encoder: TextEncoder | None = None,
 ) -> dict[str, float]:
     """Train a scene encoder on a decision list; returns the final validation metrics."""
+    if not 0.0 <= cfg.relabel_fraction <= 1.0:
+        raise ValueError(f"encoder_training.relabel_fraction {cfg.relabel_fraction}: expected a share in [0, 1]")
     data = load_decision_lists(decision_dir)
     if not data.records:
         raise ValueError(f"decision list {decision_dir} holds no decisions to train on")
@@ -300,8 +302,6 @@ def train_encoder(
                "open_vocab": cfg.loss_open_vocab}  # fmt: skip
     generator = torch.Generator().manual_seed(seed)
     relabel_rng = np.random.default_rng([seed, 7])
-    if not 0.0 <= cfg.relabel_fraction <= 1.0:
-        raise ValueError(f"encoder_training.relabel_fraction {cfg.relabel_fraction}: expected a share in [0, 1]")
     steps_per_epoch = (len(train) + cfg.batch_size - 1) // cfg.batch_size
     bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="encoder", disable=not cfg.progress)
     metrics: dict[str, float] = {}
