@@ -1,4 +1,4 @@
-"""The one place for frame conversions (DESIGN.md §3).
+"""The one place for frame conversions (docs/architecture.md §3).
 
 World frame: Habitat's, y up, an agent at yaw 0 looks along -z. Map frame: a 2D grid over
 world x (columns) and z (rows). Episode frame: origin at the episode start, +y forward along

@@ -1,11 +1,11 @@
 """Plain data shared by every part of SoftNav.
 
-These dataclasses are the contracts between parts (DESIGN.md §2): the simulator produces
+These dataclasses are the contracts between parts (docs/architecture.md §2): the simulator produces
 observations, mapping turns them into `Frontier`s and `SceneObject`s, the scene encoder turns
 those into `SceneTokens`, a policy turns tokens into a `Decision`, and the evaluation harness
 writes one `EpisodeResult` per episode. Nothing here imports torch or the rest of the project.
 
-Coordinates follow DESIGN.md §3: world frame is Habitat's (y up, -z forward at zero yaw),
+Coordinates follow docs/architecture.md §3: world frame is Habitat's (y up, -z forward at zero yaw),
 metres and radians.
 """
 
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-# Habitat's discrete action ids (DESIGN.md §3).
+# Habitat's discrete action ids (docs/architecture.md §3).
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN = 0, 1, 2, 3, 4, 5
 ACTION_NAMES = ("stop", "move_forward", "turn_left", "turn_right", "look_up", "look_down")
 
@@ -170,7 +170,7 @@ class GoalInstance:
 
 @dataclass
 class EpisodeSpec:
-    """One OVON-style episode (DESIGN.md §3), resolved against its goals."""
+    """One OVON-style episode (docs/architecture.md §4), resolved against its goals."""
 
     episode_id: str
     scene_id: str
@@ -186,7 +186,7 @@ class EpisodeSpec:
         return Pose.from_habitat(list(self.start_position), list(self.start_rotation))
 
 
-# Fields every result line must carry (DESIGN.md §3).
+# Fields every result line must carry (docs/architecture.md §4).
 RESULT_FIELDS = (
     "episode_id",
     "scene_id",

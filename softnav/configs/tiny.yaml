@@ -1,4 +1,4 @@
-# The CPU preset: the whole pipeline in under an hour on two cores (DESIGN.md §5).
+# The CPU preset: the whole pipeline in under an hour on two cores (docs/architecture.md §5).
 # Sensors are rendered at half the paper's resolution (same 42° hfov and portrait aspect),
 # which quarters the ray-casting cost; docs/deviations.md says what that changes.
 preset: tiny

@@ -1,7 +1,7 @@
 """Configuration of the text encoder, the visual stream, the 3D scene encoder and its trainer.
 
 Defaults are the tiny (CPU) preset; the paper preset overrides widths and local weight paths
-(DESIGN.md §5). Lengths are metres, angles radians.
+(docs/architecture.md §5). Lengths are metres, angles radians.
 """
 
 from __future__ import annotations

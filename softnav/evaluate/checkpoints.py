@@ -8,7 +8,7 @@ A checkpoint directory holds what one agent needs::
     DIR/base_lm/   optional: the base LM, for the zero-shot agents
 
 It lives in `evaluate` because it reads the trainer's output format (`softnav.train`), which
-`policy` must not import (DESIGN.md §2).
+`policy` must not import (docs/architecture.md §2).
 """
 
 from __future__ import annotations

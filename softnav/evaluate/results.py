@@ -1,4 +1,4 @@
-"""Results files: one JSON line per episode, appended as each episode finishes (DESIGN.md §3).
+"""Results files: one JSON line per episode, appended as each episode finishes (docs/architecture.md §4).
 
 The file is the only record of a run: aggregates are recomputed from it, and a resumed run
 reads it to know what is done. So a line counts only once it is whole (ends in a newline): a
@@ -27,7 +27,7 @@ _NON_NEGATIVE = ("distance_to_goal", "path_length", "geodesic_distance")
 
 
 class ResultsFileError(ValueError):
-    """A results file (or a record meant for one) does not hold what DESIGN.md §3 requires."""
+    """A results file (or a record meant for one) does not hold what docs/architecture.md §4 requires."""
 
 
 class TornLineWarning(UserWarning):

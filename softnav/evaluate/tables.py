@@ -1,6 +1,6 @@
 """Tables from result lines: SR / SPL / SoftSPL per agent and split, and paired comparisons.
 
-Every number is recomputed here from the lines (DESIGN.md §3). Rates print as percentages with
+Every number is recomputed here from the lines (docs/architecture.md §4). Rates print as percentages with
 one decimal, as in the paper; differences of rates as percentage points.
 """
 

@@ -1,6 +1,6 @@
 """Language-model backends, LoRA on the language model only, and the tiny preset's tokenizer.
 
-Any HF causal LM that accepts ``inputs_embeds`` works. Two presets (DESIGN.md §5):
+Any HF causal LM that accepts ``inputs_embeds`` works. Two presets (docs/architecture.md §5):
 
 - ``tiny``: a random-initialised Qwen2 of a few million parameters, with a byte-level BPE
   tokenizer trained here that splits digits one by one (coordinates tokenise digit by digit).

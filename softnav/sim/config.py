@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 @dataclass
 class SimConfig:
-    """Embodiment and sensors (DESIGN.md §3: OVON's Stretch config). Angles in degrees."""
+    """Embodiment and sensors (docs/architecture.md §3: OVON's Stretch config). Angles in degrees."""
 
     width: int = 360
     height: int = 640
@@ -47,7 +47,7 @@ class HomeConfig:
 
 @dataclass
 class DatasetConfig:
-    """How many homes and episodes each split holds (DESIGN.md §4)."""
+    """How many homes and episodes each split holds (docs/architecture.md §6)."""
 
     homes: dict[str, int] = field(
         default_factory=lambda: {"train": 40, "val_seen": 12, "val_seen_synonyms": 12, "val_unseen": 12}

@@ -1,4 +1,4 @@
-"""Reading and writing episode datasets in HM3D-OVON's layout (DESIGN.md §3).
+"""Reading and writing episode datasets in HM3D-OVON's layout (docs/architecture.md §4).
 
 A split lives in ``<root>/<split>/`` as one ``content/<scene>.json.gz`` per scene, each holding
 ``episodes`` and ``goals_by_category`` (keys ``<scene>_<category>``). Episodes name their goal

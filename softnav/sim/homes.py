@@ -7,7 +7,7 @@ from `appearance.py`. Placement
 keeps what navigation needs: objects never overlap, never stand in front of a door, and every
 room keeps a `clear_path`-wide corridor linking its doors and passing near each object.
 
-Which names may appear follows the split (DESIGN.md §4): train/val_seen homes hold val_seen
+Which names may appear follows the split (docs/architecture.md §6): train/val_seen homes hold val_seen
 names only; val_seen_synonyms and val_unseen homes hold their goal list plus val_seen
 distractors. Everything is drawn from one RNG seeded by (scene_id, split, seed), and floats
 are rounded to millimetres as they are made, so a spec survives its JSON round trip exactly.

@@ -5,7 +5,7 @@ the agent's base may stand. Geodesic distances come from the fast marching metho
 (scikit-fmm): on a 400 x 400 grid it costs about the same as skimage's MCP_Geometric (~60 ms)
 but is within ~0.5 % of Euclidean off the grid axes, where 8-connected Dijkstra is up to 8 % long.
 
-The follower is privileged (DESIGN.md §2): it reads the true map, as Habitat's
+The follower is privileged (docs/architecture.md §2): it reads the true map, as Habitat's
 GreedyGeodesicFollower reads the navmesh, and only ever drives to a target chosen without it.
 """
 

@@ -1,6 +1,6 @@
 """The embedded benchmark's vocabulary: OVON's evaluation category names and where each lives.
 
-Goals come from OVON's own evaluation lists (`data/ovon_eval_categories.json`, DESIGN.md §4).
+Goals come from OVON's own evaluation lists (`data/ovon_eval_categories.json`, docs/architecture.md §6).
 The room priors below are curated by hand as one readable table, because a home is only a
 useful test of object search if things sit where a person would look for them: the stove in
 the kitchen, the toilet in the bathroom, the lamp on a table.
@@ -238,7 +238,7 @@ def _check_split(split: str) -> None:
 
 
 def goal_categories(split: str) -> list[str]:
-    """The goal vocabulary of a split (DESIGN.md §4); `train` shares the val_seen names."""
+    """The goal vocabulary of a split (docs/architecture.md §6); `train` shares the val_seen names."""
     _check_split(split)
     raw = _raw_splits()
     key = {"train": "val_seen", "val_seen": "val_seen", "val_seen_synonyms": "val_seen_synonyms"}.get(

@@ -1,6 +1,6 @@
 """Configuration of SoftNav's SFT trainer and of the tiny preset's base-LM pretraining.
 
-`SFTConfig` defaults are the paper's recipe (§IV-A, DESIGN.md §5): frozen base LM, projector
+`SFTConfig` defaults are the paper's recipe (§IV-A, docs/architecture.md §5): frozen base LM, projector
 lr 1e-4 and LoRA lr 2e-5 in separate AdamW groups, 100 warmup steps then cosine, batch 4 ×
 accumulation 4, 6 epochs. It carries the policy's own part configs (LM, LoRA, projector, prompt,
 selector), so a trained output directory says everything needed to rebuild the policy.
