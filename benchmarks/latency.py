@@ -2,7 +2,7 @@
 
 The decision: `--frontiers` + `--objects` entities (default 32 + 96 = 128, the paper's token
 count), a 16-frame visual memory (240 tokens), a random occupancy map, sensor-sized RGB frames.
-Weights are random (`build_random_components`): latency does not depend on training. Decoding is
+Weights are random (`SoftNavPolicy.random`): latency does not depend on training. Decoding is
 constrained (a well-formed coordinate, then the delimiter), so the answer length is realistic.
 
     python benchmarks/latency.py                                 # tiny preset, this CPU
@@ -34,7 +34,7 @@ from _output import emit  # benchmarks/ is on sys.path when a script runs
 from softnav.config import load_config
 from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.mapping.occupancy import OccupancyMap
-from softnav.policy.components import build_random_components
+from softnav.policy.policy import SoftNavPolicy
 from softnav.policy.protocol import AgentView
 from softnav.policy.softnav_agent import DecisionTiming, SoftNavAgent
 from softnav.types import Frame, Frontier, SceneObject
@@ -98,10 +98,10 @@ def _median(values: list[float]) -> float:
 
 def projector_alone(agent: SoftNavAgent, n_tokens: int, width: int, repeats: int = 100) -> float:
     """Median seconds of the projector over `n_tokens` queries by itself (synchronised on CUDA)."""
-    projector = agent.components.projector
+    projector = agent.policy.projector
     if projector is None:
         return 0.0
-    device = agent.components.device
+    device = agent.policy.device
     queries = torch.randn(n_tokens, width, device=device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     times = []
@@ -121,9 +121,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         overrides += ["selector.enabled=true", f"selector.k={args.selector_k}"]
     cfg = load_config(args.preset, overrides, seed=args.seed)
     start = time.perf_counter()
-    components = build_random_components(cfg, args.interface, device=args.device)
+    policy = SoftNavPolicy.random(cfg, args.interface, device=args.device)
     build_s = time.perf_counter() - start
-    agent = SoftNavAgent(components, cfg, args.interface)
+    agent = SoftNavAgent(policy, cfg, args.interface)
     view = synthetic_view(cfg, args.frontiers, args.objects, args.seed)
     rng = np.random.default_rng(args.seed)
     frames = [synthetic_frame(cfg, rng) for _ in range(cfg.visual.memory_frames)]
@@ -146,9 +146,9 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     decode_per_token = _median([t.lm_decode / max(t.decode_tokens - 1, 1) for t in timings])
     return {
         "preset": args.preset,
-        "device": str(components.device),
+        "device": str(policy.device),
         "device_name": torch.cuda.get_device_name(0)
-        if components.device.type == "cuda"
+        if policy.device.type == "cuda"
         else (platform.processor() or platform.machine()),
         "lm_dtype": cfg.lm.dtype,
         "interface": args.interface,

@@ -21,7 +21,8 @@ import torch
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import load_decision_lists
-from softnav.train.encoder import SUMMARY_NAME, _vocabulary, calibrate_encoder, split_by_scene
+from softnav.train.encoder import SUMMARY_NAME, calibrate_encoder, vocabulary
+from softnav.train.holdout import split_by_scene
 
 
 def main(root: Path, fbeta: float | None = None) -> None:
@@ -34,7 +35,7 @@ def main(root: Path, fbeta: float | None = None) -> None:
         raise SystemExit(f"{root}: the held-out homes differ from the ones the encoder was validated on")
     model = SceneEncoder.from_pretrained(encoder_dir)
     calibration = calibrate_encoder(model, val, cfg.decision_fbeta if fbeta is None else fbeta)
-    model.vocabulary = _vocabulary(train)
+    model.vocabulary = vocabulary(train)
     model.save_pretrained(encoder_dir)
     summary["decision_calibration"] = calibration
     (encoder_dir / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))

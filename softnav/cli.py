@@ -104,10 +104,10 @@ def eval_command(
 @app.command()
 def agents() -> None:
     """List the agents `softnav eval` knows."""
-    from softnav.evaluate.agents import AGENTS, NEEDS_CHECKPOINT
+    from softnav.evaluate.variants import VARIANTS
 
-    for name in AGENTS:
-        typer.echo(f"{name}{'  (needs --checkpoint)' if name in NEEDS_CHECKPOINT else ''}")
+    for v in VARIANTS:
+        typer.echo(f"{v.name}{'  (needs --checkpoint)' if v.needs_checkpoint else ''}")
 
 
 @app.command()
@@ -120,7 +120,8 @@ def info(
     ] = False,
 ) -> None:
     """Parameter counts per part of the SoftNav agent, built on the meta device (no weights needed)."""
-    from softnav.policy.components import ComponentError, component_parameter_counts
+    from softnav.policy.info import component_parameter_counts
+    from softnav.policy.policy import ComponentError
 
     cfg = _config(preset, sets, seed)
     try:
@@ -197,7 +198,7 @@ def reproduce(
     data_dir: DataDir = None,
 ) -> None:
     """The paper's experiments end to end: benchmark, encoder, base LM, SFT, variants, evaluation, report."""
-    from softnav.evaluate.reproduce import Reproduction
+    from softnav.pipeline.reproduce import Reproduction
 
     cfg = _config(preset, sets, seed)
     rep = Reproduction(
@@ -250,7 +251,7 @@ def train_encoder_command(
     data_dir: DataDir = None,
 ) -> None:
     """Collect teacher decision lists on train homes (if missing), train the scene encoder, print accuracies."""
-    from softnav.evaluate.encoder_pipeline import ZERO_SHOT_SPLITS, format_metrics, run_encoder_pipeline
+    from softnav.pipeline.encoder import ZERO_SHOT_SPLITS, format_metrics, run_encoder_pipeline
 
     cfg = _config(preset, sets, seed)
     try:
@@ -333,12 +334,12 @@ def train_sft_command(
     sets: Sets = None,
 ) -> None:
     """Train one variant on SFT samples into a checkpoint for `softnav eval --checkpoint OUT` (resumable)."""
-    from softnav.evaluate.checkpoints import link_parts
-    from softnav.evaluate.reproduce import VARIANTS
+    from softnav.evaluate.variants import trained_variants
     from softnav.policy.agents import resolve_encoder_dir
+    from softnav.policy.policy import link_parts
     from softnav.train.sft import train_sft
 
-    variants = {name: (interface, k) for name, interface, k in VARIANTS}
+    variants = {v.name: v for v in trained_variants()}
     if agent not in variants:
         _fail(f"--agent {agent!r}: expected one of {', '.join(variants)} (the others are not trained)")
     cfg = _config(preset, sets, seed)
@@ -352,8 +353,10 @@ def train_sft_command(
     except FileNotFoundError as err:
         _fail(str(err))
         return
-    interface, k = variants[agent]
-    sft = cfg.sft_config(interface, selector_k=k, base_lm_dir=str(base_lm.resolve()) if base_lm else cfg.lm.path)
+    chosen = variants[agent]
+    assert chosen.interface is not None
+    base_dir = str(base_lm.resolve()) if base_lm else cfg.lm.path
+    sft = cfg.sft_config(chosen.interface, selector_k=chosen.selector_k, base_lm_dir=base_dir)
     root = link_parts(out, encoder_dir.resolve(), base_lm.resolve() if base_lm else None)
     try:
         result = train_sft(samples, root / "policy", sft)

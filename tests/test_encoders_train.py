@@ -13,7 +13,8 @@ from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
 from softnav.encoders.scene import CALIBRATION_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.teacher.decision_lists import load_decision_lists
-from softnav.train.encoder import LOG_NAME, relabel, split_by_scene, train_encoder
+from softnav.train.encoder import LOG_NAME, relabel, train_encoder
+from softnav.train.holdout import split_by_scene
 
 SMALL = SceneEncoderConfig(embed_dim=64, num_layers=1, num_heads=4, point_hidden=32, crop_hidden=8)
 
@@ -90,7 +91,7 @@ def test_empty_list_is_an_error(tmp_path) -> None:
 
 
 def test_zero_shot_metrics_score_novel_names_both_ways(trained) -> None:
-    from softnav.evaluate.encoder_pipeline import zero_shot_metrics
+    from softnav.pipeline.encoder import zero_shot_metrics
 
     root, _, text = trained
     model = SceneEncoder.from_pretrained(root / "out", text)

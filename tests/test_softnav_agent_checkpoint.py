@@ -1,4 +1,4 @@
-"""Loading a SoftNav checkpoint (encoder/ + policy/ as softnav.train.sft writes it), the registry, `softnav info`."""
+"""Loading a SoftNav checkpoint (encoder/ + policy/ as SoftNavPolicy writes it), the registry, `softnav info`."""
 
 from __future__ import annotations
 
@@ -11,19 +11,19 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from softnav._configbase import to_dict
 from softnav.cli import app
 from softnav.config import load_config
-from softnav.evaluate.agents import SOFTNAV_AGENTS, AgentError, build_agent
-from softnav.evaluate.checkpoints import load_components
+from softnav.evaluate.agents import AgentError, build_agent
+from softnav.evaluate.variants import SOFTNAV, VARIANTS
 from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.mapping.occupancy import OccupancyMap
-from softnav.policy.components import ComponentError, build_random_components
 from softnav.policy.lm import apply_lora
+from softnav.policy.policy import ComponentError, PolicyConfig, SoftNavPolicy, load_base_lm
 from softnav.policy.protocol import AgentView
-from softnav.policy.softnav_agent import VARIANTS, SoftNavAgent
+from softnav.policy.softnav_agent import SoftNavAgent
 from softnav.train.config import SFTConfig
 from softnav.train.data import SFTCollator
-from softnav.train.sft import PolicyModule, load_base_lm, save_policy
 from softnav.types import Frontier
 
 
@@ -52,23 +52,26 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
     """A checkpoint with a random encoder, a random base LM and a policy saved by the SFT trainer's writer."""
     cfg = load_config("micro", ["decision.constrained=true"])
     root = tmp_path_factory.mktemp("ckpt")
-    parts = build_random_components(cfg, "soft", lora=False)
+    parts = SoftNavPolicy.random(cfg, "soft", lora=False)
     parts.scene_encoder.save_pretrained(root / "encoder")
     parts.lm.save_pretrained(str(root / "base_lm"))
     parts.tokenizer.save_pretrained(str(root / "base_lm"))
     sft = SFTConfig(base_lm=str(root / "base_lm"), lm=cfg.lm, lora=cfg.lora, projector=cfg.projector, prompt=cfg.prompt)
-    lm, tokenizer = load_base_lm(sft)
-    module = PolicyModule(apply_lora(lm, cfg.lora), parts.projector, None, SFTCollator(tokenizer, cfg.prompt))
-    save_policy(root / "policy" / "final", module, tokenizer, sft)
+    lm, tokenizer = load_base_lm(sft.lm, sft.base_lm)
+    policy = SoftNavPolicy(
+        apply_lora(lm, cfg.lora), tokenizer, PolicyConfig.of(sft), projector=parts.projector,
+        trained_interface="soft", recipe=to_dict(sft), batcher=SFTCollator(tokenizer, cfg.prompt),
+    )  # fmt: skip
+    policy.save_pretrained(root / "policy" / "final")
     return root, cfg
 
 
 def test_loaded_policy_decides_like_the_parts_it_was_saved_from(checkpoint) -> None:
     root, cfg = checkpoint
-    loaded = load_components(root, cfg)
+    loaded = SoftNavPolicy.from_checkpoint(root, cfg)
     assert loaded.trained_interface == "soft" and loaded.projector is not None
     assert not any(p.requires_grad for p in loaded.lm.parameters())
-    fresh = build_random_components(cfg, "soft", lora=False)  # same seeds: same encoder, projector, base LM
+    fresh = SoftNavPolicy.random(cfg, "soft", lora=False)  # same seeds: same encoder, projector, base LM
     a = SoftNavAgent(loaded, cfg, "soft").decide(_view(cfg))
     b = SoftNavAgent(fresh, cfg, "soft").decide(_view(cfg))
     assert a.raw_output == b.raw_output and a.parse_ok  # LoRA starts at zero: the same answer
@@ -77,7 +80,7 @@ def test_loaded_policy_decides_like_the_parts_it_was_saved_from(checkpoint) -> N
 
 def test_zero_shot_loads_the_base_lm_without_lora(checkpoint) -> None:
     root, cfg = checkpoint
-    components = load_components(root, cfg, zero_shot=True)
+    components = SoftNavPolicy.from_checkpoint(root, cfg, zero_shot=True)
     assert components.trained_interface is None and components.projector is None
     assert not any("lora_" in name for name, _ in components.lm.named_parameters())
     decision = SoftNavAgent(components, cfg, "rich-text").decide(_view(cfg))
@@ -86,7 +89,8 @@ def test_zero_shot_loads_the_base_lm_without_lora(checkpoint) -> None:
 
 def test_registry_builds_variants_and_refuses_mismatches(checkpoint, tmp_path: Path) -> None:
     root, cfg = checkpoint
-    assert tuple(VARIANTS) == SOFTNAV_AGENTS
+    softnav_agents = tuple(v.name for v in VARIANTS if v.family == SOFTNAV)
+    assert len(softnav_agents) == 6 and all(v.interface for v in VARIANTS if v.family == SOFTNAV)
     built = build_agent("softnav", None, cfg, 0, str(root))
     assert isinstance(built.agent, SoftNavAgent) and not built.steps_itself and built.agent.name == "softnav"
     with pytest.raises(AgentError, match="token selector"):
@@ -96,7 +100,7 @@ def test_registry_builds_variants_and_refuses_mismatches(checkpoint, tmp_path: P
     with pytest.raises(AgentError, match="needs --checkpoint"):
         build_agent("text-hint", None, cfg, 0, None)
     with pytest.raises(ComponentError, match="no encoder/"):
-        load_components(tmp_path, cfg)
+        SoftNavPolicy.from_checkpoint(tmp_path, cfg)
 
 
 def test_info_prints_parameter_counts() -> None:

@@ -12,7 +12,7 @@ import torch
 from softnav.config import load_config
 from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.mapping.occupancy import OccupancyMap
-from softnav.policy.components import build_random_components
+from softnav.policy.policy import SoftNavPolicy
 from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.policy.softnav_agent import AgentSetupError, SoftNavAgent
 from softnav.sim.benchmark import ensure_benchmark, load_episodes
@@ -71,7 +71,7 @@ def test_agent_runs_a_real_episode(bench_dir: Path, interface: str, constrained:
     cfg = load_config("micro", [*MICRO, f"decision.constrained={str(constrained).lower()}"])
     episode = load_episodes(bench_dir, "val_seen")[0]
     env = NavEnv(cfg.sim, SceneStore(bench_dir / "homes", cfg.sim))
-    agent = SoftNavAgent(build_random_components(cfg, interface), cfg, interface)
+    agent = SoftNavAgent(SoftNavPolicy.random(cfg, interface), cfg, interface)
     counters, trace = run_decision_agent(env, agent, episode, cfg.protocol, cfg.mapping, cfg.sim.camera_height)
 
     assert counters["decisions"] >= 1 and len(agent.timings) == counters["decisions"]
@@ -92,7 +92,7 @@ def test_agent_runs_a_real_episode(bench_dir: Path, interface: str, constrained:
 
 def test_unparseable_answer_falls_back_to_the_nearest_frontier() -> None:
     cfg = load_config("micro", ["decision.constrained=false"])
-    agent = SoftNavAgent(build_random_components(cfg, "text-hint"), cfg, "text-hint")
+    agent = SoftNavAgent(SoftNavPolicy.random(cfg, "text-hint"), cfg, "text-hint")
     view = _view(cfg, 3, 0)
     decision = agent.decide(view)
     assert not decision.parse_ok and not decision.rescue
@@ -102,7 +102,7 @@ def test_unparseable_answer_falls_back_to_the_nearest_frontier() -> None:
 
 def test_selector_keeps_k_tokens_and_snaps_over_all_entities() -> None:
     cfg = load_config("micro", ["selector.enabled=true", "selector.k=4", "decision.constrained=true"])
-    components = build_random_components(cfg, "soft")
+    components = SoftNavPolicy.random(cfg, "soft")
     agent = SoftNavAgent(components, cfg, "soft")
     decision = agent.decide(_view(cfg, 5, 5))
     timing = agent.last_timing
@@ -113,7 +113,7 @@ def test_selector_keeps_k_tokens_and_snaps_over_all_entities() -> None:
 
 def test_no_entities_means_rescue_without_the_lm() -> None:
     cfg = load_config("micro")
-    agent = SoftNavAgent(build_random_components(cfg, "soft"), cfg, "soft")
+    agent = SoftNavAgent(SoftNavPolicy.random(cfg, "soft"), cfg, "soft")
     decision = agent.decide(_view(cfg, 0, 0))
     assert decision.rescue and decision.parse_ok
     assert agent.last_timing is not None and agent.last_timing.lm_prefill == 0.0
@@ -121,7 +121,7 @@ def test_no_entities_means_rescue_without_the_lm() -> None:
 
 def test_object_answers_stop_and_interface_mismatch_is_refused() -> None:
     cfg = load_config("micro", ["decision.constrained=true", "decision.ratio=1.0", "decision.ratio_floor=0.01"])
-    components = build_random_components(cfg, "soft")
+    components = SoftNavPolicy.random(cfg, "soft")
     agent = SoftNavAgent(components, cfg, "soft")
     decision = agent.decide(_view(cfg, 1, 6, seed=3))
     assert decision.kind != OBJECT or decision.stop_at_target

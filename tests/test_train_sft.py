@@ -13,11 +13,10 @@ from _train_helpers import make_base_lm, make_samples, one_thread, tiny_sft_conf
 from accelerate import Accelerator
 from safetensors.torch import load_file
 
+from softnav.policy.policy import SoftNavPolicy
 from softnav.train.config import SFTConfig
 from softnav.train.sft import (
     build_policy,
-    load_policy,
-    load_selector,
     parameter_groups,
     train_sft,
     train_step,
@@ -144,7 +143,8 @@ def test_resume_refuses_a_changed_config(base_lm, samples, tmp_path):
 def test_text_interfaces_train_without_a_projector_and_load(base_lm, samples, tmp_path, interface):
     result = train_sft(samples, tmp_path, tiny_sft_config(base_lm, interface=interface))
     assert not (result.final_dir / "projector").exists()
-    lm, projector, _tokenizer, cfg = load_policy(result.final_dir)
+    policy = SoftNavPolicy.from_pretrained(result.final_dir)
+    lm, projector, cfg = policy.lm, policy.projector, policy.config
     assert projector is None and cfg.prompt.interface == interface
     assert any("lora_" in n for n, _ in lm.named_parameters())
     assert result.val["n"] > 0 and math.isfinite(result.val["loss"])
@@ -154,12 +154,13 @@ def test_final_policy_loads_with_its_trained_weights_and_scores(base_lm, samples
     result = train_sft(samples, tmp_path, tiny_sft_config(base_lm, selector=True))
     moved = tmp_path / "moved_base"
     shutil.copytree(base_lm, moved)
-    lm, projector, tokenizer, cfg = load_policy(result.final_dir, base_lm=moved)
+    policy = SoftNavPolicy.from_pretrained(result.final_dir, base_lm=moved)
+    lm, projector, tokenizer, cfg = policy.lm, policy.projector, policy.tokenizer, policy.config
     assert (
         cfg.base_lm == str(moved)
         and projector is not None
         and cfg.selector.enabled
-        and load_selector(result.final_dir) is not None
+        and policy.selector is not None
     )
     saved = load_file(str(result.final_dir / "projector" / "projector.safetensors"))
     for key, value in projector.state_dict().items():
@@ -185,7 +186,7 @@ def test_bad_configs_and_inputs_give_clear_errors(base_lm, samples, tmp_path):
     with pytest.raises(ValueError, match=r"projector\.in_dim is 7"):
         train_sft(samples, tmp_path / "x", cfg)
     with pytest.raises(FileNotFoundError, match="holds no trained policy"):
-        load_policy(tmp_path)
+        SoftNavPolicy.from_pretrained(tmp_path)
 
 
 def test_sft_loss_falls_on_the_training_samples(base_lm, samples, tmp_path):

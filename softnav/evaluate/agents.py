@@ -7,18 +7,11 @@ from pathlib import Path
 from typing import Any
 
 from softnav.config import Config
+from softnav.evaluate.variants import AGENTS, ENCODER, FRONTIER, SOFTNAV, variant
 from softnav.policy.baselines import FrontierAgent, RandomAgent
 from softnav.teacher.privileged import GroundTruthRecogniser, OracleAgent, TeacherAgent
 
-STEP_AGENTS = ("oracle", "random")
-DECISION_AGENTS = ("random-frontier", "nearest-frontier", "teacher", "teacher-closest", "teacher-mixed")
-# MTU3D's rule on the frozen scene encoder (softnav.policy.agents): reads `softnav train encoder`'s --out.
-ENCODER_AGENTS = ("3d-policy",)
 RECOGNISERS = ("ground-truth", "encoder")
-# The SoftNav family (softnav.policy.softnav_agent.VARIANTS): each reads a checkpoint directory.
-SOFTNAV_AGENTS = ("softnav", "text-hint", "rich-text", "text-hint-lora", "softnav-select-32", "softnav-select-96")
-AGENTS = STEP_AGENTS + DECISION_AGENTS + ENCODER_AGENTS + SOFTNAV_AGENTS
-NEEDS_CHECKPOINT: tuple[str, ...] = ENCODER_AGENTS + SOFTNAV_AGENTS
 
 
 class AgentError(ValueError):
@@ -36,12 +29,13 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
     """Fail early, in the parent process, on what `build_agent` would fail on in every worker."""
     if name not in AGENTS:
         raise AgentError(f"unknown agent '{name}': expected one of {', '.join(AGENTS)}")
-    if name in NEEDS_CHECKPOINT and checkpoint is None:
+    if variant(name).needs_checkpoint and checkpoint is None:
         raise AgentError(f"agent '{name}' needs --checkpoint DIR (a directory written by `softnav train`)")
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise AgentError(f"--checkpoint {checkpoint}: no such directory")
-    uses_encoder = name in ENCODER_AGENTS
-    if cfg is not None and name in ("random-frontier", "nearest-frontier"):
+    family = variant(name).family
+    uses_encoder = family == ENCODER
+    if cfg is not None and family == FRONTIER:
         if cfg.eval.recogniser not in RECOGNISERS:
             raise AgentError(f"eval.recogniser '{cfg.eval.recogniser}': expected one of {', '.join(RECOGNISERS)}")
         uses_encoder = cfg.eval.recogniser == "encoder"
@@ -58,20 +52,21 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
 
 def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | None = None) -> BuiltAgent:
     check_agent(name, checkpoint, cfg)
+    family = variant(name).family
     if name == "oracle":
         return BuiltAgent(OracleAgent(env, goal_radius=cfg.sim.success_distance * 0.6), steps_itself=True)
     if name == "random":
         return BuiltAgent(RandomAgent(seed), steps_itself=True)
-    if name in SOFTNAV_AGENTS:
+    if family == SOFTNAV:
         from softnav.evaluate.checkpoints import build_softnav_agent
-        from softnav.policy.components import ComponentError
+        from softnav.policy.policy import ComponentError
         from softnav.policy.softnav_agent import AgentSetupError
 
         try:
             return BuiltAgent(build_softnav_agent(name, cfg, str(checkpoint)), steps_itself=False)
         except (ComponentError, AgentSetupError) as err:
             raise AgentError(f"agent '{name}': {err}") from None
-    if name in ENCODER_AGENTS:
+    if family == ENCODER:
         from softnav.policy.agents import three_d_policy
 
         _, extra = _stop_rule(cfg)
@@ -87,7 +82,7 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
         return BuiltAgent(
             agent, steps_itself=False, extra={"recogniser": "encoder-heads", **extra, "checkpoint": str(checkpoint)}
         )
-    if name in ("random-frontier", "nearest-frontier"):
+    if family == FRONTIER:
         recogniser, extra = _recogniser(cfg, checkpoint)
         return BuiltAgent(FrontierAgent(name.split("-")[0], recogniser, seed), steps_itself=False, extra=extra)
     strategy = "best" if name == "teacher" else name.split("-")[1]

@@ -9,17 +9,27 @@ the Qwen2.5-VL vision tower's MLPs (+2.41M) and a DINOv3 ViT-B/16 backbone's q/v
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Iterable
+from typing import Any
 
 import torch
 from peft import PeftModel
 from torch import nn
-from transformers import DINOv3ViTConfig, DINOv3ViTModel
+from transformers import AutoConfig, AutoModel, DINOv3ViTConfig, DINOv3ViTModel
 
+from softnav.encoders.config import VisualConfig
+from softnav.encoders.scene import SceneEncoder
+from softnav.encoders.text import default_model_path
+from softnav.encoders.visual import VisualStream
 from softnav.policy.config import LoRAConfig, ProjectorConfig
-from softnav.policy.lm import build_meta_paper_lm, lora_target_regex
+from softnav.policy.lm import build_meta_paper_lm, build_tiny_lm, lora_target_regex
+from softnav.policy.policy import random_visual_config
 from softnav.policy.projector import build_projector
+from softnav.policy.selector import TokenSelector
+
+TINY_BASE_VOCAB = 1024  # BaseLMConfig.vocab_size: the tiny LM's vocabulary for parameter counts
 
 
 def count(module: nn.Module, trainable_only: bool = False) -> int:
@@ -97,4 +107,82 @@ def parameter_counts(
         "vision_tower": count(visual) if visual is not None else 0,
         "lora_suffix_match": suffix,
         "lora_suffix_match_with_dinov3": suffix + dinov3,
+    }
+
+
+# --------------------------------------------------------------------------- parameter counts
+
+
+def _meta_visual(cfg: VisualConfig, lm_preset: str) -> tuple[int, int]:
+    """(backbone, compression + merger) parameters of the visual stream, built on the meta device."""
+    vcfg = random_visual_config(cfg, lm_preset)
+    if vcfg.backbone_path is not None:
+        config = AutoConfig.from_pretrained(vcfg.backbone_path, local_files_only=True)
+        vcfg = dataclasses.replace(
+            vcfg,
+            backbone_path=None,
+            hidden_size=config.hidden_size,
+            num_layers=config.num_hidden_layers,
+            num_heads=config.num_attention_heads,
+            intermediate_size=config.intermediate_size,
+            patch_size=config.patch_size,
+            num_register_tokens=config.num_register_tokens,
+        )
+    with torch.device("meta"):
+        stream = VisualStream(vcfg)
+    backbone = count(stream.backbone)
+    return backbone, count(stream) - backbone
+
+
+def _meta_text_encoder(cfg: Any) -> int:
+    path = cfg.scene_encoder.text.model_path or default_model_path()
+    config = AutoConfig.from_pretrained(str(path), local_files_only=True)
+    with torch.device("meta"):
+        return count(AutoModel.from_config(config))
+
+
+def component_parameter_counts(cfg: Any) -> dict[str, int]:
+    """Parameters per part for a config, without weights (meta device): what `softnav info` prints.
+
+    `projector`, `lora`, `trainable` (projector + LoRA + selector) and `total` (every part: LM,
+    LoRA, projector, selector, visual stream, scene encoder, text encoder), plus per-part keys.
+    `policy_total` is LM + projector + LoRA, the figure `policy.info.parameter_counts` calls total.
+    """
+    with torch.device("meta"):
+        projector = build_projector(cfg.projector)
+        if cfg.lm.preset == "tiny":
+            lm = build_tiny_lm(cfg.lm, TINY_BASE_VOCAB)
+        elif cfg.lm.preset == "qwen2_5_vl_3b":
+            lm = None
+        else:
+            raise ValueError(f"LM preset {cfg.lm.preset!r} is unknown; expected 'tiny' or 'qwen2_5_vl_3b'")
+        encoder = SceneEncoder(cfg.scene_encoder)
+        selector = (
+            TokenSelector(cfg.scene_encoder.embed_dim, cfg.scene_encoder.text_dim, cfg.selector)
+            if cfg.selector.enabled
+            else None
+        )
+    counts = parameter_counts(lm if lm is not None else build_meta_paper_lm(), projector, cfg.lora, cfg.projector)
+    backbone, heads = _meta_visual(cfg.visual, cfg.lm.preset)
+    n_selector = 0 if selector is None else count(selector)
+    text = _meta_text_encoder(cfg)
+    scene = count(encoder)
+    lm_base = counts["total"] - counts["projector"] - counts["lora"]
+    return {
+        "projector": counts["projector"],
+        "lora": counts["lora"],
+        "selector": n_selector,
+        "trainable": counts["trainable"] + n_selector,
+        "total": counts["total"] + n_selector + backbone + heads + scene + text,
+        "policy_total": counts["total"],
+        "lm": lm_base,
+        "language_model": counts["language_model"],
+        "vision_tower": counts["vision_tower"],
+        "visual": backbone + heads,
+        "visual_backbone": backbone,
+        "visual_heads": heads,
+        "scene_encoder": scene,
+        "text_encoder": text,
+        "lora_suffix_match": counts["lora_suffix_match"],
+        "lora_suffix_match_with_dinov3": counts["lora_suffix_match_with_dinov3"],
     }

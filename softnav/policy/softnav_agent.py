@@ -36,10 +36,10 @@ import torch
 
 from softnav.encoders.visual import FrameMemory
 from softnav.policy.agents import view_features
-from softnav.policy.components import PolicyComponents
 from softnav.policy.config import DecisionConfig, PromptConfig
-from softnav.policy.decision import decide_from_text, generate_from_embeds, rescue_decision
-from softnav.policy.injection import collate, embed_with_injection
+from softnav.policy.decision import decide_from_text, rescue_decision
+from softnav.policy.injection import collate
+from softnav.policy.policy import SoftNavPolicy
 from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, special_ids
 from softnav.policy.protocol import AgentView
 from softnav.policy.selector import select_scene_tokens
@@ -47,7 +47,7 @@ from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneTokens
 
 
 class AgentSetupError(ValueError):
-    """The agent was asked for an interface its components were not trained for."""
+    """The agent was asked for an interface its policy was not trained for."""
 
 
 @dataclass
@@ -106,7 +106,7 @@ class SoftNavAgent:
 
     def __init__(
         self,
-        components: PolicyComponents,
+        policy: SoftNavPolicy,
         cfg: Any,
         interface: str = "soft",
         *,
@@ -115,26 +115,28 @@ class SoftNavAgent:
     ) -> None:
         if interface not in INTERFACES:
             raise AgentSetupError(f"interface {interface!r} is unknown; expected one of {INTERFACES}")
-        trained = components.trained_interface
+        trained = policy.trained_interface
         if trained is not None and trained != interface:
             raise AgentSetupError(
                 f"the policy was trained for the {trained!r} interface, not {interface!r}; load a checkpoint"
                 f" trained for {interface!r} or use the zero-shot base LM"
             )
-        if interface == "soft" and components.projector is None:
-            raise AgentSetupError("the soft interface needs a projector; the components hold none")
-        self.components = components
+        if interface == "soft" and policy.projector is None:
+            raise AgentSetupError("the soft interface needs a projector; the policy holds none")
+        if policy.visual is None or policy.scene_encoder is None:
+            raise AgentSetupError("an agent's policy needs its visual stream and scene encoder (from_checkpoint)")
+        self.policy = policy
         self.name = name or {"soft": "softnav"}.get(interface, interface)
         self.interface = interface
-        self.prompt_cfg: PromptConfig = dataclasses.replace(components.prompt, interface=interface)
+        self.prompt_cfg: PromptConfig = dataclasses.replace(policy.prompt, interface=interface)
         radius = cfg.decision.object_snap_radius
         if not isinstance(radius, (int, float)) or not 0 <= radius < float("inf"):
             raise AgentSetupError(f"decision.object_snap_radius {radius!r}: expected metres >= 0 (0: no radius)")
         self.decision_cfg: DecisionConfig = cfg.decision
         self.use_visual_memory = use_visual_memory
-        self.memory = FrameMemory(components.visual, cfg.visual.memory_frames)
-        self.ids = special_ids(components.tokenizer, self.prompt_cfg)
-        self._clock = _Clock(components.device)
+        self.memory = FrameMemory(policy.visual, cfg.visual.memory_frames)
+        self.ids = special_ids(policy.tokenizer, self.prompt_cfg)
+        self._clock = _Clock(policy.device)
         self.timings: list[DecisionTiming] = []
         self.last_timing: DecisionTiming | None = None
         self.last_prompt_text = ""
@@ -179,7 +181,8 @@ class SoftNavAgent:
 
     def encode_scene(self, view: AgentView) -> SceneTokens:
         """The frozen scene encoder over the agent's own map, frontiers first (read as it was trained)."""
-        encoder = self.components.scene_encoder
+        encoder = self.policy.scene_encoder
+        assert encoder is not None
         return encoder.encode_features(view_features(view, encoder.cfg.features), view.instruction)[0]
 
     def _timed(self, fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
@@ -188,7 +191,7 @@ class SoftNavAgent:
         return out, self._clock.now() - start
 
     def _decide_with_lm(self, view: AgentView, timing: DecisionTiming) -> Decision:
-        c = self.components
+        c = self.policy
         instruction = self.instruction(view.instruction)
         scene, timing.encoder = self._timed(self.encode_scene, view)
         if c.selector is not None:
@@ -219,8 +222,7 @@ class SoftNavAgent:
             return out
 
         start = self._clock.now()
-        vectors = batch.vectors(project if c.projector is not None else None)
-        embeds = embed_with_injection(c.lm, batch.input_ids, vectors, placeholder_id=self.ids.placeholder)
+        embeds = c.embed(batch, project if c.projector is not None else None)
         timing.injection = self._clock.now() - start - timing.projector
 
         log = _ForwardLog(self._clock)
@@ -230,13 +232,9 @@ class SoftNavAgent:
         ]
         try:
             start = self._clock.now()
-            generation = generate_from_embeds(
-                c.lm,
+            generation = c.generate(
                 embeds,
                 batch.attention_mask,
-                tokenizer=c.tokenizer,
-                delimiter_id=self.ids.delimiter,
-                pad_id=self.ids.pad,
                 max_new_tokens=self.decision_cfg.max_new_tokens,
                 constrained=self.decision_cfg.constrained,
             )
@@ -256,43 +254,3 @@ class SoftNavAgent:
         )
         timing.snap = self._clock.now() - start
         return decision
-
-
-# --------------------------------------------------------------------------- variants for `softnav eval`
-
-
-@dataclass(frozen=True)
-class Variant:
-    """One row of the paper's ablations as an agent: its interface, and what it loads."""
-
-    interface: str
-    zero_shot: bool  # base LM without LoRA (no policy needed)
-    selector_k: int | None = None  # the policy must hold a selector keeping this many tokens
-
-
-VARIANTS: dict[str, Variant] = {
-    "softnav": Variant("soft", zero_shot=False),
-    "text-hint": Variant("text-hint", zero_shot=True),
-    "rich-text": Variant("rich-text", zero_shot=False),  # trained with LoRA like Text-Hint + LoRA (issue 6)
-    "text-hint-lora": Variant("text-hint", zero_shot=False),
-    "softnav-select-32": Variant("soft", zero_shot=False, selector_k=32),
-    "softnav-select-96": Variant("soft", zero_shot=False, selector_k=96),
-}
-
-
-def check_variant(name: str, components: PolicyComponents) -> None:
-    """The loaded policy is the one the variant's name promises (selector or none, and its K)."""
-    variant = VARIANTS[name]
-    selector = components.selector
-    if variant.selector_k is None and selector is not None:
-        raise AgentSetupError(
-            f"agent {name!r} is the model without a token selector, but the checkpoint's policy has one"
-            f" (k={selector.cfg.k}); use softnav-select-{selector.cfg.k}"
-        )
-    if variant.selector_k is not None:
-        if selector is None:
-            raise AgentSetupError(f"agent {name!r} needs a policy trained with the token selector; this one has none")
-        if selector.cfg.k != variant.selector_k:
-            raise AgentSetupError(
-                f"agent {name!r} keeps {variant.selector_k} tokens but the checkpoint's selector keeps {selector.cfg.k}"
-            )

@@ -31,10 +31,7 @@ was cut by a kill: the writer deletes it on opening and its episodes count as no
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,10 +41,10 @@ import numpy as np
 from softnav._configbase import ConfigError, from_dict, to_dict
 from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures
+from softnav.persistence import MANIFEST, ShardWriter, check_shard_files, read_manifest, write_durable
 
 FORMAT_NAME = "softnav-decision-lists"
 FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
 _OBJECT_KEYS = ("object_points", "object_point_mask", "object_box", "object_positions", "object_ids")
 _FRONTIER_KEYS = ("frontier_feats", "frontier_crops", "frontier_positions", "frontier_ids")
 _ARRAY_KEYS = (*_OBJECT_KEYS, *_FRONTIER_KEYS, "n_objects", "n_frontiers")
@@ -114,24 +111,6 @@ class DecisionLists:
     complete_episodes: list[str]
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def _write_durable(path: Path, write: Any) -> None:
-    """Write via a temporary file, fsync and rename, so `path` is either whole or absent."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        write(fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def _pack(records: list[DecisionRecord]) -> dict[str, np.ndarray]:
     arrays = {key: np.concatenate([getattr(r.features, key) for r in records]) for key in _OBJECT_KEYS + _FRONTIER_KEYS}
     arrays["n_objects"] = np.array([r.features.n_objects for r in records], np.int64)
@@ -140,145 +119,64 @@ def _pack(records: list[DecisionRecord]) -> dict[str, np.ndarray]:
 
 
 def _read_manifest(directory: Path) -> dict[str, Any]:
-    path = directory / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DecisionListError(f"{path}: no manifest; {directory} is not a decision-list directory") from None
-    except json.JSONDecodeError as err:
-        raise DecisionListError(f"{path}: not valid JSON ({err})") from None
-    for key in ("format", "format_version", "features", "shards"):
-        if key not in manifest:
-            raise DecisionListError(f"{path}: missing key {key!r}")
-    if manifest["format"] != FORMAT_NAME:
-        raise DecisionListError(f"{path}: format is {manifest['format']!r}, expected {FORMAT_NAME!r}")
-    if manifest["format_version"] != FORMAT_VERSION:
-        raise DecisionListError(
-            f"{path}: format_version {manifest['format_version']!r} is not supported (this code reads {FORMAT_VERSION})"
-        )
-    for i, shard in enumerate(manifest["shards"]):
-        for key in ("name", "n_decisions", "episodes", "sha256"):
-            if key not in shard:
-                raise DecisionListError(f"{path}: shards[{i}] is missing key {key!r}")
-    return manifest
+    return read_manifest(
+        directory, format_name=FORMAT_NAME, format_version=FORMAT_VERSION, keys=("features",),
+        shard_keys=("name", "n_decisions", "episodes", "sha256"), error=DecisionListError,
+        what="a decision-list directory",
+    )  # fmt: skip
 
 
-class DecisionListWriter:
+class DecisionListWriter(ShardWriter[DecisionRecord]):
     """Appends decisions episode by episode; reopening the same directory resumes it."""
+
+    records_key = "n_decisions"
+    record_word = "decisions"
 
     def __init__(self, directory: str | Path, features: FeatureConfig, episodes_per_shard: int = 8) -> None:
         if episodes_per_shard <= 0:
             raise ValueError(f"episodes_per_shard must be positive, got {episodes_per_shard}")
-        self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
         self.features = features
-        self.episodes_per_shard = episodes_per_shard
-        self.discarded: list[str] = []
-        if (self.directory / MANIFEST).exists():
-            self._manifest = _read_manifest(self.directory)
-            if self._manifest["features"] != to_dict(features):
+        path = Path(directory)
+        manifest = None
+        if (path / MANIFEST).exists():
+            manifest = _read_manifest(path)
+            if manifest["features"] != to_dict(features):
                 raise DecisionListError(
-                    f"{self.directory / MANIFEST}: written with features {self._manifest['features']},"
+                    f"{path / MANIFEST}: written with features {manifest['features']},"
                     f" this writer uses {to_dict(features)}"
                 )
-        else:
-            self._manifest = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "features": to_dict(features),
-                              "shards": []}  # fmt: skip
-            self._write_manifest()
-        self._discard_strays()
-        self._done = {e for shard in self._manifest["shards"] for e in shard["episodes"]}
-        self._open: dict[str, list[DecisionRecord]] = {}
-        self._ended: list[str] = []
-        self._pending: list[DecisionRecord] = []
+        new = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "features": to_dict(features), "shards": []}
+        super().__init__(path, manifest, new, episodes_per_shard)
 
-    def _discard_strays(self) -> None:
-        listed = {shard["name"] for shard in self._manifest["shards"]}
-        for path in sorted(self.directory.glob("shard-*")):
-            stem = path.name.split(".")[0]
-            if stem not in listed or path.name.endswith(".tmp"):
-                self.discarded.append(path.name)
-                path.unlink()
-        for path in self.directory.glob(MANIFEST + ".tmp"):
-            path.unlink()
-        if self.discarded:
-            warnings.warn(f"{self.directory}: discarded unlisted (cut) shard files {self.discarded}", stacklevel=3)
-
-    def _write_manifest(self) -> None:
-        text = json.dumps(self._manifest, indent=1).encode()
-        _write_durable(self.directory / MANIFEST, lambda fh: fh.write(text))
-
-    @property
-    def completed_episodes(self) -> set[str]:
-        """Episodes safely on disk (what a resumed collection may skip)."""
-        return set(self._done)
-
-    def is_complete(self, episode_id: str) -> bool:
-        """On disk, or ended in this session and waiting for its shard."""
-        return episode_id in self._done or episode_id in self._ended
-
-    def add(self, record: DecisionRecord) -> None:
-        if self.is_complete(record.episode_id):
-            raise ValueError(f"episode {record.episode_id!r} is already complete; it cannot take more decisions")
+    def check(self, record: DecisionRecord) -> None:
         record.validate()
         crop = record.features.frontier_crops.shape[1:]
         expected = (self.features.crop_channels, self.features.crop_size, self.features.crop_size)
         if record.features.object_points.shape[1] != self.features.points_per_object or crop != expected:
             raise ValueError(f"record features were not made with this writer's FeatureConfig {self.features}")
-        self._open.setdefault(record.episode_id, []).append(record)
 
-    def end_episode(self, episode_id: str) -> None:
-        """Mark an episode complete (it may have no decisions); shards are cut between episodes."""
-        if self.is_complete(episode_id):
-            raise ValueError(f"episode {episode_id!r} was already ended")
-        self._pending.extend(self._open.pop(episode_id, []))
-        self._ended.append(episode_id)
-        if len(self._ended) >= self.episodes_per_shard:
-            self.flush()
+    def add(self, record: DecisionRecord) -> None:
+        self.add_record(record.episode_id, record)
 
-    def flush(self) -> None:
-        """Write the ended episodes as one shard and list it in the manifest."""
-        if not self._ended:
-            return
-        name = f"shard-{len(self._manifest['shards']):06d}"
+    def write_shard(self, name: str, records: list[DecisionRecord]) -> dict[str, Path]:
         npz_path, json_path = self.directory / f"{name}.npz", self.directory / f"{name}.json"
-        meta = {"format_version": FORMAT_VERSION, "decisions": [r.metadata() for r in self._pending]}
-        if self._pending:
-            arrays = _pack(self._pending)
-            _write_durable(npz_path, lambda fh: np.savez(fh, **arrays))
+        meta = {"format_version": FORMAT_VERSION, "decisions": [r.metadata() for r in records]}
+        if records:
+            arrays = _pack(records)
+            write_durable(npz_path, lambda fh: np.savez(fh, **arrays))
         else:
-            _write_durable(npz_path, lambda fh: np.savez(fh))
-        text = json.dumps(meta).encode()
-        _write_durable(json_path, lambda fh: fh.write(text))
-        self._manifest["shards"].append(
-            {"name": name, "n_decisions": len(self._pending), "episodes": list(self._ended),
-             "sha256": {"npz": _sha256(npz_path), "json": _sha256(json_path)}}
-        )  # fmt: skip
-        self._write_manifest()
-        self._done.update(self._ended)
-        self._ended, self._pending = [], []
-
-    def close(self) -> None:
-        """Flush ended episodes; decisions of episodes never ended are dropped (they will be redone)."""
-        self.flush()
-        if self._open:
-            warnings.warn(f"dropping decisions of unfinished episodes {sorted(self._open)}", stacklevel=2)
-            self._open.clear()
+            write_durable(npz_path, lambda fh: np.savez(fh))
+        write_durable(json_path, json.dumps(meta).encode())
+        return {"npz": npz_path, "json": json_path}
 
     def __enter__(self) -> DecisionListWriter:
         return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _load_shard(directory: Path, shard: dict[str, Any], features: FeatureConfig) -> list[DecisionRecord]:
     name = shard["name"]
     npz_path, json_path = directory / f"{name}.npz", directory / f"{name}.json"
-    for path, kind in ((npz_path, "npz"), (json_path, "json")):
-        if not path.is_file():
-            raise DecisionListError(f"{path}: listed in the manifest but missing")
-        if _sha256(path) != shard["sha256"].get(kind):
-            raise DecisionListError(f"{path}: checksum differs from the manifest (file damaged or edited)")
+    check_shard_files(directory, shard, {"npz": ".npz", "json": ".json"}, DecisionListError)
     try:
         meta = json.loads(json_path.read_text())
     except json.JSONDecodeError as err:

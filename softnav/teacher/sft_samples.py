@@ -33,11 +33,8 @@ checks every shard's checksum, shapes and keys, and names the file and the key o
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-import os
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,11 +44,11 @@ from safetensors import SafetensorError
 from safetensors.numpy import load_file, save
 
 from softnav.geometry import EpisodeFrame, format_coordinate, parse_coordinate
+from softnav.persistence import MANIFEST, ShardWriter, check_shard_files, read_manifest, write_durable
 from softnav.types import FRONTIER, OBJECT, Pose, SceneTokens
 
 FORMAT_NAME = "softnav-sft-samples"
 FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
 _ENTITY_KEYS = ("embeddings", "kinds", "positions", "entity_ids", "scores")
 _ARRAY_KEYS = (*_ENTITY_KEYS, "visual", "instruction_embeddings", "n_entities", "n_visual")
 _META_KEYS = (
@@ -158,24 +155,6 @@ class SFTSample:
         }
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def _write_durable(path: Path, data: bytes) -> None:
-    """Write via a temporary file, fsync and rename, so `path` is either whole or absent."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def _pack(samples: list[SFTSample], dims: dict[str, int | None]) -> dict[str, np.ndarray]:
     d_emb, d_vis, d_ins = dims["embedding"] or 0, dims["visual"] or 0, dims["instruction"] or 0
     emb = [np.asarray(s.scene.embeddings, dtype=np.float32).reshape(-1, d_emb) for s in samples]
@@ -206,86 +185,34 @@ def _pack(samples: list[SFTSample], dims: dict[str, int | None]) -> dict[str, np
 
 def _read_manifest(directory: Path) -> dict[str, Any]:
     path = directory / MANIFEST
-    try:
-        manifest = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise SFTSampleError(f"{path}: no manifest; {directory} is not an SFT sample directory") from None
-    except json.JSONDecodeError as err:
-        raise SFTSampleError(f"{path}: not valid JSON ({err})") from None
-    if not isinstance(manifest, dict):
-        raise SFTSampleError(f"{path}: expected a JSON object at the top level")
-    for key in ("format", "format_version", "dims", "shards"):
-        if key not in manifest:
-            raise SFTSampleError(f"{path}: missing key {key!r}")
-    if manifest["format"] != FORMAT_NAME:
-        raise SFTSampleError(f"{path}: format is {manifest['format']!r}, expected {FORMAT_NAME!r}")
-    if manifest["format_version"] != FORMAT_VERSION:
-        raise SFTSampleError(
-            f"{path}: format_version {manifest['format_version']!r} is not supported (this code reads {FORMAT_VERSION})"
-        )
+    manifest = read_manifest(
+        directory, format_name=FORMAT_NAME, format_version=FORMAT_VERSION, keys=("dims",),
+        shard_keys=("name", "n_samples", "episodes", "sha256"), error=SFTSampleError,
+        what="an SFT sample directory",
+    )  # fmt: skip
     dims = manifest["dims"]
     if not isinstance(dims, dict) or set(dims) != {"embedding", "visual", "instruction"}:
         raise SFTSampleError(f"{path}: key 'dims' must map 'embedding', 'visual', 'instruction' to widths or null")
-    for i, shard in enumerate(manifest["shards"]):
-        for key in ("name", "n_samples", "episodes", "sha256"):
-            if key not in shard:
-                raise SFTSampleError(f"{path}: shards[{i}] is missing key {key!r}")
     return manifest
 
 
-class SFTSampleWriter:
+class SFTSampleWriter(ShardWriter[SFTSample]):
     """Appends samples episode by episode; reopening the same directory resumes it."""
+
+    records_key = "n_samples"
+    record_word = "samples"
 
     def __init__(self, directory: str | Path, episodes_per_shard: int = 8) -> None:
         if episodes_per_shard <= 0:
             raise ValueError(f"episodes_per_shard must be positive, got {episodes_per_shard}")
-        self.directory = Path(directory)
-        self.directory.mkdir(parents=True, exist_ok=True)
-        self.episodes_per_shard = episodes_per_shard
-        self.discarded: list[str] = []
-        if (self.directory / MANIFEST).exists():
-            self._manifest = _read_manifest(self.directory)
-        else:
-            self._manifest = {
-                "format": FORMAT_NAME,
-                "format_version": FORMAT_VERSION,
-                "dims": {"embedding": None, "visual": None, "instruction": None},
-                "shards": [],
-            }
-            self._write_manifest()
-        self._discard_strays()
+        path = Path(directory)
+        manifest = _read_manifest(path) if (path / MANIFEST).exists() else None
+        new = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
+               "dims": {"embedding": None, "visual": None, "instruction": None}, "shards": []}  # fmt: skip
+        super().__init__(path, manifest, new, episodes_per_shard)
         self._dims: dict[str, int | None] = dict(self._manifest["dims"])
-        self._done = {e for shard in self._manifest["shards"] for e in shard["episodes"]}
-        self._open: dict[str, list[SFTSample]] = {}
-        self._ended: list[str] = []
-        self._pending: list[SFTSample] = []
 
-    def _discard_strays(self) -> None:
-        listed = {shard["name"] for shard in self._manifest["shards"]}
-        for path in sorted(self.directory.glob("shard-*")):
-            if path.name.split(".")[0] not in listed or path.name.endswith(".tmp"):
-                self.discarded.append(path.name)
-                path.unlink()
-        for path in self.directory.glob(MANIFEST + ".tmp"):
-            path.unlink()
-        if self.discarded:
-            warnings.warn(f"{self.directory}: discarded unlisted (cut) shard files {self.discarded}", stacklevel=3)
-
-    def _write_manifest(self) -> None:
-        _write_durable(self.directory / MANIFEST, json.dumps(self._manifest, indent=1).encode())
-
-    @property
-    def completed_episodes(self) -> set[str]:
-        """Episodes safely on disk (what a resumed collection may skip)."""
-        return set(self._done)
-
-    def is_complete(self, episode_id: str) -> bool:
-        """On disk, or ended in this session and waiting for its shard."""
-        return episode_id in self._done or episode_id in self._ended
-
-    def add(self, sample: SFTSample) -> None:
-        if self.is_complete(sample.episode_id):
-            raise ValueError(f"episode {sample.episode_id!r} is already complete; it cannot take more samples")
+    def check(self, sample: SFTSample) -> None:
         sample.validate()
         for key, width in sample.dims().items():
             if width is None:
@@ -294,47 +221,20 @@ class SFTSampleWriter:
                 self._dims[key] = width
             elif self._dims[key] != width:
                 raise ValueError(f"sample {key} width {width} differs from this directory's {self._dims[key]}")
-        self._open.setdefault(sample.episode_id, []).append(sample)
 
-    def end_episode(self, episode_id: str) -> None:
-        """Mark an episode complete (it may have no samples); shards are cut between episodes."""
-        if self.is_complete(episode_id):
-            raise ValueError(f"episode {episode_id!r} was already ended")
-        self._pending.extend(self._open.pop(episode_id, []))
-        self._ended.append(episode_id)
-        if len(self._ended) >= self.episodes_per_shard:
-            self.flush()
+    def add(self, sample: SFTSample) -> None:
+        self.add_record(sample.episode_id, sample)
 
-    def flush(self) -> None:
-        """Write the ended episodes as one shard and list it in the manifest."""
-        if not self._ended:
-            return
-        name = f"shard-{len(self._manifest['shards']):06d}"
+    def write_shard(self, name: str, records: list[SFTSample]) -> dict[str, Path]:
         st_path, json_path = self.directory / f"{name}.safetensors", self.directory / f"{name}.json"
-        _write_durable(st_path, save(_pack(self._pending, self._dims), metadata={"format": FORMAT_NAME}))
-        meta = {"format_version": FORMAT_VERSION, "samples": [s.metadata() for s in self._pending]}
-        _write_durable(json_path, json.dumps(meta).encode())
+        write_durable(st_path, save(_pack(records, self._dims), metadata={"format": FORMAT_NAME}))
+        meta = {"format_version": FORMAT_VERSION, "samples": [s.metadata() for s in records]}
+        write_durable(json_path, json.dumps(meta).encode())
         self._manifest["dims"] = dict(self._dims)
-        self._manifest["shards"].append(
-            {"name": name, "n_samples": len(self._pending), "episodes": list(self._ended),
-             "sha256": {"safetensors": _sha256(st_path), "json": _sha256(json_path)}}
-        )  # fmt: skip
-        self._write_manifest()
-        self._done.update(self._ended)
-        self._ended, self._pending = [], []
-
-    def close(self) -> None:
-        """Flush ended episodes; samples of episodes never ended are dropped (they will be redone)."""
-        self.flush()
-        if self._open:
-            warnings.warn(f"dropping samples of unfinished episodes {sorted(self._open)}", stacklevel=2)
-            self._open.clear()
+        return {"safetensors": st_path, "json": json_path}
 
     def __enter__(self) -> SFTSampleWriter:
         return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def _check_arrays(path: Path, arrays: dict[str, np.ndarray], n: int, dims: dict[str, Any]) -> None:
@@ -369,11 +269,7 @@ def _vector(entry: dict[str, Any], key: str, where: str) -> tuple[float, float, 
 def _load_shard(directory: Path, shard: dict[str, Any], dims: dict[str, Any]) -> list[SFTSample]:
     name = shard["name"]
     st_path, json_path = directory / f"{name}.safetensors", directory / f"{name}.json"
-    for path, kind in ((st_path, "safetensors"), (json_path, "json")):
-        if not path.is_file():
-            raise SFTSampleError(f"{path}: listed in the manifest but missing")
-        if _sha256(path) != shard["sha256"].get(kind):
-            raise SFTSampleError(f"{path}: checksum differs from the manifest (file damaged or edited)")
+    check_shard_files(directory, shard, {"safetensors": ".safetensors", "json": ".json"}, SFTSampleError)
     try:
         meta = json.loads(json_path.read_text())
     except json.JSONDecodeError as err:

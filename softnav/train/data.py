@@ -25,21 +25,6 @@ from softnav.types import SceneTokens
 InstructionEncoder = Callable[[list[str]], torch.Tensor]
 
 
-def split_by_scene(
-    samples: Sequence[SFTSample], val_fraction: float, seed: int
-) -> tuple[list[SFTSample], list[SFTSample]]:
-    """(train, val): a seeded share of scenes goes to val; at least one scene stays in train."""
-    if not 0.0 <= val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-    scenes = sorted({s.scene_id for s in samples})
-    n_val = min(len(scenes) - 1, round(val_fraction * len(scenes))) if len(scenes) > 1 else 0
-    if val_fraction > 0 and len(scenes) > 1:
-        n_val = max(n_val, 1)
-    order = np.random.default_rng(seed).permutation(len(scenes))
-    val_scenes = {scenes[i] for i in order[:n_val]}
-    return [s for s in samples if s.scene_id not in val_scenes], [s for s in samples if s.scene_id in val_scenes]
-
-
 def epoch_order(n: int, epoch: int, seed: int) -> np.ndarray:
     """The sample order of one epoch: a permutation fixed by (seed, epoch), so a resume can rebuild it."""
     return np.random.default_rng([seed, epoch]).permutation(n)
@@ -69,19 +54,6 @@ def sample_to_inputs(
         visual=visual_tensor(sample),
         target_xy=sample.target_xy if with_target else None,
     )
-
-
-class SFTDataset(torch.utils.data.Dataset):
-    """Indexable samples; prompts are built by `SFTCollator` (the selector must run at batch time)."""
-
-    def __init__(self, samples: Sequence[SFTSample]) -> None:
-        self.samples = list(samples)
-
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def __getitem__(self, index: int) -> SFTSample:
-        return self.samples[index]
 
 
 class SFTCollator:

@@ -38,27 +38,14 @@ from softnav.encoders.features import collate
 from softnav.encoders.scene import SceneEncoder, SceneOutput
 from softnav.encoders.text import TextEncoder
 from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists
+from softnav.train.holdout import split_by_scene
 
 LOG_NAME = "train_log.jsonl"
 SUMMARY_NAME = "train_summary.json"
 
 
-def split_by_scene(
-    records: list[DecisionRecord], val_fraction: float, seed: int
-) -> tuple[list[DecisionRecord], list[DecisionRecord]]:
-    """(train, val): a seeded share of scenes goes to val; at least one scene stays in train."""
-    if not 0.0 <= val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
-    scenes = sorted({r.scene_id for r in records})
-    n_val = min(len(scenes) - 1, round(val_fraction * len(scenes))) if len(scenes) > 1 else 0
-    if val_fraction > 0 and len(scenes) > 1:
-        n_val = max(n_val, 1)
-    order = np.random.default_rng(seed).permutation(len(scenes))
-    val_scenes = {scenes[i] for i in order[:n_val]}
-    return [r for r in records if r.scene_id not in val_scenes], [r for r in records if r.scene_id in val_scenes]
-
-
-def _vocabulary(records: list[DecisionRecord]) -> list[str]:
+def vocabulary(records: list[DecisionRecord]) -> list[str]:
+    """Every name the records hold: the instructions' categories and the objects' labels, sorted."""
     names = {c for r in records for c in r.object_categories if c} | {r.category for r in records}
     return sorted(names)
 
@@ -282,8 +269,8 @@ def train_encoder(
         raise ValueError(f"decision list {decision_dir} holds no decisions to train on")
     enc_cfg = dataclasses.replace(encoder_cfg or SceneEncoderConfig(), features=data.features, seed=seed)
     train, val = split_by_scene(data.records, cfg.val_fraction, seed)
-    train_vocab = _vocabulary(train)
-    eval_vocab = sorted(set(train_vocab) | set(_vocabulary(val)))
+    train_vocab = vocabulary(train)
+    eval_vocab = sorted(set(train_vocab) | set(vocabulary(val)))
     out_path = Path(out_dir)
     out_path.mkdir(parents=True, exist_ok=True)
     log_path = out_path / LOG_NAME

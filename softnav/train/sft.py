@@ -9,7 +9,7 @@ steps, and logs one JSON line (step, loss, lr per group, token accuracy). Everyt
 a micro-batch) or on the CPU.
 
 Checkpoints resume exactly (bit-for-bit on CPU): `checkpoints/step-NNNNNN/` holds the policy as
-`load_policy` reads it (projector safetensors, PEFT LoRA adapter, selector safetensors, tokenizer,
+`SoftNavPolicy.from_pretrained` reads it (projector safetensors, PEFT LoRA adapter, selector safetensors, tokenizer,
 config), the optimizer (tensors in safetensors, the rest in JSON), the scheduler (JSON), the
 python/numpy/torch RNG states and the data position (epoch, micro-batch within it). No pickle.
 A checkpoint is written to a ``.tmp`` directory and renamed, so a kill leaves either the whole
@@ -39,30 +39,22 @@ from typing import Any
 import numpy as np
 import torch
 from accelerate import Accelerator
-from peft import PeftModel, set_peft_model_state_dict
+from peft import set_peft_model_state_dict
 from safetensors.torch import load_file
 from safetensors.torch import save as save_tensors
 from torch import nn
 from tqdm import tqdm
-from transformers import AutoModelForCausalLM, PreTrainedModel, PreTrainedTokenizerBase
+from transformers import PreTrainedTokenizerBase
 
 from softnav._configbase import ConfigError, from_dict, to_dict
-from softnav._hf import quiet_weight_loading
 from softnav.geometry import CoordinateParseError, parse_coordinate
-from softnav.policy.config import SelectorConfig
-from softnav.policy.decision import generate_from_embeds
-from softnav.policy.injection import PromptBatch, embed_with_injection
-from softnav.policy.lm import apply_lora, lm_forward, load_paper_lm, load_tokenizer, torch_dtype
-from softnav.policy.projector import Projector, build_projector
-from softnav.policy.prompts import IGNORE_INDEX
-from softnav.policy.selector import TokenSelector
+from softnav.persistence import read_json, write_durable, write_json
+from softnav.policy.policy import POLICY_CONFIG, SELECTOR_WEIGHTS, PolicyConfig, SoftNavPolicy, load_base_lm
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
 from softnav.train.config import SFTConfig
-from softnav.train.data import InstructionEncoder, SFTCollator, epoch_order, split_by_scene
+from softnav.train.data import InstructionEncoder, SFTCollator, epoch_order
+from softnav.train.holdout import split_by_scene
 
-POLICY_CONFIG = "policy_config.json"
-SELECTOR_CONFIG = "selector_config.json"
-SELECTOR_WEIGHTS = "selector.safetensors"
 METRICS_NAME = "metrics.jsonl"
 EVAL_NAME = "eval.json"
 TRAINER_STATE = "trainer_state.json"
@@ -90,120 +82,26 @@ def warmup_cosine(step: int, warmup: int, total: int, min_ratio: float = 0.0) ->
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def _write_durable(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def _write_json(path: Path, data: Any) -> None:
-    _write_durable(path, json.dumps(data, indent=1, sort_keys=True).encode())
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path} is missing") from None
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
-
-
-class PolicyModule(nn.Module):
-    """The LM with LoRA, the projector and the selector as one module, so DDP wraps every trainable part.
-
-    The forward builds the batch from samples itself (the selector's gate must be inside it).
-    """
-
-    def __init__(
-        self, lm: nn.Module, projector: Projector | None, selector: TokenSelector | None, collator: SFTCollator
-    ) -> None:
-        super().__init__()
-        self.lm, self.projector, self.selector = lm, projector, selector
-        self.collator = collator
-
-    def batch(self, samples: Sequence[SFTSample]) -> PromptBatch:
-        return self.collator(samples, self.selector).to(self.lm.device)
-
-    def embeddings(self, batch: PromptBatch) -> torch.Tensor:
-        vectors = batch.vectors(self.projector)
-        return embed_with_injection(self.lm, batch.input_ids, vectors, placeholder_id=self.collator.ids.placeholder)
-
-    def forward(self, samples: Sequence[SFTSample]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(loss, correct label tokens, label tokens) of one micro-batch."""
-        batch = self.batch(samples)
-        out = lm_forward(self.lm, self.embeddings(batch), batch.attention_mask, labels=batch.labels)
-        target = batch.labels[:, 1:]
-        mask = target != IGNORE_INDEX
-        correct = ((out.logits[:, :-1].argmax(-1) == target) & mask).sum()
-        return out.loss, correct, mask.sum()
-
-
 # --------------------------------------------------------------------------- building the policy
 
 
-def load_base_lm(cfg: SFTConfig) -> tuple[PreTrainedModel, PreTrainedTokenizerBase]:
-    """The frozen base LM and its tokenizer from a local directory (never a download)."""
-    if cfg.lm.preset == "tiny":
-        path = Path(cfg.base_lm)
-        if not cfg.base_lm or not (path / "config.json").is_file():
-            raise FileNotFoundError(
-                f"sft.base_lm {cfg.base_lm!r} holds no base LM (config.json); train one with"
-                " softnav.train.base_lm.train_base_lm and point sft.base_lm at its output"
-            )
-        with quiet_weight_loading():  # the tiny base LM: a few MB
-            model = AutoModelForCausalLM.from_pretrained(
-                str(path), local_files_only=True, dtype=torch_dtype(cfg.lm.dtype)
-            )
-        return model, load_tokenizer(path)
-    if cfg.lm.preset == "qwen2_5_vl_3b":
-        path = Path(cfg.lm.path or cfg.base_lm)
-        return load_paper_lm(path, cfg.lm.dtype), load_tokenizer(path)
-    raise ValueError(f"LM preset {cfg.lm.preset!r} is unknown; expected 'tiny' or 'qwen2_5_vl_3b'")
-
-
-def _hidden_size(lm: nn.Module) -> int:
-    return int(lm.get_input_embeddings().embedding_dim)
-
-
-def build_trainables(
-    cfg: SFTConfig, lm: PreTrainedModel, entity_dim: int | None, instruction_dim: int | None
-) -> tuple[PeftModel, Projector | None, TokenSelector | None]:
-    """LoRA on the frozen LM, the projector (soft interface only) and the selector (when enabled)."""
-    peft_lm = apply_lora(lm, cfg.lora)
-    projector = selector = None
-    if cfg.prompt.interface == "soft":
-        hidden = _hidden_size(lm)
-        if cfg.projector.out_dim != hidden:
-            raise ValueError(f"sft.projector.out_dim is {cfg.projector.out_dim} but the LM's hidden size is {hidden}")
-        if entity_dim is not None and cfg.projector.in_dim != entity_dim:
-            raise ValueError(
-                f"sft.projector.in_dim is {cfg.projector.in_dim} but the samples' scene embeddings are {entity_dim}-d"
-            )
-        projector = build_projector(cfg.projector)
-    if cfg.selector.enabled:
-        if instruction_dim is None:
-            raise ValueError("the token selector needs the instruction embedding width (samples carry none)")
-        selector = TokenSelector(cfg.projector.in_dim, instruction_dim, cfg.selector)
-    return peft_lm, projector, selector
-
-
-def build_policy(cfg: SFTConfig, samples: Sequence[SFTSample]) -> tuple[PolicyModule, PreTrainedTokenizerBase]:
-    """The trainable policy for these samples: frozen base LM + LoRA, projector, selector, collator."""
+def build_policy(cfg: SFTConfig, samples: Sequence[SFTSample]) -> tuple[SoftNavPolicy, PreTrainedTokenizerBase]:
+    """The trainable policy for these samples: frozen base LM + LoRA, projector, selector, and the
+    collator that turns samples into its batches."""
     if not samples:
         raise ValueError("cannot build a policy for an empty sample set")
-    lm, tokenizer = load_base_lm(cfg)
+    lm, tokenizer = load_base_lm(cfg.lm, cfg.base_lm)
     encoder = _instruction_encoder(cfg, samples)
     entity_dim = int(np.asarray(samples[0].scene.embeddings).shape[1])
-    peft_lm, projector, selector = build_trainables(cfg, lm, entity_dim, _instruction_dim(samples, encoder))
     collator = SFTCollator(tokenizer, cfg.prompt, instruction_encoder=encoder)
-    return PolicyModule(peft_lm, projector, selector, collator), tokenizer
+    policy = SoftNavPolicy.build(
+        PolicyConfig.of(cfg), lm, tokenizer, entity_dim=entity_dim,
+        instruction_dim=_instruction_dim(samples, encoder), recipe=to_dict(cfg), batcher=collator,
+    )  # fmt: skip
+    return policy, tokenizer
 
 
-def parameter_groups(module: PolicyModule, cfg: SFTConfig) -> list[dict[str, Any]]:
+def parameter_groups(module: SoftNavPolicy, cfg: SFTConfig) -> list[dict[str, Any]]:
     """AdamW groups by part, each split into decayed matrices and undecayed vectors (biases, norms)."""
     parts = [("lora", module.lm, cfg.lora_lr), ("projector", module.projector, cfg.projector_lr)]
     parts.append(("selector", module.selector, cfg.selector_lr))
@@ -221,69 +119,14 @@ def parameter_groups(module: PolicyModule, cfg: SFTConfig) -> list[dict[str, Any
     return groups
 
 
-# --------------------------------------------------------------------------- saving and loading
-
-
-def save_policy(directory: Path, module: PolicyModule, tokenizer: PreTrainedTokenizerBase, cfg: SFTConfig) -> None:
-    """The policy as `load_policy` reads it: config, tokenizer, LoRA (PEFT), projector, selector."""
-    directory.mkdir(parents=True, exist_ok=True)
-    _write_json(directory / POLICY_CONFIG, to_dict(cfg))
-    tokenizer.save_pretrained(str(directory / "tokenizer"))
-    module.lm.save_pretrained(str(directory / "lora"))
-    if module.projector is not None:
-        module.projector.save_pretrained(directory / "projector")
-    if module.selector is not None:
-        out = directory / "selector"
-        out.mkdir(exist_ok=True)
-        sel = module.selector
-        _write_json(out / SELECTOR_CONFIG, {"entity_dim": sel.entity_dim, "instruction_dim": sel.instruction_dim,
-                                            "selector": to_dict(sel.cfg)})  # fmt: skip
-        state = {k: v.detach().cpu().contiguous() for k, v in sel.state_dict().items()}
-        _write_durable(out / SELECTOR_WEIGHTS, save_tensors(state))
-
-
-def load_selector(directory: str | Path) -> TokenSelector | None:
-    """The trained token selector of a policy directory, or None when it was trained without one."""
-    path = Path(directory) / "selector"
-    if not path.is_dir():
-        return None
-    meta = _read_json(path / SELECTOR_CONFIG)
-    selector = TokenSelector(
-        int(meta["entity_dim"]), int(meta["instruction_dim"]), from_dict(SelectorConfig, meta["selector"])
-    )
-    selector.load_state_dict(load_file(str(path / SELECTOR_WEIGHTS)))
-    return selector.eval()
+# --------------------------------------------------------------------------- checkpoints
 
 
 def _load_config(directory: Path) -> SFTConfig:
     try:
-        return from_dict(SFTConfig, _read_json(directory / POLICY_CONFIG), f"{directory / POLICY_CONFIG}")
+        return from_dict(SFTConfig, SoftNavPolicy.read_recipe(directory), f"{directory / POLICY_CONFIG}")
     except ConfigError as err:
         raise ValueError(str(err)) from None
-
-
-def load_policy(
-    directory: str | Path, base_lm: str | Path | None = None
-) -> tuple[PeftModel, Projector | None, PreTrainedTokenizerBase, SFTConfig]:
-    """(LM with LoRA, projector or None, tokenizer, config) of a trained policy (final or checkpoint dir).
-
-    The base LM comes from the config's `base_lm` (the path given at training time) unless `base_lm`
-    names another copy of it (e.g. after moving the run).
-    """
-    path = Path(directory)
-    if not (path / POLICY_CONFIG).is_file():
-        raise FileNotFoundError(f"{path} holds no trained policy ({POLICY_CONFIG} is missing)")
-    cfg = _load_config(path)
-    if base_lm is not None:
-        cfg = dataclasses.replace(cfg, base_lm=str(base_lm))
-    lm, _ = load_base_lm(cfg)
-    tokenizer = load_tokenizer(path / "tokenizer")
-    peft_lm = PeftModel.from_pretrained(lm, str(path / "lora"), is_trainable=False)
-    projector = Projector.from_pretrained(path / "projector") if (path / "projector").is_dir() else None
-    if cfg.prompt.interface == "soft" and projector is None:
-        raise FileNotFoundError(f"{path} is a soft-interface policy but has no projector/ directory")
-    peft_lm.eval()
-    return peft_lm, None if projector is None else projector.eval(), tokenizer, cfg
 
 
 def _optimizer_files(optimizer: torch.optim.Optimizer) -> tuple[bytes, dict[str, Any]]:
@@ -301,7 +144,7 @@ def _optimizer_files(optimizer: torch.optim.Optimizer) -> tuple[bytes, dict[str,
 
 def _load_optimizer(optimizer: torch.optim.Optimizer, directory: Path) -> None:
     tensors = load_file(str(directory / "optimizer.safetensors"))
-    meta = _read_json(directory / "optimizer.json")
+    meta = read_json(directory / "optimizer.json")
     state: dict[int, dict[str, Any]] = {}
     for name, tensor in tensors.items():
         index, key = name.split(".", 1)
@@ -361,8 +204,7 @@ def _checkpoint_dirs(out_dir: Path) -> list[Path]:
 
 def save_checkpoint(
     out_dir: Path,
-    module: PolicyModule,
-    tokenizer: PreTrainedTokenizerBase,
+    module: SoftNavPolicy,
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LambdaLR,
     position: Position,
@@ -375,15 +217,15 @@ def save_checkpoint(
     tmp = root / f"{final.name}.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
-    save_policy(tmp, module, tokenizer, cfg)
+    module.save_pretrained(tmp)
     opt_bytes, opt_meta = _optimizer_files(optimizer)
-    _write_durable(tmp / "optimizer.safetensors", opt_bytes)
-    _write_json(tmp / "optimizer.json", opt_meta)
-    _write_json(tmp / "scheduler.json", scheduler.state_dict())
+    write_durable(tmp / "optimizer.safetensors", opt_bytes)
+    write_json(tmp / "optimizer.json", opt_meta)
+    write_json(tmp / "scheduler.json", scheduler.state_dict())
     rng_bytes, rng_meta = _rng_state()
-    _write_durable(tmp / "rng.safetensors", rng_bytes)
+    write_durable(tmp / "rng.safetensors", rng_bytes)
     state = {"position": dataclasses.asdict(position), "rng": rng_meta, "data_digest": data_digest}
-    _write_json(tmp / TRAINER_STATE, state)
+    write_json(tmp / TRAINER_STATE, state)
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
@@ -404,7 +246,7 @@ def _compatible(saved: SFTConfig, cfg: SFTConfig, where: Path) -> None:
 
 def load_checkpoint(
     directory: Path,
-    module: PolicyModule,
+    module: SoftNavPolicy,
     optimizer: torch.optim.Optimizer,
     scheduler: torch.optim.lr_scheduler.LambdaLR,
     cfg: SFTConfig,
@@ -412,7 +254,7 @@ def load_checkpoint(
 ) -> Position:
     """Restore weights, optimizer, scheduler and RNG from a checkpoint; return its data position."""
     _compatible(_load_config(directory), cfg, directory)
-    state = _read_json(directory / TRAINER_STATE)
+    state = read_json(directory / TRAINER_STATE)
     if state["data_digest"] != data_digest:
         raise ValueError(
             f"{directory} was trained on different samples (digest {state['data_digest']}); resume needs the same"
@@ -429,7 +271,7 @@ def load_checkpoint(
     if module.selector is not None:
         module.selector.load_state_dict(load_file(str(directory / "selector" / SELECTOR_WEIGHTS)))
     _load_optimizer(optimizer, directory)
-    scheduler.load_state_dict(_read_json(directory / "scheduler.json"))
+    scheduler.load_state_dict(read_json(directory / "scheduler.json"))
     _set_rng_state(load_file(str(directory / "rng.safetensors")), state["rng"])
     return Position(**state["position"])
 
@@ -439,7 +281,7 @@ def load_checkpoint(
 
 @torch.no_grad()
 def evaluate_policy(
-    module: PolicyModule,
+    module: SoftNavPolicy,
     samples: Sequence[SFTSample],
     batch_size: int,
     max_new_tokens: int = 16,
@@ -452,7 +294,11 @@ def evaluate_policy(
         return {"n": 0}
     was_training = module.training
     module.eval()
-    collator = module.collator
+    collator = module.batcher
+    if not isinstance(collator, SFTCollator):
+        raise TypeError("evaluate_policy needs a policy built by build_policy (its batcher is an SFTCollator)")
+    prompt = SFTCollator(collator.tokenizer, collator.cfg, padding_side="left", with_target=False,
+                         instruction_encoder=collator.instruction_encoder)  # fmt: skip
     loss_sum = tokens = correct = 0.0
     errors: list[float] = []
     parsed = matched = with_target = 0
@@ -460,13 +306,9 @@ def evaluate_policy(
         chunk = list(samples[start : start + batch_size])
         loss, ok, n = module(chunk)
         loss_sum, correct, tokens = loss_sum + float(loss) * float(n), correct + float(ok), tokens + float(n)
-        prompt = SFTCollator(collator.tokenizer, collator.cfg, padding_side="left", with_target=False,
-                             instruction_encoder=collator.instruction_encoder)  # fmt: skip
         batch = prompt(chunk, module.selector).to(module.lm.device)
-        embeds = module.embeddings(batch)
-        gen = generate_from_embeds(module.lm, embeds, batch.attention_mask, tokenizer=collator.tokenizer,
-                                   delimiter_id=collator.ids.delimiter, pad_id=collator.ids.pad,
-                                   max_new_tokens=max_new_tokens, constrained=constrained)  # fmt: skip
+        gen = module.generate(module.embed(batch), batch.attention_mask, max_new_tokens=max_new_tokens,
+                              constrained=constrained)  # fmt: skip
         for sample, text in zip(chunk, gen.texts, strict=True):
             try:
                 xy = np.asarray(parse_coordinate(text))
@@ -630,7 +472,7 @@ def train_sft(
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
-    module, tokenizer = build_policy(cfg, all_samples)
+    module, _ = build_policy(cfg, all_samples)
     module = module.to(accelerator.device)
     module.train()
 
@@ -694,7 +536,7 @@ def train_sft(
             accelerator.wait_for_everyone()
             if main:
                 save_checkpoint(
-                    out, accelerator.unwrap_model(model), tokenizer, optimizer, scheduler, position, cfg, digest
+                    out, accelerator.unwrap_model(model), optimizer, scheduler, position, cfg, digest
                 )
             accelerator.wait_for_everyone()
         bar.update(1)
@@ -715,8 +557,8 @@ def train_sft(
         tmp = out / "final.tmp"
         if tmp.exists():
             shutil.rmtree(tmp)
-        save_policy(tmp, unwrapped, tokenizer, cfg)
-        _write_json(tmp / EVAL_NAME, {"step": position.step, "val": metrics, "n_train": len(train)})
+        unwrapped.save_pretrained(tmp)
+        write_json(tmp / EVAL_NAME, {"step": position.step, "val": metrics, "n_train": len(train)})
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)

@@ -13,27 +13,26 @@ import importlib.metadata
 import json
 import platform
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from softnav.evaluate.results import read_results
 from softnav.evaluate.stats import paired_bootstrap
 from softnav.evaluate.tables import format_p_value, summarize
+from softnav.evaluate.variants import BY_NAME, trained_variants
+from softnav.pipeline.layout import ReproductionSetup
 
-if TYPE_CHECKING:
-    from softnav.evaluate.reproduce import Reproduction
-
+# The paper's tables: which agents make their rows, in the paper's order (labels from the variants).
 OVON_ROWS = ("random-frontier", "nearest-frontier", "3d-policy", "text-hint", "rich-text", "text-hint-lora", "softnav")
-ABLATION_ROWS = (("text-hint", "Text-Hint"), ("rich-text", "Rich-Text (dist.+dir.+conf.)"),
-                 ("text-hint-lora", "Text-Hint + LoRA"), ("softnav", "Soft tokens (SoftNav)"))  # fmt: skip
+ABLATION_ROWS = tuple((name, BY_NAME[name].label) for name in ("text-hint", "rich-text", "text-hint-lora", "softnav"))
 SELECTION_ROWS = (("softnav", "all"), ("softnav-select-32", "32"), ("softnav-select-96", "96"))
 SPLIT_NAMES = {"val_seen": "Val Seen", "val_seen_synonyms": "Val Synonyms", "val_unseen": "Val Unseen"}
 PACKAGES = ("softnav", "torch", "transformers", "peft", "accelerate", "numpy", "scipy", "embreex", "scikit-fmm")
 
 
-def _lines(rep: Reproduction, agent: str, split: str) -> list[dict[str, Any]]:
-    path = rep.out / "results" / agent / f"{split}.jsonl"
+def _lines(rep: ReproductionSetup, agent: str, split: str) -> list[dict[str, Any]]:
+    path = rep.results_file(agent, split)
     return read_results(path) if path.exists() else []
 
 
@@ -44,7 +43,7 @@ def _sr_spl(lines: list[dict[str, Any]]) -> str:
     return f"{100 * row.sr:.1f} | {100 * row.spl:.1f}"
 
 
-def _split_table(rep: Reproduction, rows: tuple[tuple[str, str], ...], first: str) -> list[str]:
+def _split_table(rep: ReproductionSetup, rows: tuple[tuple[str, str], ...], first: str) -> list[str]:
     head = f"| {first} | " + " | ".join(f"{SPLIT_NAMES[s]} SR | SPL" for s in SPLIT_NAMES) + " |"
     out = [head, "|---|" + "---:|---:|" * len(SPLIT_NAMES)]
     for agent, label in rows:
@@ -52,7 +51,7 @@ def _split_table(rep: Reproduction, rows: tuple[tuple[str, str], ...], first: st
     return out
 
 
-def _significance(rep: Reproduction, a: str, b: str) -> list[str]:
+def _significance(rep: ReproductionSetup, a: str, b: str) -> list[str]:
     out = [
         "| Split | Metric | Δ (B−A) | 95% CI | p (B>A) | n | both / only A / only B |",
         "|---|---|---:|---|---:|---:|---|",
@@ -72,14 +71,13 @@ def _significance(rep: Reproduction, a: str, b: str) -> list[str]:
     return out
 
 
-def _decision_table(rep: Reproduction) -> list[str]:
-    from softnav.evaluate.reproduce import VARIANTS
+def _decision_table(rep: ReproductionSetup) -> list[str]:
 
     out = [
         "| Variant | held-out samples | parse rate | nearest entity = teacher's | coord. error mean (m) | median (m) |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for agent, _, _ in VARIANTS:
+    for agent in (v.name for v in trained_variants()):
         path = rep.checkpoint(agent) / "policy" / "final" / "eval.json"
         if not path.exists():
             continue
@@ -107,7 +105,7 @@ def _versions() -> list[str]:
     return out
 
 
-def _per_episode_figures(rep: Reproduction) -> list[str]:
+def _per_episode_figures(rep: ReproductionSetup) -> list[str]:
     from softnav.evaluate.figures import plot_per_episode_spl
 
     out = []
@@ -121,7 +119,7 @@ def _per_episode_figures(rep: Reproduction) -> list[str]:
     return out
 
 
-def _umap_figure(rep: Reproduction) -> list[str]:
+def _umap_figure(rep: ReproductionSetup) -> list[str]:
     """UMAP of the entity embeddings: raw, through SoftNav's projector, and as Text-Hint text."""
     import matplotlib
 
@@ -132,8 +130,8 @@ def _umap_figure(rep: Reproduction) -> list[str]:
     from sklearn.cluster import KMeans
 
     from softnav.geometry import format_coordinate
+    from softnav.policy.policy import SoftNavPolicy
     from softnav.teacher.sft_samples import load_sft_samples
-    from softnav.train.sft import load_policy
 
     policy_dir = rep.checkpoint("softnav") / "policy" / "final"
     if not policy_dir.exists():
@@ -144,11 +142,12 @@ def _umap_figure(rep: Reproduction) -> list[str]:
         f"{'frontier' if k == 0 else 'object'}: {format_coordinate(*s.frame.to_episode(p))}"
         for s in samples for k, p in zip(s.scene.kinds, s.scene.positions, strict=True)
     ][: len(raw)]  # fmt: skip
-    lm, projector, tokenizer, _ = load_policy(policy_dir)
+    policy = SoftNavPolicy.from_pretrained(policy_dir)
+    assert policy.projector is not None, "the softnav variant is trained for the soft interface"
     with torch.no_grad():
-        projected = projector(torch.as_tensor(raw, dtype=torch.float32)).numpy()
-        table = lm.get_input_embeddings().weight
-        serialised = np.stack([table[tokenizer(t)["input_ids"]].mean(0).float().numpy() for t in texts])
+        projected = policy.projector(torch.as_tensor(raw, dtype=torch.float32)).numpy()
+        table = policy.lm.get_input_embeddings().weight
+        serialised = np.stack([table[policy.tokenizer(t)["input_ids"]].mean(0).float().numpy() for t in texts])
     colours = KMeans(n_clusters=8, n_init=4, random_state=rep.cfg.seed).fit_predict(raw)
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.4))
     for ax, (title, data) in zip(axes, (("raw scene tokens", raw), ("projected (SoftNav)", projected),
@@ -169,7 +168,7 @@ def _umap_figure(rep: Reproduction) -> list[str]:
     return ["![UMAP of entity embeddings](umap_embeddings.png)"]
 
 
-def _trajectory_figures(rep: Reproduction) -> list[str]:
+def _trajectory_figures(rep: ReproductionSetup) -> list[str]:
     """The SoftNav episodes drawn during the evaluation stage (no episode is run again here)."""
     return [f"![trajectory](trajectories/{p.name})" for p in sorted((rep.out / "trajectories").glob("*.png"))]
 
@@ -189,7 +188,7 @@ def _time_table(stages: dict[str, Any]) -> list[str]:
     return out
 
 
-def _latency_figure(rep: Reproduction) -> list[str]:
+def _latency_figure(rep: ReproductionSetup) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -224,7 +223,7 @@ def _latency_figure(rep: Reproduction) -> list[str]:
     ]
 
 
-def write_report(rep: Reproduction) -> Path:
+def write_report(rep: ReproductionSetup) -> Path:
     stages = json.loads((rep.out / "stages.json").read_text())
     lines = [
         f"# SoftNav reproduction on the embedded benchmark (preset `{rep.preset}`, seed {rep.cfg.seed})",

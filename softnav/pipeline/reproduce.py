@@ -28,42 +28,22 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from softnav.config import Config
 from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval, planned_lines
+from softnav.evaluate.variants import ENCODER, FRONTIER, Variant, reproduced_agents, trained_variants, variant
+from softnav.persistence import write_durable
+from softnav.pipeline.layout import ReproductionSetup
+from softnav.pipeline.report import write_report
 from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
 
-# (agent, interface, selector K) of the trained variants, in the order they are trained
-VARIANTS = (
-    ("softnav", "soft", None),
-    ("text-hint-lora", "text-hint", None),
-    ("rich-text", "rich-text", None),
-    ("softnav-select-32", "soft", 32),
-    ("softnav-select-96", "soft", 96),
-)
-EVAL_AGENTS = (
-    "random-frontier", "nearest-frontier", "3d-policy", "text-hint", "rich-text", "text-hint-lora", "softnav",
-    "softnav-select-32", "softnav-select-96",
-)  # fmt: skip
 SPLITS = ("val_seen", "val_seen_synonyms", "val_unseen")
 TRAJECTORY_FIGURES = 3  # SoftNav episodes on val_unseen drawn on the top-down map
 
 
-@dataclass
-class Reproduction:
-    cfg: Config
-    preset: str
-    overrides: list[str]
-    data_dir: Path
-    out: Path
-    episodes: int
-    workers: int
-    sft_samples: int
-    progress: bool = True
-    reuse_encoder: Path | None = None  # a `softnav train encoder --out` directory to start the encoder stage from
+class Reproduction(ReproductionSetup):
+    """The stages of one reproduction (module docstring); each is skipped when complete."""
 
     # -- bookkeeping -------------------------------------------------------------------------
 
@@ -81,21 +61,12 @@ class Reproduction:
         detail = run()
         stages = self._stages()
         stages[name] = {"complete": True, "seconds": round(time.perf_counter() - began, 1), "detail": detail}
-        tmp = self.out / "stages.json.tmp"
-        tmp.write_text(json.dumps(stages, indent=2, default=str))
-        os.replace(tmp, self.out / "stages.json")
+        write_durable(self.out / "stages.json", json.dumps(stages, indent=2, default=str).encode())
         self._say(f"[{name}] finished in {stages[name]['seconds']:.0f} s")
 
     def _say(self, text: str) -> None:
         if self.progress:
             print(text, flush=True)
-
-    @property
-    def encoder_dir(self) -> Path:
-        return self.out / "encoder" / "encoder"
-
-    def checkpoint(self, agent: str) -> Path:
-        return self.out / "checkpoints" / agent
 
     # -- stages ------------------------------------------------------------------------------
 
@@ -106,11 +77,9 @@ class Reproduction:
         self._stage("encoder", self.encoder)
         self._stage("base_lm", self.base_lm)
         self._stage("sft_samples", self.sft)
-        for agent, interface, k in VARIANTS:
-            self._stage(f"train:{agent}", lambda a=agent, i=interface, k=k: self.train_variant(a, i, k))
+        for v in trained_variants():
+            self._stage(f"train:{v.name}", lambda v=v: self.train_variant(v))
         self._stage("eval", self.evaluate)
-        from softnav.evaluate.report import write_report
-
         self._stage("report", lambda: str(write_report(self)))
         return self.out
 
@@ -118,7 +87,7 @@ class Reproduction:
         return str(ensure_benchmark(self.data_dir, self.cfg, progress=self.progress))
 
     def encoder(self) -> dict[str, Any]:
-        from softnav.evaluate.encoder_pipeline import PIPELINE_NAME, run_encoder_pipeline
+        from softnav.pipeline.encoder import PIPELINE_NAME, run_encoder_pipeline
 
         target = self.out / "encoder"
         if self.reuse_encoder is not None and not target.exists():
@@ -160,50 +129,51 @@ class Reproduction:
         return {"samples": report.samples, "episodes": report.episodes_run, "successful": report.successful_episodes}
 
     def _link_parts(self, agent: str) -> Path:
-        from softnav.evaluate.checkpoints import link_parts
+        from softnav.policy.policy import link_parts
 
         return link_parts(self.checkpoint(agent), self.encoder_dir, self.out / "base_lm")
 
-    def train_variant(self, agent: str, interface: str, k: int | None) -> dict[str, Any]:
+    def train_variant(self, v: Variant) -> dict[str, Any]:
         import torch
 
         from softnav.train.sft import train_sft
 
         torch.set_num_threads(min(2, os.cpu_count() or 1))
-        root = self._link_parts(agent)
+        assert v.interface is not None
+        root = self._link_parts(v.name)
         base = str(self.out / "base_lm") if self.cfg.lm.preset == "tiny" else self.cfg.lm.path
-        sft = self.cfg.sft_config(interface, selector_k=k, base_lm_dir=base)
+        sft = self.cfg.sft_config(v.interface, selector_k=v.selector_k, base_lm_dir=base)
         sft.progress = self.progress
         result = train_sft(self.out / "sft_samples", root / "policy", sft)
         return {"steps": result.steps, "last_loss": result.last_loss, "val": result.val}
 
     def plan(self, agent: str, split: str) -> PlannedEval:
         """One agent on one split, as the report names it; SoftNav's val_unseen run draws trajectories."""
-        checkpoint = None
-        if agent == "3d-policy":
-            checkpoint = str(self.out / "encoder")
-        elif agent == "text-hint":
-            checkpoint = str(self._link_parts(agent))
-        elif agent not in ("random-frontier", "nearest-frontier"):
-            checkpoint = str(self.checkpoint(agent))
+        family = variant(agent).family
         overrides = list(self.overrides)
-        if agent in ("random-frontier", "nearest-frontier"):
+        if family == ENCODER:
+            checkpoint = str(self.out / "encoder")
+        elif family == FRONTIER:
             # the same learned recognition as the 3d-policy, so the rows compare exploration
             checkpoint = str(self.out / "encoder")
             overrides.append("eval.recogniser=encoder")
+        elif not variant(agent).trained:
+            checkpoint = str(self._link_parts(agent))
+        else:
+            checkpoint = str(self.checkpoint(agent))
         from softnav.config import load_config
 
         cfg = load_config(self.preset, overrides, seed=self.cfg.seed)
         drawn = agent == "softnav" and split == "val_unseen"
         return plan_eval(
             cfg, self.preset, overrides, self.data_dir, split, agent, self.episodes,
-            self.out / "results" / agent / f"{split}.jsonl", self.workers, checkpoint=checkpoint,
+            self.results_file(agent, split), self.workers, checkpoint=checkpoint,
             figures_dir=self.out / "trajectories" if drawn else None, n_figures=TRAJECTORY_FIGURES if drawn else 0,
         )  # fmt: skip
 
     def evaluate(self) -> dict[str, Any]:
         """Every agent on every split in one pool, so workers start and load the shared parts once."""
-        plans = [self.plan(agent, split) for agent in EVAL_AGENTS for split in SPLITS]
+        plans = [self.plan(agent, split) for agent in reproduced_agents() for split in SPLITS]
         reports = evaluate_jobs(plans, self.progress)
         detail: dict[str, Any] = {}
         for plan, report in zip(plans, reports, strict=True):

@@ -10,7 +10,7 @@ Layout of the output directory::
 
 The training stage is redone only when its inputs change (the encoder and training config, the
 seed, or the train decision lists); collection resumes episode by episode. It lives in
-`evaluate` because it drives the simulator (collection) and the trainer together; `train` itself
+`pipeline` because it drives the simulator (collection) and the trainer together; `train` itself
 reads only the decision-list format.
 """
 
@@ -29,7 +29,7 @@ from softnav.encoders.scene import WEIGHTS_NAME, SceneEncoder
 from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
 from softnav.teacher.collect import collect_decision_lists, is_collected
 from softnav.teacher.decision_lists import MANIFEST, DecisionRecord, load_decision_lists
-from softnav.train.encoder import SUMMARY_NAME, _vocabulary, evaluate_encoder, train_encoder
+from softnav.train.encoder import SUMMARY_NAME, evaluate_encoder, train_encoder, vocabulary
 
 PIPELINE_NAME = "pipeline.json"
 ZERO_SHOT_SPLITS = ("val_seen_synonyms", "val_unseen")
@@ -93,7 +93,7 @@ def zero_shot_metrics(model: SceneEncoder, records: list[DecisionRecord], train_
     """
     if not records:
         raise ValueError("zero-shot grounding needs at least one decision record")
-    split_names = set(_vocabulary(records))
+    split_names = set(vocabulary(records))
     known = set(train_vocab)
     novel = split_names - known
     vocab = sorted(known | split_names)

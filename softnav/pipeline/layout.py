@@ -1,0 +1,33 @@
+"""What a reproduction is (its configuration and sizes) and where its outputs lie; the stages
+(`pipeline.reproduce`) write there and the report (`pipeline.report`) reads from there."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from softnav.config import Config
+
+
+@dataclass
+class ReproductionSetup:
+    cfg: Config
+    preset: str
+    overrides: list[str]
+    data_dir: Path
+    out: Path
+    episodes: int
+    workers: int
+    sft_samples: int
+    progress: bool = True
+    reuse_encoder: Path | None = None  # a `softnav train encoder --out` directory to start the encoder stage from
+
+    @property
+    def encoder_dir(self) -> Path:
+        return self.out / "encoder" / "encoder"
+
+    def checkpoint(self, agent: str) -> Path:
+        return self.out / "checkpoints" / agent
+
+    def results_file(self, agent: str, split: str) -> Path:
+        return self.out / "results" / agent / f"{split}.jsonl"
