@@ -62,7 +62,8 @@ def main() -> None:
     encoder = str(args.encoder_dir.resolve())
 
     def plan(agent: str, overrides: tuple[str, ...], name: str) -> PlannedEval:
-        job = EvalJob("tiny", overrides, str(data_dir), "train", agent, cfg.seed, args.workers, encoder)
+        job = EvalJob(preset="tiny", overrides=overrides, seed=cfg.seed, data_dir=str(data_dir), split="train",
+                      agent=agent, workers=args.workers, checkpoint=encoder)  # fmt: skip
         return PlannedEval(job, ids, args.out / f"{name}.jsonl")
 
     key = args.setting.split(".", 1)[1]

@@ -101,6 +101,20 @@ def eval_command(
     typer.echo(f"{len(lines)} episodes in {out} ({report.already_done} resumed, {report.ran} run now)")
 
 
+@app.command("config")
+def config_command(
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of YAML.")] = False,
+) -> None:
+    """Print the resolved configuration of a preset with its overrides (checked, as every command loads it)."""
+    import yaml
+
+    data = _config(preset, sets, seed).to_dict()
+    typer.echo(json.dumps(data, indent=2) if as_json else yaml.safe_dump(data, sort_keys=False).rstrip())
+
+
 @app.command()
 def agents() -> None:
     """List the agents `softnav eval` knows."""

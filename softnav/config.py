@@ -29,6 +29,7 @@ from softnav.policy.config import (
     PromptConfig,
     ProtocolConfig,
     SelectorConfig,
+    default_projector,
 )
 from softnav.sim.config import DatasetConfig, HomeConfig, SimConfig
 from softnav.train.config import BaseLMConfig, SFTConfig
@@ -50,7 +51,7 @@ class Config:
     scene_encoder: SceneEncoderConfig = field(default_factory=SceneEncoderConfig)
     encoder_training: EncoderTrainConfig = field(default_factory=EncoderTrainConfig)
     visual: VisualConfig = field(default_factory=VisualConfig)
-    projector: ProjectorConfig = field(default_factory=ProjectorConfig)
+    projector: ProjectorConfig = field(default_factory=default_projector)
     lm: LMConfig = field(default_factory=LMConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     prompt: PromptConfig = field(default_factory=PromptConfig)

@@ -16,9 +16,29 @@ import signal
 import sys
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from softnav.config import Config
 
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+@dataclass(frozen=True)
+class WorkerJob:
+    """What a spawned worker needs to rebuild a run's configuration: plain, picklable data. Each
+    job kind (an evaluation, a decision-list or an SFT-sample collection) adds its own fields."""
+
+    preset: str
+    overrides: tuple[str, ...]
+    seed: int
+    data_dir: str
+
+    def config(self) -> Config:
+        from softnav.config import load_config
+
+        return load_config(self.preset, list(self.overrides), seed=self.seed)
 
 
 def die_with_parent(parent_pid: int) -> None:

@@ -70,9 +70,9 @@ def test_lists_round_trip_and_collection_is_deterministic(collected) -> None:
     cfg, data_dir, out, _, _ = collected
     episode = choose_episodes(load_episodes(data_dir, "train"), 2)[0]
     env = NavEnv(cfg.sim, SceneStore(data_dir / "homes", cfg.sim))
-    from softnav.teacher.collect import _seed_episode
+    from softnav.teacher.collect import seed_episode
 
-    _seed_episode(episode.episode_id, cfg.seed)
+    seed_episode(episode.episode_id, cfg.seed)
     fresh = collect_episode(env, cfg, episode, "best", cfg.seed)
     stored = [r for r in load_decision_lists(out).records if r.episode_id == episode.episode_id]
     assert len(fresh) == len(stored)

@@ -1,10 +1,20 @@
 # The paper's sizes: 360x640 sensors, Qwen2.5-VL-3B and DINOv3 ViT-B/16 from local paths, a
-# 768-d scene encoder. Needs a GPU and the weights (see README "Paper preset").
-extends: tiny
+# 768-d scene encoder. Needs a GPU and the weights (see README "Paper preset"). It stands on its
+# own (no `extends`), so nothing the CPU presets change for speed reaches the paper's recipe.
 preset: paper
+seed: 0
 sim:
   width: 360
   height: 640
+# the benchmark's size: the same homes and episodes as the tiny preset (one benchmark for both)
+dataset:
+  homes: {train: 40, val_seen: 12, val_seen_synonyms: 12, val_unseen: 12}
+  episodes_per_home: 12
+mapping:
+  size_cells: 640
+eval:
+  episodes_per_split: 120
+  workers: 2
 scene_encoder:
   embed_dim: 768
   num_layers: 4
@@ -17,7 +27,7 @@ visual:
   compression_channels: 512
   compression_blocks: 2
   lm_width: 2048
-  memory_frames: 16  # the paper's K (tiny keeps 4)
+  memory_frames: 16  # the paper's K
 projector:
   in_dim: 768
   out_dim: 2048

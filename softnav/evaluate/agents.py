@@ -103,14 +103,11 @@ def _frozen_encoder(checkpoint: str) -> Any:
 
 
 def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any]]:
-    """`eval.recogniser`: the privileged ground truth, or the encoder's grounding head."""
-    kind = cfg.eval.recogniser
-    if kind not in RECOGNISERS:
-        raise AgentError(f"eval.recogniser '{kind}': expected one of {', '.join(RECOGNISERS)}")
+    """`eval.recogniser`: the privileged ground truth, or the encoder's grounding head (after `check_agent`)."""
+    kind = cfg.eval.recogniser  # checked by check_agent
     if kind == "ground-truth":
         return GroundTruthRecogniser(), {"recogniser": kind}
-    if checkpoint is None:
-        raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
+    assert checkpoint is not None  # check_agent: eval.recogniser=encoder needs --checkpoint
     from softnav.policy.agents import EncoderRecogniser
 
     rule, extra = _stop_rule(cfg)

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from softnav.config import Config, load_config
+from softnav.config import Config
 from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
 from softnav.evaluate.results import read_results
 from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
@@ -25,25 +25,19 @@ from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_ag
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
 from softnav.types import EpisodeSpec
+from softnav.workers import WorkerJob
 
 
 @dataclass(frozen=True)
-class EvalJob:
-    """Everything a worker process needs to rebuild the run (picklable, plain data)."""
+class EvalJob(WorkerJob):
+    """One agent on one split: everything a worker process needs to rebuild the run."""
 
-    preset: str
-    overrides: tuple[str, ...]
-    data_dir: str
-    split: str
-    agent: str
-    seed: int
+    split: str = "val_seen"
+    agent: str = ""
     workers: int = 1
     checkpoint: str | None = None
     figures_dir: str | None = None
     figure_ids: tuple[str, ...] = ()
-
-    def config(self) -> Config:
-        return load_config(self.preset, list(self.overrides), seed=self.seed)
 
 
 _ENVS: dict[tuple[str, str], NavEnv] = {}  # per process: (data dir, sim digest) -> env with its scene cache

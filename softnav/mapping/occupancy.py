@@ -118,13 +118,6 @@ class OccupancyMap:
         self.n_updates = 0
 
     @classmethod
-    def for_episode(cls, config: MappingConfig, start_position: np.ndarray, floor_y: float) -> OccupancyMap:
-        """A `config.size_cells` square map at `config.resolution`, centred on the start position."""
-        center = np.asarray(start_position, dtype=np.float64)
-        grid = geometry.MapGrid.centered(center, config.resolution, config.size_cells)
-        return cls(config, grid, floor_y)
-
-    @classmethod
     def from_arrays(
         cls, config: MappingConfig, grid: geometry.MapGrid, floor_y: float, explored: np.ndarray, obstacle: np.ndarray
     ) -> OccupancyMap:

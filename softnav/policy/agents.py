@@ -30,8 +30,8 @@ from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures, scene_features
 from softnav.encoders.scene import CONFIG_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
-from softnav.policy.baselines import frontier_decision, frontier_distances, object_decision, rescue_decision
-from softnav.policy.protocol import AgentView
+from softnav.policy.baselines import frontier_decision, frontier_distances, object_decision
+from softnav.policy.protocol import AgentView, rescue_decision
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneObject
 
 ENCODER_SUBDIR = "encoder"  # where `softnav train encoder --out DIR` puts the checkpoint
@@ -173,7 +173,7 @@ class ThreeDPolicyAgent:
     def decide(self, view: AgentView) -> Decision:
         if not view.frontiers and not view.objects:
             self.last_readout = None
-            return rescue_decision(view)
+            return rescue_decision(view.position)
         heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
         goal = self.stop_rule.goal_index(self.encoder, heads) if view.objects else None
@@ -181,7 +181,7 @@ class ThreeDPolicyAgent:
             return object_decision(view.objects[goal], float(view.position[1]))
         if view.frontiers:
             return frontier_decision(self.choose_frontier(heads, view), view)
-        return rescue_decision(view)  # objects but none is the goal, and nothing left to explore
+        return rescue_decision(view.position)  # objects but none is the goal, and nothing left to explore
 
     def choose_frontier(self, heads: HeadReadout, view: AgentView) -> int:
         scores = heads.frontier_logits

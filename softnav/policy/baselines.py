@@ -12,7 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from softnav.policy.protocol import AgentView, Observations
+from softnav.policy.protocol import AgentView, Observations, rescue_decision
 from softnav.types import (
     FRONTIER,
     MOVE_FORWARD,
@@ -52,10 +52,6 @@ def frontier_decision(frontier_index: int, view: AgentView) -> Decision:
 def frontier_distances(view: AgentView) -> np.ndarray:
     """Straight-line metres from the agent to each frontier's waypoint (what "nearest" means here)."""
     return np.array([float(np.linalg.norm(f.waypoint - view.position)) for f in view.frontiers])
-
-
-def rescue_decision(view: AgentView) -> Decision:
-    return Decision(target=view.position.copy(), kind=FRONTIER, entity_id=-1, stop_at_target=False, rescue=True)
 
 
 def nearest_object(view: AgentView, objects: list[SceneObject]) -> SceneObject | None:
@@ -106,7 +102,7 @@ class FrontierAgent:
         if goal is not None:
             return object_decision(goal, float(view.position[1]))
         if not view.frontiers:
-            return rescue_decision(view)
+            return rescue_decision(view.position)
         if self.choice == "random":
             return frontier_decision(int(self._rng.integers(len(view.frontiers))), view)
         return frontier_decision(int(np.argmin(frontier_distances(view))), view)

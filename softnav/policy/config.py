@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from softnav.encoders.config import SceneEncoderConfig
+
 
 @dataclass
 class ProtocolConfig:
@@ -22,7 +24,7 @@ class ProjectorConfig:
     """Scene-token projector (paper eq. 2): a config string in the style of LLaVA's builder."""
 
     kind: str = "mlp2x_gelu_ln"  # "linear", "linear_ln", "mlp{N}x_gelu", "mlp{N}x_gelu_ln"
-    in_dim: int = 768
+    in_dim: int = 768  # the paper's: 768-d scene tokens into Qwen2.5-VL-3B's 2048
     out_dim: int = 2048
 
 
@@ -87,3 +89,10 @@ class SelectorConfig:
     hidden_dim: int = 128
     num_heads: int = 4
     gradient: str = "straight_through"  # "straight_through" | "weight"
+
+
+def default_projector() -> ProjectorConfig:
+    """The projector between the default scene encoder and the default LM (both 256 wide): the
+    default wherever one config holds all three (`softnav.config.Config`, `SFTConfig`), so that
+    those defaults agree with each other."""
+    return ProjectorConfig(in_dim=SceneEncoderConfig().embed_dim, out_dim=LMConfig().hidden_size)

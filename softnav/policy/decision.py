@@ -35,6 +35,7 @@ from transformers import PreTrainedTokenizerBase
 from softnav.geometry import CoordinateParseError, EpisodeFrame, parse_coordinate
 from softnav.policy.config import DecisionConfig
 from softnav.policy.lm import lm_forward, output_cache, positions_from_mask
+from softnav.policy.protocol import rescue_decision
 from softnav.types import FRONTIER, OBJECT, Decision, Frontier, SceneObject
 
 # ----------------------------------------------------------------------------- grammar
@@ -223,19 +224,6 @@ def generate_from_embeds(
 def _floor_distance(points: np.ndarray, agent_position: np.ndarray) -> np.ndarray:
     delta = np.asarray(points, dtype=np.float64).reshape(-1, 3) - np.asarray(agent_position, dtype=np.float64)
     return np.hypot(delta[:, 0], delta[:, 2])
-
-
-def rescue_decision(agent_position: np.ndarray, raw_output: str = "", parse_ok: bool = True) -> Decision:
-    """No candidate: stay put and let the caller re-trigger exploration (paper Alg. 1, Rescue)."""
-    return Decision(
-        target=np.asarray(agent_position, dtype=np.float64).copy(),
-        kind=FRONTIER,
-        entity_id=-1,
-        stop_at_target=False,
-        raw_output=raw_output,
-        parse_ok=parse_ok,
-        rescue=True,
-    )
 
 
 def eligible_frontiers(

@@ -48,7 +48,7 @@ from softnav.encoders.text import TextEncoder
 from softnav.encoders.visual import VisualStream
 from softnav.geometry import format_coordinate
 from softnav.persistence import read_json, write_durable, write_json
-from softnav.policy.config import LMConfig, LoRAConfig, ProjectorConfig, PromptConfig, SelectorConfig
+from softnav.policy.config import LMConfig, LoRAConfig, ProjectorConfig, PromptConfig, SelectorConfig, default_projector
 from softnav.policy.decision import Generation, generate_from_embeds
 from softnav.policy.injection import PromptBatch, embed_with_injection
 from softnav.policy.lm import (
@@ -87,7 +87,7 @@ class PolicyConfig:
     base_lm: str = ""  # directory of the base LM + tokenizer (tiny: train_base_lm's output; paper: lm.path)
     lm: LMConfig = field(default_factory=LMConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
-    projector: ProjectorConfig = field(default_factory=ProjectorConfig)
+    projector: ProjectorConfig = field(default_factory=default_projector)
     prompt: PromptConfig = field(default_factory=PromptConfig)
     selector: SelectorConfig = field(default_factory=SelectorConfig)
 

@@ -104,6 +104,19 @@ class EpisodeTrace:
     frontiers: list[Frontier] = field(default_factory=list)
 
 
+def rescue_decision(agent_position: np.ndarray, raw_output: str = "", parse_ok: bool = True) -> Decision:
+    """No candidate: stay put and let the caller re-trigger exploration (paper Alg. 1, Rescue)."""
+    return Decision(
+        target=np.asarray(agent_position, dtype=np.float64).copy(),
+        kind=FRONTIER,
+        entity_id=-1,
+        stop_at_target=False,
+        raw_output=raw_output,
+        parse_ok=parse_ok,
+        rescue=True,
+    )
+
+
 def frame_from_observations(obs: Observations, hfov: float) -> Frame:
     depth = obs["depth"]
     return Frame(

@@ -37,11 +37,11 @@ import torch
 from softnav.encoders.visual import FrameMemory
 from softnav.policy.agents import view_features
 from softnav.policy.config import DecisionConfig, PromptConfig
-from softnav.policy.decision import decide_from_text, rescue_decision
+from softnav.policy.decision import decide_from_text
 from softnav.policy.injection import collate
 from softnav.policy.policy import SoftNavPolicy
 from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, special_ids
-from softnav.policy.protocol import AgentView
+from softnav.policy.protocol import AgentView, rescue_decision
 from softnav.policy.selector import select_scene_tokens
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneTokens
 

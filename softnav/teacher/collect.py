@@ -17,6 +17,7 @@ Decision lists on validation homes exist only to measure zero-shot grounding; ne
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import random
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from softnav.config import Config, load_config
+from softnav.config import Config
 from softnav.encoders.config import FeatureConfig
 from softnav.policy.agents import view_features
 from softnav.policy.baselines import stable_hash
@@ -39,22 +40,15 @@ from softnav.sim.env import NavEnv, SceneStore
 from softnav.teacher.decision_lists import MANIFEST, DecisionListWriter, DecisionRecord
 from softnav.teacher.privileged import STRATEGIES, TeacherAgent
 from softnav.types import Decision, EpisodeSpec, Frame
-from softnav.workers import spawn_pool, stop_pool
+from softnav.workers import WorkerJob, spawn_pool, stop_pool
 
 
 @dataclass(frozen=True)
-class CollectJob:
-    """What a (worker) process needs to rebuild the collection: plain, picklable data."""
+class CollectJob(WorkerJob):
+    """A decision-list collection on one split, as a worker process rebuilds it."""
 
-    preset: str
-    overrides: tuple[str, ...]
-    seed: int
-    data_dir: str
-    split: str
+    split: str = "train"
     render_threads: int | None = None
-
-    def config(self) -> Config:
-        return load_config(self.preset, list(self.overrides), seed=self.seed)
 
 
 @dataclass(frozen=True)
@@ -147,7 +141,7 @@ def choose_episodes(episodes: list[EpisodeSpec], n: int | None) -> list[EpisodeS
 _STATE: dict[str, Any] = {}
 
 
-def _seed_episode(episode_id: str, seed: int) -> None:
+def seed_episode(episode_id: str, seed: int) -> None:
     """Seed the global generators from the episode alone, so a record never depends on the worker."""
     import torch
 
@@ -185,7 +179,7 @@ def _run(job: CollectJob, item: tuple[str, str]) -> tuple[str, list[DecisionReco
     if not _STATE:
         _init(job)
     episode_id, strategy = item
-    _seed_episode(episode_id, job.seed)
+    seed_episode(episode_id, job.seed)
     return episode_id, collect_episode(_STATE["env"], _STATE["cfg"], _STATE["episodes"][episode_id], strategy, job.seed)
 
 
@@ -227,7 +221,7 @@ def ordered_in_workers(
 
 def _results(job: CollectJob, todo: list[tuple[str, str]], workers: int) -> Iterator[tuple[str, list[DecisionRecord]]]:
     if workers > 1:  # one ray-casting thread per worker process
-        job = CollectJob(job.preset, job.overrides, job.seed, job.data_dir, job.split, render_threads=1)
+        job = dataclasses.replace(job, render_threads=1)
     return ordered_in_workers(_init, _run, job, todo, workers, _STATE)
 
 
@@ -252,7 +246,7 @@ def collect_decision_lists(
     writer = DecisionListWriter(out_dir, cfg.scene_encoder.features, episodes_per_shard=episodes_per_shard)
     todo = [item for item in items if not writer.is_complete(item[0])]
     already = len(items) - len(todo)
-    job = CollectJob(preset, tuple(overrides), cfg.seed, str(data_dir), split)
+    job = CollectJob(preset=preset, overrides=tuple(overrides), seed=cfg.seed, data_dir=str(data_dir), split=split)
     written = 0
     bar = tqdm(total=len(items), initial=already, desc=f"collect {split}", unit="ep", disable=not progress)
     try:

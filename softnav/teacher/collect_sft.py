@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from softnav.config import Config, load_config
+from softnav.config import Config
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.visual import FrameMemory, VisualStream
 from softnav.policy.agents import load_frozen_encoder, three_d_policy, view_features
@@ -34,25 +34,19 @@ from softnav.policy.prompts import instruction_for
 from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
-from softnav.teacher.collect import _seed_episode, choose_episodes, ordered_in_workers
+from softnav.teacher.collect import choose_episodes, ordered_in_workers, seed_episode
 from softnav.teacher.privileged import TeacherAgent
 from softnav.teacher.sft_samples import MANIFEST, SFTSample, SFTSampleWriter
 from softnav.types import Decision, EpisodeSpec, Frame, Pose
+from softnav.workers import WorkerJob
 
 
 @dataclass(frozen=True)
-class SFTCollectJob:
-    """What a (worker) process needs to rebuild the collection: plain, picklable data."""
+class SFTCollectJob(WorkerJob):
+    """An SFT-sample collection with one frozen encoder, as a worker process rebuilds it."""
 
-    preset: str
-    overrides: tuple[str, ...]
-    seed: int
-    data_dir: str
-    encoder_dir: str
+    encoder_dir: str = ""
     workers: int = 1
-
-    def config(self) -> Config:
-        return load_config(self.preset, list(self.overrides), seed=self.seed)
 
 
 class RecordingPolicy:
@@ -142,7 +136,7 @@ def _run(job: SFTCollectJob, episode_id: str) -> tuple[str, list[SFTSample]]:
     cfg: Config = _STATE["cfg"]
     env: NavEnv = _STATE["env"]
     recorder: RecordingPolicy = _STATE["recorder"]
-    _seed_episode(episode_id, job.seed)
+    seed_episode(episode_id, job.seed)
     episode = _STATE["episodes"][episode_id]
     run_decision_agent(env, recorder, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height)
     return episode_id, recorder.samples if env.get_metrics()["success"] else []
@@ -179,7 +173,8 @@ def collect_sft_samples(
     have = samples_on_disk(Path(out_dir))
     chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), "train"), None)]
     todo = [eid for eid in chosen if not writer.is_complete(eid)]
-    job = SFTCollectJob(preset, tuple(overrides), cfg.seed, str(data_dir), str(encoder_dir), workers)
+    job = SFTCollectJob(preset=preset, overrides=tuple(overrides), seed=cfg.seed, data_dir=str(data_dir),
+                        encoder_dir=str(encoder_dir), workers=workers)  # fmt: skip
     bar = tqdm(total=target_samples, initial=min(have, target_samples), desc="SFT samples", disable=not progress)
     ran = successes = 0
     try:

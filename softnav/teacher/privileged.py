@@ -17,8 +17,8 @@ from typing import Protocol
 
 import numpy as np
 
-from softnav.policy.baselines import frontier_decision, nearest_object, object_decision, rescue_decision, stable_hash
-from softnav.policy.protocol import AgentView, Observations
+from softnav.policy.baselines import frontier_decision, nearest_object, object_decision, stable_hash
+from softnav.policy.protocol import AgentView, Observations, rescue_decision
 from softnav.types import Decision, EpisodeSpec, Frame, SceneObject
 
 STRATEGIES = ("best", "closest", "mixed")
@@ -118,7 +118,7 @@ class TeacherAgent:
         if labels.is_object_decision:
             return object_decision(view.objects[labels.goal_object], float(view.position[1]))
         if not view.frontiers:
-            return rescue_decision(view)
+            return rescue_decision(view.position)
         closest = int(np.argmin([float(np.linalg.norm(f.waypoint - view.position)) for f in view.frontiers]))
         use_best = self.strategy == "best" or (
             self.strategy == "mixed" and self._rng.random() < self.mix_best_probability

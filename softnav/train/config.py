@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from softnav.policy.config import LMConfig, LoRAConfig, ProjectorConfig, PromptConfig, SelectorConfig
+from softnav.policy.config import LMConfig, LoRAConfig, ProjectorConfig, PromptConfig, SelectorConfig, default_projector
 
 
 @dataclass
@@ -44,7 +44,7 @@ class SFTConfig:
     seed: int = 0
     lm: LMConfig = field(default_factory=LMConfig)  # tiny: only preset and dtype are read, the rest comes from base_lm
     lora: LoRAConfig = field(default_factory=LoRAConfig)
-    projector: ProjectorConfig = field(default_factory=lambda: ProjectorConfig(in_dim=256, out_dim=256))
+    projector: ProjectorConfig = field(default_factory=default_projector)
     prompt: PromptConfig = field(default_factory=PromptConfig)
     selector: SelectorConfig = field(default_factory=SelectorConfig)
 
