@@ -21,9 +21,9 @@ from softnav.config import Config
 from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
 from softnav.evaluate.results import read_results
 from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
-from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
+from softnav.policy.protocol import EpisodeTrace, NavigationEnv, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
-from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.env import make_env
 from softnav.types import EpisodeSpec
 from softnav.workers import WorkerJob
 
@@ -40,7 +40,7 @@ class EvalJob(WorkerJob):
     figure_ids: tuple[str, ...] = ()
 
 
-_ENVS: dict[tuple[str, str], NavEnv] = {}  # per process: (data dir, sim digest) -> env with its scene cache
+_ENVS: dict[tuple[str, str], NavigationEnv] = {}  # per process: (data dir, sim digest) -> env with its scene cache
 _JOBS: OrderedDict[EvalJob, dict[str, Any]] = OrderedDict()  # per process: the newest jobs' agents
 _KEEP_JOBS = 2  # jobs arrive in order, so a worker rarely goes back further than the previous one
 
@@ -61,7 +61,7 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
     env_key = (job.data_dir, cfg.digest("sim"))
     if env_key not in _ENVS:
         threads = 1 if job.workers > 1 else None  # one ray-casting thread per worker process
-        _ENVS[env_key] = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
+        _ENVS[env_key] = make_env(cfg.sim, job.data_dir, render_threads=threads)
     env = _ENVS[env_key]
     _JOBS[job] = dict(
         cfg=cfg,
@@ -77,7 +77,7 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
 def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
     state = _job_state(job)
     cfg: Config = state["cfg"]
-    env: NavEnv = state["env"]
+    env: NavigationEnv = state["env"]
     built: BuiltAgent = state["built"]
     episode: EpisodeSpec = state["episodes"][episode_id]
     seed_everything(episode_seed(episode_id, job.seed))  # again: building the job may have drawn numbers
@@ -98,24 +98,25 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
     return record.to_json_dict()
 
 
-def draw_episode(env: NavEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png: Path, title: str = "") -> None:
+def draw_episode(
+    env: NavigationEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png: Path, title: str = ""
+) -> None:
     """A top-down picture of one episode: the home's navigable space, the agent's map, the path."""
     from softnav.evaluate.figures import plot_episode_topdown
 
-    assert env.scene is not None
-    nav = env.scene.nav
+    navigable, grid = env.privileged_navigable()
     out_png.parent.mkdir(parents=True, exist_ok=True)
     path = np.asarray([episode.start_position, *trace.positions])
     explored = None
     if trace.occupancy is not None:  # the agent's explored map, resampled onto the home's grid
-        rows, cols = np.indices(nav.grid.shape)
-        cells = trace.occupancy.grid.world_to_cell(nav.grid.cell_to_world(np.stack([rows, cols], axis=-1)))
+        rows, cols = np.indices(grid.shape)
+        cells = trace.occupancy.grid.world_to_cell(grid.cell_to_world(np.stack([rows, cols], axis=-1)))
         inside = trace.occupancy.grid.in_bounds(cells)
-        explored = np.zeros(nav.grid.shape, dtype=bool)
+        explored = np.zeros(grid.shape, dtype=bool)
         explored[inside] = trace.occupancy.explored[cells[inside][:, 0], cells[inside][:, 1]]
     plot_episode_topdown(
-        navigable=nav.navigable,
-        grid=nav.grid,
+        navigable=navigable,
+        grid=grid,
         explored=explored,
         frontier_grid=trace.occupancy.grid if trace.occupancy is not None else None,
         path=path,

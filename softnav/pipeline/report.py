@@ -198,14 +198,14 @@ def _latency_figure(rep: ReproductionSetup) -> list[str]:
     from softnav.evaluate.checkpoints import build_softnav_agent
     from softnav.policy.protocol import run_decision_agent
     from softnav.sim.benchmark import load_episodes
-    from softnav.sim.env import NavEnv, SceneStore
+    from softnav.sim.env import make_env
 
     checkpoint = rep.checkpoint("softnav")
     if not (checkpoint / "policy").exists():
         return []
     cfg = load_config(rep.preset, rep.overrides, seed=rep.cfg.seed)
     agent = build_softnav_agent("softnav", cfg, str(checkpoint))
-    env = NavEnv(cfg.sim, SceneStore(rep.data_dir / "homes", cfg.sim))
+    env = make_env(cfg.sim, rep.data_dir)
     run_decision_agent(env, agent, load_episodes(rep.data_dir, "val_seen")[0], cfg.protocol, cfg.mapping,
                        camera_height=cfg.sim.camera_height)  # fmt: skip
     parts = ("visual", "encoder", "projector", "injection", "lm_prefill", "lm_decode", "snap")

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from softnav.geometry import EpisodeFrame, Intrinsics, camera_to_world, wrap_angle
+from softnav.geometry import EpisodeFrame, Intrinsics, MapGrid, camera_to_world, wrap_angle
 from softnav.sim.config import SimConfig
 from softnav.sim.homes import HomeSpec
 from softnav.sim.mesh import build_mesh
@@ -71,6 +71,13 @@ def build_scene(spec: HomeSpec, sim: SimConfig, render_threads: int | None = Non
     mesh = build_mesh(spec)
     nav = NavGrid.from_mesh(mesh, cell=sim.nav_cell, agent_radius=sim.agent_radius, agent_height=sim.agent_height)
     return LoadedScene(spec=spec, mesh=mesh, renderer=Renderer(mesh, threads=render_threads), nav=nav)
+
+
+def make_env(sim: SimConfig, data_dir: str | Path, render_threads: int | None = None) -> NavEnv:
+    """The environment for a benchmark directory: the one place an environment is built
+    (callers then use it through `policy.protocol.NavigationEnv`). `render_threads` = 1 in each
+    worker process of a parallel run."""
+    return NavEnv(sim, SceneStore(Path(data_dir) / "homes", sim, render_threads=render_threads))
 
 
 class NavEnv:
@@ -211,6 +218,15 @@ class NavEnv:
     @property
     def privileged_goal_points(self) -> np.ndarray:
         return self._goal_points.copy()
+
+    def privileged_navigable(self) -> tuple[np.ndarray, MapGrid]:
+        """The current home's true navigable cells and their grid (for drawing an episode)."""
+        assert self.scene is not None, "privileged_navigable() before reset()"
+        return self.scene.nav.navigable, self.scene.nav.grid
+
+    def privileged_object_categories(self, scene_id: str) -> dict[int, str]:
+        """Each object's category by instance id in a home (the teacher's labels)."""
+        return {obj.instance_id: obj.category for obj in self.scenes.get(scene_id).spec.objects}
 
     # -- internals ----------------------------------------------------------------------------
 

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from softnav.sim.benchmark import ensure_benchmark, load_episodes
-from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.env import make_env
 from softnav.sim.mesh import export_glb
 
 if TYPE_CHECKING:
@@ -30,7 +30,7 @@ def show_episode(cfg: Config, data_dir: Path, split: str, index: int, out_dir: P
     if not 0 <= index < len(episodes):
         raise ValueError(f"--index {index}: split '{split}' has episodes 0..{len(episodes) - 1}")
     episode = episodes[index]
-    env = NavEnv(cfg.sim, SceneStore(Path(data_dir) / "homes", cfg.sim))
+    env = make_env(cfg.sim, data_dir)
     obs = env.reset(episode)
     assert env.scene is not None
     spec, nav = env.scene.spec, env.scene.nav

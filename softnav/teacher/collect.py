@@ -34,9 +34,9 @@ from softnav.config import Config
 from softnav.encoders.config import FeatureConfig
 from softnav.policy.agents import view_features
 from softnav.policy.baselines import stable_hash
-from softnav.policy.protocol import AgentView, run_decision_agent
+from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
 from softnav.sim.benchmark import load_episodes
-from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.env import make_env
 from softnav.teacher.decision_lists import MANIFEST, DecisionListWriter, DecisionRecord
 from softnav.teacher.privileged import STRATEGIES, TeacherAgent
 from softnav.types import Decision, EpisodeSpec, Frame
@@ -160,15 +160,16 @@ def _init(job: CollectJob) -> None:
     _STATE.clear()
     _STATE.update(
         cfg=cfg,
-        env=NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=job.render_threads)),
+        env=make_env(cfg.sim, job.data_dir, render_threads=job.render_threads),
         episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
     )
 
 
-def collect_episode(env: NavEnv, cfg: Config, episode: EpisodeSpec, strategy: str, seed: int) -> list[DecisionRecord]:
+def collect_episode(
+    env: NavigationEnv, cfg: Config, episode: EpisodeSpec, strategy: str, seed: int
+) -> list[DecisionRecord]:
     """Run the teacher on one episode; its decisions as records (privileged labels)."""
-    spec = env.scenes.get(episode.scene_id).spec
-    categories = {obj.instance_id: obj.category for obj in spec.objects}
+    categories = env.privileged_object_categories(episode.scene_id)
     teacher = TeacherAgent(env, strategy=strategy, seed=seed, mix_best_probability=0.5)
     agent = RecordingTeacher(teacher, episode, categories, cfg.scene_encoder.features)
     run_decision_agent(env, agent, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height)

@@ -31,9 +31,9 @@ from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.visual import FrameMemory, VisualStream
 from softnav.policy.agents import load_frozen_encoder, three_d_policy, view_features
 from softnav.policy.prompts import instruction_for
-from softnav.policy.protocol import AgentView, run_decision_agent
+from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
 from softnav.sim.benchmark import load_episodes
-from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.env import make_env
 from softnav.teacher.collect import choose_episodes, ordered_in_workers, seed_episode
 from softnav.teacher.privileged import TeacherAgent
 from softnav.teacher.sft_samples import MANIFEST, SFTSample, SFTSampleWriter
@@ -113,7 +113,7 @@ def _init(job: SFTCollectJob) -> None:
         torch.set_num_threads(1)
     cfg = job.config()
     threads = 1 if job.workers > 1 else None
-    env = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
+    env = make_env(cfg.sim, job.data_dir, render_threads=threads)
     encoder = load_frozen_encoder(job.encoder_dir)
     if cfg.reproduce.sft_teacher == "3d-policy":
         teacher: Any = three_d_policy(encoder, cfg.eval)
@@ -134,7 +134,7 @@ def _run(job: SFTCollectJob, episode_id: str) -> tuple[str, list[SFTSample]]:
     if not _STATE:
         _init(job)
     cfg: Config = _STATE["cfg"]
-    env: NavEnv = _STATE["env"]
+    env: NavigationEnv = _STATE["env"]
     recorder: RecordingPolicy = _STATE["recorder"]
     seed_episode(episode_id, job.seed)
     episode = _STATE["episodes"][episode_id]

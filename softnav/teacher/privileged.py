@@ -13,22 +13,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
 from softnav.policy.baselines import frontier_decision, nearest_object, object_decision, stable_hash
-from softnav.policy.protocol import AgentView, Observations, rescue_decision
+from softnav.policy.protocol import AgentView, NavigationEnv, Observations, rescue_decision
 from softnav.types import Decision, EpisodeSpec, Frame, SceneObject
 
 STRATEGIES = ("best", "closest", "mixed")
-
-
-class PrivilegedEnv(Protocol):
-    def privileged_geodesic(self, position: np.ndarray, goals: np.ndarray | None = None) -> float: ...
-    def privileged_follower_action(self, goal: np.ndarray, goal_radius: float) -> int: ...
-    @property
-    def privileged_goal_points(self) -> np.ndarray: ...
 
 
 class GroundTruthRecogniser:
@@ -49,7 +41,7 @@ class OracleAgent:
 
     name = "oracle"
 
-    def __init__(self, env: PrivilegedEnv, goal_radius: float) -> None:
+    def __init__(self, env: NavigationEnv, goal_radius: float) -> None:
         self.env = env
         self.goal_radius = goal_radius
         self._target: np.ndarray | None = None
@@ -79,7 +71,7 @@ class DecisionLabels:
 class TeacherAgent:
     """Privileged MTU3D-style teacher with strategies best / closest / mixed."""
 
-    def __init__(self, env: PrivilegedEnv, strategy: str = "best", seed: int = 0, mix_best_probability: float = 0.5):
+    def __init__(self, env: NavigationEnv, strategy: str = "best", seed: int = 0, mix_best_probability: float = 0.5):
         if strategy not in STRATEGIES:
             raise ValueError(f"teacher strategy '{strategy}': expected one of {STRATEGIES}")
         self.env = env
