@@ -22,9 +22,9 @@ from softnav.policy.agents import (
     ThreeDPolicyAgent,
     load_frozen_encoder,
     read_heads,
-    view_features,
 )
 from softnav.policy.protocol import AgentView, MapState, run_decision_agent
+from softnav.policy.scene_encoding import view_features
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
 from softnav.types import FRONTIER, OBJECT, Pose

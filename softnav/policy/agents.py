@@ -13,8 +13,8 @@ Both ask one `StopRule` whether the best-grounded object is the goal: the decisi
 "object", its grounding probability reaches a threshold, and (optionally) the open-vocabulary
 head names it the instruction's category.
 
-`view_features` is the one place a view becomes encoder features, so the decision lists the
-teacher writes and what these agents see at test time are the same arrays.
+They use the encoder through the `ViewEncoder` seam (`policy.scene_encoding`); this project's
+`SceneEncoder` is adapted there, any other encoder that implements the seam works as it is.
 """
 
 from __future__ import annotations
@@ -24,24 +24,15 @@ from pathlib import Path
 from typing import Protocol
 
 import numpy as np
-import torch
 
-from softnav.encoders.config import FeatureConfig
-from softnav.encoders.features import SceneFeatures, scene_features
 from softnav.encoders.scene import CONFIG_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.policy.baselines import frontier_decision, frontier_distances, object_decision
 from softnav.policy.protocol import AgentView, rescue_decision
-from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneObject
+from softnav.policy.scene_encoding import HeadReadout, ViewEncoder, as_view_encoder, freeze
+from softnav.types import Decision, EpisodeSpec, Frame, SceneObject
 
 ENCODER_SUBDIR = "encoder"  # where `softnav train encoder --out DIR` puts the checkpoint
-
-
-def view_features(view: AgentView, cfg: FeatureConfig) -> SceneFeatures:
-    """The agent's frontiers and object bank at a decision, as the scene encoder reads them."""
-    maps = np.stack([view.occupancy.obstacle, view.occupancy.explored])
-    pose = Pose(tuple(float(v) for v in view.position), float(view.yaw))  # type: ignore[arg-type]
-    return scene_features(view.frontiers, view.objects, maps, view.occupancy.grid, pose, cfg)
 
 
 def resolve_encoder_dir(checkpoint: str | Path, option: str = "--checkpoint") -> Path:
@@ -63,35 +54,13 @@ def load_frozen_encoder(checkpoint: str | Path, text_encoder: TextEncoder | None
     return freeze(model)
 
 
-def freeze(model: SceneEncoder) -> SceneEncoder:
-    model.requires_grad_(False)
-    return model.eval()
-
-
-@dataclass
-class HeadReadout:
-    """The heads' verdict on one decision, trimmed to the real entities."""
-
-    decision_logit: float  # > encoder.decision_threshold: "go to an object"
-    frontier_logits: np.ndarray  # (Nf,)
-    grounding_probs: np.ndarray  # (No,) sigmoid of the grounding logits
-    naming_probs: np.ndarray | None = None  # (No,) P(object is the instruction's name), open-vocabulary head
-
-
-def read_heads(encoder: SceneEncoder, view: AgentView, naming: bool = False) -> HeadReadout:
-    """One forward pass of the frozen encoder over the view (no gradients); `naming` adds the
+def read_heads(encoder: ViewEncoder | SceneEncoder, view: AgentView, naming: bool = False) -> HeadReadout:
+    """The encoder's heads on one view (one forward pass, no gradients); `naming` adds the
     open-vocabulary head's probability that each object is what the instruction names."""
-    feats = view_features(view, encoder.cfg.features)
-    with torch.no_grad():
-        _, out = encoder.encode_features(feats, view.instruction)
-    nf, no = feats.n_frontiers, feats.n_objects
-    names = encoder.naming_probs(out, view.instruction)[0, :no].cpu().numpy().astype(np.float64) if naming else None
-    return HeadReadout(
-        decision_logit=float(out.decision_logits[0]),
-        frontier_logits=out.frontier_logits[0, :nf].cpu().numpy().astype(np.float64),
-        grounding_probs=torch.sigmoid(out.grounding_logits[0, :no]).cpu().numpy().astype(np.float64),
-        naming_probs=names,
-    )
+    heads = as_view_encoder(encoder).encode_view(view, naming=naming).heads
+    if heads is None:
+        raise ValueError(f"{type(encoder).__name__} has no navigation heads; the 3d-policy needs them")
+    return heads
 
 
 @dataclass(frozen=True)
@@ -116,7 +85,7 @@ class StopRule:
             if not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
                 raise ValueError(f"stop rule {name} {value!r}: expected a probability in [0, 1]")
 
-    def check(self, encoder: SceneEncoder) -> None:
+    def check(self, encoder: ViewEncoder) -> None:
         if self.min_naming > 0 and not encoder.vocabulary:
             raise ValueError(
                 "the naming gate (eval.naming_threshold > 0) needs the encoder's training vocabulary"
@@ -124,10 +93,10 @@ class StopRule:
                 " an older checkpoint); or set eval.naming_threshold=0"
             )
 
-    def read(self, encoder: SceneEncoder, view: AgentView) -> HeadReadout:
+    def read(self, encoder: ViewEncoder, view: AgentView) -> HeadReadout:
         return read_heads(encoder, view, naming=self.min_naming > 0)
 
-    def goal_index(self, encoder: SceneEncoder, heads: HeadReadout) -> int | None:
+    def goal_index(self, encoder: ViewEncoder, heads: HeadReadout) -> int | None:
         """The index of the object that is the goal, or None."""
         if not len(heads.grounding_probs) or heads.decision_logit <= encoder.decision_threshold:
             return None
@@ -155,12 +124,14 @@ class ThreeDPolicyAgent:
 
     name = "3d-policy"
 
-    def __init__(self, encoder: SceneEncoder, stop_rule: StopRule | None = None, distance_weight: float = 0.0) -> None:
+    def __init__(
+        self, encoder: ViewEncoder | SceneEncoder, stop_rule: StopRule | None = None, distance_weight: float = 0.0
+    ) -> None:
         if not isinstance(distance_weight, (int, float)) or not np.isfinite(distance_weight) or distance_weight < 0:
             raise ValueError(f"frontier distance weight {distance_weight!r}: expected a number >= 0 (logit per metre)")
+        self.encoder = as_view_encoder(encoder)
         self.stop_rule = stop_rule or StopRule()
-        self.stop_rule.check(encoder)
-        self.encoder = freeze(encoder)
+        self.stop_rule.check(self.encoder)
         self.distance_weight = float(distance_weight)
         self.last_readout: HeadReadout | None = None
 
@@ -198,7 +169,7 @@ class ThreeDPolicySettings(Protocol):
     frontier_distance_weight: float
 
 
-def three_d_policy(encoder: SceneEncoder, settings: ThreeDPolicySettings) -> ThreeDPolicyAgent:
+def three_d_policy(encoder: ViewEncoder | SceneEncoder, settings: ThreeDPolicySettings) -> ThreeDPolicyAgent:
     """The 3d-policy as configured: the agent evaluated and the SFT teacher are built here alike."""
     rule = StopRule(min_grounding=settings.recogniser_threshold, min_naming=settings.naming_threshold)
     return ThreeDPolicyAgent(encoder, rule, settings.frontier_distance_weight)
@@ -207,10 +178,10 @@ def three_d_policy(encoder: SceneEncoder, settings: ThreeDPolicySettings) -> Thr
 class EncoderRecogniser:
     """The goal is the object the `StopRule` accepts (frontier baselines with learned recognition)."""
 
-    def __init__(self, encoder: SceneEncoder, stop_rule: StopRule | None = None) -> None:
+    def __init__(self, encoder: ViewEncoder | SceneEncoder, stop_rule: StopRule | None = None) -> None:
+        self.encoder = as_view_encoder(encoder)
         self.stop_rule = stop_rule or StopRule()
-        self.stop_rule.check(encoder)
-        self.encoder = freeze(encoder)
+        self.stop_rule.check(self.encoder)
         self.last_readout: HeadReadout | None = None
 
     def reset(self, episode: EpisodeSpec) -> None:

@@ -15,7 +15,7 @@ protocol counts. With no frontier and no object at all the LM is not run: the re
 
 Snapping uses every frontier and object the agent has, not only those shown to the LM (with the
 selector or a budget the answer may name any of them). The scene encoder reads the goal category
-("toilet") through `policy.agents.view_features`, exactly as its decision lists were collected; the
+("toilet") through the `ViewEncoder` seam (`policy.scene_encoding`), exactly as its decision lists were collected; the
 prompt and the selector read the instruction sentence (`instruction_for`: "Find the toilet."), which
 SFT samples must carry as their `instruction`.
 
@@ -35,13 +35,13 @@ from typing import Any
 import torch
 
 from softnav.encoders.visual import FrameMemory
-from softnav.policy.agents import view_features
 from softnav.policy.config import DecisionConfig, PromptConfig
 from softnav.policy.decision import decide_from_text
 from softnav.policy.injection import collate
 from softnav.policy.policy import SoftNavPolicy
 from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, special_ids
 from softnav.policy.protocol import AgentView, rescue_decision
+from softnav.policy.scene_encoding import ViewEncoder, as_view_encoder
 from softnav.policy.selector import select_scene_tokens
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneTokens
 
@@ -126,6 +126,7 @@ class SoftNavAgent:
         if policy.visual is None or policy.scene_encoder is None:
             raise AgentSetupError("an agent's policy needs its visual stream and scene encoder (from_checkpoint)")
         self.policy = policy
+        self.scene_encoder: ViewEncoder = as_view_encoder(policy.scene_encoder)
         self.name = name or {"soft": "softnav"}.get(interface, interface)
         self.interface = interface
         self.prompt_cfg: PromptConfig = dataclasses.replace(policy.prompt, interface=interface)
@@ -181,9 +182,7 @@ class SoftNavAgent:
 
     def encode_scene(self, view: AgentView) -> SceneTokens:
         """The frozen scene encoder over the agent's own map, frontiers first (read as it was trained)."""
-        encoder = self.policy.scene_encoder
-        assert encoder is not None
-        return encoder.encode_features(view_features(view, encoder.cfg.features), view.instruction)[0]
+        return self.scene_encoder.encode_view(view).tokens
 
     def _timed(self, fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
         start = self._clock.now()
@@ -195,7 +194,7 @@ class SoftNavAgent:
         instruction = self.instruction(view.instruction)
         scene, timing.encoder = self._timed(self.encode_scene, view)
         if c.selector is not None:
-            embedding = c.text_encoder.encode([instruction])[0].to(c.device)
+            embedding = self.scene_encoder.text_encoder.encode([instruction])[0].to(c.device)
             scene, timing.selector = self._timed(select_scene_tokens, scene, c.selector, embedding)
         visual = self.memory.tokens() if self.use_visual_memory else None
 

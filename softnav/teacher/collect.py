@@ -32,9 +32,9 @@ from tqdm import tqdm
 
 from softnav.config import Config
 from softnav.encoders.config import FeatureConfig
-from softnav.policy.agents import view_features
 from softnav.policy.baselines import stable_hash
 from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
+from softnav.policy.scene_encoding import view_features
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import make_env
 from softnav.teacher.decision_lists import MANIFEST, DecisionListWriter, DecisionRecord

@@ -29,9 +29,10 @@ from tqdm import tqdm
 from softnav.config import Config
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.visual import FrameMemory, VisualStream
-from softnav.policy.agents import load_frozen_encoder, three_d_policy, view_features
+from softnav.policy.agents import load_frozen_encoder, three_d_policy
 from softnav.policy.prompts import instruction_for
 from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
+from softnav.policy.scene_encoding import ViewEncoder, as_view_encoder
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import make_env
 from softnav.teacher.collect import choose_episodes, ordered_in_workers, seed_episode
@@ -53,10 +54,10 @@ class RecordingPolicy:
     """A teacher, plus one `SFTSample` per decision of the policy's own inputs."""
 
     def __init__(
-        self, teacher: Any, encoder: SceneEncoder, visual: VisualStream, memory_frames: int, cfg: Config
+        self, teacher: Any, encoder: ViewEncoder | SceneEncoder, visual: VisualStream, memory_frames: int, cfg: Config
     ) -> None:
         self.teacher = teacher
-        self.encoder = encoder
+        self.encoder = as_view_encoder(encoder)
         self.name = teacher.name
         self.memory = FrameMemory(visual, memory_frames)
         self.cfg = cfg
@@ -77,8 +78,7 @@ class RecordingPolicy:
         decision = self.teacher.decide(view)
         if decision.rescue:
             return decision
-        with torch.no_grad():
-            tokens, _ = self.encoder.encode_features(view_features(view, self.encoder.cfg.features), view.instruction)
+        tokens = self.encoder.encode_view(view).tokens
         visual = self.memory.tokens()
         match = np.flatnonzero((tokens.kinds == decision.kind) & (tokens.entity_ids == decision.entity_id))
         instruction = instruction_for(view.instruction, self.cfg.prompt)
