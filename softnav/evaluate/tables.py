@@ -14,9 +14,10 @@ import numpy as np
 
 from softnav.evaluate.config import EvalConfig
 from softnav.evaluate.stats import Comparison, metric_field
+from softnav.sim.task import OBJECT_GOAL
 
-# Splits in the paper's order; any other split follows, alphabetically.
-SPLIT_ORDER = ("train", "val_seen", "val_seen_synonyms", "val_unseen")
+# Splits in the task's order; any other split follows, alphabetically.
+SPLIT_ORDER = OBJECT_GOAL.split_names
 RATE_METRICS = frozenset({"sr", "success", "spl", "soft_spl"})
 _GROUP_KEYS = ("agent", "split")
 _FORMATS = ("markdown", "text")

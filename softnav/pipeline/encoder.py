@@ -27,12 +27,13 @@ from typing import Any
 from softnav.config import Config
 from softnav.encoders.scene import WEIGHTS_NAME, SceneEncoder
 from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
+from softnav.sim.task import OBJECT_GOAL
 from softnav.teacher.collect import collect_decision_lists, is_collected
 from softnav.teacher.decision_lists import MANIFEST, DecisionRecord, load_decision_lists
 from softnav.train.encoder import SUMMARY_NAME, evaluate_encoder, train_encoder, vocabulary
 
 PIPELINE_NAME = "pipeline.json"
-ZERO_SHOT_SPLITS = ("val_seen_synonyms", "val_unseen")
+ZERO_SHOT_SPLITS = OBJECT_GOAL.zero_shot_splits
 METRICS = ("grounding_top1", "frontier_top1", "decision_acc", "open_vocab_top1")
 
 

@@ -22,12 +22,13 @@ from softnav.evaluate.stats import paired_bootstrap
 from softnav.evaluate.tables import format_p_value, summarize
 from softnav.evaluate.variants import BY_NAME, trained_variants
 from softnav.pipeline.layout import ReproductionSetup
+from softnav.sim.task import OBJECT_GOAL
 
 # The paper's tables: which agents make their rows, in the paper's order (labels from the variants).
 OVON_ROWS = ("random-frontier", "nearest-frontier", "3d-policy", "text-hint", "rich-text", "text-hint-lora", "softnav")
 ABLATION_ROWS = tuple((name, BY_NAME[name].label) for name in ("text-hint", "rich-text", "text-hint-lora", "softnav"))
 SELECTION_ROWS = (("softnav", "all"), ("softnav-select-32", "32"), ("softnav-select-96", "96"))
-SPLIT_NAMES = {"val_seen": "Val Seen", "val_seen_synonyms": "Val Synonyms", "val_unseen": "Val Unseen"}
+SPLIT_NAMES = {name: OBJECT_GOAL.split(name).label for name in OBJECT_GOAL.eval_splits}
 PACKAGES = ("softnav", "torch", "transformers", "peft", "accelerate", "numpy", "scipy", "embreex", "scikit-fmm")
 
 

@@ -37,8 +37,9 @@ from softnav.persistence import write_durable
 from softnav.pipeline.layout import ReproductionSetup
 from softnav.pipeline.report import write_report
 from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
+from softnav.sim.task import OBJECT_GOAL
 
-SPLITS = ("val_seen", "val_seen_synonyms", "val_unseen")
+SPLITS = OBJECT_GOAL.eval_splits
 TRAJECTORY_FIGURES = 3  # SoftNav episodes on val_unseen drawn on the top-down map
 
 
@@ -100,7 +101,7 @@ class Reproduction(ReproductionSetup):
 
         report = run_encoder_pipeline(
             self.cfg, self.preset, self.overrides, self.data_dir, target,
-            zero_shot_splits=("val_seen_synonyms", "val_unseen"), progress=self.progress,
+            zero_shot_splits=OBJECT_GOAL.zero_shot_splits, progress=self.progress,
         )  # fmt: skip
         reused = str(self.reuse_encoder) if self.reuse_encoder is not None else None
         return {"val": report.val_metrics, "zero_shot": report.zero_shot, "reused": reused, "skipped": report.skipped}

@@ -230,7 +230,7 @@ def run_decision_agent(
         view = AgentView(
             step=env.steps,
             decision_index=counters["decisions"],
-            instruction=episode.object_category,
+            instruction=obs["objectgoal"],  # the goal as the task gives it (OVON: the category name)
             position=position,
             yaw=yaw,
             frame=frame,

@@ -24,9 +24,10 @@ from tqdm import tqdm
 from softnav._configbase import to_dict
 from softnav.sim.config import SimConfig
 from softnav.sim.env import build_scene
-from softnav.sim.episode_files import content_path, read_split, write_scene_episodes
+from softnav.sim.episode_files import content_path, write_scene_episodes
 from softnav.sim.episodes import scene_episodes
 from softnav.sim.homes import HomeSpec, generate_home
+from softnav.sim.task import OBJECT_GOAL
 from softnav.sim.vocabulary import SPLITS, goal_categories
 from softnav.types import EpisodeSpec
 
@@ -101,9 +102,7 @@ def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path
 
 
 def load_episodes(data_dir: Path, split: str) -> list[EpisodeSpec]:
-    if split not in SPLITS:
-        raise ValueError(f"unknown split '{split}': expected one of {', '.join(SPLITS)}")
-    return read_split(Path(data_dir), split)
+    return OBJECT_GOAL.episodes(Path(data_dir), split)
 
 
 def load_home(data_dir: Path, scene_id: str) -> HomeSpec:

@@ -28,6 +28,7 @@ from softnav.sim.metrics import NavigationMetrics
 from softnav.sim.navigation import GreedyFollowerError, NavGrid, ShortestPathFollower
 from softnav.sim.render import Renderer
 from softnav.sim.scene_mesh import SceneMesh
+from softnav.sim.task import OBJECT_GOAL, Task
 from softnav.types import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeSpec
 
 Observations = dict[str, Any]
@@ -73,19 +74,22 @@ def build_scene(spec: HomeSpec, sim: SimConfig, render_threads: int | None = Non
     return LoadedScene(spec=spec, mesh=mesh, renderer=Renderer(mesh, threads=render_threads), nav=nav)
 
 
-def make_env(sim: SimConfig, data_dir: str | Path, render_threads: int | None = None) -> NavEnv:
-    """The environment for a benchmark directory: the one place an environment is built
+def make_env(
+    sim: SimConfig, data_dir: str | Path, render_threads: int | None = None, task: Task = OBJECT_GOAL
+) -> NavEnv:
+    """The environment for a benchmark directory and task: the one place an environment is built
     (callers then use it through `policy.protocol.NavigationEnv`). `render_threads` = 1 in each
     worker process of a parallel run."""
-    return NavEnv(sim, SceneStore(Path(data_dir) / "homes", sim, render_threads=render_threads))
+    return NavEnv(sim, SceneStore(Path(data_dir) / "homes", sim, render_threads=render_threads), task)
 
 
 class NavEnv:
     """One agent in one home at a time; `reset(episode)` loads the episode's home."""
 
-    def __init__(self, sim: SimConfig, scenes: SceneStore) -> None:
+    def __init__(self, sim: SimConfig, scenes: SceneStore, task: Task = OBJECT_GOAL) -> None:
         self.sim = sim
         self.scenes = scenes
+        self.task = task  # the goal observation, when an episode ends, the metric
         self.intrinsics = Intrinsics(sim.width, sim.height, math.radians(sim.hfov_deg))
         self._turn = math.radians(sim.turn_deg)
         self._tilt_step = math.radians(sim.tilt_deg)
@@ -116,12 +120,10 @@ class NavEnv:
         self._stopped = False
         self._collisions = 0
         self._frame = EpisodeFrame(tuple(self._position), self._yaw)  # type: ignore[arg-type]
-        self._goal_points = np.concatenate([goal.view_points for goal in episode.goals])
+        self._goal_points = self.task.goal_points(episode)
         nav = self.scene.nav
         goal_points = self._goal_points
-        self._metrics = NavigationMetrics(
-            lambda p: nav.geodesic_distance(p, goal_points), success_distance=self.sim.success_distance
-        )
+        self._metrics = self.task.metrics(lambda p: nav.geodesic_distance(p, goal_points), self.sim.success_distance)
         self._metrics.reset(self._position)
         return self._observe(observe)
 
@@ -153,7 +155,7 @@ class NavEnv:
 
     @property
     def episode_over(self) -> bool:
-        return self._stopped or self._steps >= self.sim.max_steps
+        return self.task.episode_over(self._stopped, self._steps, self.sim.max_steps)
 
     @property
     def steps(self) -> int:
@@ -252,7 +254,7 @@ class NavEnv:
             # Habitat's 2-d EpisodicGPSSensor returns [-z, x] of the start frame: [forward, right].
             "gps": np.array([xy[1], xy[0]], dtype=np.float32),
             "compass": np.array([wrap_angle(self._yaw - self._frame.yaw)], dtype=np.float32),
-            "objectgoal": self.episode.object_category,
+            "objectgoal": self.task.goal_observation(self.episode),
             "step": self._steps,
             "pose": camera_to_world(self._position, self._yaw, self._tilt, self.sim.camera_height),
         }

@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from functools import cache
 from importlib import resources
 
-SPLITS = ("train", "val_seen", "val_seen_synonyms", "val_unseen")
 ROOM_TYPES = ("bedroom", "bathroom", "kitchen", "living_room", "dining_room", "office", "hallway")
 
 # Placements. WALL: floor-standing with its back to a wall; FREE: free-standing on the floor;
@@ -210,6 +209,11 @@ def _parse_row(line: str) -> CategoryPrior:
 def _raw_splits() -> dict[str, list[str]]:
     text = resources.files("softnav").joinpath("data/ovon_eval_categories.json").read_text(encoding="utf-8")
     return json.loads(text)["splits"]
+
+
+# The splits, from the data: `train` (homes holding the val_seen names) and OVON's evaluation lists,
+# in the file's order (a home's seed depends on its split's position here).
+SPLITS: tuple[str, ...] = ("train", *_raw_splits())
 
 
 @cache
