@@ -54,6 +54,14 @@ def read_json(path: Path) -> Any:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
 
 
+def check_json(name: str, value: Any) -> None:
+    """`value` can be written as JSON (ValueError naming `name` otherwise)."""
+    try:
+        json.dumps(value)
+    except TypeError as err:
+        raise ValueError(f"{name} must be JSON-serialisable: {err}") from None
+
+
 def sha256_file(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as fh:

@@ -3,6 +3,7 @@ import hashlib
 import json
 
 import pytest
+import yaml
 
 from softnav._configbase import ConfigError, to_dict
 from softnav.config import ADDED_LATER, available_presets, load_config
@@ -57,3 +58,28 @@ def test_a_setting_added_later_keeps_old_digests_at_its_neutral_value():
     assert dataclasses.asdict(off.encoder_training)["relabel_fraction"] == 0.0  # the config itself keeps it
     with pytest.raises(ConfigError, match=r"relabel_fraction = 2\.0; expected a share in \[0, 1\]"):
         load_config("tiny", ["encoder_training.relabel_fraction=2"])
+
+
+def test_defaults_agree_and_the_paper_preset_stands_alone():
+    from importlib import resources
+
+    from softnav.config import Config
+
+    Config().check()  # the defaults of every section agree (encoder width, projector, LM)
+    text = (resources.files("softnav.configs") / "paper.yaml").read_text()
+    assert "extends" not in yaml.safe_load(text)
+    paper = load_config("paper")
+    assert (paper.projector.in_dim, paper.projector.out_dim) == (paper.scene_encoder.embed_dim, paper.lm.hidden_size)
+
+
+def test_config_command_prints_the_resolved_configuration():
+    from typer.testing import CliRunner
+
+    from softnav.cli import app
+
+    result = CliRunner().invoke(app, ["config", "--preset", "paper", "--set", "sim.width=90"])
+    assert result.exit_code == 0, result.output
+    data = yaml.safe_load(result.output)
+    assert data["sim"]["width"] == 90 and data["sim"]["height"] == 640 and data["lm"]["preset"] == "qwen2_5_vl_3b"
+    bad = CliRunner().invoke(app, ["config", "--preset", "paper", "--set", "projector.in_dim=3"])
+    assert bad.exit_code == 2 and "projector.in_dim = 3" in bad.output and "Traceback" not in bad.output

@@ -41,7 +41,7 @@ import numpy as np
 from softnav._configbase import ConfigError, from_dict, to_dict
 from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures
-from softnav.persistence import MANIFEST, ShardWriter, check_shard_files, read_manifest, write_durable
+from softnav.persistence import MANIFEST, ShardWriter, check_json, check_shard_files, read_manifest, write_durable
 
 FORMAT_NAME = "softnav-decision-lists"
 FORMAT_VERSION = 1
@@ -87,10 +87,7 @@ class DecisionRecord:
             )
         if len(self.object_categories) != f.n_objects:
             raise ValueError(f"{len(self.object_categories)} object_categories for {f.n_objects} objects")
-        try:
-            json.dumps(self.extra)
-        except TypeError as err:
-            raise ValueError(f"extra must be JSON-serialisable: {err}") from None
+        check_json("extra", self.extra)
 
     def metadata(self) -> dict[str, Any]:
         return {

@@ -44,7 +44,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load_file, save
 
 from softnav.geometry import EpisodeFrame, format_coordinate, parse_coordinate
-from softnav.persistence import MANIFEST, ShardWriter, check_shard_files, read_manifest, write_durable
+from softnav.persistence import MANIFEST, ShardWriter, check_json, check_shard_files, read_manifest, write_durable
 from softnav.types import FRONTIER, OBJECT, Pose, SceneTokens
 
 FORMAT_NAME = "softnav-sft-samples"
@@ -130,10 +130,7 @@ class SFTSample:
         for value, name in ((self.agent.yaw, "agent yaw"), (self.frame.yaw, "frame yaw")):
             if not math.isfinite(value):
                 raise ValueError(f"{name} is {value}; expected a finite angle in radians")
-        try:
-            json.dumps(self.extra)
-        except TypeError as err:
-            raise ValueError(f"extra must be JSON-serialisable: {err}") from None
+        check_json("extra", self.extra)
 
     def metadata(self) -> dict[str, Any]:
         return {
