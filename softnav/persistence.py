@@ -138,9 +138,7 @@ class ShardWriter(Generic[R]):
 
     def add_record(self, episode_id: str, record: R) -> None:
         if self.is_complete(episode_id):
-            raise ValueError(
-                f"episode {episode_id!r} is already complete; it cannot take more {self.record_word}"
-            )
+            raise ValueError(f"episode {episode_id!r} is already complete; it cannot take more {self.record_word}")
         self.check(record)
         self._open.setdefault(episode_id, []).append(record)
 

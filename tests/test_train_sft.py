@@ -156,12 +156,7 @@ def test_final_policy_loads_with_its_trained_weights_and_scores(base_lm, samples
     shutil.copytree(base_lm, moved)
     policy = SoftNavPolicy.from_pretrained(result.final_dir, base_lm=moved)
     lm, projector, tokenizer, cfg = policy.lm, policy.projector, policy.tokenizer, policy.config
-    assert (
-        cfg.base_lm == str(moved)
-        and projector is not None
-        and cfg.selector.enabled
-        and policy.selector is not None
-    )
+    assert cfg.base_lm == str(moved) and projector is not None and cfg.selector.enabled and policy.selector is not None
     saved = load_file(str(result.final_dir / "projector" / "projector.safetensors"))
     for key, value in projector.state_dict().items():
         assert torch.equal(value, saved[key])

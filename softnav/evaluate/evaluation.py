@@ -98,9 +98,7 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
     return record.to_json_dict()
 
 
-def draw_episode(
-    env: NavigationEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png: Path, title: str = ""
-) -> None:
+def draw_episode(env: NavigationEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png: Path, title: str = "") -> None:
     """A top-down picture of one episode: the home's navigable space, the agent's map, the path."""
     from softnav.evaluate.figures import plot_episode_topdown
 

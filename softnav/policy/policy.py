@@ -260,9 +260,7 @@ class SoftNavPolicy(nn.Module):
 
     # ------------------------------------------------------------------ running
 
-    def embed(
-        self, batch: PromptBatch, project: Callable[[torch.Tensor], torch.Tensor] | None = None
-    ) -> torch.Tensor:
+    def embed(self, batch: PromptBatch, project: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
         """The LM's input embeddings with every placeholder replaced by its vector (visual memory,
         then scene tokens through `project`, by default the projector)."""
         vectors = batch.vectors(project if project is not None else self.projector)

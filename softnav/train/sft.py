@@ -535,9 +535,7 @@ def train_sft(
         if due:
             accelerator.wait_for_everyone()
             if main:
-                save_checkpoint(
-                    out, accelerator.unwrap_model(model), optimizer, scheduler, position, cfg, digest
-                )
+                save_checkpoint(out, accelerator.unwrap_model(model), optimizer, scheduler, position, cfg, digest)
             accelerator.wait_for_everyone()
         bar.update(1)
         bar.set_postfix(loss=f"{last_loss:.3f}")
