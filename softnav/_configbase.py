@@ -11,10 +11,12 @@ import types
 import typing
 from typing import Any, TypeVar
 
+from softnav.errors import SoftNavError
+
 T = TypeVar("T")
 
 
-class ConfigError(ValueError):
+class ConfigError(SoftNavError, ValueError):
     """A configuration value is missing, unknown or of the wrong type."""
 
 

@@ -4,15 +4,62 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
+import click
 import typer
+from typer.core import TyperGroup
 
 from softnav._configbase import ConfigError
 from softnav.config import Config, load_config
+from softnav.errors import SoftNavError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, pretty_exceptions_enable=False)
+_DEBUG = {"on": False}
+
+
+def _one_line(err: BaseException) -> str:
+    """The message of a project error or an OSError on one line, naming the path where there is one."""
+    if isinstance(err, OSError) and err.strerror:
+        paths = [str(p) for p in (err.filename, err.filename2) if p is not None]
+        text = f"{' -> '.join(paths)}: {err.strerror}" if paths else err.strerror
+    else:
+        text = str(err) or type(err).__name__
+    return " ".join(text.split())
+
+
+class _Commands(TyperGroup):
+    """Every command's input errors (`SoftNavError`) and OSErrors print as one line and exit 2;
+    `softnav --debug` lets them through with their traceback."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except (SoftNavError, OSError) as err:
+            if _DEBUG["on"]:
+                raise
+            typer.secho(f"error: {_one_line(err)}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(2) from None
+
+
+def _show_warning(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
+    typer.secho(f"warning: {message}", fg=typer.colors.YELLOW, err=True)
+
+
+app = typer.Typer(
+    cls=_Commands, add_completion=False, no_args_is_help=True, help=__doc__, pretty_exceptions_enable=False
+)
+
+
+@app.callback()
+def _options(
+    debug: Annotated[bool, typer.Option("--debug", help="Show the traceback of an error instead of one line.")] = False,
+) -> None:
+    _DEBUG["on"] = debug
+    if not debug:
+        warnings.showwarning = _show_warning
+
 
 Preset = Annotated[str, typer.Option("--preset", help="Preset name (micro, tiny, paper) or a YAML file.")]
 Seed = Annotated[int, typer.Option("--seed", help="Seed for scenes, episodes, sampling and numbers.")]
@@ -83,6 +130,8 @@ def eval_command(
 
     cfg = _config(preset, sets, seed)
     out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
+    if out.is_dir():
+        _fail(f"--out {out}: is a directory; expected a results file (JSON lines)")
     root = _data_dir(cfg, data_dir)
     try:
         check_agent(agent, checkpoint, cfg)  # before generating a benchmark: a bad agent fails at once
@@ -147,7 +196,12 @@ def table(
     from softnav.evaluate.tables import summarize, summary_table
 
     try:
-        lines = [line for path in files for line in read_results(path)]
+        lines = []
+        for path in files:
+            records = read_results(path)
+            if not records:
+                _fail(f"{path}: holds no result lines; expected a results file with at least one episode")
+            lines.extend(records)
         rows = summarize(lines)
     except (ResultsFileError, FileNotFoundError, ValueError) as err:
         _fail(str(err))

@@ -36,6 +36,8 @@ from softnav.train.config import BaseLMConfig, SFTConfig
 # Sections of `sft` and `base_lm` that the top level owns: a trained directory stores the full
 # SFTConfig (so it rebuilds itself), but a preset sets these once, at the top.
 _SHARED_PARTS = {"sft": ("lm", "lora", "projector", "prompt", "selector"), "base_lm": ("lm",)}
+# counts that must be positive in every command: refused when the config loads, before any work
+_POSITIVE_COUNTS = ("sim.max_steps", "eval.episodes_per_split", "eval.workers", "reproduce.sft_samples")
 
 
 @dataclass
@@ -91,6 +93,11 @@ class Config:
         for name_a, a, name_b, b in pairs:
             if a != b:
                 raise ConfigError(f"{where}: {name_a} = {a} but {name_b} = {b}; they must be equal")
+        for name in _POSITIVE_COUNTS:
+            section, key = name.split(".")
+            value = getattr(getattr(self, section), key)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ConfigError(f"{where}: {name} = {value!r}; expected a positive integer")
         fbeta = self.encoder_training.decision_fbeta
         if not isinstance(fbeta, (int, float)) or not 0.0 <= fbeta < float("inf"):
             raise ConfigError(f"{where}: encoder_training.decision_fbeta = {fbeta!r}; expected a number >= 0")
@@ -104,11 +111,18 @@ class Config:
                     raise ConfigError(f"{where}: set '{part}' at the top level, not under '{section}.{part}'")
         return self
 
-    def digest(self, *sections: str) -> str:
+    def digest(self, *sections: str, leave_out: tuple[str, ...] = ()) -> str:
         """A short hash of some sections, to tell whether stored outputs match this config. A
         setting in `ADDED_LATER` at the value that reproduces earlier outputs is left out, so that
-        adding a setting does not invalidate what was stored before it existed."""
+        adding a setting does not invalidate what was stored before it existed; so is each
+        `leave_out` name (a section, or section.key)."""
         data = {name: to_dict(getattr(self, name)) for name in (sections or [f.name for f in dataclasses.fields(self)])}
+        for name in leave_out:
+            section, _, key = name.partition(".")
+            if key and isinstance(data.get(section), dict):
+                data[section].pop(key, None)
+            elif not key:
+                data.pop(section, None)
         for key, neutral in ADDED_LATER.items():
             section, name = key.split(".", 1)
             if section in data and data[section].get(name) == neutral:
@@ -118,7 +132,7 @@ class Config:
 
 # settings added after outputs keyed by `Config.digest` were stored, with the value each had
 # implicitly before (section.name: value)
-ADDED_LATER: dict[str, Any] = {"encoder_training.relabel_fraction": 0.0}
+ADDED_LATER: dict[str, Any] = {"encoder_training.relabel_fraction": 0.0, "eval.geodesic_tolerance": 0.05}
 
 
 def available_presets() -> list[str]:
@@ -141,9 +155,11 @@ def _preset_data(name_or_path: str, seen: tuple[str, ...] = ()) -> dict[str, Any
     if label in seen:
         raise ConfigError(f"{label}: 'extends' forms a cycle through {list(seen)}")
     try:
-        data = yaml.safe_load(text) or {}
+        data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         raise ConfigError(f"{label}: not valid YAML ({err})") from None
+    if data is None:
+        raise ConfigError(f"{label}: empty; expected a mapping of config sections (e.g. `extends: tiny` and overrides)")
     if not isinstance(data, dict):
         raise ConfigError(f"{label}: expected a mapping at the top level")
     parent = data.pop("extends", None)

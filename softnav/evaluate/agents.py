@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from softnav.config import Config
+from softnav.errors import SoftNavError
 from softnav.policy.baselines import FrontierAgent, RandomAgent
 from softnav.teacher.privileged import GroundTruthRecogniser, OracleAgent, TeacherAgent
 
@@ -19,10 +20,17 @@ RECOGNISERS = ("ground-truth", "encoder")
 SOFTNAV_AGENTS = ("softnav", "text-hint", "rich-text", "text-hint-lora", "softnav-select-32", "softnav-select-96")
 AGENTS = STEP_AGENTS + DECISION_AGENTS + ENCODER_AGENTS + SOFTNAV_AGENTS
 NEEDS_CHECKPOINT: tuple[str, ...] = ENCODER_AGENTS + SOFTNAV_AGENTS
+_READ_NO_CHECKPOINT = STEP_AGENTS + tuple(name for name in DECISION_AGENTS if name.startswith("teacher"))
 
 
-class AgentError(ValueError):
+class AgentError(SoftNavError, ValueError):
     """An unknown agent, or one asked for without what it needs."""
+
+
+def reads_encoder_only(name: str) -> bool:
+    """Whether the agent's checkpoint is read for its scene encoder alone (a `train encoder --out`
+    directory or the encoder directory itself), rather than as a trained-agent directory."""
+    return name in ENCODER_AGENTS or name in ("random-frontier", "nearest-frontier")
 
 
 @dataclass
@@ -47,6 +55,25 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
         uses_encoder = cfg.eval.recogniser == "encoder"
         if uses_encoder and checkpoint is None:
             raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
+        if not uses_encoder and checkpoint is not None:
+            raise AgentError(
+                f"--checkpoint {checkpoint}: agent '{name}' with eval.recogniser={cfg.eval.recogniser} reads no"
+                " checkpoint (set eval.recogniser=encoder to use its encoder, or leave --checkpoint out)"
+            )
+    if checkpoint is not None and name in _READ_NO_CHECKPOINT:
+        raise AgentError(f"--checkpoint {checkpoint}: agent '{name}' reads no checkpoint; leave --checkpoint out")
+    if checkpoint is not None and name in SOFTNAV_AGENTS:
+        root = Path(checkpoint)
+        if not (root / "encoder").is_dir():
+            raise AgentError(
+                f"--checkpoint {checkpoint}: no encoder/ directory; agent '{name}' needs a checkpoint with encoder/"
+                " and policy/ (written by `softnav train sft`, or a reproduction's checkpoints/<agent>/)"
+            )
+        if name != "text-hint" and not (root / "policy").is_dir():
+            raise AgentError(
+                f"--checkpoint {checkpoint}: no policy/ directory; agent '{name}' is trained"
+                f" (`softnav train sft --agent {name} --out DIR`)"
+            )
     if uses_encoder and checkpoint is not None:
         from softnav.policy.agents import resolve_encoder_dir
 

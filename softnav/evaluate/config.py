@@ -19,6 +19,9 @@ class EvalConfig:
     # 3d-policy: frontier score = frontier-head logit - this x metres to the frontier; 0 = MTU3D's argmax
     # (chosen on held-out train homes: docs/deviations.md §5)
     frontier_distance_weight: float = 0.0
+    # an episode whose stored geodesic differs from the one recomputed on its home by more than
+    # this (metres) is refused before the run: its start or goals moved since it was written
+    geodesic_tolerance: float = 0.05
 
 
 @dataclass

@@ -17,13 +17,16 @@ from typing import Any
 
 import numpy as np
 
+from softnav._configbase import ConfigError
 from softnav.config import Config, load_config
 from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
-from softnav.evaluate.results import read_results
+from softnav.evaluate.identity import run_identity
+from softnav.evaluate.results import ResultsFileError, read_results
 from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.episode_checks import check_episodes
 from softnav.types import EpisodeSpec
 
 
@@ -64,11 +67,7 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
         _JOBS.move_to_end(job)
         return _JOBS[job]
     cfg = job.config()
-    env_key = (job.data_dir, cfg.digest("sim"))
-    if env_key not in _ENVS:
-        threads = 1 if job.workers > 1 else None  # one ray-casting thread per worker process
-        _ENVS[env_key] = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
-    env = _ENVS[env_key]
+    env = _env(job.data_dir, cfg, job.workers)
     _JOBS[job] = dict(
         cfg=cfg,
         env=env,
@@ -78,6 +77,29 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
     while len(_JOBS) > _KEEP_JOBS:
         _JOBS.popitem(last=False)
     return _JOBS[job]
+
+
+def _env(data_dir: str, cfg: Config, workers: int) -> NavEnv:
+    """This process's environment for a data directory and sim config, with its scene cache."""
+    env_key = (data_dir, cfg.digest("sim"))
+    if env_key not in _ENVS:
+        threads = 1 if workers > 1 else None  # one ray-casting thread per worker process
+        _ENVS[env_key] = NavEnv(cfg.sim, SceneStore(Path(data_dir) / "homes", cfg.sim, render_threads=threads))
+    return _ENVS[env_key]
+
+
+_CHECKED: set[tuple[str, str, float, str]] = set()  # per process: (data dir, sim digest, tolerance, episode id)
+
+
+def _check_planned(episodes: list[EpisodeSpec], data_dir: Path, cfg: Config, workers: int) -> None:
+    """`check_episodes` on the planned episodes, each once per process (a reproduction plans every
+    split nine times); the scenes built go to the environment a serial run then uses."""
+    tolerance = cfg.eval.geodesic_tolerance
+    key = (str(Path(data_dir).resolve()), cfg.digest("sim"), tolerance)
+    todo = [e for e in episodes if (*key, e.episode_id) not in _CHECKED]
+    if todo:
+        check_episodes(todo, Path(data_dir), _env(str(data_dir), cfg, workers).scenes, tolerance)
+        _CHECKED.update((*key, e.episode_id) for e in todo)
 
 
 def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
@@ -136,11 +158,13 @@ def draw_episode(env: NavEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png
 
 @dataclass(frozen=True)
 class PlannedEval:
-    """One job, the episode ids it runs, and the results file they go to."""
+    """One job, the episode ids it runs, the results file they go to, and the run identity that
+    file's header records (`identity.run_identity`)."""
 
     job: EvalJob
     episode_ids: tuple[str, ...]
     out: Path
+    identity: dict[str, Any] | None = None
 
 
 def plan_eval(
@@ -156,10 +180,17 @@ def plan_eval(
     checkpoint: str | None = None,
     figures_dir: Path | None = None,
     n_figures: int = 0,
+    digests: dict[Any, str] | None = None,
 ) -> PlannedEval:
-    """Check the agent and choose the episodes; nothing runs yet (the benchmark must exist)."""
+    """Check the agent, the output and the config; choose and check the episodes; take the run's
+    identity. Nothing runs yet (the benchmark must exist)."""
     check_agent(agent, checkpoint, cfg)
-    ids = [e.episode_id for e in select_episodes(load_episodes(data_dir, split), episodes)]
+    check_run_settings(cfg, workers)
+    if Path(out).is_dir():
+        raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
+    chosen = select_episodes(load_episodes(data_dir, split), episodes)
+    _check_planned(chosen, data_dir, cfg, workers)
+    ids = [e.episode_id for e in chosen]
     job = EvalJob(
         preset=preset,
         overrides=tuple(overrides),
@@ -172,7 +203,7 @@ def plan_eval(
         figures_dir=str(figures_dir) if figures_dir else None,
         figure_ids=tuple(ids[:n_figures]),
     )
-    return PlannedEval(job, tuple(ids), out)
+    return PlannedEval(job, tuple(ids), out, run_identity(cfg, agent, split, data_dir, checkpoint, digests))
 
 
 def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunReport]:
@@ -182,9 +213,21 @@ def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunRe
         raise ValueError("every planned evaluation of one pool must be planned with the same number of workers")
     for plan in plans:
         plan.out.parent.mkdir(parents=True, exist_ok=True)
-    batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job) for plan in plans]
+    batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job, plan.identity, about(plan.job)) for plan in plans]
     workers, seed = (plans[0].job.workers, plans[0].job.seed) if plans else (1, 0)
     return run_batches(batches, _run, workers, functools.partial(_init_worker, workers), progress, seed)
+
+
+def about(job: EvalJob) -> dict[str, Any]:
+    """What a results header says for people: how the run was asked for (not part of its identity)."""
+    return {"preset": job.preset, "overrides": list(job.overrides)}
+
+
+def check_run_settings(cfg: Config, workers: int) -> None:
+    """Counts an evaluation needs positive, refused before anything starts."""
+    for name, value in (("sim.max_steps", cfg.sim.max_steps), ("--workers", workers)):
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise ConfigError(f"{name} {value!r}: expected a positive integer")
 
 
 def evaluate(plan: PlannedEval, progress: bool = True) -> tuple[RunReport, list[dict[str, Any]]]:
@@ -202,8 +245,8 @@ def planned_lines(plan: PlannedEval) -> list[dict[str, Any]]:
 def select_episodes(episodes: list[EpisodeSpec], n: int | None) -> list[EpisodeSpec]:
     """The first `n` episodes in a fixed interleaved order: one per home in turn, so a short run
     still covers many homes rather than all episodes of the first few."""
-    if n is not None and n <= 0:
-        raise ValueError(f"--episodes {n}: expected a positive number")
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n <= 0):
+        raise ConfigError(f"--episodes {n!r}: expected a positive integer")
     by_scene: dict[str, list[EpisodeSpec]] = {}
     for e in episodes:
         by_scene.setdefault(e.scene_id, []).append(e)

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from softnav._configbase import ConfigError
 from softnav.config import Config
 from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval, planned_lines
 from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
@@ -99,7 +100,16 @@ class Reproduction:
 
     # -- stages ------------------------------------------------------------------------------
 
+    def check(self) -> None:
+        """Refuse what would fail only after minutes of training: counts must be positive."""
+        for name, value in (("--episodes", self.episodes), ("--workers", self.workers)):
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ConfigError(f"{name} {value!r}: expected a positive integer")
+        if self.out.exists() and not self.out.is_dir():
+            raise ConfigError(f"--out {self.out}: is a file; expected a report directory")
+
     def run(self) -> Path:
+        self.check()
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         self._stage("benchmark", self.benchmark)

@@ -24,9 +24,10 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Hashable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from softnav.evaluate.results import append_result, completed_ids
+from softnav.evaluate.results import ResultsWriter
 from softnav.workers import spawn_pool, stop_pool
 
 Worker = Callable[[str], dict[str, Any]]
@@ -47,11 +48,17 @@ class EpisodeFailedError(RuntimeError):
 
 @dataclass(frozen=True)
 class EpisodeBatch:
-    """The episodes one results file must hold; `key` tells the worker which run they belong to."""
+    """The episodes one results file must hold; `key` tells the worker which run they belong to.
+
+    `identity` is the run the file must belong to (`results.IDENTITY_FIELDS`; written as its
+    header when the file is new, checked against it when resuming); None skips the check.
+    """
 
     out_path: Path
     episode_ids: Sequence[str]
     key: Hashable = None
+    identity: Mapping[str, Any] | None = None
+    about: Mapping[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -232,7 +239,28 @@ def run_batches(
     _check_inputs(batches, worker, workers)
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise TypeError(f"seed must be an integer, got {seed!r}")
-    done = [completed_ids(Path(batch.out_path)) for batch in batches]
+    with ExitStack() as files:
+        writers = open_writers(batches, files)
+        return _run_batches(batches, writers, worker, workers, worker_init, progress, seed)
+
+
+def open_writers(batches: Sequence[EpisodeBatch], stack: ExitStack) -> list[ResultsWriter]:
+    """Lock, check and open every batch's results file before any episode runs, so that a file
+    that is not results, holds another run or has another writer stops the run at once. The
+    files close (and unlock) with `stack`; any backend that runs episodes appends through these."""
+    return [stack.enter_context(ResultsWriter.open(b.out_path, b.identity, b.about)) for b in batches]
+
+
+def _run_batches(
+    batches: Sequence[EpisodeBatch],
+    writers: list[ResultsWriter],
+    worker: BatchWorker,
+    workers: int,
+    worker_init: Callable[[], Any] | None,
+    progress: bool,
+    seed: int,
+) -> list[RunReport]:
+    done = [writer.done_ids.copy() for writer in writers]
     todo: list[_Task] = [
         (index, batch.key, eid) for index, batch in enumerate(batches) for eid in batch.episode_ids
         if eid not in done[index]
@@ -276,7 +304,7 @@ def run_batches(
                     f"worker returned a record for {got!r} when asked for episode {episode_id!r};"
                     " it must return a dict whose episode_id is the one it was given"
                 )
-            append_result(Path(batches[index].out_path), record)
+            writers[index].append(record)
             ran[index] += 1
             seconds[index] += elapsed
             successes += float(record["success"])

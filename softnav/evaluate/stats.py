@@ -24,16 +24,20 @@ from typing import Any
 import numpy as np
 from scipy import stats as scipy_stats
 
-from softnav.evaluate.results import read_results, select
+from softnav.errors import SoftNavError
+from softnav.evaluate.results import read_results_file, select
 
 # Metric name -> result field; any other name is read from the field of the same name.
 METRIC_FIELDS = {"sr": "success"}
+# fields that say which episode a line is: two lines under one id must agree on them to be paired
+EPISODE_FIELDS = ("scene_id", "object_category", "geodesic_distance")
+_GEODESIC_TOLERANCE = 1e-3  # metres; both runs store the episode's own value (4 decimals)
 # A resampled delta this close to 0 is a tie (counts as <= 0): float sums of ±x need not cancel exactly.
 _TIES = 1e-12
 P_VALUE_DEFINITION = "(1 + #{delta* <= 0}) / (resamples + 1), one-sided, H1: B > A"
 
 
-class PairingError(ValueError):
+class PairingError(SoftNavError, ValueError):
     """Two runs do not cover the same episodes, so they cannot be paired."""
 
 
@@ -131,7 +135,27 @@ def pair_records(
     if not ids_a:
         raise PairingError(f"{label_a} and {label_b} hold no episodes to compare")
     ids = sorted(ids_a)
+    for episode_id in ids:
+        _check_same_episode(episode_id, by_id[0][episode_id], by_id[1][episode_id], label_a, label_b)
     return ids, [by_id[0][i] for i in ids], [by_id[1][i] for i in ids]
+
+
+def _check_same_episode(
+    episode_id: str, a: Mapping[str, Any], b: Mapping[str, Any], label_a: str, label_b: str
+) -> None:
+    """Refuse a pair whose lines share an id but not an episode (another benchmark or seed)."""
+    for name in EPISODE_FIELDS:
+        x, y = a.get(name), b.get(name)
+        same = (
+            abs(x - y) <= _GEODESIC_TOLERANCE
+            if name == "geodesic_distance" and isinstance(x, (int, float)) and isinstance(y, (int, float))
+            else x == y
+        )
+        if not same:
+            raise PairingError(
+                f"episode {episode_id!r} is another episode in {label_b} than in {label_a} ({name} {y!r} vs {x!r}):"
+                " the files share ids but not episodes (another benchmark or seed); compare runs on the same episodes"
+            )
 
 
 def _values(records: Sequence[Mapping[str, Any]], metric: str, label: str) -> np.ndarray:
@@ -253,9 +277,21 @@ def compare_files(
     label_a: str | None = None,
     label_b: str | None = None,
 ) -> Comparison:
-    """`paired_bootstrap` of two results files (optionally one split); labels default to the paths."""
-    a = select(read_results(path_a), split=split)
-    b = select(read_results(path_b), split=split)
+    """`paired_bootstrap` of two results files (optionally one split); labels default to the paths.
+
+    Files whose headers name different benchmarks are refused: their episodes differ even where
+    their ids agree."""
+    file_a, file_b = read_results_file(path_a), read_results_file(path_b)
+    if file_a.header is not None and file_b.header is not None:
+        bench_a, bench_b = file_a.header["run"]["benchmark"], file_b.header["run"]["benchmark"]
+        split_a, split_b = file_a.header["run"]["split"], file_b.header["run"]["split"]
+        if bench_a != bench_b and split_a == split_b:
+            raise PairingError(
+                f"{path_a} was run on benchmark {bench_a} but {path_b} on {bench_b} ({split_a}): their episodes"
+                " differ even where their ids agree; compare runs on the same benchmark"
+            )
+    a = select(file_a.records, split=split)
+    b = select(file_b.records, split=split)
     return paired_bootstrap(
         a,
         b,

@@ -24,6 +24,7 @@ from softnav.encoders.config import VisualConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.text import TextEncoder, default_model_path
 from softnav.encoders.visual import VisualStream
+from softnav.errors import SoftNavError
 from softnav.geometry import format_coordinate
 from softnav.policy.config import LMConfig, PromptConfig
 from softnav.policy.info import count, parameter_counts
@@ -46,7 +47,7 @@ RANDOM_TOKENIZER_VOCAB = 512  # the random components' BPE vocabulary (the train
 TINY_BASE_VOCAB = 1024  # BaseLMConfig.vocab_size: the tiny LM's vocabulary for parameter counts
 
 
-class ComponentError(ValueError):
+class ComponentError(SoftNavError, ValueError):
     """A checkpoint directory lacks a part, or its parts disagree with each other or the config."""
 
 

@@ -35,6 +35,7 @@ from typing import Any
 import torch
 
 from softnav.encoders.visual import FrameMemory
+from softnav.errors import SoftNavError
 from softnav.policy.agents import view_features
 from softnav.policy.components import PolicyComponents
 from softnav.policy.config import DecisionConfig, PromptConfig
@@ -46,7 +47,7 @@ from softnav.policy.selector import select_scene_tokens
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneTokens
 
 
-class AgentSetupError(ValueError):
+class AgentSetupError(SoftNavError, ValueError):
     """The agent was asked for an interface its components were not trained for."""
 
 

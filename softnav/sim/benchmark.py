@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from softnav._configbase import to_dict
+from softnav.errors import SoftNavError
 from softnav.sim.config import SimConfig
 from softnav.sim.env import build_scene
 from softnav.sim.episode_files import content_path, read_split, write_scene_episodes
@@ -37,8 +38,8 @@ GENERATOR_VERSION = 3  # 2: dense view points (no cap); 3: homes of more than 10
 EMBODIMENT_KEYS = ("camera_height", "agent_height", "agent_radius", "nav_cell")
 
 
-class BenchmarkMismatchError(RuntimeError):
-    """A data directory holds a benchmark made from another configuration."""
+class BenchmarkMismatchError(SoftNavError, RuntimeError):
+    """A data directory holds a benchmark made from another configuration, or is not one."""
 
 
 def _identity(cfg: Config) -> dict:
@@ -72,8 +73,17 @@ def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path
     data_dir = Path(data_dir)
     manifest_path = data_dir / "MANIFEST.json"
     identity = _identity(cfg)
+    if data_dir.exists() and not data_dir.is_dir():
+        raise BenchmarkMismatchError(f"--data-dir {data_dir}: is a file; expected a benchmark directory or a new path")
     if manifest_path.exists():
-        stored = json.loads(manifest_path.read_text())
+        try:
+            stored = json.loads(manifest_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise BenchmarkMismatchError(
+                f"{manifest_path}: not valid JSON ({err}); expected the manifest `softnav generate` writes"
+            ) from None
+        if not isinstance(stored, dict):
+            raise BenchmarkMismatchError(f"{manifest_path}: expected a JSON object, got {type(stored).__name__}")
         if stored.get("identity") != identity:
             raise BenchmarkMismatchError(
                 f"{data_dir} holds a benchmark made from another configuration (see {manifest_path});"

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from softnav.errors import SoftNavError
 from softnav.geometry import EpisodeFrame, Intrinsics, camera_to_world, wrap_angle
 from softnav.sim.config import SimConfig
 from softnav.sim.homes import HomeSpec
@@ -31,6 +32,10 @@ from softnav.sim.scene_mesh import SceneMesh
 from softnav.types import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeSpec
 
 Observations = dict[str, Any]
+
+
+class SceneFileError(SoftNavError, ValueError):
+    """A home file exists but does not hold a home."""
 
 
 @dataclass
@@ -60,7 +65,11 @@ class SceneStore:
         path = self.homes_dir / f"{scene_id}.json"
         if not path.exists():
             raise FileNotFoundError(f"scene '{scene_id}': no home file at {path}")
-        scene = build_scene(HomeSpec.from_json(path.read_text()), self.sim, self.render_threads)
+        try:
+            spec = HomeSpec.from_json(path.read_text())
+        except (ValueError, UnicodeDecodeError) as err:
+            raise SceneFileError(f"{path}: not a valid home file ({err})") from None
+        scene = build_scene(spec, self.sim, self.render_threads)
         self._cache[scene_id] = scene
         if len(self._cache) > self.capacity:
             self._cache.popitem(last=False)

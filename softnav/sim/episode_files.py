@@ -16,10 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from softnav.errors import SoftNavError
 from softnav.types import EpisodeSpec, GoalInstance
 
 
-class EpisodeFileError(ValueError):
+class EpisodeFileError(SoftNavError, ValueError):
     """An episode file is missing, unreadable or lacks a key OVON's layout requires."""
 
 

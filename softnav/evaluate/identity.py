@@ -1,0 +1,103 @@
+"""The identity of an evaluation run: what its results file's header records and a resume checks.
+
+A results line is only meaningful next to the run that wrote it, so a file's header holds the
+agent, split and seed and digests of what the lines depend on: the checkpoint the agent read,
+the benchmark split (episode files and homes), and the resolved config. Digests are of content,
+not of paths or times, so the same run from another directory or machine matches.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+from softnav.config import Config
+from softnav.evaluate.agents import reads_encoder_only
+from softnav.sim.episode_files import content_path
+
+# Settings that cannot change an episode's line: how many episodes and processes, what the
+# reproduction distils, the preset's name (its values are in the digest), the seed (its own field).
+NOT_OUTCOME = ("preset", "seed", "reproduce", "eval.workers", "eval.episodes_per_split", "eval.geodesic_tolerance")
+_CHUNK = 1 << 20
+
+
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        while chunk := handle.read(_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def directory_digest(root: str | os.PathLike[str]) -> str:
+    """sha256 over every file under `root` (links followed): relative path, then content digest."""
+    root = Path(root)
+    digest = hashlib.sha256()
+    seen: set[str] = set()
+    for folder, dirs, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:  # a link loop: each real directory once
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs.sort()
+        for name in sorted(files):
+            path = Path(folder) / name
+            digest.update(f"{path.relative_to(root).as_posix()}\0{_file_digest(path)}\n".encode())
+    return digest.hexdigest()[:16]
+
+
+def benchmark_digest(data_dir: str | os.PathLike[str], split: str) -> str:
+    """sha256 over a split's episode files and the homes they name: the episodes a run saw."""
+    data_dir = Path(data_dir)
+    digest = hashlib.sha256()
+    for episodes in sorted((data_dir / split / "content").glob("*.json.gz")):
+        scene_id = episodes.name[: -len(".json.gz")]
+        digest.update(f"{scene_id}\0{_file_digest(content_path(data_dir, split, scene_id))}\n".encode())
+        home = data_dir / "homes" / f"{scene_id}.json"
+        if home.is_file():
+            digest.update(f"home\0{_file_digest(home)}\n".encode())
+    return digest.hexdigest()[:16]
+
+
+def config_digest(cfg: Config) -> str:
+    """The resolved config's digest, leaving out what cannot change a line (NOT_OUTCOME)."""
+    return cfg.digest(leave_out=NOT_OUTCOME)
+
+
+def checkpoint_digest(agent: str, checkpoint: str | None) -> str | None:
+    """The digest of what the agent reads of its checkpoint: the encoder directory for the agents
+    that read only the scene encoder (a `train encoder --out` dir also holds decision lists),
+    else the whole directory; None for an agent without one."""
+    if checkpoint is None:
+        return None
+    path = Path(checkpoint)
+    if reads_encoder_only(agent):
+        from softnav.policy.agents import resolve_encoder_dir
+
+        path = resolve_encoder_dir(path)
+    return directory_digest(path)
+
+
+def run_identity(
+    cfg: Config, agent: str, split: str, data_dir: Path, checkpoint: str | None, digests: dict[Any, str] | None = None
+) -> dict[str, Any]:
+    """The header identity (`results.IDENTITY_FIELDS`) of one agent on one split; `digests`
+    caches the checkpoint and benchmark digests across the plans of one reproduction."""
+    cache: dict[Any, Any] = {} if digests is None else digests
+    ckpt_key = ("checkpoint", reads_encoder_only(agent), str(Path(checkpoint).resolve()) if checkpoint else None)
+    if ckpt_key not in cache:
+        cache[ckpt_key] = checkpoint_digest(agent, checkpoint)
+    bench_key = ("benchmark", str(Path(data_dir).resolve()), split)
+    if bench_key not in cache:
+        cache[bench_key] = benchmark_digest(data_dir, split)
+    return {
+        "agent": agent,
+        "split": split,
+        "seed": cfg.seed,
+        "checkpoint": cache[ckpt_key],
+        "benchmark": cache[bench_key],
+        "config": config_digest(cfg),
+    }
