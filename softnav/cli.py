@@ -29,22 +29,24 @@ def _one_line(err: BaseException) -> str:
     return " ".join(text.split())
 
 
-class _Commands(TyperGroup):
-    """Every command's input errors (`SoftNavError`) and OSErrors print as one line and exit 2;
-    `softnav --debug` lets them through with their traceback."""
-
-    def invoke(self, ctx: click.Context) -> Any:
-        try:
-            return super().invoke(ctx)
-        except (SoftNavError, OSError) as err:
-            if _DEBUG["on"]:
-                raise
-            typer.secho(f"error: {_one_line(err)}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(2) from None
-
-
 def _show_warning(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
     typer.secho(f"warning: {message}", fg=typer.colors.YELLOW, err=True)
+
+
+class _Commands(TyperGroup):
+    """Every command's input errors (`SoftNavError`) and OSErrors print as one line and exit 2,
+    and warnings as one line; `softnav --debug` lets errors through with their traceback."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            try:
+                return super().invoke(ctx)
+            except (SoftNavError, OSError) as err:
+                if _DEBUG["on"]:
+                    raise
+                typer.secho(f"error: {_one_line(err)}", fg=typer.colors.RED, err=True)
+                raise typer.Exit(2) from None
 
 
 app = typer.Typer(
@@ -57,8 +59,6 @@ def _options(
     debug: Annotated[bool, typer.Option("--debug", help="Show the traceback of an error instead of one line.")] = False,
 ) -> None:
     _DEBUG["on"] = debug
-    if not debug:
-        warnings.showwarning = _show_warning
 
 
 Preset = Annotated[str, typer.Option("--preset", help="Preset name (micro, tiny, paper) or a YAML file.")]

@@ -25,7 +25,7 @@ def test_compare_json_finds_a_clear_improvement(tmp_path):
     write_run(b, [1] * 50 + [0] * 10, [0.6] * 50 + [0.0] * 10)
     result = CliRunner().invoke(app, ["compare", str(a), str(b), "--json", "--resamples", "2000"])
     assert result.exit_code == 0, result.output
-    data = json.loads(result.output)
+    data = json.loads(result.stdout)
     assert set(data["sr"]) >= {"mean_a", "mean_b", "ci_a", "ci_b", "delta", "delta_ci", "p_value"}
     assert data["sr"]["mean_a"] == 20 / 60 and data["sr"]["mean_b"] == 50 / 60
     assert abs(data["sr"]["delta"] - 0.5) < 1e-9 and data["sr"]["delta_ci"][0] > 0.3

@@ -178,7 +178,11 @@ def parse_results(path: Path, raw: bytes) -> ResultsFile:
         try:
             record = json.loads(line)
         except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ResultsFileError(f"{where}: not valid JSON ({err}); expected a results file (JSON lines)") from err
+            if header is None and not records:
+                raise ResultsFileError(
+                    f"{path}: not a results file (line {number} is not JSON: {err}); expected JSON lines"
+                ) from err
+            raise ResultsFileError(f"{where}: not valid JSON ({err})") from err
         if _is_header(record):
             if header is not None or records:
                 raise ResultsFileError(f"{where}: a second results header; a results file holds one run")
@@ -194,7 +198,7 @@ def parse_results(path: Path, raw: bytes) -> ResultsFile:
             )
         first_line_of[episode_id] = number
         records.append(record)
-    if raw.strip() and header is None and not records:
+    if raw and header is None and not records:
         shown = "no newline in it" if not lines else "no result line in it"
         raise ResultsFileError(f"{path}: not a results file ({len(raw)} bytes, {shown}); expected JSON lines")
     return ResultsFile(path, header, records, len(raw) - len(tail), len(tail))
