@@ -87,6 +87,12 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
+def _positive(option: str, value: int | None) -> None:
+    """A count given on the command line must be positive: refused before any work starts."""
+    if value is not None and value <= 0:
+        _fail(f"{option} {value}: expected a positive integer")
+
+
 def _data_dir(cfg: Config, data_dir: Path | None) -> Path:
     from softnav.sim.benchmark import default_data_dir
 
@@ -128,6 +134,8 @@ def eval_command(
     from softnav.evaluate.tables import summarize, summary_table
     from softnav.sim.benchmark import ensure_benchmark
 
+    _positive("--episodes", episodes)
+    _positive("--workers", workers)
     cfg = _config(preset, sets, seed)
     out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
     if out.is_dir():
@@ -253,6 +261,8 @@ def reproduce(
     """The paper's experiments end to end: benchmark, encoder, base LM, SFT, variants, evaluation, report."""
     from softnav.evaluate.reproduce import Reproduction
 
+    _positive("--episodes", episodes)
+    _positive("--workers", workers)
     cfg = _config(preset, sets, seed)
     rep = Reproduction(
         cfg=cfg, preset=preset, overrides=sets or [], data_dir=_data_dir(cfg, data_dir), out=out,
@@ -353,6 +363,8 @@ def train_decisions_command(
     from softnav.sim.benchmark import ensure_benchmark
     from softnav.teacher.collect import collect_decision_lists
 
+    _positive("--episodes", episodes)
+    _positive("--workers", workers)
     cfg = _config(preset, sets, seed)
     path = _data_dir(cfg, data_dir)
     try:

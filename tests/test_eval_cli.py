@@ -26,7 +26,8 @@ def eval_command(data_dir: Path, out: Path, agent: str, episodes: int, workers: 
 
 
 def lines_of(path: Path) -> dict[str, str]:
-    return {json.loads(line)["episode_id"]: line for line in path.read_text().splitlines() if line.strip()}
+    """Result lines by episode id (the header, the first line, left out)."""
+    return {json.loads(line)["episode_id"]: line for line in path.read_text().splitlines()[1:] if line.strip()}
 
 
 @pytest.mark.slow
@@ -36,9 +37,9 @@ def test_killed_eval_resumes_to_exactly_the_requested_episodes(micro_benchmark, 
     command = eval_command(data_dir, out, "nearest-frontier", episodes=4, workers=2)
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and (not out.exists() or not out.read_text().strip()):
-        time.sleep(0.2)
-    assert out.exists() and out.read_text().strip(), "no episode finished before the deadline"
+    while time.monotonic() < deadline and (not out.exists() or out.read_bytes().count(b"\n") < 2):
+        time.sleep(0.2)  # the header, then a first result line
+    assert out.exists() and out.read_bytes().count(b"\n") >= 2, "no episode finished before the deadline"
     os.killpg(process.pid, signal.SIGKILL)  # the whole group: parent and workers, mid-run
     process.wait()
     interrupted = len(read_results(out))

@@ -48,8 +48,9 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     assert set(stages["eval"]["detail"]) == {f"{agent}:{split}" for agent in EVAL_AGENTS for split in SPLITS}
     for agent in EVAL_AGENTS:
         for split in SPLITS:
-            lines = (rep.out / "results" / agent / f"{split}.jsonl").read_text().splitlines()
+            header, *lines = (rep.out / "results" / agent / f"{split}.jsonl").read_text().splitlines()
             assert len(lines) == 1 and json.loads(lines[0])["agent"] == agent
+            assert json.loads(header)["run"]["agent"] == agent and json.loads(header)["run"]["split"] == split
     report = (rep.out / "README.md").read_text()
     for heading in ("OVON table", "Representation-gap ablation", "Significance", "Token selection", "Decisions on"):
         assert heading in report

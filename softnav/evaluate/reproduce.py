@@ -28,7 +28,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +65,8 @@ class Reproduction:
     sft_samples: int
     progress: bool = True
     reuse_encoder: Path | None = None  # a `softnav train encoder --out` directory to start the encoder stage from
+    # checkpoint and benchmark digests of the results headers, each computed once for all plans
+    _digests: dict[Any, str] = field(default_factory=dict, repr=False)
 
     # -- bookkeeping -------------------------------------------------------------------------
 
@@ -209,6 +211,7 @@ class Reproduction:
             cfg, self.preset, overrides, self.data_dir, split, agent, self.episodes,
             self.out / "results" / agent / f"{split}.jsonl", self.workers, checkpoint=checkpoint,
             figures_dir=self.out / "trajectories" if drawn else None, n_figures=TRAJECTORY_FIGURES if drawn else 0,
+            digests=self._digests,
         )  # fmt: skip
 
     def evaluate(self) -> dict[str, Any]:

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from softnav._configbase import to_dict
 from softnav.errors import SoftNavError
 from softnav.sim.config import SimConfig
-from softnav.sim.env import build_scene
+from softnav.sim.env import SceneFileError, build_scene
 from softnav.sim.episode_files import content_path, read_split, write_scene_episodes
 from softnav.sim.episodes import scene_episodes
 from softnav.sim.homes import HomeSpec, generate_home
@@ -120,4 +120,7 @@ def load_home(data_dir: Path, scene_id: str) -> HomeSpec:
     path = Path(data_dir) / "homes" / f"{scene_id}.json"
     if not path.exists():
         raise FileNotFoundError(f"scene '{scene_id}': no home file at {path}")
-    return HomeSpec.from_json(path.read_text())
+    try:
+        return HomeSpec.from_json(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise SceneFileError(f"{path}: not a valid home file ({err})") from None
