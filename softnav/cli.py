@@ -16,7 +16,7 @@ from softnav._configbase import ConfigError
 from softnav.config import Config, load_config
 from softnav.errors import SoftNavError
 
-_DEBUG = {"on": False}
+_DEBUG = "softnav.debug"  # key of `--debug` in the click context's meta, shared by every subcommand
 
 
 def _one_line(err: BaseException) -> str:
@@ -43,7 +43,7 @@ class _Commands(TyperGroup):
             try:
                 return super().invoke(ctx)
             except (SoftNavError, OSError) as err:
-                if _DEBUG["on"]:
+                if ctx.meta.get(_DEBUG):
                     raise
                 typer.secho(f"error: {_one_line(err)}", fg=typer.colors.RED, err=True)
                 raise typer.Exit(2) from None
@@ -56,9 +56,10 @@ app = typer.Typer(
 
 @app.callback()
 def _options(
+    ctx: typer.Context,
     debug: Annotated[bool, typer.Option("--debug", help="Show the traceback of an error instead of one line.")] = False,
 ) -> None:
-    _DEBUG["on"] = debug
+    ctx.meta[_DEBUG] = debug
 
 
 Preset = Annotated[str, typer.Option("--preset", help="Preset name (micro, tiny, paper) or a YAML file.")]

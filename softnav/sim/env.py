@@ -58,11 +58,15 @@ class SceneStore:
         self.render_threads = render_threads
         self._cache: OrderedDict[str, LoadedScene] = OrderedDict()
 
+    def path(self, scene_id: str) -> Path:
+        """Where the file of scene `scene_id` lies."""
+        return self.homes_dir / f"{scene_id}.json"
+
     def get(self, scene_id: str) -> LoadedScene:
         if scene_id in self._cache:
             self._cache.move_to_end(scene_id)
             return self._cache[scene_id]
-        path = self.homes_dir / f"{scene_id}.json"
+        path = self.path(scene_id)
         if not path.exists():
             raise FileNotFoundError(f"scene '{scene_id}': no home file at {path}")
         try:

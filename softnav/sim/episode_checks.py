@@ -33,9 +33,8 @@ def check_episodes(episodes: Iterable[EpisodeSpec], data_dir: Path, scenes: Scen
         by_scene.setdefault(episode.scene_id, []).append(episode)
     for scene_id, group in by_scene.items():  # one home built at a time
         where = f"{content_path(data_dir, group[0].split, scene_id)}: episode '{group[0].episode_id}'"
-        home = scenes.homes_dir / f"{scene_id}.json"
-        if not home.is_file():
-            raise EpisodeCheckError(f"{where}: its scene file {home} does not exist")
+        if not scenes.path(scene_id).is_file():
+            raise EpisodeCheckError(f"{where}: its scene file {scenes.path(scene_id)} does not exist")
         scene = scenes.get(scene_id)
         lo, hi = scene.mesh.bounds
         for episode in group:
