@@ -22,6 +22,7 @@ from pathlib import Path
 from softnav._configbase import ConfigError
 from softnav.config import load_config
 from softnav.evaluate.evaluation import EvalJob, PlannedEval, evaluate_jobs
+from softnav.evaluate.identity import run_identity
 from softnav.evaluate.results import read_results
 from softnav.evaluate.tables import summarize
 from softnav.sim.benchmark import default_data_dir, ensure_benchmark, load_episodes
@@ -60,10 +61,12 @@ def main() -> None:
             per_home.setdefault(episode.scene_id, []).append(episode.episode_id)
     ids = tuple(eid for scene in sorted(per_home) for eid in per_home[scene][: args.per_home])
     encoder = str(args.encoder_dir.resolve())
+    digests: dict = {}
 
     def plan(agent: str, overrides: tuple[str, ...], name: str) -> PlannedEval:
         job = EvalJob("tiny", overrides, str(data_dir), "train", agent, cfg.seed, args.workers, encoder)
-        return PlannedEval(job, ids, args.out / f"{name}.jsonl")
+        identity = run_identity(job.config(), agent, "train", data_dir, encoder, digests)  # the files' header
+        return PlannedEval(job, ids, args.out / f"{name}.jsonl", identity)
 
     key = args.setting.split(".", 1)[1]
     plans = [plan("3d-policy", (f"{args.setting}={v}",), f"{key}-{v}") for v in values]

@@ -184,8 +184,9 @@ def plan_eval(
 ) -> PlannedEval:
     """Check the agent, the output and the config; choose and check the episodes; take the run's
     identity. Nothing runs yet (the benchmark must exist)."""
-    check_agent(agent, checkpoint, cfg)
-    check_run_settings(cfg, workers)
+    check_agent(agent, checkpoint, cfg)  # the config's own counts (sim.max_steps, ...) were checked when it loaded
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers <= 0:
+        raise ConfigError(f"--workers {workers!r}: expected a positive integer")
     if Path(out).is_dir():
         raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
     chosen = select_episodes(load_episodes(data_dir, split), episodes)
@@ -221,13 +222,6 @@ def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunRe
 def about(job: EvalJob) -> dict[str, Any]:
     """What a results header says for people: how the run was asked for (not part of its identity)."""
     return {"preset": job.preset, "overrides": list(job.overrides)}
-
-
-def check_run_settings(cfg: Config, workers: int) -> None:
-    """Counts an evaluation needs positive, refused before anything starts."""
-    for name, value in (("sim.max_steps", cfg.sim.max_steps), ("--workers", workers)):
-        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise ConfigError(f"{name} {value!r}: expected a positive integer")
 
 
 def evaluate(plan: PlannedEval, progress: bool = True) -> tuple[RunReport, list[dict[str, Any]]]:
