@@ -277,24 +277,37 @@ def test_non_positive_episodes_is_refused_by_eval_and_by_reproduce_before_traini
     result = run("reproduce", "--preset", "micro", *SETS, "--data-dir", bench, "--out", report, "--episodes", "0")
     assert_one_line_error(result, "--episodes 0", "positive")
     assert not report.exists()  # nothing trained, nothing written
+    decisions = tmp_path / "decisions"
+    result = run(
+        "train", "decisions", "--preset", "micro", *SETS, "--data-dir", bench, "--out", decisions, "--episodes", "-1"
+    )
+    assert_one_line_error(result, "--episodes -1", "positive")
+    assert not decisions.exists()
 
 
 def test_an_empty_preset_file_is_named(tmp_path: Path) -> None:
     empty = tmp_path / "mine.yaml"
     empty.write_text("# nothing yet\n")
     assert_one_line_error(run("generate", "--preset", empty), str(empty), "empty")
+    assert empty.read_text() == "# nothing yet\n"
 
 
 def test_a_checkpoint_for_an_agent_that_reads_none_is_refused(bench: Path, tmp_path: Path) -> None:
     (tmp_path / "ckpt").mkdir()
+    (tmp_path / "ckpt" / "notes.txt").write_text("trained last week")
+    before = checksums(tmp_path / "ckpt", bench)
     result = run(*eval_args(bench, tmp_path / "r.jsonl", "--checkpoint", tmp_path / "ckpt", agent="oracle"))
     assert_one_line_error(result, "--checkpoint", "'oracle' reads no checkpoint")
+    assert checksums(tmp_path / "ckpt", bench) == before and not (tmp_path / "r.jsonl").exists()
 
 
 def test_softnav_with_a_checkpoint_without_encoder_is_refused(bench: Path, tmp_path: Path) -> None:
     (tmp_path / "ckpt" / "policy").mkdir(parents=True)
+    (tmp_path / "ckpt" / "policy" / "policy_config.json").write_text("{}")
+    before = checksums(tmp_path / "ckpt", bench)
     result = run(*eval_args(bench, tmp_path / "r.jsonl", "--checkpoint", tmp_path / "ckpt", agent="softnav"))
     assert_one_line_error(result, f"--checkpoint {tmp_path / 'ckpt'}", "no encoder/")
+    assert checksums(tmp_path / "ckpt", bench) == before and not (tmp_path / "r.jsonl").exists()
 
 
 # -- the benchmark directory -------------------------------------------------------------------
