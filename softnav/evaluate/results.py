@@ -348,7 +348,7 @@ class ResultsWriter:
                     f" line(s) cannot be checked against this run; {start_fresh}"
                 )
             if parsed.header is not None:
-                differ = identity_mismatch(parsed.header["run"], self.identity)
+                differ = identity_mismatch(parsed.identity or {}, self.identity)
                 if differ:
                     asked = parsed.header.get("about")
                     that_run = f"; that run was asked for as {json.dumps(asked, sort_keys=True)}" if asked else ""

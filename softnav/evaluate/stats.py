@@ -282,10 +282,10 @@ def compare_files(
     Files whose headers name different benchmarks are refused: their episodes differ even where
     their ids agree."""
     file_a, file_b = read_results_file(path_a), read_results_file(path_b)
-    if file_a.header is not None and file_b.header is not None:
-        bench_a, bench_b = file_a.header["run"]["benchmark"], file_b.header["run"]["benchmark"]
-        split_a, split_b = file_a.header["run"]["split"], file_b.header["run"]["split"]
-        if bench_a != bench_b and split_a == split_b:
+    run_a, run_b = file_a.identity, file_b.identity
+    if run_a is not None and run_b is not None:
+        bench_a, bench_b, split_a = run_a["benchmark"], run_b["benchmark"], run_a["split"]
+        if bench_a != bench_b and split_a == run_b["split"]:
             raise PairingError(
                 f"{path_a} was run on benchmark {bench_a} but {path_b} on {bench_b} ({split_a}): their episodes"
                 " differ even where their ids agree; compare runs on the same benchmark"
