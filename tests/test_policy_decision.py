@@ -9,6 +9,7 @@ from softnav.geometry import CoordinateParseError, EpisodeFrame, parse_coordinat
 from softnav.policy.config import DecisionConfig, LMConfig, PromptConfig
 from softnav.policy.decision import (
     CoordinateGrammar,
+    constrained_vocabulary,
     decide_from_text,
     generate_from_embeds,
     snap_to_candidate,
@@ -107,6 +108,77 @@ def test_cached_greedy_decoding_matches_full_recomputation(tokenizer):
             tokens.append(int(logits[0, -1].argmax()))
             seq = torch.cat([seq, embed(torch.tensor([[tokens[-1]]]))], dim=1)
         assert tokens == out.token_ids[row]
+
+
+def _reference_constrained(lm, embeds, mask, tokenizer, delimiter, max_new_tokens):
+    """Greedy constrained decoding with one full forward (no cache) per token, row by row."""
+    vocab = constrained_vocabulary(tokenizer, delimiter, lm.get_input_embeddings().num_embeddings)
+    embed, answers = lm.get_input_embeddings(), []
+    for row in range(embeds.shape[0]):
+        seq, state, tokens = embeds[row : row + 1, mask[row].bool()], CoordinateGrammar.start, []
+        while len(tokens) < max_new_tokens and (not tokens or tokens[-1] != delimiter):
+            with torch.no_grad():
+                logits = lm_forward(lm, seq, torch.ones(seq.shape[:2], dtype=torch.long)).logits[0, -1]
+            allowed = torch.full_like(logits, float("-inf"))
+            allowed[vocab.allowed(state)] = 0.0
+            tokens.append(int((logits + allowed).argmax()))
+            state = vocab.next_state(state, tokens[-1])
+            seq = torch.cat([seq, embed(torch.tensor([[tokens[-1]]]))], dim=1)
+        answers.append(tokens)
+    return answers
+
+
+class CountingLM(nn.Module):
+    """Wraps an LM and counts forwards and the positions they ran over."""
+
+    def __init__(self, lm: nn.Module) -> None:
+        super().__init__()
+        self.lm, self.calls, self.positions = lm, 0, 0
+
+    def get_input_embeddings(self) -> nn.Module:
+        return self.lm.get_input_embeddings()
+
+    def forward(self, cache=None, logits_to_keep=0, **kwargs):
+        self.calls += 1
+        self.positions += kwargs["inputs_embeds"].shape[1]
+        return self.lm(cache=cache, logits_to_keep=logits_to_keep, **kwargs)
+
+
+def test_skipping_forced_tokens_gives_the_tokens_of_one_forward_per_token(tokenizer):
+    """fp32: the cached decoder that skips grammar-forced tokens (a batch whose rows finish at
+    different steps and skip at different steps) writes exactly the no-cache reference's tokens,
+    with fewer forwards than tokens."""
+    ids = special_ids(tokenizer, CFG)
+    for seed in range(6):
+        lm = build_tiny_lm(LMConfig(hidden_size=32, intermediate_size=64, num_layers=2, seed=seed), len(tokenizer))
+        lm = lm.eval()
+        torch.manual_seed(seed)
+        embeds = torch.randn(3, 7, 32) * 2.0
+        mask = torch.tensor([[0, 0, 1, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1, 1], [0, 0, 0, 0, 1, 1, 1]])
+        expected = _reference_constrained(lm, embeds, mask, tokenizer, ids.delimiter, 15)
+        runs = {}
+        for skip in (False, True):
+            counted = CountingLM(lm)
+            out = generate_from_embeds(counted, embeds, mask, tokenizer=tokenizer, delimiter_id=ids.delimiter,
+                                       pad_id=ids.pad, max_new_tokens=15, constrained=True, skip_forced=skip)  # fmt: skip
+            assert out.token_ids == expected, (seed, skip)
+            runs[skip] = counted.calls
+        longest = max(len(t) for t in expected)
+        assert runs[False] == longest  # the prefill, then one forward per token but the last
+        assert runs[True] <= longest - 2  # at least ", " and the delimiter skipped on the longest row
+
+
+def test_grammar_forces_the_separator_and_the_delimiter(tokenizer):
+    ids = special_ids(tokenizer, CFG)
+    vocab = constrained_vocabulary(tokenizer, ids.delimiter, len(tokenizer))
+    grammar = CoordinateGrammar()
+    after_first = grammar.advance(grammar.start, "1.5")
+    accepted = grammar.advance(grammar.start, "1.5, 2.0")
+    assert vocab.forced(grammar.start) is None and vocab.forced(grammar.advance(grammar.start, "1")) is None
+    assert vocab.forced(accepted) == ids.delimiter
+    forced = vocab.forced(after_first)  # "," unless the tokenizer merged ", " into one token
+    assert forced is not None and vocab.texts[forced] in (",", ", ")
+    assert vocab.forced(grammar.advance(grammar.start, "0")) is not None  # no leading zeros: "0" then "."
 
 
 def test_grammar_accepts_what_the_formatter_writes_and_nothing_else():

@@ -113,6 +113,11 @@ class ConstrainedVocabulary:
             self._allowed[state] = torch.tensor(sorted(ids), dtype=torch.long)
         return self._allowed[state]
 
+    def forced(self, state: GrammarState) -> int | None:
+        """The one token `state` allows, or None where the grammar leaves a choice."""
+        allowed = self.allowed(state)
+        return int(allowed[0]) if allowed.numel() == 1 else None
+
     def next_state(self, state: GrammarState, token_id: int) -> GrammarState:
         if token_id == self.delimiter_id:
             return state
@@ -159,8 +164,18 @@ def generate_from_embeds(
     pad_id: int,
     max_new_tokens: int = 16,
     constrained: bool = False,
+    skip_forced: bool = True,
 ) -> Generation:
-    """Greedy decoding with a KV cache from a left-padded batch of embeddings."""
+    """Greedy decoding with a KV cache from a left-padded batch of embeddings.
+
+    With `skip_forced` (and `constrained`), a token the grammar makes the only legal one (the
+    comma and space between the numbers, the delimiter after the last digit, the dot after
+    "0") is appended without a forward: its logits would choose nothing. It enters the cache
+    with the next real step, which then runs over two or three new positions at once; a row
+    with fewer new tokens than another is left-padded inside that step (masked, so the cache has
+    holes the mask hides). The tokens are those of one forward per token; only the number of
+    forwards changes. No forward runs after the last token.
+    """
     if inputs_embeds.ndim != 3 or attention_mask.shape != inputs_embeds.shape[:2]:
         raise ValueError(
             f"expected inputs_embeds (B, L, D) and attention_mask (B, L), got {tuple(inputs_embeds.shape)}"
@@ -182,11 +197,19 @@ def generate_from_embeds(
     states: list[GrammarState] = [CoordinateGrammar.start] * batch
     mask = attention_mask.long()
     positions = positions_from_mask(mask)
-    out = lm_forward(lm, inputs_embeds, mask, positions, use_cache=True)
+    next_position = positions[:, -1] + 1
+    out = lm_forward(lm, inputs_embeds, mask, positions, use_cache=True, last_logits_only=True)
     cache = output_cache(out)
-    finished = torch.zeros(batch, dtype=torch.bool, device=device)
+    finished = [False] * batch
     tokens: list[list[int]] = [[] for _ in range(batch)]
-    for _ in range(max_new_tokens):
+
+    def take(row: int, token: int) -> None:
+        tokens[row].append(token)
+        if vocab is not None:
+            states[row] = vocab.next_state(states[row], token)
+        finished[row] = token == delimiter_id or len(tokens[row]) >= max_new_tokens
+
+    while True:
         logits = out.logits[:, -1, :].float()
         if constrained:
             if vocab is None:
@@ -195,26 +218,41 @@ def generate_from_embeds(
             for row in range(batch):
                 allowed[row, vocab.allowed(states[row]).to(device)] = True
             logits = logits.masked_fill(~allowed, float("-inf"))
-        next_ids = logits.argmax(dim=-1)
-        next_ids = torch.where(finished, torch.full_like(next_ids, pad_id), next_ids)
+        chosen = logits.argmax(dim=-1).tolist()
+        new: list[list[int]] = [[] for _ in range(batch)]
         for row in range(batch):
-            if not finished[row]:
-                token = int(next_ids[row])
-                tokens[row].append(token)
-                if vocab is not None:
-                    states[row] = vocab.next_state(states[row], token)
-        finished = finished | (next_ids == delimiter_id)
-        if bool(finished.all()):
+            if finished[row]:
+                continue
+            take(row, int(chosen[row]))
+            new[row].append(tokens[row][-1])
+            while skip_forced and vocab is not None and not finished[row]:
+                forced = vocab.forced(states[row])
+                if forced is None:
+                    break
+                take(row, forced)
+                new[row].append(forced)
+        if all(finished):
             break
-        mask = torch.cat([mask, torch.ones((batch, 1), dtype=mask.dtype, device=device)], dim=1)
-        positions = positions[:, -1:] + 1
-        out = lm_forward(lm, embed(next_ids[:, None]), mask, positions, cache=cache, use_cache=True)
+        # the next step's input: each unfinished row's new tokens, left-padded to the longest
+        # (a finished row's last tokens never need a forward: they are masked pads here)
+        width = max(len(new[row]) for row in range(batch) if not finished[row])
+        ids = torch.full((batch, width), pad_id, dtype=torch.long)
+        step_mask = torch.zeros((batch, width), dtype=mask.dtype)
+        for row in range(batch):
+            if not finished[row] and new[row]:
+                ids[row, width - len(new[row]) :] = torch.tensor(new[row])
+                step_mask[row, width - len(new[row]) :] = 1
+        ids, step_mask = ids.to(device), step_mask.to(device)
+        step_positions = next_position[:, None] + (step_mask.cumsum(-1) - 1).clamp(min=0)
+        next_position = next_position + step_mask.sum(-1)
+        mask = torch.cat([mask, step_mask], dim=1)
+        out = lm_forward(lm, embed(ids), mask, step_positions, cache=cache, use_cache=True, last_logits_only=True)
         cache = output_cache(out)
     texts = []
-    for ids in tokens:
-        body = ids[: ids.index(delimiter_id)] if delimiter_id in ids else ids
+    for ids_row in tokens:
+        body = ids_row[: ids_row.index(delimiter_id)] if delimiter_id in ids_row else ids_row
         texts.append(tokenizer.decode(body, skip_special_tokens=False))
-    return Generation(texts, tokens, [delimiter_id in ids for ids in tokens])
+    return Generation(texts, tokens, [delimiter_id in ids_row for ids_row in tokens])
 
 
 # ----------------------------------------------------------------------------- snapping

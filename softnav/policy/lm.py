@@ -17,8 +17,10 @@ cannot pick up stale M-RoPE offsets. Text-only M-RoPE with equal t/h/w ids is pl
 
 from __future__ import annotations
 
+import functools
 import inspect
 import re
+import weakref
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -272,11 +274,21 @@ def load_lora(model: PreTrainedModel, directory: str | Path, trainable: bool = F
 # --------------------------------------------------------------------------- forward
 
 
+_ROPE_STATE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def reset_rope_state(model: nn.Module) -> None:
-    """Clear Qwen2.5-VL's cached M-RoPE offsets (a no-op for models without them)."""
-    for module in _unwrap(model).modules():
-        if hasattr(module, "rope_deltas"):
-            module.rope_deltas = None
+    """Clear Qwen2.5-VL's cached M-RoPE offsets (a no-op for models without them).
+
+    Which modules hold offsets is found once per model: walking every module of the LM at each
+    forward cost about a millisecond per decoding step of the tiny LM.
+    """
+    root = _unwrap(model)
+    holders = _ROPE_STATE.get(root)
+    if holders is None:
+        holders = _ROPE_STATE[root] = [m for m in root.modules() if hasattr(m, "rope_deltas")]
+    for module in holders:
+        module.rope_deltas = None
 
 
 def positions_from_mask(attention_mask: torch.Tensor) -> torch.Tensor:
@@ -284,9 +296,13 @@ def positions_from_mask(attention_mask: torch.Tensor) -> torch.Tensor:
     return (attention_mask.long().cumsum(-1) - 1).clamp(min=0)
 
 
+@functools.cache
+def _forward_parameters(model_type: type) -> frozenset[str]:
+    return frozenset(inspect.signature(model_type.forward).parameters)
+
+
 def _cache_keyword(model: nn.Module) -> str:
-    parameters = inspect.signature(_unwrap(model).forward).parameters
-    return "cache" if "cache" in parameters else "past_key_values"
+    return "cache" if "cache" in _forward_parameters(type(_unwrap(model))) else "past_key_values"
 
 
 def output_cache(outputs: Any) -> Any:
@@ -303,8 +319,13 @@ def lm_forward(
     cache: Any = None,
     use_cache: bool = False,
     labels: torch.Tensor | None = None,
+    last_logits_only: bool = False,
 ) -> Any:
-    """One forward from embeddings with explicit position ids (see the module docstring)."""
+    """One forward from embeddings with explicit position ids (see the module docstring).
+
+    `last_logits_only`: logits of the last position only (what greedy decoding reads; the paper
+    LM's 152k-word head over every prompt position is most of a prefill's arithmetic otherwise).
+    """
     reset_rope_state(model)
     if position_ids is None:
         position_ids = positions_from_mask(attention_mask)
@@ -318,4 +339,6 @@ def lm_forward(
         kwargs[_cache_keyword(model)] = cache
     if labels is not None:
         kwargs["labels"] = labels
+    if last_logits_only and "logits_to_keep" in _forward_parameters(type(_unwrap(model))):
+        kwargs["logits_to_keep"] = 1
     return model(**kwargs)

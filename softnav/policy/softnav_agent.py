@@ -239,6 +239,7 @@ class SoftNavAgent:
                 pad_id=self.ids.pad,
                 max_new_tokens=self.decision_cfg.max_new_tokens,
                 constrained=self.decision_cfg.constrained,
+                skip_forced=self.decision_cfg.skip_forced_tokens,
             )
             end = self._clock.now()
         finally:
