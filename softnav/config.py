@@ -30,6 +30,7 @@ from softnav.policy.config import (
     ProtocolConfig,
     SelectorConfig,
 )
+from softnav.runtime import PRECISIONS, RuntimeConfig, mixed_precision, resolve_precision
 from softnav.sim.config import DatasetConfig, HomeConfig, SimConfig
 from softnav.train.config import BaseLMConfig, SFTConfig
 
@@ -60,6 +61,7 @@ class Config:
     base_lm: BaseLMConfig = field(default_factory=BaseLMConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
     def sft_config(self, interface: str, selector_k: int | None = None, base_lm_dir: str = "") -> SFTConfig:
         """The SFT recipe for one variant, with the policy's parts from the top-level sections."""
@@ -67,8 +69,17 @@ class Config:
         return dataclasses.replace(
             self.sft, base_lm=base_lm_dir or self.sft.base_lm, seed=self.seed, lm=self.lm, lora=self.lora,
             projector=self.projector, prompt=dataclasses.replace(self.prompt, interface=interface), selector=selector,
-            val_constrained=self.decision.constrained,
+            val_constrained=self.decision.constrained, mixed_precision=mixed_precision(self.compute_dtype()),
         )  # fmt: skip
+
+    def compute_dtype(self, device: str | None = None) -> Any:
+        """`runtime.precision` resolved for `device` (default: CUDA when there is one, as the trainer
+        and `softnav eval` pick it, else the CPU)."""
+        import torch
+
+        if device is None:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        return resolve_precision(self.runtime, device)
 
     def base_lm_config(self) -> BaseLMConfig:
         """The base-LM recipe with the LM architecture and special tokens of the top-level sections."""
@@ -97,6 +108,12 @@ class Config:
         share = self.encoder_training.relabel_fraction
         if not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
             raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")
+        if self.runtime.precision not in PRECISIONS:
+            raise ConfigError(
+                f"{where}: runtime.precision = {self.runtime.precision!r}; expected one of {', '.join(PRECISIONS)}"
+            )
+        if self.sft.mixed_precision != SFTConfig().mixed_precision:
+            raise ConfigError(f"{where}: set runtime.precision at the top level, not sft.mixed_precision")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
         for section, parts in _SHARED_PARTS.items():
             for part in parts:

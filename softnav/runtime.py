@@ -21,13 +21,14 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
-from torch import nn
+if TYPE_CHECKING:  # torch is imported where a dtype is needed: loading a config stays torch-free
+    import torch
+    from torch import nn
 
 PRECISIONS = ("auto", "fp32", "bf16")
 CPU_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
-_DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
 _said: set[str] = set()
 
 
@@ -57,6 +58,8 @@ def cpu_flags(path: str | Path = "/proc/cpuinfo") -> set[str]:
 
 def bf16_support(device: torch.device | str, flags: set[str] | None = None) -> tuple[bool, str]:
     """Whether `device` runs bf16 matrix products natively, and why (for the one-line message)."""
+    import torch
+
     dev = torch.device(device)
     if dev.type == "cuda":
         return True, "CUDA device"
@@ -70,35 +73,42 @@ def bf16_support(device: torch.device | str, flags: set[str] | None = None) -> t
 
 def resolve_precision(cfg: RuntimeConfig, device: torch.device | str = "cpu", *, quiet: bool = False) -> torch.dtype:
     """The compute dtype for `device`: fp32 or bf16 as set, or by `bf16_support` for ``auto``."""
+    import torch
+
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
     choice = cfg.precision
     if choice not in PRECISIONS:
         raise PrecisionError(f"runtime.precision {choice!r}: expected one of {', '.join(PRECISIONS)}")
     if choice != "auto":
-        return _DTYPES[choice]
+        return dtypes[choice]
     supported, why = bf16_support(device)
     chosen = "bf16" if supported else "fp32"
     message = f"runtime.precision=auto: {chosen} on {torch.device(device).type} ({why})"
     if not quiet and message not in _said:
         _said.add(message)
         print(f"softnav: {message}", file=sys.stderr)
-    return _DTYPES[chosen]
+    return dtypes[chosen]
 
 
 def mixed_precision(dtype: torch.dtype) -> str:
     """accelerate's `mixed_precision` argument for a compute dtype."""
+    import torch
+
     return "bf16" if dtype == torch.bfloat16 else "no"
 
 
-@torch.no_grad()
 def cast_frozen(dtype: torch.dtype, *modules: nn.Module | None) -> None:
     """Cast frozen inference modules' floating-point parameters to `dtype` in place.
 
     Buffers keep their dtype: rotary inverse frequencies (the LM's, DINOv3's) must stay fp32, or
     angles at position ~300 drift by tenths of a radian once the frequencies are rounded to bf16.
     """
-    for module in modules:
-        if module is None:
-            continue
-        for param in module.parameters():
-            if param.is_floating_point() and param.dtype != dtype:
-                param.data = param.data.to(dtype)
+    import torch
+
+    with torch.no_grad():
+        for module in modules:
+            if module is None:
+                continue
+            for param in module.parameters():
+                if param.is_floating_point() and param.dtype != dtype:
+                    param.data = param.data.to(dtype)

@@ -65,8 +65,11 @@ class SceneBatch:
     frontier_crops: torch.Tensor  # (B, Nf, C, S, S) float
     frontier_mask: torch.Tensor  # (B, Nf)
 
-    def to(self, device: torch.device | str) -> SceneBatch:
-        return SceneBatch(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
+    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> SceneBatch:
+        """On `device`; with `dtype`, the floating-point fields in it (masks stay bool)."""
+        fields = (getattr(self, f) for f in self.__dataclass_fields__)
+        return SceneBatch(*(t.to(device, dtype) if dtype is not None and t.is_floating_point() else t.to(device)
+                            for t in fields))  # fmt: skip
 
 
 def _egocentric(points: np.ndarray, pose: Pose) -> np.ndarray:

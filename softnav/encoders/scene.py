@@ -73,6 +73,11 @@ class SceneOutput:
     def n_frontier_slots(self) -> int:
         return int(self.frontier_mask.shape[1])
 
+    def float(self) -> SceneOutput:
+        """The outputs in fp32 (a bf16 encoder's, for readers that go on in numpy)."""
+        return SceneOutput(*(t.float() if t.is_floating_point() else t for t in
+                             (getattr(self, f) for f in self.__dataclass_fields__)))  # fmt: skip
+
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(inp, hidden), nn.GELU(), nn.Linear(hidden, out))
@@ -232,7 +237,7 @@ class SceneEncoder(nn.Module):
         grounding = grounding.masked_fill(~batch.object_mask, _NEG)
         frontier = self.frontier_head(q_fr).squeeze(-1).masked_fill(~batch.frontier_mask, _NEG)
 
-        weights = mask.unsqueeze(-1).float()
+        weights = mask.unsqueeze(-1).to(x.dtype)
         mean = (x * weights).sum(1) / weights.sum(1).clamp_min(1.0)
         peak = x.masked_fill(~mask.unsqueeze(-1), _NEG).max(1).values
         best_ground = grounding.max(1, keepdim=True).values.clamp_min(-20.0)
@@ -264,14 +269,16 @@ class SceneEncoder(nn.Module):
         return probs[..., names.index(name)]
 
     def text_features(self, instructions: list[str]) -> TextFeatures:
-        device = next(self.parameters()).device
-        return self.text_encoder.encode_features(instructions).to(device)
+        first = next(self.parameters())
+        return self.text_encoder.encode_features(instructions).to(first.device, first.dtype)
 
     @torch.no_grad()
     def encode_features(self, features: SceneFeatures, instruction: str) -> tuple[SceneTokens, SceneOutput]:
-        """One decision's stored features -> `SceneTokens` (frontiers first) and the raw heads."""
-        device = next(self.parameters()).device
-        out = self(collate([features]).to(device), self.text_features([instruction]))
+        """One decision's stored features -> `SceneTokens` (frontiers first) and the raw heads, in
+        one forward over all its entities. Runs in the weights' dtype (`runtime.cast_frozen`);
+        everything comes back in fp32."""
+        first = next(self.parameters())
+        out = self(collate([features]).to(first.device, first.dtype), self.text_features([instruction])).float()
         nf, no = features.n_frontiers, features.n_objects
         slots = out.n_frontier_slots
         queries = torch.cat([out.queries[0, :nf], out.queries[0, slots : slots + no]], dim=0).cpu()

@@ -37,8 +37,8 @@ class TextFeatures:
     mask: torch.Tensor  # (n, L) bool, True on real tokens
     pooled: torch.Tensor  # (n, 384) normalised sentence embeddings
 
-    def to(self, device: torch.device | str) -> TextFeatures:
-        return TextFeatures(self.states.to(device), self.mask.to(device), self.pooled.to(device))
+    def to(self, device: torch.device | str, dtype: torch.dtype | None = None) -> TextFeatures:
+        return TextFeatures(self.states.to(device, dtype), self.mask.to(device), self.pooled.to(device, dtype))
 
 
 class TextEncoder:

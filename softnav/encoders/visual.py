@@ -178,9 +178,9 @@ class VisualStream(nn.Module):
 
     @torch.no_grad()
     def encode_frames(self, frames: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """(B, H, W, 3) or (H, W, 3) uint8 RGB -> (B, 15, lm_width)."""
-        device = next(self.parameters()).device
-        return self(self.preprocess(frames).to(device))
+        """(B, H, W, 3) or (H, W, 3) uint8 RGB -> (B, 15, lm_width), in the weights' dtype."""
+        first = next(self.parameters())
+        return self(self.preprocess(frames).to(first.device, first.dtype))
 
     def save_pretrained(self, directory: str | Path) -> None:
         """Config JSON + safetensors; the backbone is saved only when it is not a local checkpoint."""

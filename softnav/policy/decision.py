@@ -165,6 +165,7 @@ def generate_from_embeds(
     max_new_tokens: int = 16,
     constrained: bool = False,
     skip_forced: bool = True,
+    prefill_dtype: torch.dtype | None = None,
 ) -> Generation:
     """Greedy decoding with a KV cache from a left-padded batch of embeddings.
 
@@ -175,6 +176,9 @@ def generate_from_embeds(
     with fewer new tokens than another is left-padded inside that step (masked, so the cache has
     holes the mask hides). The tokens are those of one forward per token; only the number of
     forwards changes. No forward runs after the last token.
+
+    `prefill_dtype` (e.g. bf16): the prefill runs under autocast in it when it differs from the
+    LM's weights; the decoding steps run in the weights' dtype (see `softnav_agent` for why).
     """
     if inputs_embeds.ndim != 3 or attention_mask.shape != inputs_embeds.shape[:2]:
         raise ValueError(
@@ -198,7 +202,10 @@ def generate_from_embeds(
     mask = attention_mask.long()
     positions = positions_from_mask(mask)
     next_position = positions[:, -1] + 1
-    out = lm_forward(lm, inputs_embeds, mask, positions, use_cache=True, last_logits_only=True)
+    weights = embed.weight.dtype
+    autocast = prefill_dtype is not None and prefill_dtype != weights
+    with torch.autocast(device.type, dtype=prefill_dtype or weights, enabled=autocast):
+        out = lm_forward(lm, inputs_embeds, mask, positions, use_cache=True, last_logits_only=True)
     cache = output_cache(out)
     finished = [False] * batch
     tokens: list[list[int]] = [[] for _ in range(batch)]

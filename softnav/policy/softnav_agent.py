@@ -22,6 +22,14 @@ SFT samples must carry as their `instruction`.
 Timings: `last_timing` and `timings` (one `DecisionTiming` per decision) hold seconds per part;
 the latency benchmark reads them. Visual time is what `observe` spent since the previous
 decision. On CUDA every part is timed after a synchronize.
+
+Precision (`runtime.precision`, bf16 where the device has it): the visual stream, the scene
+encoder, the projector and the selector are cast to the compute dtype when the agent is built
+(`runtime.cast_frozen`). The LM keeps its weights in `lm.dtype` (tiny: fp32; paper: bf16) and
+runs its prefill under autocast in the compute dtype; the one-position decoding steps after it
+run in the weights' dtype. On an AMX CPU a bf16 matrix product over the prompt's ~300 positions
+is about 7x faster than fp32, but over one position it is about 6x slower (oneDNN's small-M
+path), so a bf16 copy of the tiny LM would lose more in decoding than it gains in the prefill.
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ from softnav.policy.injection import collate, embed_with_injection
 from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, special_ids
 from softnav.policy.protocol import AgentView
 from softnav.policy.selector import select_scene_tokens
+from softnav.runtime import cast_frozen, resolve_precision
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneTokens
 
 
@@ -123,6 +132,10 @@ class SoftNavAgent:
             )
         if interface == "soft" and components.projector is None:
             raise AgentSetupError("the soft interface needs a projector; the components hold none")
+        # runtime.precision (module docstring): the parts that only ever run over many positions
+        # hold their weights in the compute dtype; the LM keeps lm.dtype and autocasts its prefill
+        self.dtype = resolve_precision(cfg.runtime, components.device)
+        cast_frozen(self.dtype, components.visual, components.scene_encoder, components.projector, components.selector)
         self.components = components
         self.name = name or {"soft": "softnav"}.get(interface, interface)
         self.interface = interface
@@ -240,6 +253,7 @@ class SoftNavAgent:
                 max_new_tokens=self.decision_cfg.max_new_tokens,
                 constrained=self.decision_cfg.constrained,
                 skip_forced=self.decision_cfg.skip_forced_tokens,
+                prefill_dtype=self.dtype,
             )
             end = self._clock.now()
         finally:

@@ -1,0 +1,91 @@
+"""runtime.precision: what `auto` picks, what a bf16 agent casts, and that bf16 decisions agree with fp32."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from softnav.config import load_config
+from softnav.geometry import parse_coordinate
+from softnav.policy.components import build_random_components
+from softnav.policy.softnav_agent import SoftNavAgent
+from softnav.runtime import PrecisionError, RuntimeConfig, bf16_support, cast_frozen, cpu_flags, resolve_precision
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from latency import synthetic_frame, synthetic_view
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_auto_picks_bf16_only_where_the_hardware_has_it(tmp_path):
+    assert bf16_support("cpu", {"avx512f", "amx_bf16", "amx_tile"})[0]
+    assert bf16_support("cpu", {"avx512f", "avx512_bf16"})[0]
+    supported, why = bf16_support("cpu", {"avx2", "avx512f"})
+    assert not supported and "amx_bf16" in why
+    assert bf16_support("cuda")[0] and not bf16_support("mps")[0]
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx512f amx_bf16\n\nprocessor\t: 1\nflags\t\t: fpu\n")
+    assert cpu_flags(info) == {"fpu", "sse2", "avx512f", "amx_bf16"}
+    assert cpu_flags(tmp_path / "missing") == set()
+    assert resolve_precision(RuntimeConfig("fp32")) == torch.float32
+    assert resolve_precision(RuntimeConfig("bf16")) == torch.bfloat16
+    assert resolve_precision(RuntimeConfig("auto"), "cpu", quiet=True) in (torch.float32, torch.bfloat16)
+    with pytest.raises(PrecisionError, match="expected one of auto, fp32, bf16"):
+        resolve_precision(RuntimeConfig("fp16"))
+
+
+def test_casting_keeps_rotary_frequencies_in_fp32():
+    cfg = load_config("micro", ["runtime.precision=bf16"])
+    parts = build_random_components(cfg, "soft")
+    cast_frozen(torch.bfloat16, parts.visual, parts.lm)
+    assert all(p.dtype == torch.bfloat16 for p in parts.lm.parameters())
+    buffers = dict(parts.lm.named_buffers())
+    assert buffers and all(b.dtype == torch.float32 for name, b in buffers.items() if "inv_freq" in name)
+
+
+def _agent(precision: str) -> SoftNavAgent:
+    cfg = load_config("micro", ["decision.constrained=true", f"runtime.precision={precision}"])
+    return SoftNavAgent(build_random_components(cfg, "soft"), cfg, "soft")
+
+
+def test_bf16_decisions_agree_with_fp32_on_a_fixed_set():
+    """16 fixed synthetic decisions (4-8 frontiers, 6-12 objects, a full visual memory), the same
+    seeded random weights in fp32 and in bf16 (the agent casts its parts; the LM's prefill runs
+    under autocast). Stated tolerance: the same snapped target on at least 15 of 16 decisions,
+    the same answer text on at least 12 (a random LM's logits are close together, so a digit may
+    flip), and the visual tokens and the scene queries within 3 % (relative L2) of fp32's.
+    Measured on an AMX CPU: 16 of 16 targets, 14 of 16 texts, at most 0.8 % (visual) and 0.6 % (scene)."""
+    fp32, bf16 = _agent("fp32"), _agent("bf16")
+    assert bf16.dtype == torch.bfloat16 and fp32.dtype == torch.float32
+    assert next(bf16.components.scene_encoder.parameters()).dtype == torch.bfloat16
+    same_target = same_text = 0
+    for seed in range(16):
+        config = load_config("micro")
+        view = synthetic_view(config, 4 + seed % 5, 6 + seed % 7, seed)
+        rng = np.random.default_rng(seed)
+        frames = [synthetic_frame(config, rng) for _ in range(config.visual.memory_frames)]
+        decisions = []
+        for agent in (fp32, bf16):
+            agent.reset()
+            for frame in frames:
+                agent.observe(frame)
+            decisions.append(agent.decide(view))
+        a, b = decisions
+        parse_coordinate(a.raw_output), parse_coordinate(b.raw_output)  # both well-formed
+        same_target += (a.kind, a.entity_id) == (b.kind, b.entity_id)
+        same_text += a.raw_output == b.raw_output
+        for exact, approx in ([agent.memory.tokens().float() for agent in (fp32, bf16)],
+                              [agent.encode_scene(view).embeddings for agent in (fp32, bf16)]):  # fmt: skip
+            assert approx.dtype == exact.dtype == torch.float32
+            assert float((approx - exact).norm() / exact.norm()) < 0.03
+    assert same_target >= 15 and same_text >= 12, (same_target, same_text)
