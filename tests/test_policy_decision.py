@@ -159,8 +159,10 @@ def test_skipping_forced_tokens_gives_the_tokens_of_one_forward_per_token(tokeni
         runs = {}
         for skip in (False, True):
             counted = CountingLM(lm)
-            out = generate_from_embeds(counted, embeds, mask, tokenizer=tokenizer, delimiter_id=ids.delimiter,
-                                       pad_id=ids.pad, max_new_tokens=15, constrained=True, skip_forced=skip)  # fmt: skip
+            out = generate_from_embeds(
+                counted, embeds, mask, tokenizer=tokenizer, delimiter_id=ids.delimiter, pad_id=ids.pad,
+                max_new_tokens=15, constrained=True, skip_forced=skip,
+            )  # fmt: skip
             assert out.token_ids == expected, (seed, skip)
             runs[skip] = counted.calls
         longest = max(len(t) for t in expected)
