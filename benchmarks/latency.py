@@ -1,17 +1,23 @@
 """Per-decision latency of the SoftNav agent, by part, on a synthetic but full-size decision.
 
 The decision: `--frontiers` + `--objects` entities (default 32 + 96 = 128, the paper's token
-count), a 16-frame visual memory (240 tokens), a random occupancy map, sensor-sized RGB frames.
+count), a full visual memory (`visual.memory_frames`: tiny 4 frames, 60 tokens; paper 16, 240),
+a random occupancy map, sensor-sized RGB frames.
 Weights are random (`build_random_components`): latency does not depend on training. Decoding is
 constrained (a well-formed coordinate, then the delimiter), so the answer length is realistic.
 
     python benchmarks/latency.py                                 # tiny preset, this CPU
     python benchmarks/latency.py --preset paper --device cuda    # paper sizes, bf16 LM, on a GPU
 
+The default precision is the preset's `runtime.precision` (auto: bf16 where the device has it).
+With `--compare` (default) the old path (fp32, a forward for every token) runs on the same
+weights and inputs, interleaved decision by decision, and `speedup` gives old / new per part.
+
 Reported (seconds, median over `--decisions` timed decisions after `--warmup`): visual per frame,
 scene encoder, selector, prompt building, projector (inside the agent, and alone over the same
 tokens: the paper's 0.07 ms), injection, LM prefill, LM decode (and per token), LM total (the
-paper's ~0.49 s "VLM inference" on an RTX 4090), and the decision total. Caveat for the paper
+paper's ~0.49 s "VLM inference" on an RTX 4090), the decision total (`total_s`, visual excluded)
+and `decision_with_visual_s` (encoder + visual + projector + LM + snap, no rendering). Caveat for the paper
 preset: the tokenizer is this project's small BPE, not Qwen's, so the text part of the prompt has
 a different token count (printed as `prompt_tokens`). The last line of output is one JSON object.
 """
@@ -37,6 +43,7 @@ from softnav.mapping.occupancy import OccupancyMap
 from softnav.policy.components import build_random_components
 from softnav.policy.protocol import AgentView
 from softnav.policy.softnav_agent import DecisionTiming, SoftNavAgent
+from softnav.runtime import bf16_support
 from softnav.types import Frame, Frontier, SceneObject
 
 PARTS = ("encoder", "selector", "prompt", "projector", "injection", "lm_prefill", "lm_decode", "snap", "total")
@@ -115,59 +122,88 @@ def projector_alone(agent: SoftNavAgent, n_tokens: int, width: int, repeats: int
     return _median(times[10:])
 
 
-def measure(args: argparse.Namespace) -> dict[str, Any]:
-    overrides = [f"decision.constrained={str(args.constrained).lower()}"]
-    if args.selector_k:
-        overrides += ["selector.enabled=true", f"selector.k={args.selector_k}"]
-    cfg = load_config(args.preset, overrides, seed=args.seed)
-    start = time.perf_counter()
-    components = build_random_components(cfg, args.interface, device=args.device)
-    build_s = time.perf_counter() - start
-    agent = SoftNavAgent(components, cfg, args.interface)
-    view = synthetic_view(cfg, args.frontiers, args.objects, args.seed)
-    rng = np.random.default_rng(args.seed)
-    frames = [synthetic_frame(cfg, rng) for _ in range(cfg.visual.memory_frames)]
+# The decision as it ran before `runtime.precision` and forced-token skipping (same weights, same inputs).
+OLD_PATH = ["runtime.precision=fp32", "decision.skip_forced_tokens=false"]
 
-    timings: list[DecisionTiming] = []
-    per_frame: list[float] = []
-    for index in range(args.warmup + args.decisions):
-        agent.reset()
-        for frame in frames:
-            agent.observe(frame)
-        agent.decide(view)
-        timing = agent.last_timing
-        if index >= args.warmup and timing is not None:
-            timings.append(timing)
-            per_frame.append(timing.visual / max(timing.visual_frames, 1))
 
+def _summary(timings: list[DecisionTiming], frames: int) -> dict[str, Any]:
+    per_frame = [t.visual / max(t.visual_frames, 1) for t in timings]
     last = timings[-1]
-    parts = {f"{name}_s": _median([getattr(t, name) for t in timings]) for name in PARTS}
-    lm_total = _median([t.lm_prefill + t.lm_decode for t in timings])
-    decode_per_token = _median([t.lm_decode / max(t.decode_tokens - 1, 1) for t in timings])
     return {
-        "preset": args.preset,
-        "device": str(components.device),
-        "device_name": torch.cuda.get_device_name(0)
-        if components.device.type == "cuda"
-        else (platform.processor() or platform.machine()),
-        "lm_dtype": cfg.lm.dtype,
-        "interface": args.interface,
-        "torch_threads": torch.get_num_threads(),
-        "decisions_timed": len(timings),
-        "entities": args.frontiers + args.objects,
         "scene_tokens": last.scene_tokens,
         "visual_tokens": last.visual_tokens,
         "prompt_tokens": last.prompt_tokens,
         "decode_tokens": last.decode_tokens,
         "visual_per_frame_s": _median(per_frame),
-        "visual_per_decision_s": _median(per_frame) * len(frames),
-        **parts,
-        "lm_total_s": lm_total,
-        "lm_decode_per_token_s": decode_per_token,
-        "projector_alone_s": projector_alone(agent, args.frontiers + args.objects, cfg.projector.in_dim),
+        "visual_per_decision_s": _median(per_frame) * frames,
+        **{f"{name}_s": _median([getattr(t, name) for t in timings]) for name in PARTS},
+        # the decision as the issue counts it: encoder + visual + projector + LM + snap (no rendering)
+        "decision_with_visual_s": _median([t.total + t.visual for t in timings]),
+        "lm_total_s": _median([t.lm_prefill + t.lm_decode for t in timings]),
+        "lm_decode_per_token_s": _median([t.lm_decode / max(t.decode_tokens - 1, 1) for t in timings]),
+    }
+
+
+def measure(args: argparse.Namespace) -> dict[str, Any]:
+    overrides = [f"decision.constrained={str(args.constrained).lower()}", *args.set]
+    if args.selector_k:
+        overrides += ["selector.enabled=true", f"selector.k={args.selector_k}"]
+    paths = {"new": overrides} | ({"old": [*overrides, *OLD_PATH]} if args.compare else {})
+    agents: dict[str, SoftNavAgent] = {}
+    build_s = 0.0
+    for name, path_overrides in paths.items():
+        cfg = load_config(args.preset, path_overrides, seed=args.seed)
+        start = time.perf_counter()
+        components = build_random_components(cfg, args.interface, device=args.device)  # same seeds: same weights
+        build_s = build_s or time.perf_counter() - start
+        agents[name] = SoftNavAgent(components, cfg, args.interface)
+    cfg = load_config(args.preset, overrides, seed=args.seed)
+    view = synthetic_view(cfg, args.frontiers, args.objects, args.seed)
+    rng = np.random.default_rng(args.seed)
+    frames = [synthetic_frame(cfg, rng) for _ in range(cfg.visual.memory_frames)]
+
+    timings: dict[str, list[DecisionTiming]] = {name: [] for name in agents}
+    answers: dict[str, str] = {}
+    for index in range(args.warmup + args.decisions):
+        for name, agent in agents.items():  # interleaved, so both paths see the same machine load
+            agent.reset()
+            for frame in frames:
+                agent.observe(frame)
+            answers[name] = agent.decide(view).raw_output
+            timing = agent.last_timing
+            if index >= args.warmup and timing is not None:
+                timings[name].append(timing)
+
+    new = agents["new"]
+    result: dict[str, Any] = {
+        "preset": args.preset,
+        "device": str(new.components.device),
+        "device_name": torch.cuda.get_device_name(0)
+        if new.components.device.type == "cuda"
+        else (platform.processor() or platform.machine()),
+        "precision": str(new.dtype).removeprefix("torch."),
+        "bf16_support": bf16_support(new.components.device)[1],
+        "lm_dtype": cfg.lm.dtype,
+        "skip_forced_tokens": cfg.decision.skip_forced_tokens,
+        "interface": args.interface,
+        "torch_threads": torch.get_num_threads(),
+        "decisions_timed": len(timings["new"]),
+        "entities": args.frontiers + args.objects,
+        **_summary(timings["new"], len(frames)),
+        "projector_alone_s": projector_alone(new, args.frontiers + args.objects, cfg.projector.in_dim),
         "build_s": build_s,
         "paper_reference": {"projector_s": 0.00007, "vlm_s": 0.49, "scene_encoder_s": 0.45, "gpu": "RTX 4090"},
     }
+    if "old" in agents:
+        old = _summary(timings["old"], len(frames))
+        result["old_path"] = {"overrides": OLD_PATH, **old}
+        result["old_answer"], result["new_answer"] = answers["old"], answers["new"]
+        result["speedup"] = {
+            key.removesuffix("_s"): round(old[key] / result[key], 2) if result[key] else None
+            for key in ("decision_with_visual_s", "total_s", "visual_per_decision_s", "encoder_s", "lm_prefill_s",
+                        "lm_decode_s")
+        }  # fmt: skip
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,6 +219,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--constrained", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    parser.add_argument(
+        "--compare", action=argparse.BooleanOptionalAction, default=True,
+        help=f"also time the old path ({' '.join(OLD_PATH)}) in the same run, interleaved",
+    )  # fmt: skip
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.frontiers < 0 or args.objects < 0 or args.frontiers + args.objects == 0:

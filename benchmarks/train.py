@@ -4,22 +4,27 @@ A random-initialised tiny Qwen2 (the tiny preset's LMConfig: hidden 256, 4 layer
 tokenizer trained on a small text, and synthetic samples shaped like the tiny preset's: 16
 frames x 15 visual tokens at the LM width, `--entities` scene tokens of the scene encoder's
 width (256) and the soft interface. Timed: optimizer steps of `train_step` (forward, backward,
-clip, AdamW) after one warm-up step; samples/s counts every sample of every micro-batch. Peak
-memory: the process's maximum resident set (resource.getrusage) before and after, and on CUDA
-torch's peak allocation. Weights are random: this measures speed, not learning.
+clip, AdamW) after one warm-up step; samples/s counts every sample of every micro-batch. Each
+run measures fp32 and `--precision` (default `auto`: bf16 where the CPU has AMX/AVX512-BF16, as
+`runtime.precision` picks it) one after the other, each in a fresh process, and prints the ratio.
+Peak memory: each process's maximum resident set (resource.getrusage), and on CUDA torch's peak
+allocation. Weights are random: this measures speed, not learning.
 Usage: python benchmarks/train.py [--out FILE] [--steps N] [--batch-size B] [--grad-accum A]
-       [--entities N] [--interface soft|text-hint|rich-text] [--threads T] [--device cpu|cuda]
+       [--entities N] [--interface soft|text-hint|rich-text] [--precision auto|fp32|bf16]
+       [--threads T] [--device cpu|cuda]
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import platform
 import resource
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,6 +34,7 @@ from accelerate import Accelerator
 from softnav.geometry import EpisodeFrame
 from softnav.policy.config import LMConfig, ProjectorConfig, PromptConfig
 from softnav.policy.lm import build_tiny_lm, build_tokenizer
+from softnav.runtime import PRECISIONS, RuntimeConfig, bf16_support, mixed_precision, resolve_precision
 from softnav.teacher.sft_samples import SFTSample
 from softnav.train.config import SFTConfig
 from softnav.train.sft import build_policy, parameter_groups, train_step
@@ -76,19 +82,12 @@ def _rss_mb() -> float:
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=None)
-    parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--grad-accum", type=int, default=4)
-    parser.add_argument("--entities", type=int, default=32)
-    parser.add_argument("--interface", default="soft", choices=("soft", "text-hint", "rich-text"))
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    args = parser.parse_args()
+def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
+    """Samples/s and peak memory of SFT steps at one `runtime.precision`, in this process."""
     if args.threads:
         torch.set_num_threads(args.threads)
+    device = "cuda" if args.device == "cuda" else "cpu"
+    dtype = resolve_precision(RuntimeConfig(precision), device)
     lm_cfg = LMConfig()  # the tiny preset's LM
     rss_start = _rss_mb()
     with tempfile.TemporaryDirectory() as tmp:
@@ -99,10 +98,12 @@ def main() -> None:
         cfg = SFTConfig(
             base_lm=tmp, batch_size=args.batch_size, grad_accum=args.grad_accum, lm=lm_cfg, prompt=prompt,
             projector=ProjectorConfig(in_dim=ENTITY_DIM, out_dim=lm_cfg.hidden_size), progress=False,
+            mixed_precision=mixed_precision(dtype),
         )  # fmt: skip
         per_step = args.batch_size * args.grad_accum
         samples = _samples(per_step * (args.steps + 1), args.entities, lm_cfg.hidden_size, seed=0)
-        accelerator = Accelerator(cpu=args.device == "cpu")
+        # as train_sft builds it: accelerate's mixed precision autocasts forward and backward
+        accelerator = Accelerator(mixed_precision=cfg.mixed_precision, cpu=args.device == "cpu")
         torch.manual_seed(0)
         module, _ = build_policy(cfg, samples)
         module = module.to(accelerator.device).train()
@@ -129,20 +130,17 @@ def main() -> None:
         total = sum(p.numel() for p in module.parameters())
     step_s = float(np.median(times))
     result = {
-        "benchmark": "train_sft_tiny",
+        "precision": precision,
+        "dtype": str(dtype).removeprefix("torch."),
+        "mixed_precision": cfg.mixed_precision,
         "device": str(accelerator.device),
         "threads": torch.get_num_threads(),
-        "platform": platform.platform(),
-        "interface": args.interface,
-        "batch_size": args.batch_size,
-        "grad_accum": args.grad_accum,
-        "entities": args.entities,
-        "visual_tokens": VISUAL_TOKENS,
         "sequence_length": seq_len,
         "parameters": total,
         "trainable_parameters": trainable,
         "steps_timed": args.steps,
         "optimizer_step_s": round(step_s, 4),
+        "optimizer_step_s_all": [round(t, 4) for t in times],
         "samples_per_s": round(per_step / step_s, 3),
         "last_loss": round(stats.loss, 4),
         "peak_rss_mb": round(_rss_mb(), 1),
@@ -150,6 +148,52 @@ def main() -> None:
     }
     if args.device == "cuda":
         result["cuda_peak_allocated_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--grad-accum", type=int, default=4)
+    parser.add_argument("--entities", type=int, default=32)
+    parser.add_argument("--interface", default="soft", choices=("soft", "text-hint", "rich-text"))
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS, help="measured next to fp32")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    args = parser.parse_args()
+    if args.steps < 1 or args.batch_size < 1 or args.grad_accum < 1 or args.entities < 1:
+        parser.error("--steps, --batch-size, --grad-accum and --entities must be >= 1")
+    # one fresh process per precision: accelerate's state is per process, and so is the peak RSS
+    context = multiprocessing.get_context("spawn")
+    runs = {}
+    for precision in ("fp32", args.precision):
+        with context.Pool(1) as pool:
+            runs[precision] = pool.apply(measure, (args, precision))
+    base, new = runs["fp32"], runs[args.precision]
+    result = {
+        "benchmark": "train_sft_tiny",
+        "platform": platform.platform(),
+        "cpu_bf16": bf16_support(args.device)[1],
+        "interface": args.interface,
+        "batch_size": args.batch_size,
+        "grad_accum": args.grad_accum,
+        "entities": args.entities,
+        "visual_tokens": VISUAL_TOKENS,
+        "precision": args.precision,
+        "samples_per_s": new["samples_per_s"],
+        "samples_per_s_fp32": base["samples_per_s"],
+        "speedup_vs_fp32": round(new["samples_per_s"] / base["samples_per_s"], 2),
+        "peak_rss_mb": new["peak_rss_mb"],
+        "peak_rss_mb_fp32": base["peak_rss_mb"],
+        "runs": runs,
+    }
+    print(
+        f"{args.interface}: {new['samples_per_s']} samples/s at {new['dtype']} vs {base['samples_per_s']} at fp32"
+        f" ({result['speedup_vs_fp32']}x); peak RSS {new['peak_rss_mb']} vs {base['peak_rss_mb']} MB",
+        file=sys.stderr,
+    )
     emit(result, args.out)
 
 

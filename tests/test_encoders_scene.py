@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,7 +14,7 @@ from softnav.encoders.config import SceneEncoderConfig
 from softnav.encoders.features import collate, occupancy_crop, scene_features
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.text import TextEncoder
-from softnav.geometry import MapGrid
+from softnav.geometry import MapGrid, forward_vector, right_vector
 from softnav.types import FRONTIER, OBJECT, Frontier, Pose
 
 CFG = SceneEncoderConfig(
@@ -163,3 +164,55 @@ def test_feature_errors(scene) -> None:
         scene_features(frontiers, [bad], maps, grid, POSE, SMALL_FEATURES)
     with pytest.raises(FileNotFoundError, match="lacks"):
         SceneEncoder.from_pretrained("/nonexistent/encoder")
+
+
+def _per_entity_reference(frontiers, objects, maps, grid, pose, cfg):
+    """The features computed entity by entity, as before they were vectorised (the reference)."""
+    from softnav.encoders.features import _egocentric, _egocentric_extent, _egocentric_offsets
+
+    n, cap = len(objects), cfg.points_per_object
+    points, mask, box = np.zeros((n, cap, 6), np.float32), np.zeros((n, cap), bool), np.zeros((n, 7), np.float32)
+    for i, obj in enumerate(objects):
+        pts, cols, centre = np.asarray(obj.points), np.asarray(obj.colors), np.asarray(obj.center, np.float64)
+        if len(pts) > cap:
+            keep = np.linspace(0, len(pts) - 1, cap).round().astype(np.int64)
+            pts, cols = pts[keep], cols[keep]
+        m = len(pts)
+        points[i, :m, :3] = _egocentric_offsets(pts.astype(np.float64) - centre, pose)
+        points[i, :m, 3:] = np.asarray(cols, np.float32) / 255.0
+        mask[i, :m] = True
+        ego = _egocentric(centre, pose)
+        size = _egocentric_extent(np.asarray(obj.size, np.float64), pose)
+        box[i] = [*ego, *size, float(np.hypot(ego[0], ego[2]))]
+    feats = np.zeros((len(frontiers), 9), np.float32)
+    crops = np.zeros((len(frontiers), cfg.crop_channels, cfg.crop_size, cfg.crop_size), np.uint8)
+    for i, fr in enumerate(frontiers):
+        ego = _egocentric(np.asarray(fr.waypoint, np.float64), pose)
+        centroid = _egocentric(np.asarray(fr.centroid, np.float64), pose)
+        feats[i] = [*ego, float(np.hypot(ego[0], ego[2])), fr.extent, fr.unknown_area, *centroid]
+        offsets = (np.arange(cfg.crop_size) + 0.5 - cfg.crop_size / 2.0) * cfg.crop_resolution
+        f_grid, r_grid = np.meshgrid(offsets[::-1], offsets, indexing="ij")
+        world = (np.asarray(fr.waypoint, np.float64)[None, None, :] + r_grid[..., None] * right_vector(pose.yaw)
+                 + f_grid[..., None] * forward_vector(pose.yaw))  # fmt: skip
+        cells = grid.world_to_cell(world)
+        rows, cols = np.clip(cells[..., 0], 0, grid.rows - 1), np.clip(cells[..., 1], 0, grid.cols - 1)
+        crops[i] = ((maps[:, rows, cols] != 0) & grid.in_bounds(cells)[None]).astype(np.uint8)
+    return points, mask, box, feats, crops
+
+
+def test_features_of_all_entities_at_once_equal_entity_by_entity(scene) -> None:
+    frontiers, objects, maps, grid = scene
+    rng = np.random.default_rng(3)
+    cap = SMALL_FEATURES.points_per_object
+    for i, count in enumerate((1, cap - 1, cap, cap + 1, 5 * cap)):  # padded, full and subsampled objects
+        obj = make_object(rng, 40 + i, i % 6, POSE)
+        pts = rng.uniform(-0.4, 0.4, (count, 3)).astype(np.float32) + np.asarray(obj.center, np.float32)
+        objects = [*objects, dataclasses.replace(obj, points=pts, colors=rng.integers(0, 256, (count, 3), np.uint8))]
+    for pose in (POSE, Pose((-3.0, 0.1, 2.0), -2.4)):
+        got = scene_features(frontiers, objects, maps, grid, pose, SMALL_FEATURES)
+        want = _per_entity_reference(frontiers, objects, maps, grid, pose, SMALL_FEATURES)
+        for a, b in zip((got.object_points, got.object_point_mask, got.object_box, got.frontier_feats,
+                         got.frontier_crops), want, strict=True):  # fmt: skip
+            assert a.dtype == b.dtype and np.array_equal(a, b)
+    empty = scene_features([], [], maps, grid, POSE, SMALL_FEATURES)
+    assert empty.object_points.shape == (0, cap, 6) and empty.frontier_crops.shape[0] == 0

@@ -102,42 +102,59 @@ def _require(array: np.ndarray, shape_tail: tuple[int, ...], what: str) -> np.nd
 def object_features(
     objects: list[SceneObject], pose: Pose, cfg: FeatureConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Points, point mask, box features, world centres and ids of the agent's objects."""
+    """Points, point mask, box features, world centres and ids of the agent's objects.
+
+    The geometry runs once over every object's points together (one call per decision, not one
+    per object): the same element-wise arithmetic, so the same numbers as object by object."""
     n, cap = len(objects), cfg.points_per_object
     points = np.zeros((n, cap, POINT_DIM), np.float32)
     mask = np.zeros((n, cap), bool)
     box = np.zeros((n, OBJECT_BOX_DIM), np.float32)
-    centres = np.zeros((n, 3), np.float64)
-    ids = np.zeros(n, np.int64)
-    for i, obj in enumerate(objects):
+    ids = np.array([obj.object_id for obj in objects], np.int64)
+    if not n:
+        return points, mask, box, np.zeros((0, 3), np.float64), ids
+    kept_points, kept_colors = [], []
+    for obj in objects:
         pts = _require(obj.points, (3,), f"object {obj.object_id} points")
         cols = _require(obj.colors, (3,), f"object {obj.object_id} colors")
         if len(pts) != len(cols):
             raise ValueError(f"object {obj.object_id} has {len(pts)} points but {len(cols)} colors")
-        centre = np.asarray(obj.center, np.float64)
         if len(pts) > cap:
             keep = np.linspace(0, len(pts) - 1, cap).round().astype(np.int64)
             pts, cols = pts[keep], cols[keep]
-        m = len(pts)
-        points[i, :m, :3] = _egocentric_offsets(pts.astype(np.float64) - centre, pose)
-        points[i, :m, 3:] = np.asarray(cols, np.float32) / 255.0
-        mask[i, :m] = True
-        ego = _egocentric(centre, pose)
-        size = _egocentric_extent(np.asarray(obj.size, np.float64), pose)
-        box[i] = [*ego, *size, float(np.hypot(ego[0], ego[2]))]
-        centres[i] = centre
-        ids[i] = obj.object_id
+        kept_points.append(pts)
+        kept_colors.append(cols)
+    centres = np.stack([np.asarray(obj.center, np.float64) for obj in objects])
+    sizes = np.stack([np.asarray(obj.size, np.float64) for obj in objects])
+    counts = np.array([len(pts) for pts in kept_points])
+    slots = np.arange(cap)[None, :] < counts[:, None]  # (n, cap): row-major order = concatenation order
+    flat = np.concatenate(kept_points).astype(np.float64) - np.repeat(centres, counts, axis=0)
+    points[slots, :3] = _egocentric_offsets(flat, pose)
+    points[slots, 3:] = np.concatenate(kept_colors).astype(np.float32) / 255.0
+    mask[slots] = True
+    ego = _egocentric(centres, pose)
+    extent = np.abs(np.stack([right_vector(pose.yaw), np.array([0.0, 1.0, 0.0]), forward_vector(pose.yaw)]))
+    box[:, :3] = ego
+    box[:, 3:6] = (extent @ sizes.T).T
+    box[:, 6] = np.hypot(ego[:, 0], ego[:, 2])
     return points, mask, box, centres, ids
 
 
 def occupancy_crop(maps: np.ndarray, grid: MapGrid, center: np.ndarray, pose: Pose, cfg: FeatureConfig) -> np.ndarray:
     """(C, S, S) uint8 crop of `maps` around world `center`, axes aligned with the agent."""
+    return occupancy_crops(maps, grid, np.asarray(center, np.float64)[None], pose, cfg)[0]
+
+
+def occupancy_crops(
+    maps: np.ndarray, grid: MapGrid, centers: np.ndarray, pose: Pose, cfg: FeatureConfig
+) -> np.ndarray:
+    """(n, C, S, S) uint8 crops of `maps` around n world `centers` at once (see `occupancy_crop`)."""
     s, res = cfg.crop_size, cfg.crop_resolution
     offsets = (np.arange(s) + 0.5 - s / 2.0) * res
     forward = offsets[::-1]  # row 0 is the farthest ahead
     f_grid, r_grid = np.meshgrid(forward, offsets, indexing="ij")
     world = (
-        np.asarray(center, np.float64)[None, None, :]
+        np.asarray(centers, np.float64)[:, None, None, :]
         + r_grid[..., None] * right_vector(pose.yaw)
         + f_grid[..., None] * forward_vector(pose.yaw)
     )
@@ -145,8 +162,8 @@ def occupancy_crop(maps: np.ndarray, grid: MapGrid, center: np.ndarray, pose: Po
     inside = grid.in_bounds(cells)
     rows = np.clip(cells[..., 0], 0, grid.rows - 1)
     cols = np.clip(cells[..., 1], 0, grid.cols - 1)
-    crop = (maps[:, rows, cols] != 0) & inside[None]
-    return crop.astype(np.uint8)
+    crop = (maps[:, rows, cols] != 0) & inside[None]  # (C, n, S, S)
+    return crop.transpose(1, 0, 2, 3).astype(np.uint8)
 
 
 def _check_maps(maps: np.ndarray, grid: MapGrid, cfg: FeatureConfig) -> np.ndarray:
@@ -167,24 +184,25 @@ def _check_maps(maps: np.ndarray, grid: MapGrid, cfg: FeatureConfig) -> np.ndarr
 def frontier_features(
     frontiers: list[Frontier], maps: np.ndarray, grid: MapGrid, pose: Pose, cfg: FeatureConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Scalar features, occupancy crops, world waypoints and ids of the frontiers."""
+    """Scalar features, occupancy crops, world waypoints and ids of the frontiers (all at once)."""
     maps = _check_maps(maps, grid, cfg)
     n, s = len(frontiers), cfg.crop_size
     feats = np.zeros((n, FRONTIER_DIM), np.float32)
-    crops = np.zeros((n, cfg.crop_channels, s, s), np.uint8)
-    waypoints = np.zeros((n, 3), np.float64)
-    ids = np.zeros(n, np.int64)
-    for i, fr in enumerate(frontiers):
-        wp = np.asarray(fr.waypoint, np.float64)
-        if wp.shape != (3,) or np.asarray(fr.centroid).shape != (3,):
+    ids = np.array([fr.frontier_id for fr in frontiers], np.int64)
+    if not n:
+        return feats, np.zeros((0, cfg.crop_channels, s, s), np.uint8), np.zeros((0, 3), np.float64), ids
+    for fr in frontiers:
+        if np.asarray(fr.waypoint).shape != (3,) or np.asarray(fr.centroid).shape != (3,):
             raise ValueError(f"frontier {fr.frontier_id} waypoint and centroid must be (3,) world points")
-        ego = _egocentric(wp, pose)
-        centroid = _egocentric(np.asarray(fr.centroid, np.float64), pose)
-        feats[i] = [*ego, float(np.hypot(ego[0], ego[2])), fr.extent, fr.unknown_area, *centroid]
-        crops[i] = occupancy_crop(maps, grid, wp, pose, cfg)
-        waypoints[i] = wp
-        ids[i] = fr.frontier_id
-    return feats, crops, waypoints, ids
+    waypoints = np.stack([np.asarray(fr.waypoint, np.float64) for fr in frontiers])
+    ego = _egocentric(waypoints, pose)
+    centroid = _egocentric(np.stack([np.asarray(fr.centroid, np.float64) for fr in frontiers]), pose)
+    feats[:, :3] = ego
+    feats[:, 3] = np.hypot(ego[:, 0], ego[:, 2])
+    feats[:, 4] = [fr.extent for fr in frontiers]
+    feats[:, 5] = [fr.unknown_area for fr in frontiers]
+    feats[:, 6:9] = centroid
+    return feats, occupancy_crops(maps, grid, waypoints, pose, cfg), waypoints, ids
 
 
 def scene_features(

@@ -30,6 +30,9 @@ runs its prefill under autocast in the compute dtype; the one-position decoding 
 run in the weights' dtype. On an AMX CPU a bf16 matrix product over the prompt's ~300 positions
 is about 7x faster than fp32, but over one position it is about 6x slower (oneDNN's small-M
 path), so a bf16 copy of the tiny LM would lose more in decoding than it gains in the prefill.
+Outside fp32 the LoRA adapters are also merged into the LM's weights (in their own dtype, so
+exact to that dtype's rounding): a decoding step then runs 7 matrix products per layer instead
+of 15. In fp32 nothing is merged and every decision is the one of the unmerged model.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from peft import PeftModel
 
 from softnav.encoders.visual import FrameMemory
 from softnav.policy.agents import view_features
@@ -110,6 +114,12 @@ class _ForwardLog:
         self.spans.append((self._start, self.clock.now()))
 
 
+def merged(lm: PeftModel) -> bool:
+    """Whether every LoRA layer of `lm` is merged into its base weights."""
+    layers = [m for m in lm.modules() if hasattr(m, "merged") and hasattr(m, "lora_A")]
+    return bool(layers) and all(m.merged for m in layers)
+
+
 class SoftNavAgent:
     """SoftNav (soft tokens), Text-Hint or Rich-Text, one code path; `interface` picks the prompt."""
 
@@ -136,6 +146,8 @@ class SoftNavAgent:
         # hold their weights in the compute dtype; the LM keeps lm.dtype and autocasts its prefill
         self.dtype = resolve_precision(cfg.runtime, components.device)
         cast_frozen(self.dtype, components.visual, components.scene_encoder, components.projector, components.selector)
+        if self.dtype != torch.float32 and isinstance(components.lm, PeftModel) and not merged(components.lm):
+            components.lm.merge_adapter()  # in the LM's own dtype: half the matrix products per step
         self.components = components
         self.name = name or {"soft": "softnav"}.get(interface, interface)
         self.interface = interface
