@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import platform
 import statistics
 import sys
@@ -187,6 +188,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "skip_forced_tokens": cfg.decision.skip_forced_tokens,
         "interface": args.interface,
         "torch_threads": torch.get_num_threads(),
+        "load_average_1min": round(os.getloadavg()[0], 2),  # other jobs on the machine make figures noisy
         "decisions_timed": len(timings["new"]),
         "entities": args.frontiers + args.objects,
         **_summary(timings["new"], len(frames)),

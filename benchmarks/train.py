@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
+import os
 import platform
 import resource
 import sys
@@ -176,6 +177,7 @@ def main() -> None:
         "benchmark": "train_sft_tiny",
         "platform": platform.platform(),
         "cpu_bf16": bf16_support(args.device)[1],
+        "load_average_1min": round(os.getloadavg()[0], 2),  # other jobs on the machine make figures noisy
         "interface": args.interface,
         "batch_size": args.batch_size,
         "grad_accum": args.grad_accum,

@@ -145,9 +145,7 @@ def occupancy_crop(maps: np.ndarray, grid: MapGrid, center: np.ndarray, pose: Po
     return occupancy_crops(maps, grid, np.asarray(center, np.float64)[None], pose, cfg)[0]
 
 
-def occupancy_crops(
-    maps: np.ndarray, grid: MapGrid, centers: np.ndarray, pose: Pose, cfg: FeatureConfig
-) -> np.ndarray:
+def occupancy_crops(maps: np.ndarray, grid: MapGrid, centers: np.ndarray, pose: Pose, cfg: FeatureConfig) -> np.ndarray:
     """(n, C, S, S) uint8 crops of `maps` around n world `centers` at once (see `occupancy_crop`)."""
     s, res = cfg.crop_size, cfg.crop_resolution
     offsets = (np.arange(s) + 0.5 - s / 2.0) * res

@@ -78,7 +78,7 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
         weight = cfg.eval.frontier_distance_weight
         if not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
             raise AgentError(f"eval.frontier_distance_weight {weight!r}: expected a number >= 0 (logit per metre)")
-        encoder = _frozen_encoder(str(checkpoint))
+        encoder = _frozen_encoder(str(checkpoint), cfg)
         try:
             agent = three_d_policy(encoder, cfg.eval)
         except ValueError as err:
@@ -94,17 +94,21 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
     return BuiltAgent(TeacherAgent(env, strategy=strategy, seed=seed), steps_itself=False)
 
 
-def _frozen_encoder(checkpoint: str) -> Any:
-    """The trained scene encoder, frozen; one torch thread (each eval worker is one process)."""
+def _frozen_encoder(checkpoint: str, cfg: Config) -> Any:
+    """The trained scene encoder, frozen, in `runtime.precision`; one torch thread (each eval
+    worker is one process)."""
     import torch
 
     from softnav.policy.agents import load_frozen_encoder
+    from softnav.runtime import cast_frozen
 
     torch.set_num_threads(1)
     try:
-        return load_frozen_encoder(checkpoint)
+        encoder = load_frozen_encoder(checkpoint)
     except (FileNotFoundError, ValueError) as err:
         raise AgentError(str(err)) from None
+    cast_frozen(cfg.compute_dtype("cpu"), encoder)
+    return encoder
 
 
 def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any]]:
@@ -120,7 +124,7 @@ def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any
 
     rule, extra = _stop_rule(cfg)
     try:
-        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint), rule)
+        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint, cfg), rule)
     except ValueError as err:
         raise AgentError(f"--checkpoint {checkpoint}: {err}") from None
     return recogniser, {"recogniser": kind, **extra, "checkpoint": checkpoint}

@@ -111,8 +111,8 @@ def _random_lm(cfg: LMConfig, vocab_size: int, device: torch.device) -> nn.Modul
 
         with torch.random.fork_rng(devices=[]), torch.device(device):
             torch.manual_seed(cfg.seed)
-            model = Qwen2_5_VLForConditionalGeneration(qwen2_5_vl_3b_config())
-        return model.to(torch_dtype(cfg.dtype))
+            # directly in lm.dtype: building the 3B in fp32 and casting peaked at 16.8 GB
+            return Qwen2_5_VLForConditionalGeneration._from_config(qwen2_5_vl_3b_config(), dtype=torch_dtype(cfg.dtype))
     raise ComponentError(f"LM preset {cfg.preset!r} is unknown; expected 'tiny' or 'qwen2_5_vl_3b'")
 
 

@@ -113,8 +113,8 @@ def build_tiny_lm(cfg: LMConfig, vocab_size: int) -> Qwen2ForCausalLM:
     )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        model = Qwen2ForCausalLM(config)
-    return model.to(torch_dtype(cfg.dtype))
+        # built in its dtype (no fp32 copy first; rotary frequencies stay fp32)
+        return Qwen2ForCausalLM._from_config(config, dtype=torch_dtype(cfg.dtype))
 
 
 def qwen2_5_vl_3b_config() -> Qwen2_5_VLConfig:
