@@ -7,13 +7,16 @@ than fp32. The choice is said once per process, with the reason.
 
 How each part uses it:
 
-* inference (the SoftNav agents, the encoder agents): the frozen modules are cast to the dtype
-  (`cast_frozen`), so their weights live in it once and nothing is cast per call;
+* inference (the SoftNav agents, the encoder agents): the frozen encoders, projector and
+  selector are cast to the dtype (`cast_frozen`), so their weights live in it once and nothing is
+  cast per call; the LM autocasts its prefill (`softnav.policy.softnav_agent` says why);
 * SFT: accelerate's mixed precision (autocast; the trainable projector, LoRA and selector keep
   fp32 master weights and optimizer state), `mixed_precision` below;
-* the paper preset's 3B LM is built or loaded directly in `lm.dtype` (no fp32 copy first).
+* the paper preset's 3B LM is built or loaded directly in `lm.dtype` (no fp32 copy first);
+* stored data (decision lists, the encoder's training, SFT samples) stays fp32: it is keyed by
+  digests that do not depend on the machine.
 
-Tests that compare exact numbers set ``runtime.precision=fp32``.
+docs/deviations.md §10 says what bf16 changes.
 """
 
 from __future__ import annotations
