@@ -89,3 +89,16 @@ def test_bf16_decisions_agree_with_fp32_on_a_fixed_set():
             assert approx.dtype == exact.dtype == torch.float32
             assert float((approx - exact).norm() / exact.norm()) < 0.03
     assert same_target >= 15 and same_text >= 12, (same_target, same_text)
+
+
+def test_sft_autocasts_at_the_configured_precision_and_may_switch_in_one_process():
+    from softnav.train.sft import _accelerator
+
+    layer = torch.nn.Linear(4, 4)
+    for setting, dtype in (("no", torch.float32), ("bf16", torch.bfloat16), ("no", torch.float32)):
+        accelerator = _accelerator(setting)
+        assert accelerator.mixed_precision == setting
+        with accelerator.autocast():
+            assert layer(torch.ones(1, 4)).dtype == dtype
+    assert load_config("tiny", ["runtime.precision=fp32"]).sft_config("soft").mixed_precision == "no"
+    assert load_config("tiny", ["runtime.precision=bf16"]).sft_config("soft").mixed_precision == "bf16"

@@ -603,6 +603,17 @@ def train_step(
     return StepStats(loss_sum / len(micro_batches), correct / max(tokens, 1.0), lrs)
 
 
+def _accelerator(mixed_precision: str) -> Accelerator:
+    """accelerate keeps one state per process and refuses another precision once it is set, so a
+    process that trains at fp32 and then at bf16 (the test suite, a notebook) resets it first.
+    The processes of one distributed run all train at the same precision and never reset."""
+    from accelerate.state import AcceleratorState
+
+    if AcceleratorState._shared_state.get("_mixed_precision", mixed_precision) != mixed_precision:
+        AcceleratorState._reset_state()
+    return Accelerator(mixed_precision=mixed_precision, cpu=not torch.cuda.is_available())
+
+
 def train_sft(
     samples: str | Path | Sequence[SFTSample],
     out_dir: str | Path,
@@ -626,7 +637,7 @@ def train_sft(
         raise ValueError("no training samples: the sample set is empty (or every scene went to validation)")
     digest = data_digest(train)
 
-    accelerator = Accelerator(mixed_precision=cfg.mixed_precision, cpu=not torch.cuda.is_available())
+    accelerator = _accelerator(cfg.mixed_precision)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
