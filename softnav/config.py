@@ -30,7 +30,7 @@ from softnav.policy.config import (
     ProtocolConfig,
     SelectorConfig,
 )
-from softnav.sim.config import DatasetConfig, HomeConfig, SimConfig
+from softnav.sim.config import RENDERERS, DatasetConfig, HomeConfig, SimConfig
 from softnav.train.config import BaseLMConfig, SFTConfig
 
 # Sections of `sft` and `base_lm` that the top level owns: a trained directory stores the full
@@ -97,6 +97,8 @@ class Config:
         share = self.encoder_training.relabel_fraction
         if not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
             raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")
+        if self.sim.renderer not in RENDERERS:
+            raise ConfigError(f"{where}: sim.renderer = {self.sim.renderer!r}; expected one of {', '.join(RENDERERS)}")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
         for section, parts in _SHARED_PARTS.items():
             for part in parts:

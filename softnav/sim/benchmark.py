@@ -13,6 +13,7 @@ one home at a time and skips homes whose files exist, so a killed run resumes.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -83,6 +84,7 @@ def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path
             return data_dir
     data_dir.mkdir(parents=True, exist_ok=True)
     manifest_path.write_text(json.dumps({"identity": identity, "complete": False}, indent=2, sort_keys=True))
+    caster = dataclasses.replace(cfg.sim, renderer="embree")  # generation casts rays only; it draws no frame
     jobs = [(split, index, scene_id) for split in SPLITS for index, scene_id in enumerate(scene_ids(cfg, split))]
     homes_dir = data_dir / "homes"
     homes_dir.mkdir(exist_ok=True)
@@ -93,7 +95,7 @@ def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path
         seed = _home_seed(cfg.seed, split, index)
         spec = generate_home(scene_id, split, seed, cfg.homes)
         (homes_dir / f"{scene_id}.json").write_text(spec.to_json())
-        scene = build_scene(spec, cfg.sim)
+        scene = build_scene(spec, caster)
         episodes, goals = scene_episodes(scene, split, goal_categories(split), cfg.sim, cfg.dataset, seed)
         write_scene_episodes(out, episodes, goals)
     manifest_path.write_text(json.dumps({"identity": identity, "complete": True}, indent=2, sort_keys=True))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+RENDERERS = ("auto", "gl", "embree")  # values of SimConfig.renderer
+
 
 @dataclass
 class SimConfig:
@@ -24,6 +26,7 @@ class SimConfig:
     max_steps: int = 500
     success_distance: float = 0.25
     nav_cell: float = 0.05
+    renderer: str = "auto"  # auto | gl | embree: rasterise on EGL where it can (sim/renderers.py)
 
 
 @dataclass

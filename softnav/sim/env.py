@@ -26,7 +26,7 @@ from softnav.sim.homes import HomeSpec
 from softnav.sim.mesh import build_mesh
 from softnav.sim.metrics import NavigationMetrics
 from softnav.sim.navigation import GreedyFollowerError, NavGrid, ShortestPathFollower
-from softnav.sim.render import Renderer
+from softnav.sim.renderers import FrameRenderer, make_renderer
 from softnav.sim.scene_mesh import SceneMesh
 from softnav.types import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeSpec
 
@@ -39,7 +39,7 @@ class LoadedScene:
 
     spec: HomeSpec
     mesh: SceneMesh
-    renderer: Renderer
+    renderer: FrameRenderer
     nav: NavGrid
 
 
@@ -70,7 +70,8 @@ class SceneStore:
 def build_scene(spec: HomeSpec, sim: SimConfig, render_threads: int | None = None) -> LoadedScene:
     mesh = build_mesh(spec)
     nav = NavGrid.from_mesh(mesh, cell=sim.nav_cell, agent_radius=sim.agent_radius, agent_height=sim.agent_height)
-    return LoadedScene(spec=spec, mesh=mesh, renderer=Renderer(mesh, threads=render_threads), nav=nav)
+    renderer = make_renderer(mesh, sim.renderer, threads=render_threads)
+    return LoadedScene(spec=spec, mesh=mesh, renderer=renderer, nav=nav)
 
 
 class NavEnv:

@@ -40,7 +40,7 @@ class _RayCache:
     lengths: np.ndarray  # (N,) |direction|, turns planar depth into range for the falloff
 
 
-def _validate_mesh(mesh: SceneMesh) -> None:
+def validate_mesh(mesh: SceneMesh) -> None:
     if not isinstance(mesh, SceneMesh):
         raise TypeError(f"Renderer expects a SceneMesh, got {type(mesh).__name__}")
     if len(mesh.faces) == 0:
@@ -51,7 +51,7 @@ def _validate_mesh(mesh: SceneMesh) -> None:
         raise ValueError(f"SceneMesh.faces index vertices outside [0, {len(mesh.vertices)})")
 
 
-def _validate_pose(camera_to_world: np.ndarray) -> np.ndarray:
+def validate_pose(camera_to_world: np.ndarray) -> np.ndarray:
     matrix = np.asarray(camera_to_world, dtype=np.float64)
     if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
         raise ValueError(f"camera_to_world must be a finite 4x4 matrix, got shape {matrix.shape}")
@@ -74,7 +74,7 @@ class Renderer:
     """Renders a SceneMesh from any camera pose. Build once per scene; `render` is thread-safe."""
 
     def __init__(self, mesh: SceneMesh, lighting: Lighting | None = None, threads: int | None = None) -> None:
-        _validate_mesh(mesh)
+        validate_mesh(mesh)
         self.mesh = mesh
         self.lighting = lighting or Lighting()
         self.threads = max(1, int(threads if threads is not None else min(os.cpu_count() or 1, 4)))
@@ -128,7 +128,7 @@ class Renderer:
             raise ValueError(f"need 0 <= min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
         if not (rgb or depth or semantic):
             raise ValueError("render() was asked for nothing: set at least one of rgb, depth, semantic")
-        matrix = _validate_pose(camera_to_world)
+        matrix = validate_pose(camera_to_world)
         cache = self._ray_cache(intrinsics)
         h, w = intrinsics.height, intrinsics.width
         out: dict[str, np.ndarray] = {}
