@@ -1,4 +1,9 @@
-"""Renderer: planar depth, instance ids and shading against box scenes measured by hand."""
+"""Renderers: planar depth, instance ids and shading against box scenes measured by hand.
+
+Every measured test runs on the embree ray caster and on the rasterising renderer (skipped, with
+the reason, where this machine cannot make an EGL context); `test_sim_render_gl.py` compares the
+two on a generated home.
+"""
 
 from __future__ import annotations
 
@@ -6,22 +11,27 @@ import math
 
 import numpy as np
 import pytest
+from _gl import gl_or_skip
 from _sim_boxes import WALL_COLOR, two_rooms
 
 from softnav.geometry import Intrinsics, camera_to_world, depth_to_camera_points, transform_points
 from softnav.sim.render import Renderer
+from softnav.sim.render_gl import GLRenderer
 from softnav.sim.scene_mesh import SceneMesh
 
 FULL = Intrinsics(360, 640, math.radians(42.0))
 SMALL = Intrinsics(90, 160, math.radians(42.0))
 
 
-@pytest.fixture(scope="module")
-def renderer() -> Renderer:
+@pytest.fixture(scope="module", params=["embree", "gl"])
+def renderer(request: pytest.FixtureRequest) -> Renderer | GLRenderer:
+    if request.param == "gl":
+        gl_or_skip()
+        return GLRenderer(two_rooms())
     return Renderer(two_rooms())
 
 
-def test_wall_depth_is_planar_distance(renderer: Renderer) -> None:
+def test_wall_depth_is_planar_distance(renderer: Renderer | GLRenderer) -> None:
     # room A's -z wall has its inner face at z = 0.05; a camera at z = 2.0 facing -z sees it 1.95 m away
     pose = camera_to_world(np.array([3.0, 0.0, 2.0]), 0.0, 0.0, 1.31)
     obs = renderer.render(pose, FULL)
@@ -31,7 +41,7 @@ def test_wall_depth_is_planar_distance(renderer: Renderer) -> None:
     assert np.all(obs["semantic"][260:380] == 0)
 
 
-def test_depth_back_projects_onto_the_geometry(renderer: Renderer) -> None:
+def test_depth_back_projects_onto_the_geometry(renderer: Renderer | GLRenderer) -> None:
     pose = camera_to_world(np.array([2.0, 0.0, 3.4]), 0.0, math.radians(-30.0), 1.31)
     obs = renderer.render(pose, FULL)
     points = transform_points(pose, depth_to_camera_points(obs["depth"][..., 0], FULL))
@@ -46,7 +56,7 @@ def test_depth_back_projects_onto_the_geometry(renderer: Renderer) -> None:
     assert clear_floor.sum() > 5000 and np.allclose(points[clear_floor][:, 1], 0.0, atol=2e-3)
 
 
-def test_shading_is_not_flat(renderer: Renderer) -> None:
+def test_shading_is_not_flat(renderer: Renderer | GLRenderer) -> None:
     pose = camera_to_world(np.array([2.0, 0.0, 3.6]), math.radians(35.0), math.radians(-20.0), 1.31)
     obs = renderer.render(pose, FULL)
     rgb = obs["rgb"].astype(np.float64)
@@ -66,7 +76,7 @@ def test_shading_is_not_flat(renderer: Renderer) -> None:
     assert np.all(rgb[wall] <= np.asarray(WALL_COLOR) + 1)  # shading only darkens the albedo
 
 
-def test_only_requested_outputs_with_habitat_shapes(renderer: Renderer) -> None:
+def test_only_requested_outputs_with_habitat_shapes(renderer: Renderer | GLRenderer) -> None:
     pose = camera_to_world(np.array([2.0, 0.0, 3.0]), 0.0, 0.0, 1.31)
     obs = renderer.render(pose, SMALL)
     assert obs["rgb"].shape == (160, 90, 3) and obs["rgb"].dtype == np.uint8
@@ -77,7 +87,7 @@ def test_only_requested_outputs_with_habitat_shapes(renderer: Renderer) -> None:
     assert set(only_ids) == {"semantic"} and np.array_equal(only_ids["semantic"], obs["semantic"])
 
 
-def test_depth_clipping_and_misses(renderer: Renderer) -> None:
+def test_depth_clipping_and_misses(renderer: Renderer | GLRenderer) -> None:
     inside = camera_to_world(np.array([2.0, 0.0, 3.0]), 0.0, 0.0, 1.31)
     clipped = renderer.render(inside, SMALL, min_depth=0.5, max_depth=1.0)["depth"]
     assert clipped.max() == pytest.approx(1.0) and clipped.min() >= 0.5
@@ -98,7 +108,7 @@ def test_threads_do_not_change_the_image() -> None:
     two.close()
 
 
-def test_bad_inputs_raise_clear_errors(renderer: Renderer) -> None:
+def test_bad_inputs_raise_clear_errors(renderer: Renderer | GLRenderer) -> None:
     pose = camera_to_world(np.zeros(3), 0.0, 0.0, 1.31)
     with pytest.raises(ValueError, match="4x4"):
         renderer.render(np.eye(3), SMALL)
@@ -120,4 +130,4 @@ def test_bad_inputs_raise_clear_errors(renderer: Renderer) -> None:
         np.zeros(0, np.int32),
     )
     with pytest.raises(ValueError, match="empty"):
-        Renderer(empty)
+        type(renderer)(empty)

@@ -24,6 +24,7 @@ from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_b
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.renderers import choose_renderer
 from softnav.types import EpisodeSpec
 
 
@@ -159,6 +160,7 @@ def plan_eval(
 ) -> PlannedEval:
     """Check the agent and choose the episodes; nothing runs yet (the benchmark must exist)."""
     check_agent(agent, checkpoint, cfg)
+    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     ids = [e.episode_id for e in select_episodes(load_episodes(data_dir, split), episodes)]
     job = EvalJob(
         preset=preset,

@@ -9,9 +9,10 @@ own attachment, so it is as exact as the interpolated position (the depth buffer
 visibility). Instance ids go to an integer attachment. Rows are drawn top-first (the projection
 flips y), so the read-back needs no flip.
 
-The OpenGL context is made lazily, once per process, on EGL (no display server): the first EGL
-device that gives a context, which is the GPU where its vendor's EGL is installed and Mesa's
-llvmpipe on a CPU machine. Processes never share it: a spawned worker makes its own.
+The OpenGL context is made lazily on EGL (no display server), once per process and thread that
+renders: the first EGL device that gives a context, which is the GPU where its vendor's EGL is
+installed and Mesa's llvmpipe on a CPU machine. Processes never share it: a spawned worker makes
+its own.
 
 `cast` (arbitrary rays from arbitrary origins, for visibility tests while generating episodes)
 is not a rasterisation problem: it goes to an embree scene built on first use.
@@ -84,13 +85,12 @@ class GLUnavailableError(RuntimeError):
 
 @dataclass
 class _Context:
-    """The process's OpenGL context, its one shader program and a framebuffer per image size."""
+    """One thread's OpenGL context, its shader program and a framebuffer per image size."""
 
     ctx: Any  # moderngl.Context
     program: Any  # moderngl.Program
     description: str
-    pid: int
-    thread: int
+    key: tuple[int, int]  # (process id, thread id): an EGL context is current in one thread only
     framebuffers: dict[tuple[int, int], _Targets]
 
 
@@ -103,30 +103,32 @@ class _Targets:
     depth_only: Any  # the depth texture alone, to clear it to max_depth
 
 
-_CONTEXT: _Context | None = None
-_CONTEXT_ERROR: tuple[int, str] | None = None  # (pid, reason) of a failed attempt: not retried
-_LOCK = threading.Lock()
-_DRAW_LOCK = threading.Lock()
+_LOCAL = threading.local()  # .context: this thread's _Context
+_FAILED: dict[int, str] = {}  # process id -> why no context could be made (not retried)
 
 
 def gl_context() -> _Context:
-    """This process's context, made on first use; GLUnavailableError (one line) when none can be."""
-    global _CONTEXT, _CONTEXT_ERROR
-    pid = os.getpid()
-    with _LOCK:
-        if _CONTEXT is not None and _CONTEXT.pid == pid:
-            return _CONTEXT
-        if _CONTEXT_ERROR is not None and _CONTEXT_ERROR[0] == pid:
-            raise GLUnavailableError(_CONTEXT_ERROR[1])
-        try:
-            _CONTEXT = _make_context()
-        except GLUnavailableError as err:
-            _CONTEXT_ERROR = (pid, str(err))
-            raise
-        return _CONTEXT
+    """This thread's context, made on first use; GLUnavailableError (one line) when none can be.
+
+    Per thread because an EGL context is current in one thread at a time; the main thread of a
+    process is the one that renders in this project, so that is one context per process.
+    """
+    key = (os.getpid(), threading.get_ident())
+    context = getattr(_LOCAL, "context", None)
+    if context is not None and context.key == key:
+        return context
+    if key[0] in _FAILED:
+        raise GLUnavailableError(_FAILED[key[0]])
+    try:
+        context = _make_context(key)
+    except GLUnavailableError as err:
+        _FAILED[key[0]] = str(err)
+        raise
+    _LOCAL.context = context
+    return context
 
 
-def _make_context() -> _Context:
+def _make_context(key: tuple[int, int]) -> _Context:
     try:
         import moderngl
     except ImportError as err:
@@ -146,7 +148,7 @@ def _make_context() -> _Context:
         program = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
         info = ctx.info
         description = f"EGL device {index}: {info['GL_RENDERER']}, OpenGL {info['GL_VERSION']}"
-        return _Context(ctx, program, description, os.getpid(), threading.get_ident(), {})
+        return _Context(ctx, program, description, key, {})
     raise GLUnavailableError("; ".join(failures) or "no EGL device")
 
 
@@ -191,9 +193,7 @@ class GLRenderer:
         self._vertices = self._vertex_data(mesh, self.lighting)
         lo, hi = mesh.bounds
         self._corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        self._vao: Any = None
-        self._buffer: Any = None
-        self._vao_pid: int | None = None
+        self._gpu: dict[tuple[int, int], tuple[Any, Any]] = {}  # context key -> (vertex buffer, vertex array)
         self._caster: Renderer | None = None
 
     @staticmethod
@@ -224,14 +224,17 @@ class GLRenderer:
         data["instance"] = np.asarray(mesh.face_instance, np.int32)[:, None]
         return data.reshape(-1)
 
-    def _upload(self, context: _Context) -> None:
-        self._buffer = context.ctx.buffer(self._vertices.tobytes())
-        self._vao = context.ctx.vertex_array(
-            context.program,
-            [(self._buffer, "3f 3f 1f 3f 3f 1i", "in_position", "in_normal", "in_offset", "in_shade_front",
-              "in_shade_back", "in_instance")],
-        )  # fmt: skip
-        self._vao_pid = context.pid
+    def _vertex_array(self, context: _Context) -> Any:
+        gpu = self._gpu.get(context.key)
+        if gpu is None:
+            buffer = context.ctx.buffer(self._vertices.tobytes())
+            vao = context.ctx.vertex_array(
+                context.program,
+                [(buffer, "3f 3f 1f 3f 3f 1i", "in_position", "in_normal", "in_offset", "in_shade_front",
+                  "in_shade_back", "in_instance")],
+            )  # fmt: skip
+            gpu = self._gpu[context.key] = (buffer, vao)
+        return gpu[1]
 
     def render(
         self,
@@ -255,12 +258,7 @@ class GLRenderer:
         if not (rgb or depth or semantic):
             raise ValueError("render() was asked for nothing: set at least one of rgb, depth, semantic")
         matrix = validate_pose(camera_to_world)
-        context = gl_context()
-        with _DRAW_LOCK:  # renderers of one process share the context and its framebuffers
-            if context.thread != threading.get_ident():
-                with context.ctx:  # make the context current in this thread for this frame
-                    return self._draw(context, matrix, intrinsics, rgb, depth, semantic, min_depth, max_depth)
-            return self._draw(context, matrix, intrinsics, rgb, depth, semantic, min_depth, max_depth)
+        return self._draw(gl_context(), matrix, intrinsics, rgb, depth, semantic, min_depth, max_depth)
 
     def _draw(
         self,
@@ -273,8 +271,7 @@ class GLRenderer:
         min_depth: float,
         max_depth: float,
     ) -> dict[str, np.ndarray]:
-        if self._vao is None or self._vao_pid != context.pid:
-            self._upload(context)
+        vao = self._vertex_array(context)
         h, w = intrinsics.height, intrinsics.width
         eye = matrix[:3, 3]
         # far plane just beyond the farthest corner of the scene: every surface is drawn (the ray
@@ -296,7 +293,7 @@ class GLRenderer:
         targets.depth_only.clear(max_depth, 0.0, 0.0, 0.0)  # a pixel that nothing covers: max_depth
         targets.framebuffer.use()
         ctx.enable_only(ctx.DEPTH_TEST)
-        self._vao.render(mode=ctx.TRIANGLES)
+        vao.render(mode=ctx.TRIANGLES)
         out: dict[str, np.ndarray] = {}
         if rgb:
             out["rgb"] = np.empty((h, w, 3), np.uint8)  # read as RGB: cheaper than slicing RGBA on the CPU
@@ -316,14 +313,14 @@ class GLRenderer:
         return self._caster.cast(origins, directions)
 
     def close(self) -> None:
-        """Free the GPU buffers and the embree scene (also done when garbage-collected)."""
-        context = _CONTEXT
-        mine = context is not None and context.pid == self._vao_pid == os.getpid()
-        # the context is current in its own thread only; elsewhere the buffers die with it
-        if self._vao is not None and mine and context.thread == threading.get_ident():
-            self._vao.release()
-            self._buffer.release()
-        self._vao = self._buffer = None
+        """Free this thread's GPU buffers and the embree scene (also done when garbage-collected);
+        buffers another thread made stay with that thread's context until it ends."""
+        context = getattr(_LOCAL, "context", None)
+        gpu = self._gpu.pop(context.key, None) if context is not None else None
+        if gpu is not None:
+            for item in reversed(gpu):
+                item.release()
+        self._gpu.clear()
         if self._caster is not None:
             self._caster.close()
             self._caster = None

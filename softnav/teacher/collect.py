@@ -36,6 +36,7 @@ from softnav.policy.baselines import stable_hash
 from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.renderers import choose_renderer
 from softnav.teacher.decision_lists import MANIFEST, DecisionListWriter, DecisionRecord
 from softnav.teacher.privileged import STRATEGIES, TeacherAgent
 from softnav.types import Decision, EpisodeSpec, Frame
@@ -247,6 +248,7 @@ def collect_decision_lists(
     """Collect (or resume collecting) the teacher's decisions on `episodes` episodes of `split`."""
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"collect workers {workers!r}: expected an integer >= 1")
+    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     chosen = choose_episodes(load_episodes(Path(data_dir), split), episodes)
     items = [(e.episode_id, strategy_for(i, tuple(strategies))) for i, e in enumerate(chosen)]
     writer = DecisionListWriter(out_dir, cfg.scene_encoder.features, episodes_per_shard=episodes_per_shard)

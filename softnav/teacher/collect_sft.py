@@ -34,6 +34,7 @@ from softnav.policy.prompts import instruction_for
 from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.renderers import choose_renderer
 from softnav.teacher.collect import _seed_episode, choose_episodes, ordered_in_workers
 from softnav.teacher.privileged import TeacherAgent
 from softnav.teacher.sft_samples import MANIFEST, SFTSample, SFTSampleWriter
@@ -175,6 +176,7 @@ def collect_sft_samples(
     """Collect (or resume) until `out_dir` holds at least `target_samples` samples or train runs out."""
     if target_samples <= 0:
         raise ValueError(f"target_samples {target_samples}: expected a positive number")
+    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     writer = SFTSampleWriter(out_dir)
     have = samples_on_disk(Path(out_dir))
     chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), "train"), None)]
