@@ -1,12 +1,16 @@
-"""Frames per second of the embedded simulator's renderer at the paper's embodiment.
+"""Frames per second of the embedded simulator's renderers at the paper's and the tiny preset's sizes.
 
 A 6-room home (the project's generator when it imports, else a 3 x 2 grid of furnished box rooms)
-is rendered at 360 x 640 portrait, hfov 42 degrees, from random navigable poses: RGB + depth +
-instance ids together, then each alone. Also the raw ray-cast rate of embreex (1 thread and the
-renderer's threads) and, when installed, Open3D's RaycastingScene on the same rays. Wall-clock
-figures depend on what else the machine runs; the load average is recorded with them.
+is rendered at hfov 42 degrees, portrait 180 x 320 (tiny) and 360 x 640 (paper), from random
+navigable poses, by the default renderer (`sim.renderer=auto`: the rasteriser where an EGL context
+can be made) and by the embree ray caster, in the same run: RGB + depth + instance ids together,
+and at 360 x 640 each output alone. The two renderers are timed in alternating rounds and each
+figure is the median round, so a change in the machine's load hits both alike. Also the raw
+ray-cast rate of embreex (1 thread and the renderer's threads) and, when installed, Open3D's
+RaycastingScene on the same rays. Wall-clock figures depend on what else the machine runs; the
+load average is recorded with them, and process CPU time per frame beside the wall time.
 
-    python benchmarks/render.py [--out FILE] [--frames N] [--threads T] [--seed S]
+    python benchmarks/render.py [--out FILE] [--frames N] [--rounds R] [--threads T] [--seed S]
 
 The last line of output is one JSON object with the figures.
 """
@@ -18,6 +22,7 @@ import itertools
 import math
 import os
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -29,7 +34,13 @@ from softnav.geometry import Intrinsics, camera_to_world
 from softnav.sim.config import HomeConfig, SimConfig
 from softnav.sim.navigation import NavGrid
 from softnav.sim.render import Renderer
+from softnav.sim.renderers import choose_renderer, make_renderer
 from softnav.sim.scene_mesh import SceneMesh
+
+SIZES = {"180x320": (180, 320), "360x640": (360, 640)}
+TARGET_FPS = {"180x320": 300.0, "360x640": 150.0}  # RGB + depth + ids, the default renderer
+ALONE = {"rgb": {"depth": False, "semantic": False}, "depth": {"rgb": False, "semantic": False},
+         "semantic": {"rgb": False, "depth": False}}  # fmt: skip
 
 
 def six_room_home(seed: int) -> tuple[SceneMesh, str]:
@@ -58,12 +69,13 @@ def timed(fn, repeats: int) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=None)
-    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--frames", type=int, default=30, help="frames per round and renderer (gl: 10x as many)")
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
-    if args.frames < 1:
-        parser.error(f"--frames must be >= 1, got {args.frames}")
+    if args.frames < 1 or args.rounds < 1:
+        parser.error(f"--frames and --rounds must be >= 1, got {args.frames} and {args.rounds}")
 
     sim = SimConfig()
     mesh, source = six_room_home(args.seed)
@@ -71,39 +83,56 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     poses = [
         camera_to_world(nav.random_point(rng), float(rng.uniform(-math.pi, math.pi)), 0.0, sim.camera_height)
-        for _ in range(args.frames)
+        for _ in range(max(args.frames, 10))
     ]
-    intrinsics = Intrinsics(sim.width, sim.height, math.radians(sim.hfov_deg))
-    renderer = Renderer(mesh, threads=args.threads)
-    modes = {
-        "rgb_depth_semantic": {},
-        "rgb": {"depth": False, "semantic": False},
-        "depth": {"rgb": False, "semantic": False},
-        "semantic": {"rgb": False, "depth": False},
+    choice = choose_renderer("auto")
+    renderers = {
+        "default": make_renderer(mesh, "auto", threads=args.threads),
+        "embree": Renderer(mesh, threads=args.threads),
     }
+    frames = {"default": args.frames * (10 if choice.name == "gl" else 1), "embree": args.frames}
     results: dict[str, object] = {
         "benchmark": "render",
         "scene": source,
         "faces": len(mesh.faces),
-        "resolution": f"{sim.width}x{sim.height}",
-        "threads": renderer.threads,
+        "default_renderer": choice.name,
+        "default_renderer_reason": choice.reason,
+        "embree_threads": renderers["embree"].threads,
+        "rounds": args.rounds,
         "cpu_count": os.cpu_count(),
         "load_average_1m_before": round(os.getloadavg()[0], 2),
         "python": platform.python_version(),
     }
-    for name, flags in modes.items():
-        index = iter(range(10**9))
+    cases = [(size, "rgb_depth_semantic", {}) for size in SIZES] + [("360x640", n, f) for n, f in ALONE.items()]
+    for size, mode, flags in cases:
+        intrinsics = Intrinsics(*SIZES[size], math.radians(sim.hfov_deg))
+        rounds: dict[str, list[tuple[float, float]]] = {name: [] for name in renderers}
+        for _ in range(args.rounds):
+            for name, renderer in renderers.items():
+                index = itertools.count()
 
-        def one(flags: dict = flags, index=index) -> None:
-            renderer.render(poses[next(index) % len(poses)], intrinsics, max_depth=sim.max_depth, **flags)
+                def one(renderer=renderer, index=index, flags=flags, intrinsics=intrinsics) -> None:
+                    pose = poses[next(index) % len(poses)]
+                    renderer.render(pose, intrinsics, max_depth=sim.max_depth, **flags)
 
-        wall, cpu = timed(one, args.frames)
-        results[f"{name}_fps"] = round(1.0 / wall, 2)
-        results[f"{name}_ms"] = round(1000 * wall, 2)
-        results[f"{name}_cpu_ms"] = round(1000 * cpu, 2)
-    results.update(raycast_rates(mesh, poses[0], intrinsics, renderer.threads))
+                rounds[name].append(timed(one, frames[name]))
+        for name, measured in rounds.items():
+            wall = statistics.median(w for w, _ in measured)
+            cpu = statistics.median(c for _, c in measured)
+            key = f"{name}_{size}_{mode}"
+            results[f"{key}_fps"] = round(1.0 / wall, 1)
+            results[f"{key}_ms"] = round(1000 * wall, 2)
+            results[f"{key}_cpu_ms"] = round(1000 * cpu, 2)
+        if mode == "rgb_depth_semantic":
+            default_fps = results[f"default_{size}_{mode}_fps"]
+            results[f"speedup_{size}"] = round(default_fps / results[f"embree_{size}_{mode}_fps"], 1)
+            results[f"default_{size}_target_fps"] = TARGET_FPS[size]
+            results[f"default_{size}_meets_target"] = bool(default_fps >= TARGET_FPS[size])
+    intrinsics = Intrinsics(*SIZES["360x640"], math.radians(sim.hfov_deg))
+    results.update(raycast_rates(mesh, poses[0], intrinsics, renderers["embree"].threads))
     results["load_average_1m_after"] = round(os.getloadavg()[0], 2)
-    renderer.close()
+    for renderer in renderers.values():
+        renderer.close()
     emit(results, args.out)
 
 
