@@ -167,3 +167,15 @@ def test_gl_asked_for_without_egl_is_a_one_line_cli_error(micro_benchmark) -> No
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1, done.stderr
     assert lines[0].startswith("error: sim.renderer=gl: no OpenGL context on EGL") and "sim.renderer=embree" in lines[0]
+
+
+def test_an_unknown_renderer_is_a_config_error_naming_the_setting() -> None:
+    from softnav._configbase import ConfigError
+    from softnav.config import load_config
+    from softnav.sim.renderers import choose_renderer
+
+    with pytest.raises(ConfigError, match=r"sim.renderer = 'vulkan'; expected one of auto, gl, embree"):
+        load_config("micro", ["sim.renderer=vulkan"])
+    with pytest.raises(ValueError, match="sim.renderer"):
+        choose_renderer("vulkan")
+    assert load_config("micro").sim.renderer == "auto"

@@ -96,8 +96,12 @@ def _announce(choice: RendererChoice) -> None:
 
 
 def make_renderer(mesh: SceneMesh, setting: str, threads: int | None = None) -> FrameRenderer:
-    """The renderer `sim.renderer = setting` resolves to, built for `mesh`. `threads` is the ray
-    caster's thread count (embree renders; gl's `cast`)."""
+    """The renderer `sim.renderer = setting` resolves to, built for `mesh`. `threads`: the CPU
+    threads it may use (embree's ray casting, gl's `cast`, and llvmpipe's rasteriser)."""
+    if threads is not None and setting != "embree":
+        # llvmpipe's rasteriser threads, read when this process's context is made: one per worker
+        # process when evaluation runs several (as embree's), llvmpipe's own default otherwise
+        os.environ.setdefault("LP_NUM_THREADS", str(threads))
     if choose_renderer(setting).name == "gl":
         return GLRenderer(mesh, threads=threads)
     return Renderer(mesh, threads=threads)
