@@ -21,6 +21,7 @@ is not a rasterisation problem: it goes to an embree scene built on first use.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import threading
 from dataclasses import dataclass
@@ -90,7 +91,7 @@ class _Context:
     ctx: Any  # moderngl.Context
     program: Any  # moderngl.Program
     description: str
-    key: tuple[int, int]  # (process id, thread id): an EGL context is current in one thread only
+    key: tuple[int, int]  # (process id, serial number): what a renderer's GPU buffers belong to
     framebuffers: dict[tuple[int, int], _Targets]
 
 
@@ -103,7 +104,8 @@ class _Targets:
     depth_only: Any  # the depth texture alone, to clear it to max_depth
 
 
-_LOCAL = threading.local()  # .context: this thread's _Context
+_LOCAL = threading.local()  # .context: this thread's _Context (an EGL context is current in one thread only)
+_SERIAL = itertools.count()
 _FAILED: dict[int, str] = {}  # process id -> why no context could be made (not retried)
 
 
@@ -113,16 +115,16 @@ def gl_context() -> _Context:
     Per thread because an EGL context is current in one thread at a time; the main thread of a
     process is the one that renders in this project, so that is one context per process.
     """
-    key = (os.getpid(), threading.get_ident())
+    pid = os.getpid()
     context = getattr(_LOCAL, "context", None)
-    if context is not None and context.key == key:
+    if context is not None and context.key[0] == pid:  # not one inherited through fork
         return context
-    if key[0] in _FAILED:
-        raise GLUnavailableError(_FAILED[key[0]])
+    if pid in _FAILED:
+        raise GLUnavailableError(_FAILED[pid])
     try:
-        context = _make_context(key)
+        context = _make_context((pid, next(_SERIAL)))
     except GLUnavailableError as err:
-        _FAILED[key[0]] = str(err)
+        _FAILED[pid] = str(err)
         raise
     _LOCAL.context = context
     return context
@@ -145,9 +147,13 @@ def _make_context(key: tuple[int, int]) -> _Context:
                 break
             failures.append(f"EGL device {index}: {text}")
             continue
-        program = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
-        info = ctx.info
-        description = f"EGL device {index}: {info['GL_RENDERER']}, OpenGL {info['GL_VERSION']}"
+        description = f"EGL device {index}: {ctx.info['GL_RENDERER']}, OpenGL {ctx.info['GL_VERSION']}"
+        try:
+            program = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        except Exception as err:  # a driver that cannot compile it is no use either
+            failures.append(f"{description}: the shaders do not compile ({' '.join(str(err).split())[:200]})")
+            ctx.release()
+            continue
         return _Context(ctx, program, description, key, {})
     raise GLUnavailableError("; ".join(failures) or "no EGL device")
 
