@@ -8,7 +8,8 @@ and at 360 x 640 each output alone. The two renderers are timed in alternating r
 figure is the median round, so a change in the machine's load hits both alike. Also the raw
 ray-cast rate of embreex (1 thread and the renderer's threads) and, when installed, Open3D's
 RaycastingScene on the same rays. Wall-clock figures depend on what else the machine runs; the
-load average is recorded with them, and process CPU time per frame beside the wall time.
+load average is recorded with them, and the process's CPU time per frame (all its threads) beside
+the wall time: on a machine shared with other jobs the CPU figures are the ones to compare.
 
     python benchmarks/render.py [--out FILE] [--frames N] [--rounds R] [--threads T] [--seed S]
 
@@ -123,6 +124,7 @@ def main() -> None:
             results[f"{key}_fps"] = round(1.0 / wall, 1)
             results[f"{key}_ms"] = round(1000 * wall, 2)
             results[f"{key}_cpu_ms"] = round(1000 * cpu, 2)
+            results[f"{key}_frames_per_cpu_s"] = round(1.0 / cpu, 1)  # what the load average cannot take away
         if mode == "rgb_depth_semantic":
             default_fps = results[f"default_{size}_{mode}_fps"]
             results[f"speedup_{size}"] = round(default_fps / results[f"embree_{size}_{mode}_fps"], 1)
