@@ -174,8 +174,8 @@ def test_an_unknown_renderer_is_a_config_error_naming_the_setting() -> None:
     from softnav.config import load_config
     from softnav.sim.renderers import choose_renderer
 
-    with pytest.raises(ConfigError, match=r"sim.renderer = 'vulkan'; expected one of auto, gl, embree"):
+    with pytest.raises(ConfigError, match=r"sim\.renderer = 'vulkan'; expected one of auto, gl, embree"):
         load_config("micro", ["sim.renderer=vulkan"])
-    with pytest.raises(ValueError, match="sim.renderer"):
+    with pytest.raises(ValueError, match=r"sim\.renderer = 'vulkan'"):
         choose_renderer("vulkan")
     assert load_config("micro").sim.renderer == "auto"

@@ -23,7 +23,7 @@ from softnav.sim.render import Renderer
 from softnav.sim.render_gl import GLRenderer, GLUnavailableError, gl_context
 from softnav.sim.scene_mesh import SceneMesh
 
-EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"  # Debian's EGL loader, Mesa's EGL and llvmpipe
+EGL_PACKAGES = "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"  # glvnd EGL + GL (both loaded), Mesa EGL, llvmpipe
 _ANNOUNCED_ENV = "SOFTNAV_RENDERER_ANNOUNCED"  # inherited by spawned workers: they need not repeat it
 
 
