@@ -51,12 +51,15 @@ def validate_mesh(mesh: SceneMesh) -> None:
         raise ValueError(f"SceneMesh.faces index vertices outside [0, {len(mesh.vertices)})")
 
 
+_EYE3 = np.eye(3)
+
+
 def validate_pose(camera_to_world: np.ndarray) -> np.ndarray:
     matrix = np.asarray(camera_to_world, dtype=np.float64)
     if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
         raise ValueError(f"camera_to_world must be a finite 4x4 matrix, got shape {matrix.shape}")
     rotation = matrix[:3, :3]
-    if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-4):
+    if float(np.abs(rotation @ rotation.T - _EYE3).max()) > 1e-4:  # not np.allclose: 10x its cost per frame
         raise ValueError("camera_to_world's upper-left 3x3 block is not a rotation (R @ R.T != I)")
     return matrix
 

@@ -283,7 +283,9 @@ class GLRenderer:
         # far plane just beyond the farthest corner of the scene: every surface is drawn (the ray
         # caster sees to infinity) and the depth buffer keeps its precision for the home's size
         far = float(np.sqrt(((self._corners - eye) ** 2).sum(axis=1)).max()) * 1.01 + 1.0
-        world_to_camera = np.linalg.inv(matrix)
+        world_to_camera = np.eye(4)  # the rigid inverse: R^T, -R^T t
+        world_to_camera[:3, :3] = matrix[:3, :3].T
+        world_to_camera[:3, 3] = -(matrix[:3, :3].T @ eye)
         world_to_clip = _projection(intrinsics, NEAR_PLANE, far) @ world_to_camera
         program = context.program
         program["world_to_clip"].write(world_to_clip.T.astype("f4").tobytes())
