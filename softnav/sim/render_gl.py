@@ -11,8 +11,9 @@ flips y), so the read-back needs no flip.
 
 The OpenGL context is made lazily on EGL (no display server), once per process and thread that
 renders: the first EGL device that gives a context, which is the GPU where its vendor's EGL is
-installed and Mesa's llvmpipe on a CPU machine. Processes never share it: a spawned worker makes
-its own.
+installed and Mesa's llvmpipe on a CPU machine (glvnd lists a GPU vendor's devices before Mesa's
+software device, and a device that fails is skipped, so LIBGL_ALWAYS_SOFTWARE is never needed and
+never set). Processes never share it: a spawned worker makes its own.
 
 `cast` (arbitrary rays from arbitrary origins, for visibility tests while generating episodes)
 is not a rasterisation problem: it goes to an embree scene built on first use.
