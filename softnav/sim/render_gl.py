@@ -81,8 +81,18 @@ void main() {
 """
 
 
+EGL_PACKAGES = "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"  # glvnd EGL + GL (both loaded), Mesa EGL, llvmpipe
+
+
 class GLUnavailableError(RuntimeError):
-    """No OpenGL context could be made on EGL in this process."""
+    """No OpenGL context could be made on EGL in this process; `remedy` says what would help."""
+
+    def __init__(self, reason: str, remedy: str = f"install {EGL_PACKAGES} (Debian/Ubuntu)") -> None:
+        super().__init__(reason)
+        self.remedy = remedy
+
+    def __reduce__(self):  # keeps `remedy` when it crosses to another process
+        return type(self), (str(self), self.remedy)
 
 
 @dataclass
@@ -107,7 +117,7 @@ class _Targets:
 
 _LOCAL = threading.local()  # .context: this thread's _Context (an EGL context is current in one thread only)
 _SERIAL = itertools.count()
-_FAILED: dict[int, str] = {}  # process id -> why no context could be made (not retried)
+_FAILED: dict[int, GLUnavailableError] = {}  # process id -> why no context could be made (not retried)
 
 
 def gl_context() -> _Context:
@@ -121,11 +131,12 @@ def gl_context() -> _Context:
     if context is not None and context.key[0] == pid:  # not one inherited through fork
         return context
     if pid in _FAILED:
-        raise GLUnavailableError(_FAILED[pid])
+        failure = _FAILED[pid]
+        raise GLUnavailableError(str(failure), failure.remedy)
     try:
         context = _make_context((pid, next(_SERIAL)))
     except GLUnavailableError as err:
-        _FAILED[pid] = str(err)
+        _FAILED[pid] = err
         raise
     _LOCAL.context = context
     return context
@@ -135,7 +146,7 @@ def _make_context(key: tuple[int, int]) -> _Context:
     try:
         import moderngl
     except ImportError as err:
-        raise GLUnavailableError(f"moderngl is not installed ({err})") from None
+        raise GLUnavailableError(f"moderngl is not installed ({err})", "pip install moderngl") from None
     failures: list[str] = []
     for index in range(_MAX_EGL_DEVICES):
         try:

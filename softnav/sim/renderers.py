@@ -23,7 +23,6 @@ from softnav.sim.render import Renderer
 from softnav.sim.render_gl import GLRenderer, GLUnavailableError, gl_context
 from softnav.sim.scene_mesh import SceneMesh
 
-EGL_PACKAGES = "libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"  # glvnd EGL + GL (both loaded), Mesa EGL, llvmpipe
 _ANNOUNCED_ENV = "SOFTNAV_RENDERER_ANNOUNCED"  # inherited by spawned workers: they need not repeat it
 
 
@@ -73,12 +72,10 @@ def choose_renderer(setting: str) -> RendererChoice:
         except GLUnavailableError as err:
             if setting == "gl":
                 raise RendererUnavailableError(
-                    f"sim.renderer=gl: no OpenGL context on EGL ({err}); install {EGL_PACKAGES}"
-                    " (Debian/Ubuntu) or set sim.renderer=embree"
+                    f"sim.renderer=gl: no OpenGL context on EGL ({err}); {err.remedy} or set sim.renderer=embree"
                 ) from None
-            choice = RendererChoice(
-                "embree", f"sim.renderer=auto: no OpenGL context on EGL ({err}); install {EGL_PACKAGES} to rasterise"
-            )
+            reason = f"sim.renderer=auto: no OpenGL context on EGL ({err}); {err.remedy} to rasterise"
+            choice = RendererChoice("embree", reason)
         else:
             choice = RendererChoice("gl", f"sim.renderer={setting}: rasterising on {description}")
         if setting == "auto":
