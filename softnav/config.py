@@ -31,7 +31,7 @@ from softnav.policy.config import (
     SelectorConfig,
 )
 from softnav.runtime import PRECISIONS, RuntimeConfig, mixed_precision, resolve_precision
-from softnav.sim.config import DatasetConfig, HomeConfig, SimConfig
+from softnav.sim.config import RENDERERS, DatasetConfig, HomeConfig, SimConfig
 from softnav.train.config import BaseLMConfig, SFTConfig
 
 # Sections of `sft` and `base_lm` that the top level owns: a trained directory stores the full
@@ -121,6 +121,8 @@ class Config:
             )
         if self.sft.mixed_precision != SFTConfig().mixed_precision:
             raise ConfigError(f"{where}: set runtime.precision at the top level, not sft.mixed_precision")
+        if self.sim.renderer not in RENDERERS:
+            raise ConfigError(f"{where}: sim.renderer = {self.sim.renderer!r}; expected one of {', '.join(RENDERERS)}")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
         for section, parts in _SHARED_PARTS.items():
             for part in parts:

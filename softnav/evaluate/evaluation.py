@@ -27,6 +27,7 @@ from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_ag
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
 from softnav.sim.episode_checks import check_episodes
+from softnav.sim.renderers import choose_renderer
 from softnav.types import EpisodeSpec
 
 
@@ -189,6 +190,7 @@ def plan_eval(
         raise ConfigError(f"--workers {workers!r}: expected a positive integer")
     if Path(out).is_dir():
         raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
+    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     chosen = select_episodes(load_episodes(data_dir, split), episodes)
     _check_planned(chosen, data_dir, cfg, workers)
     ids = [e.episode_id for e in chosen]
