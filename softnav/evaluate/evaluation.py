@@ -69,11 +69,16 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
         threads = 1 if job.workers > 1 else None  # one ray-casting thread per worker process
         _ENVS[env_key] = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
     env = _ENVS[env_key]
+    episodes = {e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)}
+    # Planned episodes visit the split's homes in turn (`select_episodes`), so a cache smaller
+    # than the split rebuilds a home (navmesh, BVH: about 0.3 s) for almost every episode.
+    # A built home holds a few MB, so a worker keeps every home of the split it runs.
+    env.scenes.capacity = max(env.scenes.capacity, len({e.scene_id for e in episodes.values()}))
     _JOBS[job] = dict(
         cfg=cfg,
         env=env,
         built=build_agent(job.agent, env, cfg, job.seed, job.checkpoint),
-        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
+        episodes=episodes,
     )
     while len(_JOBS) > _KEEP_JOBS:
         _JOBS.popitem(last=False)

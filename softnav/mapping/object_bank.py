@@ -112,7 +112,7 @@ class ObjectBank:
         stride = cfg.pixel_stride
         sub = (slice(stride // 2, None, stride), slice(stride // 2, None, stride))
         sub_ids = np.where(valid[sub], semantic[sub], 0).reshape(-1)
-        sub_pixels = np.flatnonzero(np.isin(sub_ids, eligible))
+        sub_pixels = np.flatnonzero(_member(sub_ids, eligible))
         sub_pixels = sub_pixels[np.argsort(sub_ids[sub_pixels], kind="stable")]
         bounds = np.searchsorted(sub_ids[sub_pixels], eligible, side="left")
         ends = np.searchsorted(sub_ids[sub_pixels], eligible, side="right")
@@ -206,6 +206,18 @@ def _instance_counts(ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return keys, counts[keys]
     keys, counts = np.unique(ids, return_counts=True)
     return keys.astype(np.int64), counts
+
+
+def _member(ids: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    """np.isin(ids, sorted_keys) for non-negative ids: a table lookup when ids are small."""
+    if len(sorted_keys) == 0 or len(ids) == 0:
+        return np.zeros(ids.shape, bool)
+    top = int(ids.max())
+    if top >= 1 << 22:
+        return np.isin(ids, sorted_keys)
+    table = np.zeros(max(top, int(sorted_keys[-1])) + 1, bool)
+    table[sorted_keys] = True
+    return table[ids]
 
 
 def _validate_semantic_rgb(frame: Frame, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:

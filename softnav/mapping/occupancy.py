@@ -27,6 +27,14 @@ from softnav.mapping.config import MappingConfig
 from softnav.types import Frame
 
 _RIGID_ATOL = 1e-4
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def _det3(m: np.ndarray) -> float:
+    """Determinant of a 3x3 matrix by cofactors (np.linalg.det's LAPACK call costs more than the sum)."""
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 def validate_depth(depth: object, name: str = "frame.depth") -> np.ndarray:
@@ -59,9 +67,11 @@ def validate_camera_to_world(matrix: object, name: str = "frame.camera_to_world"
     if not np.isfinite(out).all():
         raise ValueError(f"{name} holds NaN or inf")
     rotation = out[:3, :3]
-    if not np.allclose(rotation.T @ rotation, np.eye(3), atol=_RIGID_ATOL) or np.linalg.det(rotation) < 0:
+    # np.allclose's test (rtol 1e-5) written out: this runs twice for every mapped frame
+    gram_error = np.abs(rotation.T @ rotation - _EYE3) - (_RIGID_ATOL + 1e-5 * _EYE3)
+    if gram_error.max() > 0 or _det3(rotation) < 0:
         raise ValueError(f"{name} is not a rigid transform: its 3x3 block is not a rotation (R^T R != I or det < 0)")
-    if not np.allclose(out[3], [0.0, 0.0, 0.0, 1.0], atol=_RIGID_ATOL):
+    if (np.abs(out[3] - _LAST_ROW) - (_RIGID_ATOL + 1e-5 * _LAST_ROW)).max() > 0:
         raise ValueError(f"{name} is not a rigid transform: last row is {out[3].tolist()}, expected [0, 0, 0, 1]")
     return out
 
@@ -281,8 +291,8 @@ class OccupancyMap:
             return
         cells = self.grid.world_to_cell(points)
         cells = cells[self.grid.in_bounds(cells)]
-        flat = np.unique(cells[:, 0] * self.grid.cols + cells[:, 1])
-        flat = flat[~self._obstacle.reshape(-1)[flat]]  # only cells new to this update need work
+        flat = cells[:, 0] * self.grid.cols + cells[:, 1]
+        flat = np.unique(flat[~self._obstacle.reshape(-1)[flat]])  # only cells new to this update need work
         if len(flat) == 0:
             return
         new = np.stack([flat // self.grid.cols, flat % self.grid.cols], axis=-1)

@@ -109,6 +109,7 @@ class NavEnv:
         self._stopped = False
         self._collisions = 0
         self._frame = EpisodeFrame(tuple(self._position), self._yaw)  # type: ignore[arg-type]
+        self._follower = None  # a plan committed in the previous episode never carries over
         self._goal_points = np.concatenate([goal.view_points for goal in episode.goals])
         nav = self.scene.nav
         goal_points = self._goal_points

@@ -26,6 +26,7 @@ from softnav.sim.scene_mesh import CEILING, FLOOR, SceneMesh
 from softnav.types import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 
 _FOUR_CONNECTED = ndimage.generate_binary_structure(2, 1)
+_SNAP_CACHE = 256  # off-grid points whose snapped position a NavGrid remembers
 _FINE = 5  # obstacles are rasterised at cell / _FINE (odd, so map-cell centres are fine-cell centres)
 
 
@@ -150,6 +151,7 @@ class NavGrid:
     _fields: OrderedDict[bytes, np.ndarray] = field(default_factory=OrderedDict, init=False, repr=False)
     _labels: np.ndarray | None = field(default=None, init=False, repr=False)
     _free_cells: np.ndarray | None = field(default=None, init=False, repr=False)
+    _snaps: OrderedDict[tuple[bytes, int | None], np.ndarray] = field(default_factory=OrderedDict, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.navigable = np.asarray(self.navigable)
@@ -214,6 +216,18 @@ class NavGrid:
         p = pts[0]
         if self.is_navigable(p) and (island is None or self.island_of(p) == island):
             return np.array([p[0], self.floor_y, p[2]])
+        # The follower snaps its target every step; off navigable space that is a search over
+        # every free cell, so the answer is kept per (point, island) (it is a pure function).
+        key = (p.tobytes(), island)
+        cached = self._snaps.get(key)
+        if cached is None:
+            cached = self._snap_off_grid(p, island)
+            self._snaps[key] = cached
+            if len(self._snaps) > _SNAP_CACHE:
+                self._snaps.popitem(last=False)
+        return cached.copy()
+
+    def _snap_off_grid(self, p: np.ndarray, island: int | None) -> np.ndarray:
         free = self.free_cells()
         if island is not None:
             free = free[self.islands[free[:, 0], free[:, 1]] == island]
