@@ -151,7 +151,9 @@ class NavGrid:
     _fields: OrderedDict[bytes, np.ndarray] = field(default_factory=OrderedDict, init=False, repr=False)
     _labels: np.ndarray | None = field(default=None, init=False, repr=False)
     _free_cells: np.ndarray | None = field(default=None, init=False, repr=False)
-    _snaps: OrderedDict[tuple[bytes, int | None], np.ndarray] = field(default_factory=OrderedDict, init=False, repr=False)
+    _snaps: OrderedDict[tuple[bytes, int | None], np.ndarray] = field(
+        default_factory=OrderedDict, init=False, repr=False
+    )
 
     def __post_init__(self) -> None:
         self.navigable = np.asarray(self.navigable)
