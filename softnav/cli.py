@@ -35,6 +35,34 @@ def _config(preset: str, sets: list[str] | None, seed: int) -> Config:
         raise  # unreachable
 
 
+Backend = Annotated[
+    str | None,
+    typer.Option("--backend", help="Where episodes run: process (a pool here) or ray. Sets eval.backend."),
+]
+RayAddress = Annotated[
+    str | None,
+    typer.Option("--ray-address", help="With --backend ray: a running cluster's address (default: a local Ray)."),
+]
+
+
+def _backend_sets(sets: list[str] | None, backend: str | None, ray_address: str | None) -> list[str]:
+    """`--backend` and `--ray-address` as the `--set eval.*` overrides they stand for."""
+    extra = [f"eval.backend={json.dumps(backend)}"] if backend is not None else []
+    extra += [f"eval.ray_address={json.dumps(ray_address)}"] if ray_address is not None else []
+    return [*(sets or []), *extra]
+
+
+def _check_backend(cfg: Config) -> None:
+    """Fail at once, in one line, when Ray is asked for and not installed."""
+    if cfg.eval.backend == "ray":
+        from softnav.evaluate.ray_runner import RayUnavailableError, require_ray
+
+        try:
+            require_ray()
+        except RayUnavailableError as err:
+            _fail(str(err))
+
+
 def _fail(message: str) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
@@ -70,6 +98,8 @@ def eval_command(
     checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="Directory of a trained agent.")] = None,
     figures: Annotated[Path | None, typer.Option("--figures", help="Write top-down episode PNGs here.")] = None,
     n_figures: Annotated[int, typer.Option("--n-figures", help="How many episodes to draw.")] = 5,
+    backend: Backend = None,
+    ray_address: RayAddress = None,
     preset: Preset = "tiny",
     seed: Seed = 0,
     sets: Sets = None,
@@ -81,7 +111,9 @@ def eval_command(
     from softnav.evaluate.tables import summarize, summary_table
     from softnav.sim.benchmark import ensure_benchmark
 
+    sets = _backend_sets(sets, backend, ray_address)
     cfg = _config(preset, sets, seed)
+    _check_backend(cfg)
     out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
     root = _data_dir(cfg, data_dir)
     try:
@@ -191,6 +223,8 @@ def reproduce(
             help="Start from a `softnav train encoder --out` dir (copied; parts made from other inputs are redone).",
         ),
     ] = None,
+    backend: Backend = None,
+    ray_address: RayAddress = None,
     preset: Preset = "tiny",
     seed: Seed = 0,
     sets: Sets = None,
@@ -199,7 +233,9 @@ def reproduce(
     """The paper's experiments end to end: benchmark, encoder, base LM, SFT, variants, evaluation, report."""
     from softnav.evaluate.reproduce import Reproduction
 
+    sets = _backend_sets(sets, backend, ray_address)
     cfg = _config(preset, sets, seed)
+    _check_backend(cfg)
     rep = Reproduction(
         cfg=cfg, preset=preset, overrides=sets or [], data_dir=_data_dir(cfg, data_dir), out=out,
         episodes=episodes if episodes is not None else cfg.eval.episodes_per_split,

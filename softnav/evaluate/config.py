@@ -11,6 +11,8 @@ class EvalConfig:
 
     episodes_per_split: int = 120  # the paper's protocol
     workers: int = 2
+    backend: str = "process"  # where episodes run: "process" (a pool on this machine) | "ray" (pip install -e ".[ray]")
+    ray_address: str = ""  # backend "ray": a running cluster's address; empty = a local Ray with `workers` CPUs
     recogniser: str = "ground-truth"  # frontier baselines: "ground-truth" (privileged) | "encoder" (--checkpoint)
     recogniser_threshold: float = 0.5  # least grounding probability of a goal (encoder recogniser, 3d-policy)
     # least open-vocabulary probability that the goal is the instruction's name, against every training

@@ -20,7 +20,7 @@ import numpy as np
 from softnav.config import Config, load_config
 from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
 from softnav.evaluate.results import read_results
-from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
+from softnav.evaluate.runner import BACKENDS, EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
@@ -146,6 +146,8 @@ class PlannedEval:
     job: EvalJob
     episode_ids: tuple[str, ...]
     out: Path
+    backend: str = "process"  # eval.backend: where the episodes run (runner.BACKENDS)
+    ray_address: str = ""  # eval.ray_address
 
 
 def plan_eval(
@@ -177,7 +179,9 @@ def plan_eval(
         figures_dir=str(figures_dir) if figures_dir else None,
         figure_ids=tuple(ids[:n_figures]),
     )
-    return PlannedEval(job, tuple(ids), out)
+    if cfg.eval.backend not in BACKENDS:
+        raise ValueError(f"eval.backend {cfg.eval.backend!r}: expected one of {', '.join(BACKENDS)}")
+    return PlannedEval(job, tuple(ids), out, cfg.eval.backend, cfg.eval.ray_address)
 
 
 def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunReport]:
@@ -185,11 +189,15 @@ def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunRe
     planned for; one report per plan."""
     if len({plan.job.workers for plan in plans}) > 1:
         raise ValueError("every planned evaluation of one pool must be planned with the same number of workers")
+    if len({(plan.backend, plan.ray_address) for plan in plans}) > 1:
+        raise ValueError("every planned evaluation of one pool must be planned with the same backend and Ray address")
     for plan in plans:
         plan.out.parent.mkdir(parents=True, exist_ok=True)
     batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job) for plan in plans]
     workers, seed = (plans[0].job.workers, plans[0].job.seed) if plans else (1, 0)
-    return run_batches(batches, _run, workers, functools.partial(_init_worker, workers), progress, seed)
+    backend, address = (plans[0].backend, plans[0].ray_address) if plans else ("process", "")
+    init = functools.partial(_init_worker, workers)
+    return run_batches(batches, _run, workers, init, progress, seed, backend=backend, ray_address=address)
 
 
 def evaluate(plan: PlannedEval, progress: bool = True) -> tuple[RunReport, list[dict[str, Any]]]:

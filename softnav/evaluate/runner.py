@@ -37,6 +37,7 @@ from tqdm import tqdm
 from softnav.evaluate.results import append_result, completed_ids
 from softnav.workers import spawn_pool, stop_pool
 
+BACKENDS = ("process", "ray")  # where episodes run: this machine's process pool, or Ray actors
 Worker = Callable[[str], dict[str, Any]]
 BatchWorker = Callable[[Hashable, str], dict[str, Any]]  # (batch key, episode id) -> record
 
@@ -223,13 +224,19 @@ def run_batches(
     worker_init: Callable[[], Any] | None = None,
     progress: bool = True,
     seed: int = 0,
+    backend: str = "process",
+    ray_address: str = "",
 ) -> list[RunReport]:
     """`run_episodes` for several results files through one pool of worker processes.
 
     `worker(batch.key, episode_id)` returns the record of an episode of that batch; a worker
     builds what a key needs on first use and keeps it. Reports come back in batch order.
+    `backend="ray"` runs the episodes on `workers` Ray actors instead (`evaluate.ray_runner`;
+    at `ray_address`, else a local Ray); this process still writes every line.
     """
     _check_inputs(batches, worker, workers)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend {backend!r}: expected one of {', '.join(BACKENDS)}")
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise TypeError(f"seed must be an integer, got {seed!r}")
     done = [completed_ids(Path(batch.out_path)) for batch in batches]
@@ -259,8 +266,14 @@ def run_batches(
     bar = tqdm(total=requested, initial=requested - len(todo), disable=not progress, desc="episodes", unit="ep")
     successes = 0.0
     pool: ProcessPoolExecutor | None = None
+    ray_session = None
     try:
-        if workers == 1:
+        if backend == "ray":
+            from softnav.evaluate.ray_runner import RaySession
+
+            ray_session = RaySession(min(workers, len(todo)), worker, worker_init, seed, ray_address)
+            results = ray_session.outcomes(todo)
+        elif workers == 1:
             results: Iterator[_Outcome] = _serial(todo, worker, worker_init, seed)
         else:
             _check_picklable("worker", worker)
@@ -288,6 +301,8 @@ def run_batches(
     finally:
         if pool is not None:
             stop_pool(pool)
+        if ray_session is not None:
+            ray_session.stop()
         bar.close()
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous_handler if previous_handler is not None else signal.SIG_DFL)
