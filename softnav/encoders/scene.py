@@ -46,7 +46,7 @@ from softnav.encoders.features import (
     collate,
     scene_features,
 )
-from softnav.encoders.text import TextEncoder, TextFeatures
+from softnav.encoders.text import TextEncoder, TextFeatures, shared_text_encoder
 from softnav.geometry import MapGrid
 from softnav.types import FRONTIER, OBJECT, Frontier, Pose, SceneObject, SceneTokens
 
@@ -194,9 +194,9 @@ class SceneEncoder(nn.Module):
 
     @property
     def text_encoder(self) -> TextEncoder:
-        """MiniLM, loaded on first use (frozen, not part of this module's weights)."""
+        """MiniLM, loaded on first use (frozen, not part of this module's weights; one per process)."""
         if self._text_encoder is None:
-            self._text_encoder = TextEncoder(self.cfg.text)
+            self._text_encoder = shared_text_encoder(self.cfg.text)
         return self._text_encoder
 
     def _attn_bias(self, pos: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -107,3 +107,21 @@ class TextEncoder:
 
     def clear_cache(self) -> None:
         self._cache.clear()
+
+
+_SHARED: dict[tuple[str | None, int, int], TextEncoder] = {}
+
+
+def shared_text_encoder(cfg: TextEncoderConfig | None = None) -> TextEncoder:
+    """One frozen MiniLM per process and configuration, for every scene encoder built in it.
+
+    An evaluation worker builds a scene encoder for each job it runs (`softnav reproduce` gives a
+    worker up to 27); loading MiniLM for each took seconds. Sharing changes no number: the model
+    is frozen and each string is encoded alone, so its embedding does not depend on what else the
+    cache holds.
+    """
+    cfg = cfg or TextEncoderConfig()
+    key = (cfg.model_path, cfg.max_length, cfg.embed_dim)
+    if key not in _SHARED:
+        _SHARED[key] = TextEncoder(cfg)
+    return _SHARED[key]

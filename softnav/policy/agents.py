@@ -58,8 +58,10 @@ def resolve_encoder_dir(checkpoint: str | Path, option: str = "--checkpoint") ->
 
 
 def load_frozen_encoder(checkpoint: str | Path, text_encoder: TextEncoder | None = None) -> SceneEncoder:
-    """Load a trained encoder for use downstream: eval mode, no gradients, ever."""
+    """Load a trained encoder for use downstream: eval mode, no gradients, ever. MiniLM is loaded
+    now, with the encoder, rather than inside the first episode that reads it."""
     model = SceneEncoder.from_pretrained(resolve_encoder_dir(checkpoint), text_encoder)
+    _ = model.text_encoder
     return freeze(model)
 
 
