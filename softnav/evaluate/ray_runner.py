@@ -20,6 +20,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import signal
+import threading
 from collections.abc import Callable, Hashable, Iterator
 from typing import Any
 
@@ -35,6 +37,10 @@ class RayUnavailableError(ValueError):
 
 def require_ray() -> Any:
     """The `ray` module, or a RayUnavailableError saying how to install it."""
+    # read when ray is imported: no usage statistics; and no native failure-signal handler, which
+    # would dump a stack and abort on the SIGTERM that stops a run instead of letting the runner stop
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    os.environ.setdefault("RAY_DISABLE_FAILURE_SIGNAL_HANDLER", "1")
     try:
         import ray
     except ImportError:
@@ -68,18 +74,21 @@ class RaySession:
         self._started = False
         self._actors: list[Any] = []
         if not ray.is_initialized():
-            os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
             options: dict[str, Any] = dict(
                 include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR, configure_logging=True
             )
             if not address:
                 options["num_cpus"] = workers  # a local Ray bounded to the workers asked for
+            in_main_thread = threading.current_thread() is threading.main_thread()
+            sigterm = signal.getsignal(signal.SIGTERM) if in_main_thread else None
             try:
                 ray.init(address=address or None, **options)
             except Exception as err:  # ConnectionError, RuntimeError, ValueError: all say why Ray did not start
                 where = f"the Ray cluster at {address!r}" if address else "a local Ray"
                 raise RayUnavailableError(f"could not start {where}: {str(err).splitlines()[0]}") from None
             self._started = True
+            if in_main_thread and sigterm is not None:
+                signal.signal(signal.SIGTERM, sigterm)  # ray.init replaced the runner's handler: put it back
         actor_class = ray.remote(num_cpus=1, max_restarts=0)(_EpisodeActor)
         self._actors = [actor_class.remote(worker, worker_init, seed) for _ in range(workers)]
 
