@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from softnav.encoders.config import TextEncoderConfig
-from softnav.encoders.text import TextEncoder
+from softnav.encoders.text import TextEncoder, shared_text_encoder
 
 
 @pytest.fixture(scope="module")
@@ -48,3 +48,9 @@ def test_bad_inputs(encoder: TextEncoder, tmp_path) -> None:
         encoder.encode("chair")  # type: ignore[arg-type]
     with pytest.raises(FileNotFoundError, match="model_path"):
         TextEncoder(TextEncoderConfig(model_path=str(tmp_path)))
+
+
+def test_one_shared_encoder_per_configuration() -> None:
+    first = shared_text_encoder(TextEncoderConfig())
+    assert shared_text_encoder(TextEncoderConfig()) is first
+    assert shared_text_encoder(TextEncoderConfig(max_length=32)) is not first

@@ -145,3 +145,14 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(ValueError, match="bank_capacity"):
         bank(bank_capacity=0)
     assert len(b) == 0
+
+
+def test_membership_lookup_matches_isin_for_small_and_huge_ids():
+    from softnav.mapping.object_bank import _member
+
+    rng = np.random.default_rng(0)
+    for top in (50, 1 << 23):  # a table lookup below 2**22, np.isin above
+        ids = rng.integers(0, top, size=500)
+        keys = np.unique(rng.choice(ids, size=20))
+        assert np.array_equal(_member(ids, keys), np.isin(ids, keys))
+        assert np.array_equal(_member(ids, np.zeros(0, np.int64)), np.zeros(500, bool))

@@ -87,3 +87,14 @@ def test_step_budget_ends_the_episode(micro_benchmark):
     for _ in range(5):
         env.step(TURN_LEFT, observe=False)
     assert env.episode_over and not env.stop_called
+
+
+def test_a_new_episode_starts_without_the_previous_followers_plan(micro_benchmark):
+    cfg, data_dir = micro_benchmark
+    env = NavEnv(cfg.sim, SceneStore(data_dir / "homes", cfg.sim))
+    episodes = load_episodes(data_dir, "val_seen")
+    env.reset(episodes[0], observe=False)
+    env.privileged_follower_action(episodes[0].goals[0].position, 0.5)
+    assert env._follower is not None
+    env.reset(episodes[1], observe=False)
+    assert env._follower is None

@@ -111,6 +111,18 @@ def test_snap_and_islands() -> None:
     assert closed.is_navigable(point) and closed.largest_island()[tuple(closed.grid.world_to_cell(point))]
 
 
+def test_snap_off_grid_is_remembered_per_island_and_handed_out_as_a_copy() -> None:
+    closed = NavGrid.from_mesh(two_rooms(door=False, with_table=False))
+    inside_wall = p(4.0, 1.0)
+    left, right = closed.island_of(p(1.0, 1.0)), closed.island_of(p(6.0, 1.0))
+    to_left, to_right = closed.snap(inside_wall, island=left), closed.snap(inside_wall, island=right)
+    assert to_left[0] < 4.0 < to_right[0]  # the island is part of what is remembered
+    to_left[:] = 99.0  # the caller's copy: the remembered answer is untouched
+    fresh = NavGrid.from_mesh(two_rooms(door=False, with_table=False))
+    assert np.array_equal(closed.snap(inside_wall, island=left), fresh.snap(inside_wall, island=left))
+    assert np.array_equal(closed.snap(inside_wall, island=right), to_right)
+
+
 # --- geodesics ----------------------------------------------------------------------------
 
 
