@@ -22,7 +22,7 @@ from softnav.config import Config, load_config
 from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
 from softnav.evaluate.identity import run_identity
 from softnav.evaluate.results import ResultsFileError, read_results
-from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
+from softnav.evaluate.runner import BACKENDS, EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
@@ -69,11 +69,16 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
         return _JOBS[job]
     cfg = job.config()
     env = _env(job.data_dir, cfg, job.workers)
+    episodes = {e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)}
+    # Planned episodes visit the split's homes in turn (`select_episodes`), so a cache smaller
+    # than the split rebuilds a home (navmesh, BVH: about 0.3 s) for almost every episode.
+    # A built home holds a few MB, so a worker keeps every home of the split it runs.
+    env.scenes.capacity = max(env.scenes.capacity, len({e.scene_id for e in episodes.values()}))
     _JOBS[job] = dict(
         cfg=cfg,
         env=env,
         built=build_agent(job.agent, env, cfg, job.seed, job.checkpoint),
-        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
+        episodes=episodes,
     )
     while len(_JOBS) > _KEEP_JOBS:
         _JOBS.popitem(last=False)
@@ -166,6 +171,8 @@ class PlannedEval:
     episode_ids: tuple[str, ...]
     out: Path
     identity: dict[str, Any] | None = None
+    backend: str = "process"  # eval.backend: where the episodes run (runner.BACKENDS)
+    ray_address: str = ""  # eval.ray_address
 
 
 def plan_eval(
@@ -206,7 +213,10 @@ def plan_eval(
         figures_dir=str(figures_dir) if figures_dir else None,
         figure_ids=tuple(ids[:n_figures]),
     )
-    return PlannedEval(job, tuple(ids), out, run_identity(cfg, agent, split, data_dir, checkpoint, digests))
+    if cfg.eval.backend not in BACKENDS:
+        raise ConfigError(f"eval.backend {cfg.eval.backend!r}: expected one of {', '.join(BACKENDS)}")
+    identity = run_identity(cfg, agent, split, data_dir, checkpoint, digests)
+    return PlannedEval(job, tuple(ids), out, identity, cfg.eval.backend, cfg.eval.ray_address)
 
 
 def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunReport]:
@@ -214,11 +224,15 @@ def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunRe
     planned for; one report per plan."""
     if len({plan.job.workers for plan in plans}) > 1:
         raise ValueError("every planned evaluation of one pool must be planned with the same number of workers")
+    if len({(plan.backend, plan.ray_address) for plan in plans}) > 1:
+        raise ValueError("every planned evaluation of one pool must be planned with the same backend and Ray address")
     for plan in plans:
         plan.out.parent.mkdir(parents=True, exist_ok=True)
     batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job, plan.identity, about(plan.job)) for plan in plans]
     workers, seed = (plans[0].job.workers, plans[0].job.seed) if plans else (1, 0)
-    return run_batches(batches, _run, workers, functools.partial(_init_worker, workers), progress, seed)
+    backend, address = (plans[0].backend, plans[0].ray_address) if plans else ("process", "")
+    init = functools.partial(_init_worker, workers)
+    return run_batches(batches, _run, workers, init, progress, seed, backend=backend, ray_address=address)
 
 
 def about(job: EvalJob) -> dict[str, Any]:

@@ -18,8 +18,12 @@ from softnav.evaluate.agents import reads_encoder_only
 from softnav.sim.episode_files import content_path
 
 # Settings that cannot change an episode's line: how many episodes and processes, what the
-# reproduction distils, the preset's name (its values are in the digest), the seed (its own field).
-NOT_OUTCOME = ("preset", "seed", "reproduce", "eval.workers", "eval.episodes_per_split", "eval.geodesic_tolerance")
+# reproduction distils, the preset's name (its values are in the digest), the seed (its own field),
+# where the episodes run (a process pool and Ray write the same lines).
+NOT_OUTCOME = (
+    "preset", "seed", "reproduce", "eval.workers", "eval.episodes_per_split", "eval.geodesic_tolerance",
+    "eval.backend", "eval.ray_address",
+)
 _CHUNK = 1 << 20
 
 
