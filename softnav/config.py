@@ -118,7 +118,12 @@ class Config:
 
 # settings added after outputs keyed by `Config.digest` were stored, with the value each had
 # implicitly before (section.name: value)
-ADDED_LATER: dict[str, Any] = {"encoder_training.relabel_fraction": 0.0}
+ADDED_LATER: dict[str, Any] = {
+    "encoder_training.relabel_fraction": 0.0,
+    "sim.scenes_dir": "",  # the scan settings change nothing for generated homes
+    "sim.scan_floor_tolerance": 0.1,
+    "sim.scan_step_height": 0.1,
+}
 
 
 def available_presets() -> list[str]:

@@ -179,7 +179,8 @@ class EpisodeSpec:
     start_rotation: tuple[float, float, float, float]
     object_category: str
     geodesic_distance: float
-    goals: list[GoalInstance]
+    goals: list[GoalInstance]  # of the category and of its children_object_categories, as OVON counts them
+    children_object_categories: tuple[str, ...] = ()
 
     @property
     def start_pose(self) -> Pose:

@@ -24,6 +24,13 @@ class SimConfig:
     max_steps: int = 500
     success_distance: float = 0.25
     nav_cell: float = 0.05
+    # scanned (HM3D) scenes: where the files episodes name by path live (`--scenes-dir`), and how
+    # their floor is read: surfaces within `scan_floor_tolerance` of the start's height are floor,
+    # and a face lying wholly within `scan_step_height` above it (a rug, a threshold) is stepped
+    # over, as OVON's navmesh climbs 0.10 m
+    scenes_dir: str = ""
+    scan_floor_tolerance: float = 0.1
+    scan_step_height: float = 0.1
 
 
 @dataclass

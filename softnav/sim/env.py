@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,36 +35,83 @@ Observations = dict[str, Any]
 
 @dataclass
 class LoadedScene:
-    """Everything built once per home and shared by all its episodes."""
+    """Everything built once per home (per floor, for a scanned scene) and shared by its episodes.
 
-    spec: HomeSpec
+    `spec` is the generated home's description; a scanned (HM3D) scene has none, and names its
+    objects' categories in `instance_categories` instead.
+    """
+
+    spec: HomeSpec | None
     mesh: SceneMesh
     renderer: Renderer
     nav: NavGrid
+    instance_categories: dict[int, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.spec is not None and not self.instance_categories:
+            self.instance_categories = {obj.instance_id: obj.category for obj in self.spec.objects}
+
+
+def is_scan_scene(scene_id: str) -> bool:
+    """Whether an episode's scene_id names a scanned scene file (HM3D's ``.../name.basis.glb``)
+    rather than a generated home (``seen-000``)."""
+    return scene_id.endswith(".glb")
 
 
 class SceneStore:
-    """Loads homes from `<data_dir>/homes/<scene_id>.json` and keeps the last few built."""
+    """Loads generated homes from `<data_dir>/homes/<scene_id>.json`, and scanned scenes that an
+    episode names by file (`is_scan_scene`) from under `sim.scenes_dir`; keeps the last few built.
+
+    A scanned scene's navigability grid is built at the height of the episode's start (rounded to
+    `_FLOOR_STEP`), one per floor: OVON's episodes keep start and goals on one floor.
+    """
+
+    _FLOOR_STEP = 0.1
 
     def __init__(self, homes_dir: Path, sim: SimConfig, capacity: int = 3, render_threads: int | None = None) -> None:
         self.homes_dir = Path(homes_dir)
         self.sim = sim
         self.capacity = capacity
         self.render_threads = render_threads
-        self._cache: OrderedDict[str, LoadedScene] = OrderedDict()
+        self._cache: OrderedDict[tuple[str, float], LoadedScene] = OrderedDict()
 
-    def get(self, scene_id: str) -> LoadedScene:
-        if scene_id in self._cache:
-            self._cache.move_to_end(scene_id)
-            return self._cache[scene_id]
-        path = self.homes_dir / f"{scene_id}.json"
-        if not path.exists():
-            raise FileNotFoundError(f"scene '{scene_id}': no home file at {path}")
-        scene = build_scene(HomeSpec.from_json(path.read_text()), self.sim, self.render_threads)
-        self._cache[scene_id] = scene
+    def get(self, scene_id: str, floor_y: float = 0.0) -> LoadedScene:
+        scan = is_scan_scene(scene_id)
+        key = (scene_id, round(round(floor_y / self._FLOOR_STEP) * self._FLOOR_STEP, 6) if scan else 0.0)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        if scan:
+            scene = self._build_scan(scene_id, key[1])
+        else:
+            path = self.homes_dir / f"{scene_id}.json"
+            if not path.exists():
+                raise FileNotFoundError(f"scene '{scene_id}': no home file at {path}")
+            scene = build_scene(HomeSpec.from_json(path.read_text()), self.sim, self.render_threads)
+        self._cache[key] = scene
         if len(self._cache) > self.capacity:
             self._cache.popitem(last=False)
         return scene
+
+    def _build_scan(self, scene_id: str, floor_y: float) -> LoadedScene:
+        from softnav.sim.hm3d import load_scan_mesh, resolve_scene
+
+        if not self.sim.scenes_dir:
+            raise FileNotFoundError(
+                f"scene '{scene_id}' is a scene file: pass --scenes-dir DIR (or sim.scenes_dir) naming the"
+                " directory its path is relative to"
+            )
+        same = next((s for (sid, _), s in self._cache.items() if sid == scene_id), None)  # another floor
+        if same is not None:
+            mesh, categories = same.mesh, same.instance_categories
+        else:
+            mesh, categories = load_scan_mesh(resolve_scene(Path(self.sim.scenes_dir), scene_id))
+        nav = NavGrid.from_mesh(
+            mesh, cell=self.sim.nav_cell, agent_radius=self.sim.agent_radius, agent_height=self.sim.agent_height,
+            floor_y=floor_y, floor_tolerance=self.sim.scan_floor_tolerance, step_height=self.sim.scan_step_height,
+        )  # fmt: skip
+        renderer = same.renderer if same is not None else Renderer(mesh, threads=self.render_threads)
+        return LoadedScene(spec=None, mesh=mesh, renderer=renderer, nav=nav, instance_categories=categories)
 
 
 def build_scene(spec: HomeSpec, sim: SimConfig, render_threads: int | None = None) -> LoadedScene:
@@ -100,7 +147,7 @@ class NavEnv:
 
     def reset(self, episode: EpisodeSpec, observe: bool = True) -> Observations:
         self.episode = episode
-        self.scene = self.scenes.get(episode.scene_id)
+        self.scene = self.scenes.get(episode.scene_id, floor_y=float(episode.start_position[1]))
         start = episode.start_pose
         self._position = start.xyz.copy()
         self._yaw = start.yaw

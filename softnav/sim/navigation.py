@@ -82,7 +82,12 @@ def _rasterize_areas(tris: np.ndarray, grid: MapGrid, out: np.ndarray) -> None:
 
 
 def _obstacle_footprint(
-    mesh: SceneMesh, grid: MapGrid, floor_y: float, agent_height: float, floor_tolerance: float
+    mesh: SceneMesh,
+    grid: MapGrid,
+    floor_y: float,
+    agent_height: float,
+    floor_tolerance: float,
+    step_height: float | None = None,
 ) -> np.ndarray:
     """Cells covered by the x/z shadow of any non-floor, non-ceiling face reaching into the agent's
     height band [floor_y, floor_y + agent_height): edges for vertical faces (walls), areas for the
@@ -92,6 +97,8 @@ def _obstacle_footprint(
     ys = tri[:, :, 1]
     kind = mesh.face_kind
     band = (ys.max(axis=1) >= floor_y - floor_tolerance) & (ys.min(axis=1) < floor_y + agent_height)
+    if step_height is not None:  # a face lying wholly within a step of the floor is stepped over
+        band &= ys.max(axis=1) > floor_y + step_height
     obstacle = band & (kind != FLOOR) & (kind != CEILING)
     flat = tri[obstacle][:, :, [0, 2]]
     blocked = np.zeros(grid.shape, bool)
@@ -167,6 +174,7 @@ class NavGrid:
         agent_height: float = 1.41,
         floor_y: float = 0.0,
         floor_tolerance: float = 0.03,
+        step_height: float | None = None,
     ) -> NavGrid:
         """Cells with floor at floor height under a clear column of the agent's height, eroded by its radius."""
         if cell <= 0 or agent_radius < 0 or agent_height <= 0:
@@ -187,7 +195,7 @@ class NavGrid:
         floor = _floor_under(mesh, grid, floor_y, agent_height, floor_tolerance)
         fine = MapGrid(grid.origin_x, grid.origin_z, cell / _FINE, grid.rows * _FINE, grid.cols * _FINE)
         free = np.repeat(np.repeat(floor, _FINE, axis=0), _FINE, axis=1)
-        free &= ~_obstacle_footprint(mesh, fine, floor_y, agent_height, floor_tolerance)
+        free &= ~_obstacle_footprint(mesh, fine, floor_y, agent_height, floor_tolerance, step_height)
         navigable = erode_to_cells(free, _FINE, agent_radius / fine.resolution)
         # slivers under 3 cells wide: no agent on a 30-degree heading lattice can follow them
         navigable = ndimage.binary_opening(navigable, structure=np.ones((3, 3), bool))

@@ -173,8 +173,8 @@ def _init(job: CollectJob) -> None:
 
 def collect_episode(env: NavEnv, cfg: Config, episode: EpisodeSpec, strategy: str, seed: int) -> list[DecisionRecord]:
     """Run the teacher on one episode; its decisions as records (privileged labels)."""
-    spec = env.scenes.get(episode.scene_id).spec
-    categories = {obj.instance_id: obj.category for obj in spec.objects}
+    scene = env.scenes.get(episode.scene_id, floor_y=float(episode.start_position[1]))
+    categories = dict(scene.instance_categories)
     teacher = TeacherAgent(env, strategy=strategy, seed=seed, mix_best_probability=0.5)
     agent = RecordingTeacher(teacher, episode, categories, cfg.scene_encoder.features)
     run_decision_agent(env, agent, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height)
