@@ -25,6 +25,23 @@ DataDir = Annotated[
         "Default: data/benchmark-seed<SEED>-<config digest> under the current directory.",
     ),
 ]
+ScenesDir = Annotated[
+    Path | None,
+    typer.Option(
+        "--scenes-dir",
+        help="Where scanned scenes live (HM3D: the directory holding hm3d/<split>/<NNNNN-name>/), for "
+        "episodes whose scene_id names a scene file, e.g. an HM3D-OVON split given as --data-dir.",
+    ),
+]
+
+
+def _with_scenes_dir(sets: list[str] | None, scenes_dir: Path | None) -> list[str]:
+    """The overrides, plus sim.scenes_dir when --scenes-dir was given (workers rebuild the config)."""
+    if scenes_dir is None:
+        return list(sets or [])
+    if not scenes_dir.is_dir():
+        _fail(f"--scenes-dir {scenes_dir}: not a directory")
+    return [*(sets or []), f"sim.scenes_dir={json.dumps(str(scenes_dir.resolve()))}"]
 
 
 def _config(preset: str, sets: list[str] | None, seed: int) -> Config:
@@ -74,6 +91,7 @@ def eval_command(
     seed: Seed = 0,
     sets: Sets = None,
     data_dir: DataDir = None,
+    scenes_dir: ScenesDir = None,
 ) -> None:
     """Evaluate an agent on a split; print SR / SPL / SoftSPL. Killed and rerun, it resumes."""
     from softnav.evaluate.agents import AgentError, check_agent
@@ -81,6 +99,7 @@ def eval_command(
     from softnav.evaluate.tables import summarize, summary_table
     from softnav.sim.benchmark import ensure_benchmark
 
+    sets = _with_scenes_dir(sets, scenes_dir)
     cfg = _config(preset, sets, seed)
     out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
     root = _data_dir(cfg, data_dir)

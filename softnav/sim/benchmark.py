@@ -67,9 +67,21 @@ def _home_seed(seed: int, split: str, index: int) -> int:
     return int(np.random.SeedSequence([seed, SPLITS.index(split), index]).generate_state(1)[0])
 
 
-def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path:
-    """Generate whatever part of the benchmark is missing; check the rest matches `cfg`."""
+def is_released_dataset(data_dir: Path) -> bool:
+    """Whether `data_dir` holds episodes made elsewhere (HM3D-OVON's ``<split>/content/*.json.gz``)
+    rather than a benchmark this project generates: no manifest, no homes, some split's files."""
     data_dir = Path(data_dir)
+    if (data_dir / "MANIFEST.json").exists() or (data_dir / "homes").exists():
+        return False
+    return any(any((data_dir / split / "content").glob("*.json.gz")) for split in SPLITS)
+
+
+def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path:
+    """Generate whatever part of the benchmark is missing; check the rest matches `cfg`. A
+    released episode dataset (`is_released_dataset`) is used as it is."""
+    data_dir = Path(data_dir)
+    if is_released_dataset(data_dir):
+        return data_dir
     manifest_path = data_dir / "MANIFEST.json"
     identity = _identity(cfg)
     if manifest_path.exists():

@@ -1,0 +1,141 @@
+"""HM3D and HM3D-OVON paths without HM3D: the project's homes exported in HM3D's layout and their
+episodes in OVON's released form, read back through the scan loader and the OVON loader, give the
+same scenes and the same per-episode results as the embedded path."""
+
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from softnav.config import load_config
+from softnav.evaluate.evaluation import evaluate, plan_eval
+from softnav.sim.benchmark import ensure_benchmark, load_episodes
+from softnav.sim.env import SceneStore
+from softnav.sim.hm3d import SceneFileError, read_semantic_txt, resolve_scene
+from softnav.sim.hm3d_export import export_split
+
+OVERRIDES = ["dataset.homes={train: 0, val_seen: 2, val_seen_synonyms: 0, val_unseen: 0}", "dataset.episodes_per_home=10"]
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory):
+    """Two generated homes with ten episodes each, and the same split exported as HM3D + OVON."""
+    cfg = load_config("micro", OVERRIDES, seed=0)
+    root = tmp_path_factory.mktemp("roundtrip")
+    data_dir = ensure_benchmark(root / "benchmark", cfg, progress=False)
+    renamed = export_split(data_dir, "val_seen", root / "released")
+    return cfg, data_dir, root / "released", renamed
+
+
+def test_exported_scenes_load_to_the_same_mesh_grid_and_episodes(exported):
+    cfg, data_dir, released, renamed = exported
+    embedded = load_episodes(data_dir, "val_seen")
+    loaded = {e.episode_id: e for e in load_episodes(released / "episodes", "val_seen")}
+    assert len({e.scene_id for e in embedded}) == 2 and len(embedded) == len(loaded) == 20
+    homes = SceneStore(data_dir / "homes", cfg.sim)
+    scans = SceneStore(data_dir / "homes", dataclasses.replace(cfg.sim, scenes_dir=str(released / "scene_datasets")))
+    for episode in embedded:
+        twin = loaded[renamed[episode.episode_id]]
+        assert twin.scene_id.endswith(".basis.glb")  # the release names the Basis file; the plain glb is read
+        assert (twin.object_category, twin.start_position, twin.start_rotation) == (
+            episode.object_category, episode.start_position, episode.start_rotation,
+        )  # fmt: skip
+        assert [g.object_id for g in twin.goals] == [g.object_id for g in episode.goals]
+        np.testing.assert_array_equal(
+            np.concatenate([g.view_points for g in twin.goals]), np.concatenate([g.view_points for g in episode.goals])
+        )
+        home, scan = homes.get(episode.scene_id), scans.get(twin.scene_id, twin.start_position[1])
+        a, b = home.mesh, scan.mesh
+        np.testing.assert_array_equal(a.vertices[a.faces], b.vertices[b.faces])
+        np.testing.assert_array_equal(a.face_colors, b.face_colors)  # sampled from the texture
+        np.testing.assert_array_equal(a.face_kind, b.face_kind)
+        np.testing.assert_array_equal(a.face_instance, b.face_instance)  # semantic glb + txt
+        np.testing.assert_array_equal(home.nav.navigable, scan.nav.navigable)
+        assert scan.instance_categories == home.instance_categories
+
+
+@pytest.mark.slow
+def test_oracle_and_nearest_frontier_give_the_same_success_and_spl_per_episode(exported, tmp_path):
+    cfg, data_dir, released, renamed = exported
+    scenes = f"sim.scenes_dir={json.dumps(str(released / 'scene_datasets'))}"
+    for agent in ("oracle", "nearest-frontier"):
+        runs = []
+        for root, overrides in ((data_dir, OVERRIDES), (released / "episodes", [*OVERRIDES, scenes])):
+            plan = plan_eval(
+                load_config("micro", overrides, seed=0), "micro", overrides, root, "val_seen", agent, None,
+                tmp_path / f"{agent}-{len(runs)}.jsonl", workers=1,
+            )  # fmt: skip
+            runs.append({line["episode_id"]: line for line in evaluate(plan, progress=False)[1]})
+        embedded, scanned = runs
+        assert len(embedded) == 20 and set(scanned) == {renamed[i] for i in embedded}
+        for episode_id, line in embedded.items():
+            twin = scanned[renamed[episode_id]]
+            assert (twin["success"], twin["spl"]) == (line["success"], line["spl"]), (agent, episode_id)
+            assert twin["steps"] == line["steps"] and twin["path_length"] == line["path_length"]
+        assert sum(line["success"] for line in embedded.values()) > 0, agent
+
+
+def test_basis_textures_are_refused_with_the_plain_glb_pointer(tmp_path):
+    folder = tmp_path / "hm3d" / "val" / "00800-TEEsavR23oF"
+    folder.mkdir(parents=True)
+    chunk = json.dumps({"asset": {"version": "2.0"}, "extensionsUsed": ["KHR_texture_basisu"]}).encode()
+    chunk += b" " * (-len(chunk) % 4)
+    (folder / "TEEsavR23oF.basis.glb").write_bytes(
+        b"glTF" + struct.pack("<II", 2, 20 + len(chunk)) + struct.pack("<I4s", len(chunk), b"JSON") + chunk
+    )
+    (folder / "TEEsavR23oF.semantic.glb").write_bytes(b"")
+    (folder / "TEEsavR23oF.semantic.txt").write_text('HM3D Semantic Annotations\n1,FF0000,"couch",0\n')
+    sim = dataclasses.replace(load_config("micro").sim, scenes_dir=str(tmp_path))
+    with pytest.raises(SceneFileError, match="Basis Universal .* plain-glb release .* TEEsavR23oF.glb beside it"):
+        SceneStore(tmp_path, sim).get("hm3d/val/00800-TEEsavR23oF/TEEsavR23oF.basis.glb")
+    (folder / "TEEsavR23oF.semantic.txt").unlink()
+    with pytest.raises(SceneFileError, match="semantic.txt is missing"):
+        resolve_scene(tmp_path, "data/scene_datasets/hm3d/val/00800-TEEsavR23oF/TEEsavR23oF.basis.glb")
+    with pytest.raises(FileNotFoundError, match="--scenes-dir"):
+        SceneStore(tmp_path, load_config("micro").sim).get("hm3d/val/00800-TEEsavR23oF/TEEsavR23oF.basis.glb")
+
+
+def test_semantic_txt_is_read_as_hm3d_writes_it_and_bad_lines_are_named(tmp_path):
+    path = tmp_path / "x.semantic.txt"
+    path.write_text('HM3D Semantic Annotations\n1,5f517d,"wall",0\n2,A500B5,"Kitchen Cabinet, Lower",3\n41,0x00FF00,"couch",-1\n')
+    table = read_semantic_txt(path)
+    assert table.categories == {1: "wall", 2: "Kitchen Cabinet, Lower", 41: "couch"}
+    assert table.color_to_id == {0x5F517D: 1, 0xA500B5: 2, 0x00FF00: 41}
+    path.write_text('HM3D Semantic Annotations\n1,5f517d,"wall",0\n1,000001,"couch",2\n')
+    with pytest.raises(SceneFileError, match=r"x.semantic.txt line 3: instance id 1"):
+        read_semantic_txt(path)
+    path.write_text("something else\n")
+    with pytest.raises(SceneFileError, match="line 1 is not the header"):
+        read_semantic_txt(path)
+
+
+def test_vertex_coloured_semantic_meshes_load_too(exported, tmp_path):
+    """HM3D-style semantic meshes painted per vertex (rather than textured) give the same instances."""
+    import trimesh
+
+    cfg, data_dir, released, _ = exported
+    source = next((released / "scene_datasets" / "hm3d" / "val").iterdir())
+    folder = tmp_path / "hm3d" / "val" / source.name
+    folder.mkdir(parents=True)
+    name = source.name.split("-", 1)[1]
+    for suffix in (".glb", ".semantic.txt"):
+        (folder / f"{name}{suffix}").write_bytes((source / f"{name}{suffix}").read_bytes())
+    textured = trimesh.load(str(source / f"{name}.semantic.glb"), force="mesh", process=False)
+    painted = trimesh.Trimesh(
+        textured.vertices, textured.faces, vertex_colors=textured.visual.to_color().vertex_colors, process=False
+    )
+    (folder / f"{name}.semantic.glb").write_bytes(trimesh.Scene(painted).export(file_type="glb"))
+    scene_id = f"hm3d/val/{source.name}/{name}.basis.glb"
+    with gzip.open(next((released / "episodes" / "val_seen" / "content").glob(f"{name}.json.gz")), "rt") as handle:
+        assert json.load(handle)["episodes"][0]["scene_id"] == scene_id
+    sim = dataclasses.replace(cfg.sim, scenes_dir=str(tmp_path))
+    reference = dataclasses.replace(cfg.sim, scenes_dir=str(released / "scene_datasets"))
+    a = SceneStore(tmp_path, reference).get(scene_id).mesh
+    b = SceneStore(tmp_path, sim).get(scene_id).mesh
+    np.testing.assert_array_equal(a.face_instance, b.face_instance)
