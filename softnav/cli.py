@@ -181,14 +181,17 @@ def compare(
     resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
     seed: Seed = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON with keys sr and spl.")] = False,
+    split: Annotated[
+        str | None, typer.Option("--split", help="Compare only this split of files that pool several.")
+    ] = None,
 ) -> None:
-    """Paired bootstrap of B - A on SR and SPL, paired by episode_id."""
+    """Paired bootstrap of B - A on SR and SPL, paired by episode_id (and split)."""
     from softnav.evaluate.results import ResultsFileError
     from softnav.evaluate.stats import PairingError, compare_files
     from softnav.evaluate.tables import comparison_table
 
     try:
-        comparison = compare_files(a, b, resamples=resamples, seed=seed)
+        comparison = compare_files(a, b, split=split, resamples=resamples, seed=seed)
     except (PairingError, ResultsFileError, FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
@@ -250,6 +253,42 @@ def show_home(
         return
     for path in written:
         typer.echo(str(path))
+
+
+import_app = typer.Typer(no_args_is_help=True, help="Turn other systems' per-episode results into result lines.")
+app.add_typer(import_app, name="import")
+
+
+@import_app.command("mtu3d")
+def import_mtu3d_command(
+    file: Annotated[Path, typer.Argument(help="MTU3D's results JSON: {split: [{scan_id, episode_index, sr, spl}]}.")],
+    out: Annotated[Path, typer.Option("--out", help="The results file to write (must not exist).")],
+    split: Annotated[
+        list[str] | None, typer.Option("--split", help="Import only this split of the file (repeatable; default all).")
+    ] = None,
+    agent: Annotated[str, typer.Option("--agent", help="The agent name the lines carry.")] = "mtu3d",
+    data_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--data-dir",
+            help="The HM3D-OVON episodes MTU3D ran (<split>/content/): checks each "
+            "episode's category and uses its id and scene instead of the index.",
+        ),
+    ] = None,
+) -> None:
+    """Import MTU3D's per-episode OVON results, keeping their SR and SPL (their success rule is noted in `extra`)."""
+    from softnav.evaluate.importers import ImportFileError, mtu3d_lines, write_lines
+    from softnav.evaluate.results import ResultsFileError
+    from softnav.evaluate.tables import summarize, summary_table
+
+    try:
+        lines = mtu3d_lines(file, split, agent=agent, data_dir=data_dir)
+        write_lines(out, lines)
+    except (ImportFileError, ResultsFileError) as err:
+        _fail(str(err))
+        return
+    typer.echo(summary_table(summarize(lines), fmt="text"))
+    typer.echo(f"{len(lines)} episodes imported into {out}")
 
 
 train_app = typer.Typer(no_args_is_help=True, help="Train a part of SoftNav (and collect what it learns from).")

@@ -8,7 +8,6 @@ import dataclasses
 import gzip
 import json
 import struct
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +19,10 @@ from softnav.sim.env import SceneStore
 from softnav.sim.hm3d import SceneFileError, read_semantic_txt, resolve_scene
 from softnav.sim.hm3d_export import export_split
 
-OVERRIDES = ["dataset.homes={train: 0, val_seen: 2, val_seen_synonyms: 0, val_unseen: 0}", "dataset.episodes_per_home=10"]
+OVERRIDES = [
+    "dataset.homes={train: 0, val_seen: 2, val_seen_synonyms: 0, val_unseen: 0}",
+    "dataset.episodes_per_home=10",
+]
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +64,7 @@ def test_exported_scenes_load_to_the_same_mesh_grid_and_episodes(exported):
 
 @pytest.mark.slow
 def test_oracle_and_nearest_frontier_give_the_same_success_and_spl_per_episode(exported, tmp_path):
-    cfg, data_dir, released, renamed = exported
+    _, data_dir, released, renamed = exported
     scenes = f"sim.scenes_dir={json.dumps(str(released / 'scene_datasets'))}"
     for agent in ("oracle", "nearest-frontier"):
         runs = []
@@ -92,10 +94,10 @@ def test_basis_textures_are_refused_with_the_plain_glb_pointer(tmp_path):
     (folder / "TEEsavR23oF.semantic.glb").write_bytes(b"")
     (folder / "TEEsavR23oF.semantic.txt").write_text('HM3D Semantic Annotations\n1,FF0000,"couch",0\n')
     sim = dataclasses.replace(load_config("micro").sim, scenes_dir=str(tmp_path))
-    with pytest.raises(SceneFileError, match="Basis Universal .* plain-glb release .* TEEsavR23oF.glb beside it"):
+    with pytest.raises(SceneFileError, match=r"Basis Universal .* plain-glb release .* TEEsavR23oF\.glb beside it"):
         SceneStore(tmp_path, sim).get("hm3d/val/00800-TEEsavR23oF/TEEsavR23oF.basis.glb")
     (folder / "TEEsavR23oF.semantic.txt").unlink()
-    with pytest.raises(SceneFileError, match="semantic.txt is missing"):
+    with pytest.raises(SceneFileError, match=r"semantic\.txt is missing"):
         resolve_scene(tmp_path, "data/scene_datasets/hm3d/val/00800-TEEsavR23oF/TEEsavR23oF.basis.glb")
     with pytest.raises(FileNotFoundError, match="--scenes-dir"):
         SceneStore(tmp_path, load_config("micro").sim).get("hm3d/val/00800-TEEsavR23oF/TEEsavR23oF.basis.glb")
@@ -103,7 +105,9 @@ def test_basis_textures_are_refused_with_the_plain_glb_pointer(tmp_path):
 
 def test_semantic_txt_is_read_as_hm3d_writes_it_and_bad_lines_are_named(tmp_path):
     path = tmp_path / "x.semantic.txt"
-    path.write_text('HM3D Semantic Annotations\n1,5f517d,"wall",0\n2,A500B5,"Kitchen Cabinet, Lower",3\n41,0x00FF00,"couch",-1\n')
+    path.write_text(
+        'HM3D Semantic Annotations\n1,5f517d,"wall",0\n2,A500B5,"Kitchen Cabinet, Lower",3\n41,0x00FF00,"couch",-1\n'
+    )
     table = read_semantic_txt(path)
     assert table.categories == {1: "wall", 2: "Kitchen Cabinet, Lower", 41: "couch"}
     assert table.color_to_id == {0x5F517D: 1, 0xA500B5: 2, 0x00FF00: 41}
@@ -119,7 +123,7 @@ def test_vertex_coloured_semantic_meshes_load_too(exported, tmp_path):
     """HM3D-style semantic meshes painted per vertex (rather than textured) give the same instances."""
     import trimesh
 
-    cfg, data_dir, released, _ = exported
+    cfg, _, released, _ = exported
     source = next((released / "scene_datasets" / "hm3d" / "val").iterdir())
     folder = tmp_path / "hm3d" / "val" / source.name
     folder.mkdir(parents=True)

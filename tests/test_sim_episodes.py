@@ -88,7 +88,10 @@ def _valid_payload() -> dict:
     "mutate,message",
     [
         (lambda d: d.pop("goals_by_category"), "lacks key"),
-        (lambda d: d["episodes"][0].pop("start_position"), r"episode 0 \(episode_id 's-000'\): the episode lacks key\(s\) \['start_position'\]"),
+        (
+            lambda d: d["episodes"][0].pop("start_position"),
+            r"episode 0 \(episode_id 's-000'\): the episode lacks key\(s\) \['start_position'\]",
+        ),
         (lambda d: d["episodes"][0]["info"].pop("geodesic_distance"), r"episode 0 \(episode_id 's-000'\): info lacks"),
         (lambda d: d["episodes"][0].update(object_category="sofa"), "absent from goals_by_category"),
         (lambda d: d["goals_by_category"]["s_bed"][0].update(view_points=[]), "view_points is empty"),

@@ -24,6 +24,10 @@ _STRINGS = ("episode_id", "scene_id", "split", "object_category", "agent")
 _INTS = ("steps", "decisions", "seed")
 _UNIT_INTERVAL = ("spl", "soft_spl")
 _NON_NEGATIVE = ("distance_to_goal", "path_length", "geodesic_distance")
+# Fields a line may leave null when its source did not record them (an imported run of another
+# system has no soft_spl or path_length); tables show such a metric as unknown, never as 0.
+# The identity of the episode and its success are always known.
+NULLABLE = (*_INTS, *_UNIT_INTERVAL, *_NON_NEGATIVE)
 
 
 class ResultsFileError(ValueError):
@@ -51,23 +55,24 @@ def validate_record(record: Any, where: str = "record") -> None:
     for name in _STRINGS:
         if not isinstance(record[name], str) or not record[name]:
             raise ResultsFileError(f"{where}: field {name} must be a non-empty string, got {record[name]!r}")
+    known = {name: record[name] for name in record if not (name in NULLABLE and record[name] is None)}
     for name in _INTS:
-        if not isinstance(record[name], int) or isinstance(record[name], bool):
-            raise ResultsFileError(f"{where}: field {name} must be an integer, got {record[name]!r}")
+        if name in known and (not isinstance(known[name], int) or isinstance(known[name], bool)):
+            raise ResultsFileError(f"{where}: field {name} must be an integer (or null), got {known[name]!r}")
     for name in ("steps", "decisions"):
-        if record[name] < 0:
-            raise ResultsFileError(f"{where}: field {name} must be >= 0, got {record[name]}")
+        if name in known and known[name] < 0:
+            raise ResultsFileError(f"{where}: field {name} must be >= 0, got {known[name]}")
     success = record["success"]
     if not (isinstance(success, bool) or (_is_number(success) and success in (0, 1))):
         raise ResultsFileError(f"{where}: field success must be 0 or 1 (or a bool), got {success!r}")
     for name in _UNIT_INTERVAL:
-        value = record[name]
+        value = known.get(name, 0.0)
         if not _is_number(value) or not (0.0 <= value <= 1.0):
-            raise ResultsFileError(f"{where}: field {name} must be a number in [0, 1], got {value!r}")
+            raise ResultsFileError(f"{where}: field {name} must be a number in [0, 1] (or null), got {value!r}")
     for name in _NON_NEGATIVE:
-        value = record[name]
+        value = known.get(name, 0.0)
         if not _is_number(value) or not math.isfinite(value) or value < 0:
-            raise ResultsFileError(f"{where}: field {name} must be a finite number >= 0, got {value!r}")
+            raise ResultsFileError(f"{where}: field {name} must be a finite number >= 0 (or null), got {value!r}")
 
 
 def _plain(value: Any) -> Any:
@@ -153,7 +158,7 @@ def read_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
             stacklevel=2,
         )
     records: list[dict[str, Any]] = []
-    first_line_of: dict[str, int] = {}
+    first_line_of: dict[tuple[str, str], int] = {}  # an episode is one split's: files may pool splits
     for number, line in enumerate(lines, start=1):
         if not line.strip():
             continue
@@ -164,12 +169,13 @@ def read_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
             raise ResultsFileError(f"{where}: not valid JSON ({err})") from err
         validate_record(record, where=where)
         episode_id = record["episode_id"]
-        if episode_id in first_line_of:
+        key = (record["split"], episode_id)
+        if key in first_line_of:
             raise ResultsFileError(
-                f"{where}: episode_id {episode_id!r} already appears on line {first_line_of[episode_id]};"
-                " a results file holds each episode once"
+                f"{where}: episode_id {episode_id!r} already appears on line {first_line_of[key]}"
+                f" (split {key[0]!r}); a results file holds each episode of a split once"
             )
-        first_line_of[episode_id] = number
+        first_line_of[key] = number
         records.append(record)
     return records
 

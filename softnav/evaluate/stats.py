@@ -106,10 +106,13 @@ def pair_records(
     Raises `PairingError` naming the ids each run lacks, or an id a run lists twice.
     """
     by_id = []
+    splits = {str(r.get("split")) for records in (a_records, b_records) for r in records}
     for label, records in ((label_a, a_records), (label_b, b_records)):
         index: dict[str, Mapping[str, Any]] = {}
         for record in records:
-            episode_id = record["episode_id"]
+            # an episode is one split's (pooled OVON splits reuse scene:id), so pooled files pair
+            # by split and id; a single split keeps its plain ids
+            episode_id = record["episode_id"] if len(splits) == 1 else f"{record.get('split')}/{record['episode_id']}"
             if episode_id in index:
                 raise PairingError(f"{label} holds episode {episode_id!r} twice")
             index[episode_id] = record
@@ -141,6 +144,11 @@ def _values(records: Sequence[Mapping[str, Any]], metric: str, label: str) -> np
         value = record.get(name)
         if isinstance(value, bool):
             value = float(value)
+        if value is None:
+            raise ValueError(
+                f"{label} episode {record.get('episode_id')!r}: metric {metric!r} (field {name!r}) is null: that"
+                " run did not record it, so it cannot be compared on it"
+            )
         if not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ValueError(
                 f"{label} episode {record.get('episode_id')!r}: metric {metric!r} (field {name!r}) must be a finite"

@@ -33,8 +33,8 @@ class SummaryRow:
     split: str
     episodes: int
     sr: float
-    spl: float
-    soft_spl: float
+    spl: float | None  # None: some line of the group does not know it (an imported run's soft_spl)
+    soft_spl: float | None
 
 
 def _split_rank(split: str) -> tuple[int, str]:
@@ -100,11 +100,17 @@ def summarize(records: Iterable[Mapping[str, Any]], by: Sequence[str] = _GROUP_K
                 split=split,
                 episodes=len(members),
                 sr=float(np.mean([float(r["success"]) for r in members])),
-                spl=float(np.mean([float(r["spl"]) for r in members])),
-                soft_spl=float(np.mean([float(r["soft_spl"]) for r in members])),
+                spl=_mean_if_known(members, "spl"),
+                soft_spl=_mean_if_known(members, "soft_spl"),
             )
         )
     return sorted(rows, key=lambda row: (row.agent, _split_rank(row.split)))
+
+
+def _mean_if_known(members: Sequence[Mapping[str, Any]], name: str) -> float | None:
+    """The group's mean of a metric, or None when any of its lines leaves the metric null."""
+    values = [r.get(name) for r in members]
+    return None if any(v is None for v in values) else float(np.mean([float(v) for v in values]))
 
 
 def _render(headers: Sequence[str], rows: Sequence[Sequence[str]], fmt: str, right: Sequence[bool]) -> str:
@@ -124,8 +130,11 @@ def _render(headers: Sequence[str], rows: Sequence[Sequence[str]], fmt: str, rig
     return "\n".join("  ".join(line).rstrip() for line in lines)
 
 
-def _pct(value: float) -> str:
-    return f"{100.0 * value:.1f}"
+UNKNOWN = "—"  # a metric some line of the group did not record
+
+
+def _pct(value: float | None) -> str:
+    return UNKNOWN if value is None else f"{100.0 * value:.1f}"
 
 
 def summary_table(

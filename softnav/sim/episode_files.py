@@ -172,7 +172,9 @@ class _Reader:
             raise self.fail(where, f"start_rotation {list(rotation)} is not a rotation about +y ([0, s, 0, c])")
         key = goals_key(scene_id, category)
         if key not in self.goals_by_category:
-            raise self.fail(where, f"object_category '{category}' has no goals: key '{key}' is absent from goals_by_category")
+            raise self.fail(
+                where, f"object_category '{category}' has no goals: key '{key}' is absent from goals_by_category"
+            )
         goals = list(self.goals(key, where))
         children = episode.get("children_object_categories") or []
         if not isinstance(children, list) or not all(isinstance(c, str) for c in children):

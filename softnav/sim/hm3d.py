@@ -72,7 +72,7 @@ def read_semantic_txt(path: Path) -> SemanticTable:
             continue
         where = f"{path} line {number}"
         if len(fields) != 4:
-            raise SceneFileError(f"{where}: expected 4 fields (id,RRGGBB,\"category\",region), got {len(fields)}")
+            raise SceneFileError(f'{where}: expected 4 fields (id,RRGGBB,"category",region), got {len(fields)}')
         try:
             instance, color = int(fields[0]), int(fields[1].strip().removeprefix("0x").removeprefix("#"), 16)
         except ValueError:
