@@ -66,9 +66,10 @@ def test_exported_scenes_load_to_the_same_mesh_grid_and_episodes(exported):
 def test_oracle_and_nearest_frontier_give_the_same_success_and_spl_per_episode(exported, tmp_path):
     _, data_dir, released, renamed = exported
     scenes = f"sim.scenes_dir={json.dumps(str(released / 'scene_datasets'))}"
+    small = [*OVERRIDES, "sim.width=45", "sim.height=80"]  # half the micro sensors: same benchmark, cheaper frames
     for agent in ("oracle", "nearest-frontier"):
         runs = []
-        for root, overrides in ((data_dir, OVERRIDES), (released / "episodes", [*OVERRIDES, scenes])):
+        for root, overrides in ((data_dir, small), (released / "episodes", [*small, scenes])):
             plan = plan_eval(
                 load_config("micro", overrides, seed=0), "micro", overrides, root, "val_seen", agent, None,
                 tmp_path / f"{agent}-{len(runs)}.jsonl", workers=1,

@@ -230,7 +230,8 @@ def load_scan_mesh(paths: ScenePaths) -> tuple[SceneMesh, dict[int, str]]:
     semantic, instance_colors = load_triangles(paths.semantic_glb, exact_colors=True)
     packed = (instance_colors[:, 0].astype(np.int64) << 16) | (instance_colors[:, 1].astype(np.int64) << 8)
     packed |= instance_colors[:, 2].astype(np.int64)
-    semantic_ids = np.asarray([table.color_to_id.get(int(c), 0) for c in packed], dtype=np.int32)
+    colors, inverse = np.unique(packed, return_inverse=True)
+    semantic_ids = np.asarray([table.color_to_id.get(int(c), 0) for c in colors], dtype=np.int32)[inverse.ravel()]
     instance = _instances_of(render, semantic, semantic_ids)
     normals = np.cross(render[:, 1] - render[:, 0], render[:, 2] - render[:, 0]).astype(np.float64)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
