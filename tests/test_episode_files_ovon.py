@@ -112,10 +112,20 @@ def test_habitat_integer_object_ids_and_the_embedded_benchmark_ids_load_unchange
     assert episodes[1].episode_id == "TEEsavR23oF-007"
 
 
-def test_the_embedded_benchmark_reads_through_the_same_loader(micro_benchmark):
+def test_the_embedded_benchmark_is_written_in_the_released_form_and_reads_through_the_same_loader(micro_benchmark):
     _, data_dir = micro_benchmark
+    path = sorted((data_dir / "val_seen" / "content").glob("*.json.gz"))[0]
+    with gzip.open(path, "rt") as handle:
+        raw = json.load(handle)
+    scene = path.name[: -len(".json.gz")]
+    assert all(key.startswith(f"{scene}_") for key in raw["goals_by_category"])
+    goal = next(iter(raw["goals_by_category"].values()))[0]
+    assert goal["object_id"] == f"{goal['object_category']}_{int(goal['object_id'].rsplit('_', 1)[1])}"
+    assert all(e["children_object_categories"] == [] for e in raw["episodes"])
     episodes = read_split(data_dir, "val_seen")
     assert all(e.episode_id.startswith(f"{e.scene_id}-") for e in episodes)  # ids kept as generated
+    ids = {int(g["object_id"].rsplit("_", 1)[1]) for goals in raw["goals_by_category"].values() for g in goals}
+    assert {g.object_id for e in episodes if e.scene_id == scene for g in e.goals} <= ids
 
 
 GOALS = "goals_by_category['TEEsavR23oF.basis.glb_table'][0]"

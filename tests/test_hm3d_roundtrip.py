@@ -144,3 +144,21 @@ def test_vertex_coloured_semantic_meshes_load_too(exported, tmp_path):
     a = SceneStore(tmp_path, reference).get(scene_id).mesh
     b = SceneStore(tmp_path, sim).get(scene_id).mesh
     np.testing.assert_array_equal(a.face_instance, b.face_instance)
+
+
+def test_eval_cli_runs_a_released_split_under_scenes_dir_and_names_a_missing_one(exported, tmp_path):
+    from typer.testing import CliRunner
+
+    from softnav.cli import app
+
+    _, _, released, renamed = exported
+    sets = [arg for item in [*OVERRIDES, "sim.width=45", "sim.height=80"] for arg in ("--set", item)]
+    command = ["eval", "--agent", "random", "--preset", "micro", *sets, "--data-dir", str(released / "episodes")]
+    command += ["--split", "val_seen", "--episodes", "1", "--workers", "1", "--out", str(tmp_path / "r.jsonl")]
+    missing = CliRunner().invoke(app, command)
+    assert missing.exit_code == 2 and "--scenes-dir" in missing.output and missing.output.count("\n") == 1
+    result = CliRunner().invoke(app, [*command, "--scenes-dir", str(released / "scene_datasets")])
+    assert result.exit_code == 0, result.output
+    (line,) = [json.loads(text) for text in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert line["episode_id"] in renamed.values() and line["scene_id"].endswith(".basis.glb")
+    assert not (released / "episodes" / "MANIFEST.json").exists()  # a released split is used, never generated into

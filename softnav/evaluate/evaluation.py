@@ -23,7 +23,8 @@ from softnav.evaluate.results import read_results
 from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
-from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.env import NavEnv, SceneStore, is_scan_scene
+from softnav.sim.hm3d import check_scenes
 from softnav.types import EpisodeSpec
 
 
@@ -159,7 +160,9 @@ def plan_eval(
 ) -> PlannedEval:
     """Check the agent and choose the episodes; nothing runs yet (the benchmark must exist)."""
     check_agent(agent, checkpoint, cfg)
-    ids = [e.episode_id for e in select_episodes(load_episodes(data_dir, split), episodes)]
+    chosen = select_episodes(load_episodes(data_dir, split), episodes)
+    check_scenes([e.scene_id for e in chosen if is_scan_scene(e.scene_id)], cfg.sim.scenes_dir)
+    ids = [e.episode_id for e in chosen]
     job = EvalJob(
         preset=preset,
         overrides=tuple(overrides),

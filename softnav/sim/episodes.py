@@ -79,7 +79,7 @@ def scene_episodes(
                 continue
             goals.append(
                 {
-                    "object_id": obj.instance_id,
+                    "object_id": f"{category}_{obj.instance_id}",  # OVON's form: category, semantic id
                     "object_category": category,
                     "position": _rounded(obj.center),
                     "view_points": [{"agent_state": {"position": _rounded(v)}} for v in views],
@@ -114,6 +114,7 @@ def scene_episodes(
                 "start_position": _rounded(start),
                 "start_rotation": [round(v, 6) for v in Pose(tuple(start), yaw).rotation],  # type: ignore[arg-type]
                 "object_category": category,
+                "children_object_categories": [],
                 "info": {"geodesic_distance": round(float(nav.geodesic_distance(start, goal_points[category])), 4)},
                 "goals": [],
             }

@@ -107,6 +107,18 @@ def resolve_scene(scenes_dir: Path, scene_id: str) -> ScenePaths:
     return paths
 
 
+def check_scenes(scene_ids: list[str], scenes_dir: str) -> None:
+    """Before any episode runs: every scanned scene the episodes name exists under `scenes_dir`
+    with its annotation, in a form trimesh can decode (a one-line error otherwise)."""
+    if scene_ids and not scenes_dir:
+        raise SceneFileError(
+            f"scene '{scene_ids[0]}' is a scene file: pass --scenes-dir DIR (or sim.scenes_dir) naming the"
+            " directory its path is relative to"
+        )
+    for scene_id in sorted(set(scene_ids)):
+        _check_decodable(resolve_scene(Path(scenes_dir), scene_id).render)
+
+
 def glb_json(path: Path) -> dict[str, Any]:
     """The JSON chunk of a binary glTF file."""
     with open(path, "rb") as handle:
@@ -149,8 +161,8 @@ def _base_factor(material: Any) -> np.ndarray:
     factor = getattr(material, "baseColorFactor", None)
     if factor is None:
         return np.ones(3)
-    factor = np.asarray(factor, dtype=np.float64)[:3]
-    return factor / 255.0 if factor.max() > 1.0 else factor
+    factor = np.asarray(factor)[:3]  # trimesh keeps glTF's [0, 1] factor as uint8 0-255
+    return factor / 255.0 if np.issubdtype(factor.dtype, np.integer) else factor.astype(np.float64)
 
 
 def _sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from softnav.sim.episode_files import content_path, write_scene_episodes
+from softnav.sim.episode_files import content_path, parse_object_id, write_scene_episodes
 from softnav.sim.hm3d import HEADER
 from softnav.sim.homes import HomeSpec
 from softnav.sim.mesh import build_mesh
@@ -85,14 +85,15 @@ def export_scene(spec: HomeSpec, folder: Path, name: str) -> None:
 
 def _released_goal(goal: dict[str, Any]) -> dict[str, Any]:
     category = goal["object_category"]
+    semantic_id = parse_object_id(goal["object_id"])  # the benchmark's files before OVON's ids held ints
     views = [
         {"agent_state": {"position": v["agent_state"]["position"], "rotation": [0.0, 0.0, 0.0, 1.0]}, "iou": 0.0}
         for v in goal["view_points"]
     ]
     return {
         "object_category": category,
-        "object_id": f"{category}_{goal['object_id']}",
-        "object_name": f"{category}_{goal['object_id']}",
+        "object_id": f"{category}_{semantic_id}",
+        "object_name": f"{category}_{semantic_id}",
         "position": goal["position"],
         "view_points": views,
     }
