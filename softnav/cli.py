@@ -92,10 +92,19 @@ def eval_command(
     sets: Sets = None,
     data_dir: DataDir = None,
     scenes_dir: ScenesDir = None,
+    episodes_of: Annotated[
+        Path | None,
+        typer.Option(
+            "--episodes-of",
+            help="Run exactly the episodes of --split that this results file holds "
+            "(e.g. an imported MTU3D run), so that the two can be compared.",
+        ),
+    ] = None,
 ) -> None:
     """Evaluate an agent on a split; print SR / SPL / SoftSPL. Killed and rerun, it resumes."""
     from softnav.evaluate.agents import AgentError, check_agent
     from softnav.evaluate.evaluation import evaluate, plan_eval
+    from softnav.evaluate.results import ResultsFileError, read_results
     from softnav.evaluate.tables import summarize, summary_table
     from softnav.sim.benchmark import ensure_benchmark
 
@@ -104,16 +113,21 @@ def eval_command(
     out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
     root = _data_dir(cfg, data_dir)
     try:
+        ids = (
+            None if episodes_of is None else [r["episode_id"] for r in read_results(episodes_of) if r["split"] == split]
+        )
+        if ids is not None and not ids:
+            raise ValueError(f"--episodes-of {episodes_of}: no episodes of split '{split}' in it")
         check_agent(agent, checkpoint, cfg)  # before generating a benchmark: a bad agent fails at once
         ensure_benchmark(root, cfg)
         plan = plan_eval(
             cfg, preset, sets or [], root, split, agent,
             episodes if episodes is not None else cfg.eval.episodes_per_split, out,
             workers if workers is not None else cfg.eval.workers,
-            checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0,
+            checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0, episode_ids=ids,
         )  # fmt: skip
         report, lines = evaluate(plan)
-    except (AgentError, ValueError, FileNotFoundError) as err:
+    except (AgentError, ResultsFileError, ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return
     typer.echo(summary_table(summarize(lines), fmt="text"))

@@ -162,3 +162,40 @@ def test_eval_cli_runs_a_released_split_under_scenes_dir_and_names_a_missing_one
     (line,) = [json.loads(text) for text in (tmp_path / "r.jsonl").read_text().splitlines()]
     assert line["episode_id"] in renamed.values() and line["scene_id"].endswith(".basis.glb")
     assert not (released / "episodes" / "MANIFEST.json").exists()  # a released split is used, never generated into
+
+
+def test_an_imported_mtu3d_run_and_an_eval_of_its_episodes_compare(exported, tmp_path):
+    """The whole user story on the exported split: import MTU3D's file against the episode files,
+    evaluate exactly its episodes in the scanned scenes, compare the two."""
+    from typer.testing import CliRunner
+
+    from softnav.cli import app
+
+    _, _, released, _ = exported
+    scans = sorted(p.name for p in (released / "scene_datasets" / "hm3d" / "val").iterdir())
+    mtu3d = {"val_seen": [
+        {"scan_id": scans[0], "episode_index": 2, "sr": True, "spl": 0.4, "object_category": None},
+        {"scan_id": scans[1], "episode_index": 0, "sr": 1, "spl": 1, "object_category": None},
+    ]}  # fmt: skip
+    for item in mtu3d["val_seen"]:
+        name = item["scan_id"].split("-", 1)[1]
+        with gzip.open(released / "episodes" / "val_seen" / "content" / f"{name}.json.gz", "rt") as handle:
+            item["object_category"] = json.load(handle)["episodes"][item["episode_index"]]["object_category"]
+    (tmp_path / "mtu3d.json").write_text(json.dumps(mtu3d))
+    runner = CliRunner()
+    imported = runner.invoke(app, ["import", "mtu3d", str(tmp_path / "mtu3d.json"), "--out", str(tmp_path / "m.jsonl"),
+                                   "--data-dir", str(released / "episodes")])  # fmt: skip
+    assert imported.exit_code == 0, imported.output
+    sets = [arg for item in [*OVERRIDES, "sim.width=45", "sim.height=80"] for arg in ("--set", item)]
+    evaluated = runner.invoke(app, [
+        "eval", "--agent", "random", "--preset", "micro", *sets, "--data-dir", str(released / "episodes"),
+        "--scenes-dir", str(released / "scene_datasets"), "--split", "val_seen", "--workers", "1",
+        "--episodes-of", str(tmp_path / "m.jsonl"), "--out", str(tmp_path / "r.jsonl"),
+    ])  # fmt: skip
+    assert evaluated.exit_code == 0, evaluated.output
+    ids = {json.loads(line)["episode_id"] for line in (tmp_path / "r.jsonl").read_text().splitlines()}
+    assert ids == {f"{scans[0].split('-', 1)[1]}:2", f"{scans[1].split('-', 1)[1]}:0"}
+    compared = runner.invoke(app, ["compare", str(tmp_path / "m.jsonl"), str(tmp_path / "r.jsonl"), "--split",
+                                   "val_seen", "--json", "--resamples", "200"])  # fmt: skip
+    assert compared.exit_code == 0, compared.output
+    assert json.loads(compared.output)["n"] == 2 and json.loads(compared.output)["sr"]["mean_a"] == 1.0

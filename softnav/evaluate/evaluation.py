@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -157,10 +158,18 @@ def plan_eval(
     checkpoint: str | None = None,
     figures_dir: Path | None = None,
     n_figures: int = 0,
+    episode_ids: Sequence[str] | None = None,
 ) -> PlannedEval:
-    """Check the agent and choose the episodes; nothing runs yet (the benchmark must exist)."""
+    """Check the agent and choose the episodes (the first `episodes`, or exactly `episode_ids`,
+    e.g. those another system's imported run covers); nothing runs yet (the benchmark must exist)."""
     check_agent(agent, checkpoint, cfg)
-    chosen = select_episodes(load_episodes(data_dir, split), episodes)
+    chosen = select_episodes(load_episodes(data_dir, split), None if episode_ids is not None else episodes)
+    if episode_ids is not None:
+        unknown = sorted(set(episode_ids) - {e.episode_id for e in chosen})
+        if unknown:
+            raise ValueError(f"{len(unknown)} episode(s) are not in split '{split}' of {data_dir}: {unknown[:5]}")
+        wanted = set(episode_ids)
+        chosen = [e for e in chosen if e.episode_id in wanted]
     check_scenes([e.scene_id for e in chosen if is_scan_scene(e.scene_id)], cfg.sim.scenes_dir)
     ids = [e.episode_id for e in chosen]
     job = EvalJob(
