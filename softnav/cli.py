@@ -73,6 +73,23 @@ DataDir = Annotated[
         "Default: data/benchmark-seed<SEED>-<config digest> under the current directory.",
     ),
 ]
+ScenesDir = Annotated[
+    Path | None,
+    typer.Option(
+        "--scenes-dir",
+        help="Where scanned scenes live (HM3D: the directory holding hm3d/<split>/<NNNNN-name>/), for "
+        "episodes whose scene_id names a scene file, e.g. an HM3D-OVON split given as --data-dir.",
+    ),
+]
+
+
+def _with_scenes_dir(sets: list[str] | None, scenes_dir: Path | None) -> list[str]:
+    """The overrides, plus sim.scenes_dir when --scenes-dir was given (workers rebuild the config)."""
+    if scenes_dir is None:
+        return list(sets or [])
+    if not scenes_dir.is_dir():
+        _fail(f"--scenes-dir {scenes_dir}: not a directory")
+    return [*(sets or []), f"sim.scenes_dir={json.dumps(str(scenes_dir.resolve()))}"]
 
 
 def _config(preset: str, sets: list[str] | None, seed: int) -> Config:
@@ -158,16 +175,27 @@ def eval_command(
     seed: Seed = 0,
     sets: Sets = None,
     data_dir: DataDir = None,
+    scenes_dir: ScenesDir = None,
+    episodes_of: Annotated[
+        Path | None,
+        typer.Option(
+            "--episodes-of",
+            help="Run exactly the episodes of --split that this results file holds "
+            "(e.g. an imported MTU3D run), so that the two can be compared.",
+        ),
+    ] = None,
 ) -> None:
     """Evaluate an agent on a split; print SR / SPL / SoftSPL. Killed and rerun, it resumes."""
     from softnav.evaluate.agents import AgentError, check_agent
     from softnav.evaluate.evaluation import evaluate, plan_eval
+    from softnav.evaluate.results import ResultsFileError, read_results
     from softnav.evaluate.tables import summarize, summary_table
     from softnav.sim.benchmark import ensure_benchmark
 
     _positive("--episodes", episodes)
     _positive("--workers", workers)
     sets = _backend_sets(sets, backend, ray_address)
+    sets = _with_scenes_dir(sets, scenes_dir)
     cfg = _config(preset, sets, seed)
     _check_backend(cfg)
     out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
@@ -175,16 +203,21 @@ def eval_command(
         _fail(f"--out {out}: is a directory; expected a results file (JSON lines)")
     root = _data_dir(cfg, data_dir)
     try:
+        ids = (
+            None if episodes_of is None else [r["episode_id"] for r in read_results(episodes_of) if r["split"] == split]
+        )
+        if ids is not None and not ids:
+            raise ValueError(f"--episodes-of {episodes_of}: no episodes of split '{split}' in it")
         check_agent(agent, checkpoint, cfg)  # before generating a benchmark: a bad agent fails at once
         ensure_benchmark(root, cfg)
         plan = plan_eval(
             cfg, preset, sets or [], root, split, agent,
             episodes if episodes is not None else cfg.eval.episodes_per_split, out,
             workers if workers is not None else cfg.eval.workers,
-            checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0,
+            checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0, episode_ids=ids,
         )  # fmt: skip
         report, lines = evaluate(plan)
-    except (AgentError, ValueError, FileNotFoundError) as err:
+    except (AgentError, ResultsFileError, ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return
     typer.echo(summary_table(summarize(lines), fmt="text"))
@@ -257,14 +290,17 @@ def compare(
     resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
     seed: Seed = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON with keys sr and spl.")] = False,
+    split: Annotated[
+        str | None, typer.Option("--split", help="Compare only this split of files that pool several.")
+    ] = None,
 ) -> None:
-    """Paired bootstrap of B - A on SR and SPL, paired by episode_id."""
+    """Paired bootstrap of B - A on SR and SPL, paired by episode_id (and split)."""
     from softnav.evaluate.results import ResultsFileError
     from softnav.evaluate.stats import PairingError, compare_files
     from softnav.evaluate.tables import comparison_table
 
     try:
-        comparison = compare_files(a, b, resamples=resamples, seed=seed)
+        comparison = compare_files(a, b, split=split, resamples=resamples, seed=seed)
     except (PairingError, ResultsFileError, FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
@@ -332,6 +368,42 @@ def show_home(
         return
     for path in written:
         typer.echo(str(path))
+
+
+import_app = typer.Typer(no_args_is_help=True, help="Turn other systems' per-episode results into result lines.")
+app.add_typer(import_app, name="import")
+
+
+@import_app.command("mtu3d")
+def import_mtu3d_command(
+    file: Annotated[Path, typer.Argument(help="MTU3D's results JSON: {split: [{scan_id, episode_index, sr, spl}]}.")],
+    out: Annotated[Path, typer.Option("--out", help="The results file to write (must not exist).")],
+    split: Annotated[
+        list[str] | None, typer.Option("--split", help="Import only this split of the file (repeatable; default all).")
+    ] = None,
+    agent: Annotated[str, typer.Option("--agent", help="The agent name the lines carry.")] = "mtu3d",
+    data_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--data-dir",
+            help="The HM3D-OVON episodes MTU3D ran (<split>/content/): checks each "
+            "episode's category and uses its id and scene instead of the index.",
+        ),
+    ] = None,
+) -> None:
+    """Import MTU3D's per-episode OVON results, keeping their SR and SPL (their success rule is noted in `extra`)."""
+    from softnav.evaluate.importers import ImportFileError, mtu3d_lines, write_lines
+    from softnav.evaluate.results import ResultsFileError
+    from softnav.evaluate.tables import summarize, summary_table
+
+    try:
+        lines = mtu3d_lines(file, split, agent=agent, data_dir=data_dir)
+        write_lines(out, lines)
+    except (ImportFileError, ResultsFileError) as err:
+        _fail(str(err))
+        return
+    typer.echo(summary_table(summarize(lines), fmt="text"))
+    typer.echo(f"{len(lines)} episodes imported into {out}")
 
 
 train_app = typer.Typer(no_args_is_help=True, help="Train a part of SoftNav (and collect what it learns from).")

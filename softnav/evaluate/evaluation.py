@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,8 +26,9 @@ from softnav.evaluate.results import ResultsFileError, read_results
 from softnav.evaluate.runner import BACKENDS, EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
-from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.env import NavEnv, SceneStore, is_scan_scene
 from softnav.sim.episode_checks import check_episodes
+from softnav.sim.hm3d import check_scenes
 from softnav.sim.renderers import choose_renderer
 from softnav.types import EpisodeSpec
 
@@ -189,16 +191,25 @@ def plan_eval(
     figures_dir: Path | None = None,
     n_figures: int = 0,
     digests: dict[Any, str] | None = None,
+    episode_ids: Sequence[str] | None = None,
 ) -> PlannedEval:
-    """Check the agent, the output and the config; choose and check the episodes; take the run's
-    identity. Nothing runs yet (the benchmark must exist)."""
+    """Check the agent, the output and the config; choose (the first `episodes`, or exactly
+    `episode_ids`, e.g. those another system's imported run covers) and check the episodes; take
+    the run's identity. Nothing runs yet (the benchmark must exist)."""
     check_agent(agent, checkpoint, cfg)  # the config's own counts (sim.max_steps, ...) were checked when it loaded
     if isinstance(workers, bool) or not isinstance(workers, int) or workers <= 0:
         raise ConfigError(f"--workers {workers!r}: expected a positive integer")
     if Path(out).is_dir():
         raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
-    chosen = select_episodes(load_episodes(data_dir, split), episodes)
+    chosen = select_episodes(load_episodes(data_dir, split), None if episode_ids is not None else episodes)
+    if episode_ids is not None:
+        unknown = sorted(set(episode_ids) - {e.episode_id for e in chosen})
+        if unknown:
+            raise ConfigError(f"{len(unknown)} episode(s) are not in split '{split}' of {data_dir}: {unknown[:5]}")
+        wanted = set(episode_ids)
+        chosen = [e for e in chosen if e.episode_id in wanted]
+    check_scenes([e.scene_id for e in chosen if is_scan_scene(e.scene_id)], cfg.sim.scenes_dir)
     _check_planned(chosen, data_dir, cfg, workers)
     ids = [e.episode_id for e in chosen]
     job = EvalJob(

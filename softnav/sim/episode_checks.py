@@ -35,9 +35,9 @@ def check_episodes(episodes: Iterable[EpisodeSpec], data_dir: Path, scenes: Scen
         where = f"{content_path(data_dir, group[0].split, scene_id)}: episode '{group[0].episode_id}'"
         if not scenes.path(scene_id).is_file():
             raise EpisodeCheckError(f"{where}: its scene file {scenes.path(scene_id)} does not exist")
-        scene = scenes.get(scene_id)
-        lo, hi = scene.mesh.bounds
         for episode in group:
+            scene = scenes.get(scene_id, floor_y=float(episode.start_position[1]))  # a scan: per floor
+            lo, hi = scene.mesh.bounds
             where = f"{content_path(data_dir, episode.split, scene_id)}: episode '{episode.episode_id}'"
             start = np.asarray(episode.start_position, dtype=np.float64)
             if not (np.all(start[[0, 2]] >= lo[[0, 2]]) and np.all(start[[0, 2]] <= hi[[0, 2]])):
