@@ -162,6 +162,11 @@ def test_eval_cli_runs_a_released_split_under_scenes_dir_and_names_a_missing_one
     (line,) = [json.loads(text) for text in (tmp_path / "r.jsonl").read_text().splitlines()]
     assert line["episode_id"] in renamed.values() and line["scene_id"].endswith(".basis.glb")
     assert not (released / "episodes" / "MANIFEST.json").exists()  # a released split is used, never generated into
+    # OVON's ids repeat across splits, so a file of another split's lines is refused, not resumed from
+    other = tmp_path / "other.jsonl"
+    other.write_text(json.dumps({**line, "split": "val_unseen"}) + "\n")
+    refused = CliRunner().invoke(app, [*command[:-1], str(other), "--scenes-dir", str(released / "scene_datasets")])
+    assert refused.exit_code == 2 and "holds lines of split(s) ['val_unseen']" in refused.output, refused.output
 
 
 def test_an_imported_mtu3d_run_and_an_eval_of_its_episodes_compare(exported, tmp_path):

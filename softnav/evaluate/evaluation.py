@@ -192,6 +192,13 @@ def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunRe
     planned for; one report per plan."""
     if len({plan.job.workers for plan in plans}) > 1:
         raise ValueError("every planned evaluation of one pool must be planned with the same number of workers")
+    for plan in plans:  # OVON's ids repeat across splits: a resume must not take another split's line for done
+        other = {r["split"] for r in read_results(plan.out)} - {plan.job.split} if plan.out.exists() else set()
+        if other:
+            raise ValueError(
+                f"{plan.out} holds lines of split(s) {sorted(other)}, not '{plan.job.split}'; an evaluation writes one"
+                " split per results file (pick another --out)"
+            )
     for plan in plans:
         plan.out.parent.mkdir(parents=True, exist_ok=True)
     batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job) for plan in plans]
