@@ -72,13 +72,13 @@ def test_compare_split_pairs_one_split_of_pooled_files(tmp_path):
     a, b = str(tmp_path / "a.jsonl"), str(tmp_path / "b.jsonl")
     one = CliRunner().invoke(app, ["compare", a, b, "--split", "val_unseen", "--json", "--resamples", "500"])
     assert one.exit_code == 0, one.output
-    data = json.loads(one.output)
+    data = json.loads(one.stdout)
     assert data["n"] == 13
     a_lines = [r for r in read_results(a) if r["split"] == "val_unseen"]
     assert data["sr"]["mean_a"] == pytest.approx(np.mean([r["success"] for r in a_lines]))
     pooled = CliRunner().invoke(app, ["compare", a, b, "--json", "--resamples", "500"])  # all splits, paired by split
     assert pooled.exit_code == 0, pooled.output
-    assert json.loads(pooled.output)["n"] == 39
+    assert json.loads(pooled.stdout)["n"] == 39
     soft = CliRunner().invoke(app, ["compare", a, b, "--split", "val_seen"])
     assert soft.exit_code == 0  # SR and SPL are known; soft_spl is not compared
 

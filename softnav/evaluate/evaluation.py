@@ -22,7 +22,7 @@ from softnav._configbase import ConfigError
 from softnav.config import Config, load_config
 from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
 from softnav.evaluate.identity import run_identity
-from softnav.evaluate.results import ResultsFileError, read_results
+from softnav.evaluate.results import ResultsFileError, read_results, read_results_file
 from softnav.evaluate.runner import BACKENDS, EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
@@ -237,6 +237,15 @@ def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunRe
         raise ValueError("every planned evaluation of one pool must be planned with the same number of workers")
     if len({(plan.backend, plan.ray_address) for plan in plans}) > 1:
         raise ValueError("every planned evaluation of one pool must be planned with the same backend and Ray address")
+    for plan in plans:  # OVON's ids repeat across splits: a resume must not take another split's line for done
+        stored = read_results_file(plan.out) if plan.out.is_file() else None
+        # a file with a header is checked whole against the run's identity by its writer
+        other = {r["split"] for r in stored.records} - {plan.job.split} if stored and stored.header is None else set()
+        if other:
+            raise ResultsFileError(
+                f"{plan.out} holds lines of split(s) {sorted(other)}, not '{plan.job.split}'; an evaluation writes one"
+                " split per results file (pick another --out)"
+            )
     for plan in plans:
         plan.out.parent.mkdir(parents=True, exist_ok=True)
     batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job, plan.identity, about(plan.job)) for plan in plans]

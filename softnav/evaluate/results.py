@@ -309,7 +309,8 @@ class ResultsWriter:
 
     path: Path
     identity: dict[str, Any] | None
-    done_ids: set[str] = field(default_factory=set)
+    done_ids: set[str] = field(default_factory=set)  # this file's episode ids (one split's, for a run)
+    _done_keys: set[tuple[str, str]] = field(default_factory=set)  # (split, episode_id): what a line may not repeat
     _fd: int = -1
 
     @classmethod
@@ -365,6 +366,7 @@ class ResultsWriter:
             warnings.warn(_torn_message(self.path, parsed.torn_bytes), TornLineWarning, stacklevel=4)
             os.ftruncate(self._fd, parsed.valid_end)
         self.done_ids = {record["episode_id"] for record in parsed.records}
+        self._done_keys = {(record["split"], record["episode_id"]) for record in parsed.records}
         if header is not None and parsed.header is None:
             self._write_line(encode_record(header)[1])
 
@@ -398,10 +400,12 @@ class ResultsWriter:
                     raise ResultsFileError(
                         f"record for {self.path}: {name} {plain[name]!r} is not this run's {self.identity[name]!r}"
                     )
-        if plain["episode_id"] in self.done_ids:
-            raise ResultsFileError(f"{self.path}: already holds episode {plain['episode_id']!r}")
+        key = (plain["split"], plain["episode_id"])  # an imported file may pool splits whose ids repeat
+        if key in self._done_keys:
+            raise ResultsFileError(f"{self.path}: already holds episode {key[1]!r} of split {key[0]!r}")
         self._write_line(data)
-        self.done_ids.add(plain["episode_id"])
+        self.done_ids.add(key[1])
+        self._done_keys.add(key)
 
     def close(self) -> None:
         if self._fd >= 0:
