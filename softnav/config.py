@@ -20,7 +20,7 @@ import yaml
 from softnav._configbase import ConfigError, from_dict, merge, to_dict
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig, VisualConfig
 from softnav.evaluate.config import EvalConfig, ReproduceConfig
-from softnav.mapping.config import MappingConfig
+from softnav.mapping.config import MappingConfig, PerceptionConfig
 from softnav.policy.config import (
     DecisionConfig,
     LMConfig,
@@ -46,6 +46,7 @@ class Config:
     homes: HomeConfig = field(default_factory=HomeConfig)
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     scene_encoder: SceneEncoderConfig = field(default_factory=SceneEncoderConfig)
     encoder_training: EncoderTrainConfig = field(default_factory=EncoderTrainConfig)

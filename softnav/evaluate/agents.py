@@ -40,6 +40,13 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
         raise AgentError(f"agent '{name}' needs --checkpoint DIR (a directory written by `softnav train`)")
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise AgentError(f"--checkpoint {checkpoint}: no such directory")
+    if cfg is not None:
+        from softnav.mapping.segmenter import check_perception
+
+        try:
+            check_perception(cfg.perception)
+        except ValueError as err:
+            raise AgentError(str(err)) from None
     uses_encoder = name in ENCODER_AGENTS
     if cfg is not None and name in ("random-frontier", "nearest-frontier"):
         if cfg.eval.recogniser not in RECOGNISERS:
@@ -113,7 +120,8 @@ def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any
     if kind not in RECOGNISERS:
         raise AgentError(f"eval.recogniser '{kind}': expected one of {', '.join(RECOGNISERS)}")
     if kind == "ground-truth":
-        return GroundTruthRecogniser(), {"recogniser": kind}
+        by_position = cfg.perception.segmenter == "geometric"
+        return GroundTruthRecogniser(by_position=by_position), {"recogniser": kind}
     if checkpoint is None:
         raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
     from softnav.policy.agents import EncoderRecogniser

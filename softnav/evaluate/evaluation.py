@@ -91,12 +91,14 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
         counters, trace = run_step_agent(env, built.agent, episode)
     else:
         counters, trace = run_decision_agent(
-            env, built.agent, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height
+            env, built.agent, episode, cfg.protocol, cfg.mapping, cfg.sim.camera_height, cfg.perception
         )
     record = result_record(
         episode, job.agent, job.seed, env.get_metrics(), counters, steps=env.steps, stop_called=env.stop_called
     )
     record.extra.update(built.extra)
+    if cfg.perception.segmenter != "ground-truth":  # lines of earlier runs carry no key: ground truth
+        record.extra["segmenter"] = cfg.perception.segmenter
     if job.figures_dir and episode_id in job.figure_ids:
         outcome = "success" if record.success else "failure"
         title = f"{job.agent} | {episode_id}: find the {episode.object_category} | {outcome}, SPL {record.spl:.2f}"

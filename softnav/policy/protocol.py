@@ -17,16 +17,19 @@ more; a second rescue in a row with nothing new ends the episode with STOP.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
 from softnav.geometry import EpisodeFrame, MapGrid, yaw_of_direction
-from softnav.mapping.config import MappingConfig
+from softnav.mapping.config import MappingConfig, PerceptionConfig
 from softnav.mapping.frontiers import FrontierTracker
 from softnav.mapping.object_bank import ObjectBank
 from softnav.mapping.occupancy import OccupancyMap
+from softnav.mapping.segmenter import GeometricSegmenter, check_perception
 from softnav.policy.config import ProtocolConfig
 from softnav.types import (
     FRONTIER,
@@ -118,7 +121,12 @@ def frame_from_observations(obs: Observations, hfov: float) -> Frame:
 
 def base_pose(obs: Observations, camera_height: float) -> tuple[np.ndarray, float]:
     """The base position and yaw from the pose sensor's camera-to-world matrix."""
-    matrix = np.asarray(obs["pose"])
+    return base_pose_of(obs["pose"], camera_height)
+
+
+def base_pose_of(camera_to_world: np.ndarray, camera_height: float) -> tuple[np.ndarray, float]:
+    """The base position and yaw of a camera-to-world matrix (camera `camera_height` above the base)."""
+    matrix = np.asarray(camera_to_world)
     position = matrix[:3, 3] - np.array([0.0, camera_height, 0.0])
     forward = -matrix[:3, 2]
     return position, yaw_of_direction(forward)
@@ -127,13 +135,23 @@ def base_pose(obs: Observations, camera_height: float) -> tuple[np.ndarray, floa
 class MapState:
     """The agent's own map of one episode: occupancy, object bank and visited targets."""
 
-    def __init__(self, cfg: MappingConfig, start_position: np.ndarray, floor_y: float) -> None:
+    def __init__(
+        self,
+        cfg: MappingConfig,
+        start_position: np.ndarray,
+        floor_y: float,
+        perception: PerceptionConfig | None = None,
+    ) -> None:
         self.cfg = cfg
         self.grid = MapGrid.centered(start_position, cfg.resolution, cfg.size_cells)
         self.occupancy = OccupancyMap(cfg, self.grid, floor_y=floor_y)
         self.bank = ObjectBank(cfg)
         self.floor_y = floor_y
         self.tracker = FrontierTracker()
+        perception = perception or PerceptionConfig()
+        check_perception(perception)
+        # instance keys from the simulator's ids (ground-truth) or from depth + RGB + pose alone
+        self.segmenter = GeometricSegmenter(perception) if perception.segmenter == "geometric" else None
 
     @property
     def visited(self) -> list[np.ndarray]:
@@ -141,6 +159,8 @@ class MapState:
 
     def integrate(self, frame: Frame) -> None:
         self.occupancy.update(frame)
+        if self.segmenter is not None:
+            frame = dataclasses.replace(frame, semantic=self.segmenter.segment(frame, self.floor_y))
         self.bank.update(frame, step=frame.step, floor_y=self.floor_y)
 
     def frontiers(self, position: np.ndarray) -> list[Frontier]:
@@ -158,54 +178,104 @@ def run_step_agent(env: NavigationEnv, agent: StepAgent, episode: EpisodeSpec) -
     return {"decisions": 0, "parse_failures": 0, "rescues": 0}, trace
 
 
-def run_decision_agent(
-    env: NavigationEnv,
+@dataclass
+class Act:
+    """Command: take one discrete action (a look-around turn, or STOP) and report what followed."""
+
+    action: int
+    render: bool
+
+
+@dataclass
+class Drive:
+    """Command: drive to the decision's target; report every step, then an `Arrival`.
+
+    `radius` is how close counts as arrived; after `max_steps` steps the drive gives up. A robot's
+    own waypoint controller executes this; in the simulator, the shortest-path follower does.
+    """
+
+    decision: Decision
+    radius: float
+    max_steps: int
+    render: bool
+    timing_s: float = 0.0  # seconds the agent took to decide
+
+
+@dataclass
+class Observed:
+    """Event: what one step left behind (the frame when one was rendered, always the pose)."""
+
+    camera_to_world: np.ndarray  # (4, 4) the camera's pose after the step
+    steps: int  # steps taken in the episode so far
+    episode_over: bool
+    frame: Frame | None = None
+
+
+@dataclass
+class Arrival:
+    """Event: a `Drive` ended; `reached` says whether the target was reached."""
+
+    reached: bool
+
+
+Command = Act | Drive
+Event = Observed | Arrival
+LoopResult = tuple[dict[str, Any], EpisodeTrace]
+
+
+def decision_loop(
     agent: DecisionAgent,
     episode: EpisodeSpec,
+    first: Observed,
     protocol: ProtocolConfig,
     mapping: MappingConfig,
     camera_height: float,
-) -> tuple[dict[str, Any], EpisodeTrace]:
-    """Algorithm 1 of the paper on the shared protocol; returns counters and a trace."""
+    perception: PerceptionConfig | None = None,
+    clock: Any = None,
+) -> Generator[Command, Event, LoopResult]:
+    """Algorithm 1 of the paper as a generator: it yields commands and is sent the events they
+    cause, so the simulator (`run_decision_agent`) and a robot session (`softnav.serve`) drive the
+    same loop. `first` is the observation at reset; returns counters and a trace."""
+    import time
+
+    clock = clock or time.perf_counter
     trace = EpisodeTrace()
     agent.reset(episode)
-    obs = env.reset(episode, observe=True)
-    start_position, start_yaw = base_pose(obs, camera_height)
-    state = MapState(mapping, start_position, floor_y=float(start_position[1]))
+    if first.frame is None:
+        raise ValueError("the first observation of an episode must carry a frame")
+    start_position, start_yaw = base_pose_of(first.camera_to_world, camera_height)
+    state = MapState(mapping, start_position, floor_y=float(start_position[1]), perception=perception)
     frame = EpisodeFrame(tuple(start_position), start_yaw)  # type: ignore[arg-type]
     counters = {"decisions": 0, "parse_failures": 0, "rescues": 0}
-    first = frame_from_observations(obs, env.hfov)
-    state.integrate(first)
-    agent.observe(first)
+    state.integrate(first.frame)
+    agent.observe(first.frame)
+    last = first
     consecutive_rescues = 0
 
-    def observe_step(action: int, render: bool) -> Frame | None:
-        """Step, record the position, and map the frame when one was rendered (returned)."""
-        nonlocal obs
-        obs = env.step(action, observe=render)
-        position, _ = base_pose(obs, camera_height)
-        trace.positions.append(position)
-        if not (render and "depth" in obs):
-            return None
-        f = frame_from_observations(obs, env.hfov)
-        state.integrate(f)
-        agent.observe(f)
-        return f
+    def take(event: Event) -> Observed:
+        """Record the position and map the frame, if one came."""
+        if not isinstance(event, Observed):
+            raise ProtocolViolation(f"expected the observation after a step, got {type(event).__name__}")
+        trace.positions.append(base_pose_of(event.camera_to_world, camera_height)[0])
+        if event.frame is not None:
+            state.integrate(event.frame)
+            agent.observe(event.frame)
+        return event
 
-    while not env.episode_over and counters["decisions"] < protocol.max_decisions:
+    while not last.episode_over and counters["decisions"] < protocol.max_decisions:
         recent: list[Frame] = []
         for _ in range(protocol.look_around_turns):
-            if env.episode_over:
+            if last.episode_over:
                 break
-            seen = observe_step(TURN_LEFT, render=True)
-            if seen is not None:
-                recent.append(seen)
-        if env.episode_over:
+            last = take((yield Act(TURN_LEFT, render=True)))
+            if last.frame is not None:
+                recent.append(last.frame)
+        if last.episode_over:
             break
-        position, yaw = base_pose(obs, camera_height)
+        position, yaw = base_pose_of(last.camera_to_world, camera_height)
         frontiers = state.frontiers(position)
         view = AgentView(
-            step=env.steps,
+            step=last.steps,
             decision_index=counters["decisions"],
             instruction=episode.object_category,
             position=position,
@@ -216,7 +286,9 @@ def run_decision_agent(
             objects=state.bank.objects(),
             recent_frames=recent,
         )
+        started = clock()
         decision = agent.decide(view)
+        timing = clock() - started
         counters["decisions"] += 1
         counters["parse_failures"] += int(not decision.parse_ok)
         trace.targets.append(decision)
@@ -224,34 +296,89 @@ def run_decision_agent(
             counters["rescues"] += 1
             consecutive_rescues += 1
             if consecutive_rescues >= 2 and not state.visited:
-                observe_step(STOP, render=False)
+                last = take((yield Act(STOP, render=False)))
                 break
             state.visited.clear()
             continue
         consecutive_rescues = 0
-        reached = _drive(env, decision, protocol, observe_step)
+        radius = protocol.object_stop_radius if decision.kind == OBJECT else protocol.frontier_reach_radius
+        drive = Drive(decision, radius, protocol.max_steps_per_target, protocol.observe_while_driving, timing)
+        event = yield drive
+        while isinstance(event, Observed):
+            last = take(event)
+            event = yield drive
+        reached = event.reached
         if decision.stop_at_target:
-            if not env.episode_over:
-                observe_step(STOP, render=False)
+            if not last.episode_over:
+                last = take((yield Act(STOP, render=False)))
             break
         if reached or decision.kind == FRONTIER:
             state.tracker.mark_visited(np.asarray(decision.target, dtype=np.float64))
     trace.occupancy = state.occupancy
-    trace.frontiers = state.frontiers(base_pose(obs, camera_height)[0]) if not env.episode_over else []
+    trace.frontiers = (
+        state.frontiers(base_pose_of(last.camera_to_world, camera_height)[0]) if not last.episode_over else []
+    )
     return counters, trace
 
 
-def _drive(env: NavigationEnv, decision: Decision, protocol: ProtocolConfig, observe_step: Any) -> bool:
-    """Follow the environment's shortest path to the target; True when it got there."""
-    radius = protocol.object_stop_radius if decision.kind == OBJECT else protocol.frontier_reach_radius
-    for _ in range(protocol.max_steps_per_target):
+class ProtocolViolation(ValueError):
+    """An event that does not answer the command the loop is waiting on."""
+
+
+def observed(obs: Observations, env: NavigationEnv) -> Observed:
+    """The event of one environment step (the frame when the step rendered one)."""
+    frame = frame_from_observations(obs, env.hfov) if "depth" in obs else None
+    return Observed(np.asarray(obs["pose"]), env.steps, env.episode_over, frame)
+
+
+def follow(env: NavigationEnv, drive: Drive) -> Generator[Observed, None, bool]:
+    """Execute a `Drive` with the environment's shortest-path follower: the simulator's waypoint
+    controller. Yields the event of every step; returns whether the target was reached."""
+    for _ in range(drive.max_steps):
         if env.episode_over:
             return False
-        action = env.privileged_follower_action(decision.target, radius)
+        action = env.privileged_follower_action(drive.decision.target, drive.radius)
         if action == STOP:
             return True
-        observe_step(action, render=protocol.observe_while_driving)
+        yield observed(env.step(action, observe=drive.render), env)
     return False
+
+
+def run_decision_agent(
+    env: NavigationEnv,
+    agent: DecisionAgent,
+    episode: EpisodeSpec,
+    protocol: ProtocolConfig,
+    mapping: MappingConfig,
+    camera_height: float,
+    perception: PerceptionConfig | None = None,
+) -> LoopResult:
+    """Algorithm 1 of the paper on the shared protocol in the simulator; returns counters and a trace."""
+    obs = env.reset(episode, observe=True)
+    loop = decision_loop(agent, episode, observed(obs, env), protocol, mapping, camera_height, perception)
+    return drive_loop(loop, lambda command: execute(env, command))
+
+
+def execute(env: NavigationEnv, command: Command) -> Generator[Event, None, None]:
+    """The events of one command in the simulator: one step for an `Act`, the drive's steps and
+    its `Arrival` for a `Drive`."""
+    if isinstance(command, Act):
+        yield observed(env.step(command.action, observe=command.render), env)
+        return
+    reached = yield from follow(env, command)
+    yield Arrival(reached)
+
+
+def drive_loop(loop: Generator[Command, Event, LoopResult], run: Any) -> LoopResult:
+    """Run `loop` to its end, sending it every event that `run(command)` yields."""
+    try:
+        command = next(loop)
+        while True:
+            for event in run(command):
+                following = loop.send(event)
+            command = following
+    except StopIteration as done:
+        return done.value  # type: ignore[no-any-return]
 
 
 def result_record(

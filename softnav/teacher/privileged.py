@@ -32,16 +32,32 @@ class PrivilegedEnv(Protocol):
 
 
 class GroundTruthRecogniser:
-    """Privileged: recognises exactly the episode's goal instances."""
+    """Privileged: recognises exactly the episode's goal instances.
 
-    def __init__(self) -> None:
+    With simulator instance ids an object is a goal when its id is a goal's. Objects from the
+    geometric segmenter carry keys of their own, so there (`by_position`) an object is a goal
+    when a goal instance's centre lies in its box grown by `margin` metres: a face seen from one
+    side spans its object's width and height but not its depth.
+    """
+
+    def __init__(self, by_position: bool = False, margin: float = 0.3) -> None:
+        self.by_position = by_position
+        self.margin = margin
         self._goal_ids: set[int] = set()
+        self._goal_centres = np.zeros((0, 3))
 
     def reset(self, episode: EpisodeSpec) -> None:
         self._goal_ids = {goal.object_id for goal in episode.goals}
+        self._goal_centres = np.asarray([goal.position for goal in episode.goals], dtype=np.float64).reshape(-1, 3)
 
     def find_goal(self, view: AgentView) -> SceneObject | None:
-        return nearest_object(view, [obj for obj in view.objects if obj.instance_key in self._goal_ids])
+        if not self.by_position:
+            return nearest_object(view, [obj for obj in view.objects if obj.instance_key in self._goal_ids])
+        return nearest_object(view, [obj for obj in view.objects if self._holds_goal(obj)])
+
+    def _holds_goal(self, obj: SceneObject) -> bool:
+        lo, hi = obj.bbox_min - self.margin, obj.bbox_max + self.margin
+        return bool(np.any(np.all((self._goal_centres >= lo) & (self._goal_centres <= hi), axis=1)))
 
 
 class OracleAgent:

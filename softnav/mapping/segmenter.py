@@ -1,0 +1,313 @@
+"""Object instances from depth + RGB + pose alone: what a robot's camera gives, no simulator ids.
+
+`GeometricSegmenter` is classical and weight-free. Per frame, at every `stride`-th pixel:
+
+1. back-project depth to world points; surface normals from the neighbours' points;
+2. drop structure by height and normal: floor (within `floor_band` of the floor), ceiling
+   (downward normals above `ceiling_min_height`);
+3. grow regions over 4-neighbours that are depth-continuous (relative jump below `depth_jump`)
+   and of the same chromaticity (shading-invariant r, g share; differ by less than `chroma_jump`),
+   as connected components of that neighbour graph;
+4. drop regions of fewer than `min_region_pixels` and walls: regions whose normals are horizontal
+   (`wall_max_normal_y`), that are planar, and that span at least `wall_min_width` along the floor.
+
+Across frames, a region becomes a persistent instance key by 3D fusion: each instance owns the
+coarse voxels (`fusion_voxel`) its points fell in; a region whose voxels are at least
+`fusion_overlap` owned by one instance takes that instance's key, otherwise it opens a new one.
+The object bank then fuses the keyed pixels exactly as it fuses simulator ids. Categories are
+never read: recognising what an instance is stays the scene encoder's job.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from softnav.mapping.config import PerceptionConfig
+from softnav.mapping.object_bank import voxel_keys
+from softnav.mapping.occupancy import camera_rays, validate_camera_to_world, validate_depth, validate_hfov
+from softnav.types import Frame
+
+SEGMENTERS = ("ground-truth", "geometric")
+
+
+class GeometricSegmenter:
+    """Per-frame region growing plus cross-frame 3D fusion into persistent instance keys."""
+
+    def __init__(self, cfg: PerceptionConfig) -> None:
+        check_perception(cfg)
+        self.cfg = cfg
+        self.reset()
+
+    def reset(self) -> None:
+        """A new episode: no instances."""
+        self._owner: dict[int, int] = {}  # coarse voxel key -> instance key
+        self._next_key = 1
+
+    def segment(self, frame: Frame, floor_y: float) -> np.ndarray:
+        """(H, W) int32 persistent instance keys for `frame` (0: structure, background or invalid)."""
+        labels, points = self.regions(frame, floor_y)
+        out = np.zeros(labels.shape, np.int32)
+        n = int(labels.max()) if labels.size else 0
+        if n == 0:
+            return self._upsample(out, frame)
+        remap = np.zeros(n + 1, np.int32)
+        flat_labels = labels.reshape(-1)
+        flat_points = points.reshape(-1, 3)
+        order = np.argsort(flat_labels, kind="stable")
+        sorted_labels = flat_labels[order]
+        starts = np.searchsorted(sorted_labels, np.arange(1, n + 1), side="left")
+        ends = np.searchsorted(sorted_labels, np.arange(1, n + 1), side="right")
+        # Largest regions claim voxels first, so a small region cannot steal a large one's key.
+        sizes = ends - starts
+        for region in np.argsort(-sizes, kind="stable"):
+            pixels = order[starts[region] : ends[region]]
+            remap[region + 1] = self._fuse(flat_points[pixels])
+        out = remap[labels]
+        return self._upsample(out, frame)
+
+    def regions(self, frame: Frame, floor_y: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per-frame regions at the segmenter's stride: (h, w) labels 1..K (0 none) and (h, w, 3) world points."""
+        cfg = self.cfg
+        depth = validate_depth(frame.depth)
+        pose = validate_camera_to_world(frame.camera_to_world)
+        hfov = validate_hfov(frame.hfov)
+        rgb = np.asarray(frame.rgb)
+        if rgb.dtype != np.uint8 or rgb.shape != (*depth.shape, 3):
+            raise ValueError(f"frame.rgb must be a uint8 array of shape {(*depth.shape, 3)}, got {rgb.shape}")
+        s = cfg.stride
+        h_full, w_full = depth.shape
+        d = depth[s // 2 :: s, s // 2 :: s].astype(np.float64)
+        h, w = d.shape
+        rays = camera_rays(w_full, h_full, hfov, s).astype(np.float64)  # (3, h*w)
+        cam = (rays * d.reshape(-1)).T
+        world = (cam @ pose[:3, :3].T + pose[:3, 3]).reshape(h, w, 3)
+        valid = (d > cfg.min_depth) & (d < cfg.max_range)
+
+        normals = _normals(world, valid)
+        height = world[..., 1] - floor_y
+        floor = height < cfg.floor_band
+        ceiling = (height > cfg.ceiling_min_height) & (np.abs(normals[..., 1]) > 0.9)
+        keep = valid & ~floor & ~ceiling
+
+        colour = rgb[s // 2 :: s, s // 2 :: s].astype(np.float64)
+        chroma = colour[..., :2] / np.maximum(colour.sum(axis=-1, keepdims=True), 1.0)
+        cos_normal = np.cos(np.radians(cfg.plane_normal_deg))
+        pairs = []  # per direction: (a, b, surface joined, plane joined)
+        for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+                     ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):  # fmt: skip
+            near = np.minimum(d[a], d[b])
+            surface = (
+                keep[a]
+                & keep[b]
+                & (np.abs(d[a] - d[b]) < cfg.depth_jump * near)
+                & (np.abs(chroma[a] - chroma[b]).max(axis=-1) < cfg.chroma_jump)
+            )
+            plane = surface & (np.nan_to_num((normals[a] * normals[b]).sum(axis=-1)) > cos_normal)
+            pairs.append((a, b, surface, plane))
+
+        # Walls: planes (surfaces split where the normal turns) that are vertical and wide, tall or
+        # fill much of the view; they are removed before objects are grown.
+        planes = _components((h, w), keep, [(a, b, plane) for a, b, _, plane in pairs])
+        structure = ~keep
+        for mask in _regions_of(planes, cfg.min_region_pixels):
+            if self._is_wall(world[mask], normals[mask], floor_y, mask.sum() / mask.size):
+                structure |= mask
+        # Pixels on no plane (their normals straddle an edge) next to a wall, floor or ceiling
+        # belong to it: otherwise they grow into thin strips along every silhouette.
+        sizes = np.bincount(planes.reshape(-1))
+        planeless = keep & (sizes[planes] < cfg.min_region_pixels)
+        for _ in range(cfg.seam_pixels):
+            grown = structure.copy()
+            for a, b, surface, _ in pairs:
+                grown[a] |= surface & structure[b] & planeless[a]
+                grown[b] |= surface & structure[a] & planeless[b]
+            grown[1:] |= ~keep[:-1] & planeless[1:] & (floor[:-1] | ceiling[:-1])
+            grown[:-1] |= ~keep[1:] & planeless[:-1] & (floor[1:] | ceiling[1:])
+            structure = grown
+        objects = _components(
+            (h, w), ~structure, [(a, b, sur & ~structure[a] & ~structure[b]) for a, b, sur, _ in pairs]
+        )
+        objects = _merge_adjacent(objects, world, chroma, cfg.merge_gap, cfg.chroma_jump)
+        labels = np.zeros((h, w), np.int32)
+        next_label = 1
+        for mask in _regions_of(objects, cfg.min_region_pixels):
+            # a region with no interior is a seam along a silhouette, not an object
+            if ndimage.binary_erosion(mask).sum() < cfg.min_region_pixels // 2:
+                continue
+            labels[mask] = next_label
+            next_label += 1
+        return labels, world
+
+    def _is_wall(self, points: np.ndarray, normals: np.ndarray, floor_y: float, share: float) -> bool:
+        """A vertical plane that is wide, or tall, or fills much of the view, is structure."""
+        cfg = self.cfg
+        good = np.isfinite(normals).all(axis=1)
+        if good.sum() < 3 or np.median(np.abs(normals[good, 1])) > cfg.wall_max_normal_y:
+            return False
+        xz = points[:, [0, 2]] - points[:, [0, 2]].mean(axis=0)
+        _, _, vt = np.linalg.svd(xz, full_matrices=False)
+        along = xz @ vt[0]
+        width = float(np.percentile(along, 98) - np.percentile(along, 2))
+        span = float(np.percentile(points[:, 1], 98) - np.percentile(points[:, 1], 2))
+        return width >= cfg.wall_min_width or span >= cfg.wall_min_height or share >= cfg.wall_min_share
+
+    def _fuse(self, points: np.ndarray) -> int:
+        """The persistent key of a region's world points (an old instance it overlaps, or a new one)."""
+        cfg = self.cfg
+        voxels = np.unique(voxel_keys(points, cfg.fusion_voxel)).tolist()
+        owners: dict[int, int] = {}
+        for v in voxels:
+            owner = self._owner.get(v)
+            if owner is not None:
+                owners[owner] = owners.get(owner, 0) + 1
+        key = 0
+        if owners:
+            best, count = max(owners.items(), key=lambda kv: (kv[1], -kv[0]))
+            if count >= cfg.fusion_overlap * len(voxels):
+                key = best
+        if key == 0:
+            key = self._next_key
+            self._next_key += 1
+        for v in voxels:
+            self._owner.setdefault(v, key)
+        return key
+
+    def _upsample(self, labels: np.ndarray, frame: Frame) -> np.ndarray:
+        """Stride labels back to full resolution (nearest), zero where the full-resolution depth is invalid."""
+        s = self.cfg.stride
+        depth = validate_depth(frame.depth)
+        full = np.repeat(np.repeat(labels, s, axis=0), s, axis=1)
+        h, w = depth.shape
+        out = np.zeros((h, w), np.int32)
+        out[: min(h, full.shape[0]), : min(w, full.shape[1])] = full[:h, :w]
+        out[~((depth > self.cfg.min_depth) & (depth < self.cfg.max_range))] = 0
+        return out
+
+
+def _components(shape: tuple[int, int], keep: np.ndarray, joins: list) -> np.ndarray:
+    """(h, w) component ids (>= 1) of the pixels in `keep` over the joined neighbour pairs; 0 outside."""
+    h, w = shape
+    index = np.arange(h * w).reshape(h, w)
+    r = np.concatenate([index[a][j] for a, _, j in joins])
+    c = np.concatenate([index[b][j] for _, b, j in joins])
+    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(h * w, h * w))
+    _, component = connected_components(graph, directed=False)
+    out = component.reshape(h, w) + 1
+    out[~keep] = 0
+    return out
+
+
+def _merge_adjacent(
+    components: np.ndarray, world: np.ndarray, chroma: np.ndarray, gap: float, chroma_jump: float
+) -> np.ndarray:
+    """Join touching components of one colour whose touching pixels are within `gap` metres.
+
+    Region growing splits an object where its depth jumps inside it (a shelf's boards, a
+    recessed door); parts of one object share its colour and touch in 3D.
+    """
+    n = int(components.max()) + 1
+    if n <= 2:
+        return components
+    flat = components.reshape(-1)
+    counts = np.bincount(flat, minlength=n).astype(np.float64)
+    mean = np.stack([np.bincount(flat, weights=chroma[..., k].reshape(-1), minlength=n) for k in range(2)], axis=1)
+    mean /= np.maximum(counts, 1.0)[:, None]
+    r, c = [], []
+    for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+                 ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):  # fmt: skip
+        la, lb = components[a], components[b]
+        touch = (la > 0) & (lb > 0) & (la != lb)
+        touch &= np.linalg.norm(world[a] - world[b], axis=-1) < gap
+        r.append(la[touch])
+        c.append(lb[touch])
+    ra, ca = np.concatenate(r), np.concatenate(c)
+    same = np.abs(mean[ra] - mean[ca]).max(axis=1) < chroma_jump
+    graph = coo_matrix((np.ones(int(same.sum()), np.int8), (ra[same], ca[same])), shape=(n, n))
+    _, merged = connected_components(graph, directed=False)
+    merged = merged + 1
+    merged[0] = 0
+    return merged[components]
+
+
+def _regions_of(components: np.ndarray, min_pixels: int) -> list[np.ndarray]:
+    """Masks of the components with at least `min_pixels`, in order of first pixel."""
+    flat = components.reshape(-1)
+    ids, first, counts = np.unique(flat, return_index=True, return_counts=True)
+    chosen = [
+        (f, i)
+        for i, f, n in zip(ids.tolist(), first.tolist(), counts.tolist(), strict=True)
+        if i > 0 and n >= min_pixels
+    ]
+    return [components == i for _, i in sorted(chosen)]
+
+
+def _normals(world: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(h, w, 3) unit normals from the image-space gradients of world points; NaN where undefined.
+
+    Their sign is arbitrary: only |n_y| and the angle between neighbours' normals are used.
+    """
+    n = np.cross(np.gradient(world, axis=1), np.gradient(world, axis=0))
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = n / norm
+    n[~valid] = np.nan
+    return n
+
+
+def check_perception(cfg: PerceptionConfig) -> None:
+    """A ValueError naming the first setting out of range."""
+    if cfg.segmenter not in SEGMENTERS:
+        raise ValueError(f"perception.segmenter {cfg.segmenter!r}: expected one of {', '.join(SEGMENTERS)}")
+    if not isinstance(cfg.stride, int) or cfg.stride < 1:
+        raise ValueError(f"perception.stride {cfg.stride!r}: expected an integer >= 1")
+    positive = (
+        "max_range",
+        "depth_jump",
+        "chroma_jump",
+        "fusion_voxel",
+        "wall_min_width",
+        "wall_min_height",
+        "wall_min_share",
+    )
+    for name in positive:
+        value = getattr(cfg, name)
+        if not isinstance(value, (int, float)) or not 0 < value < float("inf"):
+            raise ValueError(f"perception.{name} {value!r}: expected a number > 0")
+    if not 0 < cfg.fusion_overlap <= 1:
+        raise ValueError(f"perception.fusion_overlap {cfg.fusion_overlap!r}: expected a share in (0, 1]")
+
+
+def label_overlap(predicted: np.ndarray, truth: np.ndarray, min_pixels: int) -> dict[str, float]:
+    """How well `predicted` regions recover the `truth` instances of one frame.
+
+    For each true instance of at least `min_pixels`, the predicted region that covers most of it
+    and their IoU; an instance counts as recovered at IoU >= 0.5. Returns recall, mean IoU,
+    the number of true instances and of predicted regions, and the share of predicted pixels
+    that lie on structure (truth 0).
+    """
+    true_ids, true_counts = np.unique(truth[truth > 0], return_counts=True)
+    true_ids = true_ids[true_counts >= min_pixels]
+    pred_ids = np.unique(predicted[predicted > 0])
+    ious = []
+    for tid in true_ids:
+        t = truth == tid
+        under = predicted[t]
+        under = under[under > 0]
+        if len(under) == 0:
+            ious.append(0.0)
+            continue
+        best = int(np.bincount(under).argmax())
+        p = predicted == best
+        ious.append(float((t & p).sum() / (t | p).sum()))
+    on_structure = float(((predicted > 0) & (truth == 0)).sum() / max(1, (predicted > 0).sum()))
+    ious_a = np.asarray(ious)
+    return {
+        "instances": float(len(true_ids)),
+        "regions": float(len(pred_ids)),
+        "recall": float((ious_a >= 0.5).mean()) if len(ious_a) else float("nan"),
+        "mean_iou": float(ious_a.mean()) if len(ious_a) else float("nan"),
+        "on_structure": on_structure,
+    }
