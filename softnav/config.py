@@ -30,6 +30,7 @@ from softnav.policy.config import (
     ProtocolConfig,
     SelectorConfig,
 )
+from softnav.serve.config import ServeConfig
 from softnav.sim.config import DatasetConfig, HomeConfig, SimConfig
 from softnav.train.config import BaseLMConfig, SFTConfig
 
@@ -61,6 +62,7 @@ class Config:
     base_lm: BaseLMConfig = field(default_factory=BaseLMConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
+    serve: ServeConfig = field(default_factory=ServeConfig)
 
     def sft_config(self, interface: str, selector_k: int | None = None, base_lm_dir: str = "") -> SFTConfig:
         """The SFT recipe for one variant, with the policy's parts from the top-level sections."""

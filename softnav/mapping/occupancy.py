@@ -211,6 +211,10 @@ class OccupancyMap:
         self.last_camera_position = camera.copy()
         self.n_updates += 1
 
+    def check_camera(self, camera_to_world: np.ndarray) -> None:
+        """The ValueError `update` would raise for this camera pose, if any (nothing changes)."""
+        self._check_camera(validate_camera_to_world(camera_to_world)[:3, 3])
+
     def _check_camera(self, camera: np.ndarray) -> None:
         if camera[1] <= self.floor_y:
             raise ValueError(

@@ -232,10 +232,13 @@ def decision_loop(
     camera_height: float,
     perception: PerceptionConfig | None = None,
     clock: Any = None,
+    state: MapState | None = None,
 ) -> Generator[Command, Event, LoopResult]:
     """Algorithm 1 of the paper as a generator: it yields commands and is sent the events they
     cause, so the simulator (`run_decision_agent`) and a robot session (`softnav.serve`) drive the
-    same loop. `first` is the observation at reset; returns counters and a trace."""
+    same loop. `first` is the observation at reset; `state`, an empty map to fill (built from the
+    first pose when None), lets a caller check a frame against it before sending it; returns
+    counters and a trace."""
     import time
 
     clock = clock or time.perf_counter
@@ -244,7 +247,8 @@ def decision_loop(
     if first.frame is None:
         raise ValueError("the first observation of an episode must carry a frame")
     start_position, start_yaw = base_pose_of(first.camera_to_world, camera_height)
-    state = MapState(mapping, start_position, floor_y=float(start_position[1]), perception=perception)
+    if state is None:
+        state = MapState(mapping, start_position, floor_y=float(start_position[1]), perception=perception)
     frame = EpisodeFrame(tuple(start_position), start_yaw)  # type: ignore[arg-type]
     counters = {"decisions": 0, "parse_failures": 0, "rescues": 0}
     state.integrate(first.frame)

@@ -1,0 +1,174 @@
+"""A robot's side of `softnav serve`: an HTTP client, and the simulator standing in for a robot.
+
+`ServeClient` speaks the schema of `softnav.serve.schema`. `run_sim_client` is `softnav client
+sim`: for each episode the embedded simulator renders what a robot's camera would, the client
+sends it (RGB, depth in metres, camera-to-world pose, timestamp), executes the server's commands
+with the simulator's shortest-path follower (`protocol.follow`, the simulator's waypoint
+controller) and writes the usual result lines.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softnav.policy.protocol import Drive, Observed, follow, observed, result_record
+from softnav.serve.schema import Command, FrameHeader, Intrinsics, Opened, Reply, encode_frame
+from softnav.types import FRONTIER, OBJECT, STOP, TURN_LEFT, Decision, EpisodeSpec
+
+
+class ServeClientError(RuntimeError):
+    """The server refused a request; `status` and `field` say why."""
+
+    def __init__(self, status: int, field: str | None, message: str) -> None:
+        super().__init__(f"server answered {status}: {message}")
+        self.status, self.field = status, field
+
+
+class ServeClient:
+    """One robot's connection to a server (sessions are opened and closed through it)."""
+
+    def __init__(self, url: str, token: str, timeout: float = 60.0, transport: Any = None) -> None:
+        import httpx
+
+        headers = {"authorization": f"Bearer {token}"}
+        if transport is not None:  # an in-process app (tests): a starlette TestClient
+            self.http = transport
+            self.http.headers.update(headers)
+        else:
+            self.http = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout)
+        self._clock = 0.0
+
+    def _check(self, response: Any) -> dict[str, Any]:
+        if response.status_code != 200:
+            try:
+                body = response.json()
+            except (ValueError, json.JSONDecodeError):
+                body = {"error": response.text[:200], "field": None}
+            raise ServeClientError(response.status_code, body.get("field"), body.get("error", ""))
+        return response.json()  # type: ignore[no-any-return]
+
+    def health(self) -> dict[str, Any]:
+        return self._check(self.http.get("/v1/health"))
+
+    def open(self, instruction: str, intrinsics: Intrinsics, episode_id: str | None = None) -> Opened:
+        body = {"instruction": instruction, "intrinsics": intrinsics.model_dump(), "episode_id": episode_id}
+        return Opened.model_validate(self._check(self.http.post("/v1/sessions", json=body)))
+
+    def send(
+        self, session_id: str, camera_to_world: np.ndarray, step: int, episode_over: bool = False,
+        rgb: np.ndarray | None = None, depth: np.ndarray | None = None, ids: np.ndarray | None = None,
+        timestamp: float | None = None,
+    ) -> Reply:  # fmt: skip
+        """One frame (or a pose alone, when `rgb` is None)."""
+        if timestamp is None:
+            timestamp = max(time.time(), self._clock + 1e-6)
+        self._clock = timestamp
+        image = rgb is not None
+        header = FrameHeader(
+            timestamp=timestamp, step=step, camera_to_world=[float(v) for v in np.asarray(camera_to_world).reshape(-1)],
+            episode_over=episode_over, image=image, width=rgb.shape[1] if image else 0,
+            height=rgb.shape[0] if image else 0, instance_ids=image and ids is not None,
+        )  # fmt: skip
+        body = encode_frame(header, rgb, depth, ids)
+        response = self.http.post(
+            f"/v1/sessions/{session_id}/frames", content=body, headers={"content-type": "application/octet-stream"}
+        )
+        return Reply.model_validate(self._check(response))
+
+    def arrive(self, session_id: str, reached: bool) -> Reply:
+        response = self.http.post(f"/v1/sessions/{session_id}/arrival", json={"reached": bool(reached)})
+        return Reply.model_validate(self._check(response))
+
+    def close(self, session_id: str) -> Reply:
+        return Reply.model_validate(self._check(self.http.delete(f"/v1/sessions/{session_id}")))
+
+
+def intrinsics_of(env: Any) -> Intrinsics:
+    """The simulator camera's intrinsics as a robot states them (centred square-pixel pinhole)."""
+    i = env.intrinsics
+    return Intrinsics(width=i.width, height=i.height, fx=i.focal, fy=i.focal, cx=i.width / 2.0, cy=i.height / 2.0)
+
+
+def drive_of(command: Command) -> Drive:
+    """The loop's `Drive` from its wire form (what a robot's waypoint controller receives)."""
+    assert command.waypoint is not None and command.radius is not None and command.max_steps is not None
+    kind = OBJECT if command.target == "object" else FRONTIER
+    decision = Decision(
+        np.asarray(command.waypoint, np.float64),
+        kind,
+        -1 if command.entity_id is None else int(command.entity_id),
+        command.stop_at_target,
+    )
+    return Drive(decision, float(command.radius), int(command.max_steps), command.render)
+
+
+def run_episode(
+    client: ServeClient, env: Any, episode: EpisodeSpec, send_ids: bool, latencies: list[float] | None = None
+) -> tuple[Opened, dict[str, int]]:
+    """One episode through the server; returns the session's agent and the loop's counters."""
+    obs = env.reset(episode, observe=True)
+    opened = client.open(episode.object_category, intrinsics_of(env), episode.episode_id)
+    sid = opened.session_id
+
+    def send(event: Observed) -> Reply:
+        started = time.perf_counter()
+        frame = event.frame
+        if frame is None:
+            reply = client.send(sid, event.camera_to_world, event.steps, event.episode_over)
+        else:
+            ids = frame.semantic if send_ids else None
+            reply = client.send(
+                sid, event.camera_to_world, event.steps, event.episode_over, frame.rgb, frame.depth, ids
+            )
+        if latencies is not None and reply.command.kind == "drive" and reply.command.decision_seconds is not None:
+            latencies.append(time.perf_counter() - started)
+        return reply
+
+    try:
+        reply = send(observed(obs, env))
+        while reply.command.kind != "done":
+            command = reply.command
+            if command.kind in ("turn_left", "stop"):
+                action = TURN_LEFT if command.kind == "turn_left" else STOP
+                reply = send(observed(env.step(action, observe=command.render), env))
+                continue
+            steps = follow(env, drive_of(command))
+            try:
+                while True:
+                    send(next(steps))  # the server answers each step with the same drive
+            except StopIteration as done:
+                reply = client.arrive(sid, bool(done.value))
+        assert reply.counters is not None
+        return opened, reply.counters
+    finally:
+        with contextlib.suppress(ServeClientError):
+            client.close(sid)
+
+
+def run_sim_client(
+    client: ServeClient, env: Any, episodes: list[EpisodeSpec], out: Path, seed: int, send_ids: bool,
+    latencies: list[float] | None = None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """`softnav client sim`: the episodes through the server, one result line each (resumable:
+    episodes already in `out` are skipped)."""
+    from softnav.evaluate.results import append_result, completed_ids, read_results
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = completed_ids(out) if out.exists() else set()
+    for episode in episodes:
+        if episode.episode_id in done:
+            continue
+        opened, counters = run_episode(client, env, episode, send_ids, latencies)
+        record = result_record(
+            episode, opened.agent, seed, env.get_metrics(), counters, steps=env.steps, stop_called=env.stop_called
+        )
+        record.extra.update(opened.extra)
+        append_result(out, record.to_json_dict())
+    wanted = {e.episode_id for e in episodes}
+    return [r for r in read_results(out) if r["episode_id"] in wanted]
