@@ -370,6 +370,140 @@ def train_sft_command(
     typer.echo(f"checkpoint {out}; evaluate with `softnav eval --agent {agent} --checkpoint {out}`")
 
 
+def _token(cfg: Config, token_file: Path | None) -> str:
+    """The bearer token from --token-file or the environment variable `serve.token_env` names."""
+    import os
+
+    if token_file is not None:
+        if not token_file.is_file():
+            _fail(f"--token-file {token_file}: no such file")
+        token = token_file.read_text().strip()
+    else:
+        token = os.environ.get(cfg.serve.token_env, "").strip()
+    if not token:
+        _fail(f"no bearer token: set {cfg.serve.token_env} or pass --token-file FILE")
+    return token
+
+
+TokenFile = Annotated[
+    Path | None, typer.Option("--token-file", help="File holding the bearer token (else $SOFTNAV_SERVE_TOKEN).")
+]
+Url = Annotated[str, typer.Option("--url", help="The server, e.g. http://127.0.0.1:8765.")]
+
+
+@app.command()
+def serve(
+    agent: Annotated[str, typer.Option("--agent", help="Agent to serve (see `softnav agents`).")],
+    checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="Directory of a trained agent.")] = None,
+    token_file: TokenFile = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+) -> None:
+    """Serve an agent to robots over HTTP (sessions of frames in, waypoints out; docs/deployment.md)."""
+    from softnav.evaluate.agents import AgentError
+    from softnav.serve.sessions import build_manager
+
+    cfg = _config(preset, sets, seed)
+    token = _token(cfg, token_file)
+    try:
+        import uvicorn
+
+        from softnav.serve.app import create_app
+    except ImportError:
+        _fail("softnav serve needs the serve extra: pip install -e '.[serve]'")
+    try:
+        manager = build_manager(cfg, agent, checkpoint, cfg.serve)
+    except (AgentError, ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(f"serving {agent} on http://{cfg.serve.host}:{cfg.serve.port} (schema v1)")
+    uvicorn.run(create_app(manager, token), host=cfg.serve.host, port=cfg.serve.port, log_level="info")
+
+
+client_app = typer.Typer(no_args_is_help=True, help="Drive a robot (or its stand-in) through `softnav serve`.")
+app.add_typer(client_app, name="client")
+
+
+@client_app.command("sim")
+def client_sim(
+    url: Url,
+    split: Annotated[str, typer.Option("--split")] = "val_seen",
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", help="How many episodes (default: the preset's).")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", help="Results file (JSON lines); resumed if it exists.")] = Path(
+        "runs/client-sim.jsonl"
+    ),
+    instance_ids: Annotated[
+        bool, typer.Option("--instance-ids", help="Also send the simulator's instance ids (ground-truth segmenter).")
+    ] = False,
+    record: Annotated[Path | None, typer.Option("--record", help="Write a recording of each episode here.")] = None,
+    token_file: TokenFile = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """The simulator as a robot: send its frames, execute the waypoints with its follower, write result lines."""
+    from softnav.evaluate.evaluation import select_episodes
+    from softnav.evaluate.tables import summarize, summary_table
+    from softnav.serve.client import ServeClient, ServeClientError, run_sim_client
+    from softnav.sim.benchmark import ensure_benchmark, load_episodes
+    from softnav.sim.env import NavEnv, SceneStore
+
+    cfg = _config(preset, sets, seed)
+    token = _token(cfg, token_file)
+    root = _data_dir(cfg, data_dir)
+    try:
+        ensure_benchmark(root, cfg)
+        chosen = select_episodes(load_episodes(root, split), episodes or cfg.eval.episodes_per_split)
+        env = NavEnv(cfg.sim, SceneStore(root / "homes", cfg.sim))
+        lines = run_sim_client(ServeClient(url, token), env, chosen, out, cfg.seed, instance_ids, record_dir=record)
+    except (ServeClientError, ValueError, FileNotFoundError, OSError) as err:
+        _fail(str(err))
+        return
+    typer.echo(summary_table(summarize(lines), fmt="text"))
+    typer.echo(f"{len(lines)} episodes in {out}")
+
+
+@client_app.command("realsense")
+def client_realsense(
+    url: Url,
+    replay: Annotated[Path | None, typer.Option("--replay", help="A recording directory to replay.")] = None,
+    instruction: Annotated[str, typer.Option("--instruction", help="Goal category (live camera).")] = "",
+    poses: Annotated[
+        Path | None, typer.Option("--poses", help="JSON lines of camera_to_world from odometry (live camera).")
+    ] = None,
+    token_file: TokenFile = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+) -> None:
+    """A D435i through `pyrealsense2` (untested hardware) or a recording; prints each command as JSON."""
+    from softnav.serve.client import ServeClient, ServeClientError
+    from softnav.serve.realsense import replay as replay_recording
+    from softnav.serve.realsense import run_live
+    from softnav.serve.recording import Recording, RecordingError
+
+    cfg = _config(preset, sets, seed)
+    client = ServeClient(url, _token(cfg, token_file))
+
+    def emit(command: object) -> None:
+        typer.echo(command.model_dump_json())  # type: ignore[attr-defined]
+
+    try:
+        if replay is not None:
+            _, _, counters = replay_recording(client, Recording.open(replay), emit)
+            typer.echo(json.dumps({"counters": counters}))
+        elif instruction and poses is not None:
+            run_live(client, instruction, poses, emit)
+        else:
+            _fail("give --replay DIR, or --instruction NAME and --poses FILE for the live camera")
+    except (ServeClientError, RecordingError, RuntimeError, OSError) as err:
+        _fail(str(err))
+
+
 def main() -> None:  # pragma: no cover - console entry for `python -m softnav.cli`
     app(prog_name="softnav")
 

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from softnav.policy.protocol import Drive, Observed, follow, observed, result_record
+from softnav.serve.recording import RecordedFrame, Recorder
 from softnav.serve.schema import Command, FrameHeader, Intrinsics, Opened, Reply, encode_frame
 from softnav.types import FRONTIER, OBJECT, STOP, TURN_LEFT, Decision, EpisodeSpec
 
@@ -53,6 +54,10 @@ class ServeClient:
             raise ServeClientError(response.status_code, body.get("field"), body.get("error", ""))
         return response.json()  # type: ignore[no-any-return]
 
+    def next_timestamp(self) -> float:
+        """Wall-clock seconds, strictly after the last frame this client sent."""
+        return max(time.time(), self._clock + 1e-6)
+
     def health(self) -> dict[str, Any]:
         return self._check(self.http.get("/v1/health"))
 
@@ -66,8 +71,7 @@ class ServeClient:
         timestamp: float | None = None,
     ) -> Reply:  # fmt: skip
         """One frame (or a pose alone, when `rgb` is None)."""
-        if timestamp is None:
-            timestamp = max(time.time(), self._clock + 1e-6)
+        timestamp = self.next_timestamp() if timestamp is None else timestamp
         self._clock = timestamp
         image = rgb is not None
         header = FrameHeader(
@@ -109,25 +113,33 @@ def drive_of(command: Command) -> Drive:
 
 
 def run_episode(
-    client: ServeClient, env: Any, episode: EpisodeSpec, send_ids: bool, latencies: list[float] | None = None
-) -> tuple[Opened, dict[str, int]]:
-    """One episode through the server; returns the session's agent and the loop's counters."""
+    client: ServeClient, env: Any, episode: EpisodeSpec, send_ids: bool, latencies: list[float] | None = None,
+    record: Path | None = None,
+) -> tuple[Opened, dict[str, int]]:  # fmt: skip
+    """One episode through the server; returns the session's agent and the loop's counters.
+
+    `latencies` collects the seconds of every request answered with a new decision; `record`
+    writes what was sent to a recording directory (`softnav.serve.recording`)."""
     obs = env.reset(episode, observe=True)
-    opened = client.open(episode.object_category, intrinsics_of(env), episode.episode_id)
+    intrinsics = intrinsics_of(env)
+    opened = client.open(episode.object_category, intrinsics, episode.episode_id)
     sid = opened.session_id
+    recorder = Recorder(record, episode.object_category, intrinsics, episode.episode_id) if record else None
+    previous: list[Command | None] = [None]
 
     def send(event: Observed) -> Reply:
         started = time.perf_counter()
         frame = event.frame
-        if frame is None:
-            reply = client.send(sid, event.camera_to_world, event.steps, event.episode_over)
-        else:
-            ids = frame.semantic if send_ids else None
-            reply = client.send(
-                sid, event.camera_to_world, event.steps, event.episode_over, frame.rgb, frame.depth, ids
-            )
-        if latencies is not None and reply.command.kind == "drive" and reply.command.decision_seconds is not None:
-            latencies.append(time.perf_counter() - started)
+        timestamp = client.next_timestamp()
+        rgb, depth = (frame.rgb, frame.depth) if frame is not None else (None, None)
+        ids = frame.semantic if frame is not None and send_ids else None
+        reply = client.send(sid, event.camera_to_world, event.steps, event.episode_over, rgb, depth, ids, timestamp)
+        if latencies is not None and reply.command.kind == "drive" and reply.command != previous[0]:
+            latencies.append(time.perf_counter() - started)  # a request that carried a decision
+        previous[0] = reply.command
+        if recorder is not None:
+            recorder.frame(RecordedFrame(rgb, depth, event.camera_to_world, timestamp, event.steps, event.episode_over))
+            recorder.command(reply.command.kind)
         return reply
 
     try:
@@ -144,19 +156,25 @@ def run_episode(
                     send(next(steps))  # the server answers each step with the same drive
             except StopIteration as done:
                 reply = client.arrive(sid, bool(done.value))
+                previous[0] = reply.command
+                if recorder is not None:
+                    recorder.arrival(bool(done.value))
+                    recorder.command(reply.command.kind)
         assert reply.counters is not None
         return opened, reply.counters
     finally:
+        if recorder is not None:
+            recorder.close()
         with contextlib.suppress(ServeClientError):
             client.close(sid)
 
 
 def run_sim_client(
     client: ServeClient, env: Any, episodes: list[EpisodeSpec], out: Path, seed: int, send_ids: bool,
-    latencies: list[float] | None = None,
+    latencies: list[float] | None = None, record_dir: Path | None = None,
 ) -> list[dict[str, Any]]:  # fmt: skip
     """`softnav client sim`: the episodes through the server, one result line each (resumable:
-    episodes already in `out` are skipped)."""
+    episodes already in `out` are skipped); `record_dir` keeps a recording of each episode."""
     from softnav.evaluate.results import append_result, completed_ids, read_results
 
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -164,7 +182,8 @@ def run_sim_client(
     for episode in episodes:
         if episode.episode_id in done:
             continue
-        opened, counters = run_episode(client, env, episode, send_ids, latencies)
+        record = record_dir / episode.episode_id if record_dir is not None else None
+        opened, counters = run_episode(client, env, episode, send_ids, latencies, record)
         record = result_record(
             episode, opened.agent, seed, env.get_metrics(), counters, steps=env.steps, stop_called=env.stop_called
         )
