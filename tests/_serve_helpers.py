@@ -44,11 +44,13 @@ def unthrottled(cfg: Config) -> ServeConfig:
 
 
 @contextlib.contextmanager
-def serving(app: object) -> Iterator[str]:
-    """Run `app` with uvicorn on a free loopback port in a thread; yields its URL; stops it on exit."""
+def serving(app: object, access_log: bool = False) -> Iterator[str]:
+    """Run `app` with uvicorn on a free loopback port in a thread; yields its URL; stops it on exit.
+    `access_log`: uvicorn's access log goes to the root logger (where pytest's caplog reads it)."""
     import uvicorn
 
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, log_level="warning", lifespan="on"))
+    options = {"log_config": None, "access_log": True} if access_log else {"log_level": "warning"}
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, lifespan="on", **options))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     deadline = time.monotonic() + 20
