@@ -44,8 +44,10 @@ class ServeClient:
         else:
             self.http = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout)
         self._clock = 0.0
+        self.requests = 0  # answered requests, for throughput figures
 
     def _check(self, response: Any) -> dict[str, Any]:
+        self.requests += 1
         if response.status_code != 200:
             try:
                 body = response.json()
