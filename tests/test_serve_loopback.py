@@ -77,3 +77,34 @@ def test_a_recording_of_the_simulator_replays_to_the_same_commands(micro_benchma
         recorded, answered, counters = replay(ServeClient("", TOKEN, transport=http), recording)
     assert answered == recorded and recorded[-1] == "done"
     assert counters is not None and counters["decisions"] == lines[0]["decisions"]
+
+
+def softnav_checkpoint(root: Path) -> Path:
+    """A SoftNav checkpoint of random parts (encoder, base LM, projector, LoRA) as the SFT trainer writes it."""
+    from softnav.policy.components import build_random_components
+    from softnav.policy.lm import apply_lora
+    from softnav.train.config import SFTConfig
+    from softnav.train.data import SFTCollator
+    from softnav.train.sft import PolicyModule, load_base_lm, save_policy
+
+    cfg = config([*GEOMETRIC, "decision.constrained=true"])
+    parts = build_random_components(cfg, "soft", lora=False)
+    parts.scene_encoder.save_pretrained(root / "encoder")
+    parts.lm.save_pretrained(str(root / "base_lm"))
+    parts.tokenizer.save_pretrained(str(root / "base_lm"))
+    sft = SFTConfig(base_lm=str(root / "base_lm"), lm=cfg.lm, lora=cfg.lora, projector=cfg.projector, prompt=cfg.prompt)
+    lm, tokenizer = load_base_lm(sft)
+    module = PolicyModule(apply_lora(lm, cfg.lora), parts.projector, None, SFTCollator(tokenizer, cfg.prompt))
+    save_policy(root / "policy" / "final", module, tokenizer, sft)
+    return root
+
+
+def test_client_sim_equals_eval_for_softnav(micro_benchmark, tmp_path) -> None:
+    _, data_dir = micro_benchmark
+    overrides = [*GEOMETRIC, "decision.constrained=true"]
+    root = str(softnav_checkpoint(tmp_path / "softnav"))
+    expected = eval_lines(overrides, data_dir, "softnav", root, 1, tmp_path / "eval.jsonl")
+    cfg = config(overrides)
+    with TestClient(create_app(build_manager(cfg, "softnav", root, unthrottled(cfg)), TOKEN)) as http:
+        got = client_lines(http, overrides, data_dir, 1, tmp_path / "client.jsonl", ids=False)
+    assert got == expected and got[0]["agent"] == "softnav"

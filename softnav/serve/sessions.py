@@ -39,6 +39,8 @@ _SHARED_ROOTS = ("torch", "transformers", "tokenizers", "sentence_transformers",
 def fork_agent(agent: Any) -> Any:
     """A copy of `agent` with its own per-episode state that shares every model, tokenizer and
     tensor with the original (they are read-only at decision time)."""
+    import torch
+
     memo: dict[int, Any] = {}
     seen: set[int] = set()
 
@@ -46,7 +48,8 @@ def fork_agent(agent: Any) -> Any:
         if id(obj) in seen or isinstance(obj, (str, bytes, int, float, bool, type(None), np.ndarray)):
             return
         seen.add(id(obj))
-        if type(obj).__module__.split(".")[0] in _SHARED_ROOTS:
+        shared = isinstance(obj, (torch.nn.Module, torch.Tensor))  # the project's own modules too
+        if shared or type(obj).__module__.split(".")[0] in _SHARED_ROOTS:
             memo[id(obj)] = obj
             return
         if isinstance(obj, dict):
