@@ -287,3 +287,23 @@ def test_client_reports_a_refusal_as_an_error(server, setup) -> None:
     with pytest.raises(ServeClientError, match="401") as err:
         client.open("bed", intrinsics_of(setup[2]))
     assert err.value.field == "authorization"
+
+
+def test_serve_and_client_commands_fail_in_one_line_without_a_token(monkeypatch, tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from softnav.cli import app
+
+    monkeypatch.delenv("SOFTNAV_SERVE_TOKEN", raising=False)
+    runner = CliRunner()
+    for args in (["serve", "--agent", "3d-policy"], ["client", "sim", "--url", "http://127.0.0.1:9"]):
+        result = runner.invoke(app, [*args, "--preset", "micro"])
+        assert result.exit_code == 2
+        assert result.output.strip().splitlines() == [
+            "error: no bearer token: set SOFTNAV_SERVE_TOKEN or pass --token-file FILE"
+        ]
+    (tmp_path / "token").write_text("abc\n")
+    result = runner.invoke(
+        app, ["serve", "--agent", "oracle", "--token-file", str(tmp_path / "token"), "--preset", "micro"]
+    )
+    assert result.exit_code == 2 and "cannot serve" in result.output and "abc" not in result.output
