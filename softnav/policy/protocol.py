@@ -6,9 +6,14 @@ chooses a target (a frontier, or an object to go to and stop at), and the enviro
 follower drives there with discrete actions. No frontier and no object → the rescue rule.
 
 This is the only agent loop in the project: an agent is the `decide` function, a benchmark is
-episodes plus a metric. The loop reaches the environment only through `NavigationEnv`, so
-`policy` never imports the simulator; the follower is the environment's (privileged, as the
-paper's GreedyGeodesicFollower on the navmesh), the choice of target never is.
+episodes plus a metric. The loop (`decision_loop`) is a generator: it yields commands (`Act`: a
+look-around turn or STOP; `Drive`: go to a target) and is sent the events they cause
+(`Observed` after every step, `Arrival` at the end of a drive). `run_decision_agent` executes the
+commands in an environment (`execute`, with the environment's path follower, `follow`), and
+`softnav serve` executes them on a robot, so both run this same loop. The loop reaches the
+environment only through `NavigationEnv`, so `policy` never imports the simulator; the follower
+is the environment's (privileged, as the paper's GreedyGeodesicFollower on the navmesh), the
+choice of target never is.
 
 Rescue (paper: "re-triggers exploration from the agent's current position"): the visited
 list is cleared so retired frontiers become candidates again and the agent looks around once
