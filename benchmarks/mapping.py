@@ -4,7 +4,8 @@ A deterministic synthetic home (an 8 x 8 m room split by a wall with a 1 m door,
 furniture) is rendered analytically with numpy at the paper's embodiment (360 x 640 portrait,
 hfov 42 degrees, camera 1.31 m up). The agent turns a full circle, walks through the door and
 turns again; every frame is fused into a 480 x 480 map (5 cm cells) and the object bank, and
-frontiers are detected after each frame. Rendering is not timed.
+frontiers are detected after each frame; the geometric segmenter (`perception.segmenter=geometric`)
+is timed on the same frames without their ids. Rendering is not timed.
 
     python benchmarks/mapping.py [--out FILE] [--stride N] [--repeats R]
 
@@ -24,10 +25,11 @@ import numpy as np
 from _output import emit  # benchmarks/ is on sys.path when a script runs
 
 from softnav import geometry
-from softnav.mapping.config import MappingConfig
+from softnav.mapping.config import MappingConfig, PerceptionConfig
 from softnav.mapping.frontiers import FrontierTracker
 from softnav.mapping.object_bank import ObjectBank
 from softnav.mapping.occupancy import OccupancyMap
+from softnav.mapping.segmenter import GeometricSegmenter
 from softnav.types import Frame
 
 WIDTH, HEIGHT, HFOV, CAMERA_HEIGHT = 360, 640, math.radians(42.0), 1.31
@@ -93,11 +95,12 @@ def main() -> None:
         frames.append(Frame(rgb=rgb, depth=depth, semantic=ids, camera_to_world=pose, hfov=HFOV, step=step))
     print(f"rendered {len(frames)} frames of {WIDTH}x{HEIGHT}")
 
-    occ_ms, front_ms, bank_ms = [], [], []
+    occ_ms, front_ms, bank_ms, seg_ms = [], [], [], []
     for _ in range(max(1, args.repeats)):
         occ = OccupancyMap(config, geometry.MapGrid.centered(np.zeros(3), config.resolution, 480), floor_y=0.0)
         tracker, bank = FrontierTracker(), ObjectBank(config)
-        times = np.zeros((len(frames), 3))
+        segmenter = GeometricSegmenter(PerceptionConfig(segmenter="geometric"))
+        times = np.zeros((len(frames), 4))
         for i, frame in enumerate(frames):
             agent = frame.camera_to_world[:3, 3] - np.array([0.0, CAMERA_HEIGHT, 0.0])
             t0 = time.perf_counter()
@@ -107,12 +110,17 @@ def main() -> None:
             t2 = time.perf_counter()
             bank.update(frame, frame.step, floor_y=0.0)
             t3 = time.perf_counter()
-            times[i] = (t1 - t0, t2 - t1, t3 - t2)
+            segmenter.segment(dataclasses.replace(frame, semantic=None), floor_y=0.0)
+            t4 = time.perf_counter()
+            times[i] = (t1 - t0, t2 - t1, t3 - t2, t4 - t3)
         occ_ms.append(times[:, 0] * 1e3)
         front_ms.append(times[:, 1] * 1e3)
         bank_ms.append(times[:, 2] * 1e3)
+        seg_ms.append(times[:, 3] * 1e3)
     # Per frame, the fastest of the repeats: the machine is shared, so this is the least noisy.
-    occ_best, front_best, bank_best = (np.min(np.stack(v), axis=0) for v in (occ_ms, front_ms, bank_ms))
+    occ_best, front_best, bank_best, seg_best = (
+        np.min(np.stack(v), axis=0) for v in (occ_ms, front_ms, bank_ms, seg_ms)
+    )
 
     def stats(values: np.ndarray) -> dict[str, float]:
         return {"median": round(float(np.median(values)), 3), "p90": round(float(np.percentile(values, 90)), 3)}
@@ -128,6 +136,7 @@ def main() -> None:
         "occupancy_update_ms": stats(occ_best),
         "frontier_detection_ms": stats(front_best),
         "bank_update_ms": stats(bank_best),
+        "geometric_segment_ms": stats(seg_best),
         "final_explored_m2": round(float(occ.grid.area_of(int(occ.explored.sum()))), 3),
         "final_frontiers": len(frontiers),
         "final_objects": len(bank),

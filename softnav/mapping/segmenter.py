@@ -21,7 +21,6 @@ never read: recognising what an instance is stays the scene encoder's job.
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -112,9 +111,10 @@ class GeometricSegmenter:
         # fill much of the view; they are removed before objects are grown.
         planes = _components((h, w), keep, [(a, b, plane) for a, b, _, plane in pairs])
         structure = ~keep
-        for mask in _regions_of(planes, cfg.min_region_pixels):
-            if self._is_wall(world[mask], normals[mask], floor_y, mask.sum() / mask.size):
-                structure |= mask
+        flat_world, flat_normals = world.reshape(-1, 3), normals.reshape(-1, 3)
+        for pixels in _regions_of(planes, cfg.min_region_pixels):
+            if self._is_wall(flat_world[pixels], flat_normals[pixels], floor_y, len(pixels) / planes.size):
+                structure.reshape(-1)[pixels] = True
         # Pixels on no plane (their normals straddle an edge) next to a wall, floor or ceiling
         # belong to it: otherwise they grow into thin strips along every silhouette.
         sizes = np.bincount(planes.reshape(-1))
@@ -131,13 +131,25 @@ class GeometricSegmenter:
             (h, w), ~structure, [(a, b, sur & ~structure[a] & ~structure[b]) for a, b, sur, _ in pairs]
         )
         objects = _merge_adjacent(objects, world, chroma, cfg.merge_gap, cfg.chroma_jump)
+        # a region with no interior (pixels whose 4 neighbours are all of it) is a seam along a
+        # silhouette, not an object
+        interior = np.zeros((h, w), bool)
+        centre = objects[1:-1, 1:-1]
+        interior[1:-1, 1:-1] = (
+            (centre > 0)
+            & (centre == objects[:-2, 1:-1])
+            & (centre == objects[2:, 1:-1])
+            & (centre == objects[1:-1, :-2])
+            & (centre == objects[1:-1, 2:])
+        )
+        inner = np.bincount(objects[interior], minlength=int(objects.max()) + 1)
         labels = np.zeros((h, w), np.int32)
+        flat_labels, flat_objects = labels.reshape(-1), objects.reshape(-1)
         next_label = 1
-        for mask in _regions_of(objects, cfg.min_region_pixels):
-            # a region with no interior is a seam along a silhouette, not an object
-            if ndimage.binary_erosion(mask).sum() < cfg.min_region_pixels // 2:
+        for pixels in _regions_of(objects, cfg.min_region_pixels):
+            if inner[flat_objects[pixels[0]]] < cfg.min_region_pixels // 2:
                 continue
-            labels[mask] = next_label
+            flat_labels[pixels] = next_label
             next_label += 1
         return labels, world
 
@@ -233,15 +245,14 @@ def _merge_adjacent(
 
 
 def _regions_of(components: np.ndarray, min_pixels: int) -> list[np.ndarray]:
-    """Masks of the components with at least `min_pixels`, in order of first pixel."""
+    """Flat pixel indices (ascending) of each component with at least `min_pixels`, in order of first pixel."""
     flat = components.reshape(-1)
-    ids, first, counts = np.unique(flat, return_index=True, return_counts=True)
+    order = np.argsort(flat, kind="stable")
+    ids, starts, counts = np.unique(flat[order], return_index=True, return_counts=True)
     chosen = [
-        (f, i)
-        for i, f, n in zip(ids.tolist(), first.tolist(), counts.tolist(), strict=True)
-        if i > 0 and n >= min_pixels
+        (int(order[lo]), lo, n) for i, lo, n in zip(ids, starts, counts, strict=True) if i > 0 and n >= min_pixels
     ]
-    return [components == i for _, i in sorted(chosen)]
+    return [order[lo : lo + n] for _, lo, n in sorted(chosen)]
 
 
 def _normals(world: np.ndarray, valid: np.ndarray) -> np.ndarray:
