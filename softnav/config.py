@@ -20,7 +20,7 @@ import yaml
 from softnav._configbase import ConfigError, from_dict, merge, to_dict
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig, VisualConfig
 from softnav.evaluate.config import EvalConfig, ReproduceConfig
-from softnav.mapping.config import MappingConfig
+from softnav.mapping.config import MappingConfig, PerceptionConfig
 from softnav.policy.config import (
     DecisionConfig,
     LMConfig,
@@ -31,6 +31,7 @@ from softnav.policy.config import (
     SelectorConfig,
 )
 from softnav.runtime import PRECISIONS, RuntimeConfig, mixed_precision, resolve_precision
+from softnav.serve.config import ServeConfig
 from softnav.sim.config import RENDERERS, DatasetConfig, HomeConfig, SimConfig
 from softnav.train.config import BaseLMConfig, SFTConfig
 
@@ -49,6 +50,7 @@ class Config:
     homes: HomeConfig = field(default_factory=HomeConfig)
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     scene_encoder: SceneEncoderConfig = field(default_factory=SceneEncoderConfig)
     encoder_training: EncoderTrainConfig = field(default_factory=EncoderTrainConfig)
@@ -64,6 +66,7 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
     reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    serve: ServeConfig = field(default_factory=ServeConfig)
 
     def sft_config(self, interface: str, selector_k: int | None = None, base_lm_dir: str = "") -> SFTConfig:
         """The SFT recipe for one variant, with the policy's parts from the top-level sections."""
