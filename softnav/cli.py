@@ -233,6 +233,45 @@ def show_home(
         typer.echo(str(path))
 
 
+@app.command()
+def probe(
+    checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A `softnav train encoder --out` directory.")],
+    decisions: Annotated[
+        Path | None, typer.Option("--decisions", help="Train decision lists (default: CHECKPOINT/decisions/train).")
+    ] = None,
+    projector: Annotated[
+        Path | None,
+        typer.Option("--projector", help="A trained projector or `train sft` checkpoint (default: fresh random)."),
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Write the figures here as JSON.")] = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Ridge-probe scene and soft tokens for their entity's episode-frame coordinate on held-out train homes."""
+    from softnav.evaluate.probe import format_report, run_probe, write_report
+
+    cfg = _config(preset, sets, seed)
+    try:
+        result = run_probe(checkpoint, _data_dir(cfg, data_dir), cfg.projector, decisions, projector, seed)
+    except (ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(
+        f"encoder {result['encoder']} (position_frame {result['position_frame']}); projector: {result['projector']}"
+    )
+    typer.echo(
+        f"fit on {result['fit_decisions']} decisions of {len(result['fit_homes'])} homes, scored on"
+        f" {result['held_out_decisions']} of {len(result['held_out_homes'])} held-out train homes:"
+    )
+    for line in format_report(result["probe"]):
+        typer.echo(f"  {line}")
+    if out is not None:
+        write_report(out, result)
+        typer.echo(f"written to {out}")
+
+
 train_app = typer.Typer(no_args_is_help=True, help="Train a part of SoftNav (and collect what it learns from).")
 app.add_typer(train_app, name="train")
 OutDir = Annotated[Path, typer.Option("--out", help="Output directory; rerun to resume, finished stages are skipped.")]

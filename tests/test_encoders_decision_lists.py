@@ -20,7 +20,10 @@ from softnav.teacher.decision_lists import (
 
 def _same(a, b) -> None:
     assert a.metadata() == b.metadata()
+    assert a.features.episode_frame == b.features.episode_frame
     for key in a.features.__dataclass_fields__:
+        if key == "episode_frame":
+            continue
         x, y = getattr(a.features, key), getattr(b.features, key)
         assert x.dtype == y.dtype and np.array_equal(x, y), key
 
@@ -136,4 +139,42 @@ def test_missing_array(tmp_path) -> None:
     manifest["shards"][0]["sha256"]["npz"] = hashlib.sha256(npz.read_bytes()).hexdigest()
     (tmp_path / MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(DecisionListError, match=r"shard-000000\.npz: missing array 'frontier_crops'"):
+        load_decision_lists(tmp_path)
+
+
+def test_episode_frame_round_trip_and_fill_in(tmp_path) -> None:
+    """Lists collected before the frame was recorded load without one; `with_episode_frames` fills it
+    from the episodes and names an episode it has no frame for."""
+    from softnav.geometry import EpisodeFrame
+    from softnav.teacher.decision_lists import with_episode_frames
+
+    rng = np.random.default_rng(1)
+    with DecisionListWriter(tmp_path, SMALL_FEATURES) as writer:
+        writer.add(make_record(rng, "s0", "ep0", 0, SMALL_FEATURES))  # with the synthetic frame
+        writer.end_episode("ep0")
+        writer.add(make_record(rng, "s0", "ep1", 0, SMALL_FEATURES, with_frame=False))
+        writer.end_episode("ep1")
+    first, second = load_decision_lists(tmp_path).records
+    assert first.features.episode_frame == EpisodeFrame((1.0, 0.0, -2.0), 0.5)
+    assert second.features.episode_frame is None and "episode_frame" not in second.metadata()
+    frame = EpisodeFrame((3.0, 0.0, 4.0), -1.0)
+    filled = with_episode_frames([first, second], {"ep1": frame})
+    assert filled[0].features.episode_frame == first.features.episode_frame  # a stored frame is kept
+    assert filled[1].features.episode_frame == frame
+    with pytest.raises(ValueError, match="ep1"):
+        with_episode_frames([second], {"ep0": frame})
+
+
+def test_malformed_episode_frame_is_named(tmp_path) -> None:
+    write_synthetic(tmp_path, n_scenes=1, decisions_per_scene=2)
+    path = tmp_path / "shard-000000.json"
+    meta = json.loads(path.read_text())
+    meta["decisions"][0]["episode_frame"] = {"origin": [0.0, 1.0], "yaw": 0.0}
+    path.write_text(json.dumps(meta))
+    manifest = json.loads((tmp_path / MANIFEST).read_text())
+    import hashlib
+
+    manifest["shards"][0]["sha256"]["json"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    (tmp_path / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(DecisionListError, match=r"decisions\[0\]: episode_frame"):
         load_decision_lists(tmp_path)

@@ -13,7 +13,7 @@ import numpy as np
 
 from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import scene_features
-from softnav.geometry import MapGrid
+from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.teacher.decision_lists import DecisionListWriter, DecisionRecord
 from softnav.types import Frontier, Pose, SceneObject
 
@@ -23,6 +23,8 @@ _SIZES = np.array(
     [[0.5, 0.9, 0.5], [2.0, 0.8, 0.9], [2.0, 0.6, 1.6], [0.4, 0.8, 0.7], [0.6, 0.3, 0.5], [0.3, 1.2, 0.3]]
 )
 SMALL_FEATURES = FeatureConfig(points_per_object=32, crop_size=16, crop_resolution=0.1, crop_channels=2)
+# every synthetic episode starts here (an episode-frame encoder reads positions in this frame)
+SYNTHETIC_FRAME = EpisodeFrame((1.0, 0.0, -2.0), 0.5)
 
 
 def make_object(rng: np.random.Generator, object_id: int, category: int, pose: Pose) -> SceneObject:
@@ -40,7 +42,9 @@ def make_frontier(rng: np.random.Generator, frontier_id: int, pose: Pose, unknow
     return Frontier(frontier_id, wp, wp + rng.normal(0, 0.2, 3) * [1, 0, 1], float(rng.uniform(0.5, 3)), unknown)
 
 
-def make_record(rng: np.random.Generator, scene: str, episode: str, step: int, feats: FeatureConfig) -> DecisionRecord:
+def make_record(
+    rng: np.random.Generator, scene: str, episode: str, step: int, feats: FeatureConfig, with_frame: bool = True
+) -> DecisionRecord:
     pose = Pose((float(rng.uniform(-3, 3)), 0.0, float(rng.uniform(-3, 3))), float(rng.uniform(-np.pi, np.pi)))
     goal = int(rng.integers(len(CATEGORIES)))
     others = [c for c in range(len(CATEGORIES)) if c != goal]
@@ -54,7 +58,7 @@ def make_record(rng: np.random.Generator, scene: str, episode: str, step: int, f
     grid = MapGrid.centered(np.asarray(pose.position), 0.1, 160)
     maps = np.stack([rng.random(grid.shape) < 0.2, rng.random(grid.shape) < 0.6])
     target = cats.index(goal) if visible else -1
-    features = scene_features(frontiers, objects, maps, grid, pose, feats)
+    features = scene_features(frontiers, objects, maps, grid, pose, feats, SYNTHETIC_FRAME if with_frame else None)
     return DecisionRecord(
         episode_id=episode, scene_id=scene, step=step, instruction=f"find the {CATEGORIES[goal]}",
         category=CATEGORIES[goal], strategy="synthetic", features=features,

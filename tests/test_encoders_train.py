@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -133,3 +134,56 @@ def test_calibrated_threshold_is_saved_and_loaded(trained, tmp_path) -> None:
     (tmp_path / "copy" / CALIBRATION_NAME).write_text('{"decision_threshold": "high"}')
     with pytest.raises(ValueError, match="decision_threshold 'high' is not a finite number"):
         SceneEncoder.from_pretrained(tmp_path / "copy", text)
+
+
+def test_episode_frame_encoder_learns_where_entities_are(trained, tmp_path) -> None:
+    """With position_frame episode, the position head (and so a linear read-out of the queries) finds
+    each entity's episode-frame coordinate in held-out homes; the egocentric encoder's queries do not
+    carry it (its features never see the episode frame)."""
+    from softnav.encoders.features import collate, episode_xy
+    from softnav.evaluate.probe import collect_tokens, probe_report
+
+    root, _, text = trained
+    cfg = EncoderTrainConfig(epochs=8, batch_size=16, lr=2e-3, val_fraction=0.25, progress=False)
+    episode_cfg = dataclasses.replace(SMALL, position_frame="episode")
+    train_encoder(root / "lists", tmp_path, cfg, seed=0, encoder_cfg=episode_cfg, text_encoder=text)
+    model = SceneEncoder.from_pretrained(tmp_path, text)
+    assert model.episode_positions
+    summary = json.loads((tmp_path / "train_summary.json").read_text())
+    records = load_decision_lists(root / "lists").records
+    fit = [r for r in records if r.scene_id in summary["train_scenes"]]
+    held = [r for r in records if r.scene_id in summary["val_scenes"]]
+    with torch.no_grad():
+        out = model(collate([r.features for r in held]), model.text_features([r.instruction for r in held]))
+    slots = out.n_frontier_slots
+    errors = []
+    for i, r in enumerate(held):
+        obj_xy, _ = episode_xy(r.features)
+        pred = out.positions[i, slots : slots + r.features.n_objects].numpy()
+        errors.extend(np.linalg.norm(pred - obj_xy, axis=1))
+    assert np.median(errors) < 1.0, np.median(errors)  # entities lie within ±8 m of the start
+    episode = probe_report(collect_tokens(model, fit, None), collect_tokens(model, held, None))["object"]["raw"]
+    ego_model = SceneEncoder.from_pretrained(root / "out", text)
+    ego = probe_report(collect_tokens(ego_model, fit, None), collect_tokens(ego_model, held, None))["object"]["raw"]
+    assert episode["r2"] > 0.8 and episode["r2"] > ego["r2"] + 0.3, (episode, ego)
+
+
+def test_episode_frame_encoder_needs_the_frame(tmp_path) -> None:
+    from test_encoders_synthetic import SMALL_FEATURES, make_record
+
+    from softnav.encoders.features import collate
+
+    text = TextEncoder()
+    model = SceneEncoder(dataclasses.replace(SMALL, position_frame="episode", features=SMALL_FEATURES), text)
+    record = make_record(np.random.default_rng(0), "s", "e", 0, SMALL_FEATURES, with_frame=False)
+    with pytest.raises(ValueError, match="no episode frame"):
+        model(collate([record.features]), model.text_features([record.instruction]))
+    with pytest.raises(ValueError, match="position_frame 'world'"):
+        SceneEncoder(dataclasses.replace(SMALL, position_frame="world"), text)
+    # an egocentric checkpoint saved before the option existed loads as egocentric
+    ego = SceneEncoder(SMALL, text)
+    ego.save_pretrained(tmp_path)
+    data = json.loads((tmp_path / "scene_encoder_config.json").read_text())
+    del data["position_frame"]
+    (tmp_path / "scene_encoder_config.json").write_text(json.dumps(data))
+    assert SceneEncoder.from_pretrained(tmp_path, text).cfg.position_frame == "egocentric"

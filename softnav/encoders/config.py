@@ -55,6 +55,9 @@ class FeatureConfig:
     crop_channels: int = 2  # occupied, explored
 
 
+POSITION_FRAMES = ("egocentric", "episode")
+
+
 @dataclass
 class SceneEncoderConfig:
     """PQ3D-style entity encoder with stage-2 heads (paper §III-B)."""
@@ -68,6 +71,10 @@ class SceneEncoderConfig:
     crop_hidden: int = 32  # frontier-crop CNN width
     text_dim: int = 384  # MiniLM width
     position_scale: float = 5.0  # metres: egocentric coordinates are divided by this
+    # "episode": each entity's token also gets an absolute positional encoding of its episode-frame
+    # (x, y), the coordinate the LM writes, and a linear head regresses it (docs/deviations.md §10);
+    # "egocentric": positions only relative to the agent's pose at the decision, as before
+    position_frame: str = "egocentric"
     features: FeatureConfig = field(default_factory=FeatureConfig)
     text: TextEncoderConfig = field(default_factory=TextEncoderConfig)
     seed: int = 0
@@ -88,6 +95,9 @@ class EncoderTrainConfig:
     loss_frontier: float = 1.0
     loss_decision: float = 1.0
     loss_open_vocab: float = 0.5
+    # weight of the position head's loss (Huber on episode-frame x, y in metres), as PQ3D and
+    # MTU3D train their queries to predict boxes; only an encoder with position_frame episode has it
+    loss_position: float = 1.0
     # hindsight relabelling: this share of training decisions is shown, per batch, with the
     # instruction changed to the name of an object in view (goal: that object; decision: object;
     # no frontier label). Grounding positives are otherwise only the decisions with the real goal

@@ -12,6 +12,11 @@ object's position in the list. Per frontier (`FRONTIER_DIM` = 9): waypoint (righ
 forward), floor distance, extent, unknown area behind it, centroid (right, up, forward); and a
 `crop_size`^2 crop of the occupancy maps around the waypoint, sampled on an egocentric grid
 (rows run forward -> back, columns left -> right) so "ahead" is always up in the crop.
+
+The episode frame the agent's coordinates are written in (`geometry.EpisodeFrame`) travels with
+the features when it is known, so an encoder with an episode-frame position encoding can place
+every entity where the LM must write it (`collate` turns the world positions into episode-frame
+(x, y); NaN where the frame is unknown).
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ class SceneFeatures:
     frontier_crops: np.ndarray  # (Nf, C, S, S) uint8 in {0, 1}
     frontier_positions: np.ndarray  # (Nf, 3) float64 world waypoints
     frontier_ids: np.ndarray  # (Nf,) int64
+    episode_frame: EpisodeFrame | None = None  # the frame the LM writes coordinates in, when known
 
     @property
     def n_objects(self) -> int:
@@ -64,6 +70,8 @@ class SceneBatch:
     frontier_feats: torch.Tensor  # (B, Nf, 9)
     frontier_crops: torch.Tensor  # (B, Nf, C, S, S) float
     frontier_mask: torch.Tensor  # (B, Nf)
+    object_episode_xy: torch.Tensor  # (B, No, 2) episode-frame (x right, y forward) metres; NaN: frame unknown
+    frontier_episode_xy: torch.Tensor  # (B, Nf, 2)
 
     def to(self, device: torch.device | str) -> SceneBatch:
         return SceneBatch(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
@@ -191,11 +199,24 @@ def scene_features(
     grid: MapGrid,
     pose: Pose,
     cfg: FeatureConfig,
+    frame: EpisodeFrame | None = None,
 ) -> SceneFeatures:
-    """Everything the scene encoder needs for one decision; `maps` is (C, rows, cols) bool/uint8."""
+    """Everything the scene encoder needs for one decision; `maps` is (C, rows, cols) bool/uint8;
+    `frame` is the episode frame (needed by an encoder with `position_frame: episode`)."""
     pts, pmask, box, centres, oids = object_features(objects, pose, cfg)
     feats, crops, waypoints, fids = frontier_features(frontiers, maps, grid, pose, cfg)
-    return SceneFeatures(pts, pmask, box, centres, oids, feats, crops, waypoints, fids)
+    return SceneFeatures(pts, pmask, box, centres, oids, feats, crops, waypoints, fids, frame)
+
+
+def episode_xy(features: SceneFeatures) -> tuple[np.ndarray, np.ndarray]:
+    """(objects (No, 2), frontiers (Nf, 2)) episode-frame coordinates of the entities, as the LM
+    writes them (`EpisodeFrame.to_episode` of the world box centre / waypoint); NaN without a frame."""
+    frame = features.episode_frame
+    if frame is None:
+        return np.full((features.n_objects, 2), np.nan), np.full((features.n_frontiers, 2), np.nan)
+    objects = frame.to_episode(features.object_positions.reshape(-1, 3)).reshape(-1, 2)
+    frontiers = frame.to_episode(features.frontier_positions.reshape(-1, 3)).reshape(-1, 2)
+    return objects, frontiers
 
 
 def collate(items: list[SceneFeatures]) -> SceneBatch:
@@ -215,6 +236,8 @@ def collate(items: list[SceneFeatures]) -> SceneBatch:
         frontier_feats=torch.zeros(b, n_fr, FRONTIER_DIM),
         frontier_crops=torch.zeros(b, n_fr, c, s, s),
         frontier_mask=torch.zeros(b, n_fr, dtype=torch.bool),
+        object_episode_xy=torch.zeros(b, n_obj, 2),
+        frontier_episode_xy=torch.zeros(b, n_fr, 2),
     )
     for i, it in enumerate(items):
         if it.object_points.shape[1] != p or it.frontier_crops.shape[1:] != (c, s, s):
@@ -227,4 +250,7 @@ def collate(items: list[SceneFeatures]) -> SceneBatch:
         out.frontier_feats[i, :nf] = torch.from_numpy(it.frontier_feats)
         out.frontier_crops[i, :nf] = torch.from_numpy(it.frontier_crops).float()
         out.frontier_mask[i, :nf] = True
+        obj_xy, fr_xy = episode_xy(it)
+        out.object_episode_xy[i, :no] = torch.from_numpy(obj_xy).float()
+        out.frontier_episode_xy[i, :nf] = torch.from_numpy(fr_xy).float()
     return out

@@ -4,11 +4,15 @@ Entities are the agent's frontiers and fused objects (from `features.py`, egocen
 Tokens: an object is a PointNet over its points (offsets from the box centre + RGB), max- and
 mean-pooled, joined with its box (centre, size, distance); a frontier is its scalars (waypoint, distance,
 extent, unknown area, centroid) joined with a small CNN over the occupancy crop around it. A
-type embedding marks the kind. Each layer then runs (pre-norm, residual):
+type embedding marks the kind. With `position_frame: episode` each token also gets an absolute
+positional encoding of its entity's episode-frame (x, y) (`EpisodePosition`), the coordinate the
+LM must write for it, and a linear position head regresses that coordinate from the final query,
+as PQ3D's queries carry world-frame positions (docs/deviations.md §10). Each layer then runs
+(pre-norm, residual):
 
 * spatial self-attention between entities, with a per-head bias computed by an MLP from each
-  pair's relative (right, forward) offset and distance (the only positional signal, so the
-  encoder is equivariant to the order of the entity set);
+  pair's relative (right, forward) offset and distance (with the egocentric frame the only
+  positional signal; the encoder is equivariant to the order of the entity set);
 * cross-attention to the instruction's MiniLM token states;
 * a feed-forward block.
 
@@ -36,7 +40,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from softnav._configbase import from_dict, to_dict
-from softnav.encoders.config import SceneEncoderConfig
+from softnav.encoders.config import POSITION_FRAMES, SceneEncoderConfig
 from softnav.encoders.features import (
     FRONTIER_DIM,
     OBJECT_BOX_DIM,
@@ -47,7 +51,7 @@ from softnav.encoders.features import (
     scene_features,
 )
 from softnav.encoders.text import TextEncoder, TextFeatures
-from softnav.geometry import MapGrid
+from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.types import FRONTIER, OBJECT, Frontier, Pose, SceneObject, SceneTokens
 
 CONFIG_NAME = "scene_encoder_config.json"
@@ -68,6 +72,7 @@ class SceneOutput:
     grounding_logits: torch.Tensor  # (B, No)
     decision_logits: torch.Tensor  # (B,) > 0 means "go to an object"
     object_text: torch.Tensor  # (B, No, text_dim), unit length
+    positions: torch.Tensor | None = None  # (B, Nf + No, 2) episode-frame (x, y) metres (position head)
 
     @property
     def n_frontier_slots(self) -> int:
@@ -129,6 +134,24 @@ class FrontierTokenizer(nn.Module):
         return self.out(torch.cat([crop_code, scalars], dim=-1))
 
 
+class EpisodePosition(nn.Module):
+    """Episode-frame (x, y) in metres -> D: the coordinates over `position_scale` and sinusoids of
+    wavelengths 1-32 m (room to home scale), through an MLP. Both are smooth in the position, so a
+    coordinate seen in one home means the same in another."""
+
+    WAVELENGTHS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+
+    def __init__(self, cfg: SceneEncoderConfig) -> None:
+        super().__init__()
+        self.scale = cfg.position_scale
+        self.register_buffer("freqs", 2 * math.pi / torch.tensor(self.WAVELENGTHS), persistent=False)
+        self.mlp = _mlp(2 + 4 * len(self.WAVELENGTHS), cfg.embed_dim, cfg.embed_dim)
+
+    def forward(self, xy: torch.Tensor) -> torch.Tensor:
+        angles = (xy[..., None] * self.freqs).flatten(-2)  # (..., 2K)
+        return self.mlp(torch.cat([xy / self.scale, torch.sin(angles), torch.cos(angles)], dim=-1))
+
+
 class SpatialLayer(nn.Module):
     """Self-attention with pairwise-distance bias, cross-attention to text, feed-forward."""
 
@@ -168,6 +191,9 @@ class SceneEncoder(nn.Module):
     def __init__(self, cfg: SceneEncoderConfig | None = None, text_encoder: TextEncoder | None = None) -> None:
         super().__init__()
         self.cfg = cfg or SceneEncoderConfig()
+        if self.cfg.position_frame not in POSITION_FRAMES:
+            frames = ", ".join(POSITION_FRAMES)
+            raise ValueError(f"scene_encoder.position_frame {self.cfg.position_frame!r}: expected one of {frames}")
         d = self.cfg.embed_dim
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.cfg.seed)
@@ -185,12 +211,20 @@ class SceneEncoder(nn.Module):
             self.ground_text_scale = nn.Parameter(torch.tensor(5.0))
             self.decision_ground_scale = nn.Parameter(torch.tensor(1.0))
             self.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
+            if self.episode_positions:  # created last, so egocentric encoders keep their initialisation
+                self.episode_position = EpisodePosition(self.cfg)
+                self.position_head = nn.Linear(d, 2)
         self._text_encoder = text_encoder
         # decision logits above this mean "go to an object"; calibrated on held-out train homes
         self.decision_threshold = 0.0
         # the category names the open-vocabulary head was trained against (set by training)
         self.vocabulary: list[str] = []
         self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
+
+    @property
+    def episode_positions(self) -> bool:
+        """True when tokens carry their entity's episode-frame position (`position_frame: episode`)."""
+        return self.cfg.position_frame == "episode"
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -216,6 +250,15 @@ class SceneEncoder(nn.Module):
         ob = ob + self.type_embed.weight[OBJECT]
         x = torch.cat([fr, ob], dim=1)
         mask = torch.cat([batch.frontier_mask, batch.object_mask], dim=1)
+        if self.episode_positions:
+            xy = torch.cat([batch.frontier_episode_xy, batch.object_episode_xy], dim=1)
+            if torch.isnan(xy[mask]).any():
+                raise ValueError(
+                    "this scene encoder reads episode-frame positions (position_frame: episode) but the features"
+                    " carry no episode frame; pass the frame to scene_features (decision lists collected before"
+                    " it was recorded: fill it in with decision_lists.with_episode_frames)"
+                )
+            x = x + self.episode_position(torch.nan_to_num(xy))
         pos = torch.cat([batch.frontier_feats[..., [0, 2]], batch.object_box[..., [0, 2]]], dim=1)
         bias = self._attn_bias(pos, mask)
         for layer in self.layers:
@@ -238,7 +281,10 @@ class SceneEncoder(nn.Module):
         best_ground = grounding.max(1, keepdim=True).values.clamp_min(-20.0)
         decision = self.decision_head(torch.cat([mean, peak, best_ground], dim=-1)).squeeze(-1)
         decision = decision + self.decision_ground_scale * best_ground.squeeze(-1)  # "the goal is in view"
-        return SceneOutput(x, batch.frontier_mask, batch.object_mask, frontier, grounding, decision, object_text)
+        positions = self.position_head(x) * self.cfg.position_scale if self.episode_positions else None
+        return SceneOutput(
+            x, batch.frontier_mask, batch.object_mask, frontier, grounding, decision, object_text, positions
+        )
 
     def open_vocab_logits(self, output: SceneOutput, name_embeddings: torch.Tensor) -> torch.Tensor:
         """(B, No, V) scaled cosines between each object and each category-name embedding."""
@@ -294,9 +340,11 @@ class SceneEncoder(nn.Module):
         grid: MapGrid,
         pose: Pose,
         instruction: str,
+        frame: EpisodeFrame | None = None,
     ) -> SceneTokens:
-        """The agent's view of the scene -> one query per entity (what the projector reads)."""
-        feats = scene_features(frontiers, objects, maps, grid, pose, self.cfg.features)
+        """The agent's view of the scene -> one query per entity (what the projector reads); `frame`
+        (the episode frame) is required by an encoder with `position_frame: episode`."""
+        feats = scene_features(frontiers, objects, maps, grid, pose, self.cfg.features, frame)
         return self.encode_features(feats, instruction)[0]
 
     def save_pretrained(self, directory: str | Path) -> None:
@@ -314,7 +362,9 @@ class SceneEncoder(nn.Module):
         for name in (CONFIG_NAME, WEIGHTS_NAME):
             if not (path / name).is_file():
                 raise FileNotFoundError(f"scene encoder checkpoint {str(path)!r} lacks {name}")
-        cfg = from_dict(SceneEncoderConfig, json.loads((path / CONFIG_NAME).read_text()), "scene_encoder_config")
+        data = json.loads((path / CONFIG_NAME).read_text())
+        data.setdefault("position_frame", "egocentric")  # checkpoints saved before the option existed
+        cfg = from_dict(SceneEncoderConfig, data, "scene_encoder_config")
         model = cls(cfg, text_encoder)
         missing, unexpected = model.load_state_dict(load_file(str(path / WEIGHTS_NAME)), strict=False)
         if missing or unexpected:

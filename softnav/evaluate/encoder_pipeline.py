@@ -26,9 +26,10 @@ from typing import Any
 
 from softnav.config import Config
 from softnav.encoders.scene import WEIGHTS_NAME, SceneEncoder
+from softnav.geometry import EpisodeFrame
 from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
 from softnav.teacher.collect import collect_decision_lists, is_collected
-from softnav.teacher.decision_lists import MANIFEST, DecisionRecord, load_decision_lists
+from softnav.teacher.decision_lists import MANIFEST, DecisionRecord, load_decision_lists, with_episode_frames
 from softnav.train.encoder import SUMMARY_NAME, _vocabulary, evaluate_encoder, train_encoder
 
 PIPELINE_NAME = "pipeline.json"
@@ -69,6 +70,17 @@ def _train_stamp(cfg: Config, decisions: Path) -> str:
     manifest = (decisions / MANIFEST).read_bytes()
     text = cfg.digest("scene_encoder", "encoder_training") + f":{cfg.seed}:" + hashlib.sha256(manifest).hexdigest()
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def episode_frames(data_dir: Path, split: str) -> dict[str, EpisodeFrame]:
+    """Each episode's frame (by id) as the environment sets it at reset: start position and heading."""
+    from softnav.sim.benchmark import load_episodes
+
+    frames = {}
+    for episode in load_episodes(Path(data_dir), split):
+        x, y, z = (float(v) for v in episode.start_pose.xyz)
+        frames[episode.episode_id] = EpisodeFrame((x, y, z), float(episode.start_pose.yaw))
+    return frames
 
 
 def format_metrics(metrics: dict[str, float], keys: tuple[str, ...] = METRICS) -> list[str]:
@@ -168,7 +180,11 @@ def run_encoder_pipeline(
     else:
         start = time.monotonic()
         train_cfg = dataclasses.replace(tcfg, progress=progress and tcfg.progress)
-        report.val_metrics = train_encoder(decisions, encoder_dir, train_cfg, cfg.seed, cfg.scene_encoder)
+        # lists collected before the episode frame was recorded get it from the train episodes
+        frames = episode_frames(data_dir, "train") if cfg.scene_encoder.position_frame == "episode" else None
+        report.val_metrics = train_encoder(
+            decisions, encoder_dir, train_cfg, cfg.seed, cfg.scene_encoder, frames=frames
+        )
         report.ran.append("train")
         report.seconds["train"] = time.monotonic() - start
         state["train"] = {"stamp": stamp, "val": report.val_metrics, "seconds": report.seconds["train"]}
@@ -191,7 +207,10 @@ def run_encoder_pipeline(
                 strategies=tuple(tcfg.collect_strategies), workers=tcfg.collect_workers, progress=progress,
             )  # fmt: skip
             model = model or load_frozen_encoder(encoder_dir)
-            report.zero_shot[split] = zero_shot_metrics(model, load_decision_lists(split_dir).records, train_vocab)
+            records = load_decision_lists(split_dir).records
+            if model.episode_positions:
+                records = with_episode_frames(records, episode_frames(data_dir, split))
+            report.zero_shot[split] = zero_shot_metrics(model, records, train_vocab)
             report.ran.append(f"zero-shot {split}")
             report.seconds[f"zero-shot {split}"] = time.monotonic() - start
             stored[split] = report.zero_shot[split]

@@ -41,7 +41,7 @@ def view_features(view: AgentView, cfg: FeatureConfig) -> SceneFeatures:
     """The agent's frontiers and object bank at a decision, as the scene encoder reads them."""
     maps = np.stack([view.occupancy.obstacle, view.occupancy.explored])
     pose = Pose(tuple(float(v) for v in view.position), float(view.yaw))  # type: ignore[arg-type]
-    return scene_features(view.frontiers, view.objects, maps, view.occupancy.grid, pose, cfg)
+    return scene_features(view.frontiers, view.objects, maps, view.occupancy.grid, pose, cfg, view.frame)
 
 
 def resolve_encoder_dir(checkpoint: str | Path, option: str = "--checkpoint") -> Path:

@@ -21,7 +21,10 @@ frontier_positions (ΣNf, 3) float64, frontier_ids (ΣNf,) int64, n_objects, n_f
 Per-decision metadata (JSON): episode_id, scene_id, step, instruction, category, strategy,
 best_frontier (index into that decision's frontiers, -1 when none), target_object (index into its
 objects, -1 when the right decision is a frontier), is_object_decision, object_categories (one
-name per object, "" when unknown; a privileged label for the open-vocabulary head) and extra.
+name per object, "" when unknown; a privileged label for the open-vocabulary head) and extra;
+optionally episode_frame ({"origin": [x, y, z], "yaw": radians}: the frame the LM writes
+coordinates in), absent from lists collected before it was recorded (`with_episode_frames`
+fills it in from the episodes).
 
 Writing is incremental and resumable: decisions are buffered per episode; `end_episode` marks an
 episode complete, and complete episodes are written as a shard (temporary files, fsync, rename)
@@ -31,6 +34,7 @@ was cut by a kill: the writer deletes it on opening and its episodes count as no
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -44,6 +48,7 @@ import numpy as np
 from softnav._configbase import ConfigError, from_dict, to_dict
 from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures
+from softnav.geometry import EpisodeFrame
 
 FORMAT_NAME = "softnav-decision-lists"
 FORMAT_VERSION = 1
@@ -102,7 +107,39 @@ class DecisionRecord:
             "best_frontier": int(self.best_frontier), "target_object": int(self.target_object),
             "is_object_decision": bool(self.is_object_decision),
             "object_categories": list(self.object_categories), "extra": self.extra,
-        }  # fmt: skip
+        } | _frame_metadata(self.features.episode_frame)  # fmt: skip
+
+
+def _frame_metadata(frame: EpisodeFrame | None) -> dict[str, Any]:
+    if frame is None:
+        return {}
+    return {"episode_frame": {"origin": [float(v) for v in frame.origin], "yaw": float(frame.yaw)}}
+
+
+def _frame_from_metadata(entry: dict[str, Any], where: str) -> EpisodeFrame | None:
+    data = entry.get("episode_frame")
+    if data is None:
+        return None
+    fields = data if isinstance(data, dict) else {}
+    origin, yaw = fields.get("origin"), fields.get("yaw")
+    if not (isinstance(origin, list) and len(origin) == 3 and all(isinstance(v, (int, float)) for v in origin)) or (
+        not isinstance(yaw, (int, float))
+    ):
+        raise DecisionListError(f"{where}: episode_frame {data!r}: expected {{'origin': [x, y, z], 'yaw': radians}}")
+    return EpisodeFrame((float(origin[0]), float(origin[1]), float(origin[2])), float(yaw))
+
+
+def with_episode_frames(records: list[DecisionRecord], frames: dict[str, EpisodeFrame]) -> list[DecisionRecord]:
+    """The records with each one's episode frame set from `frames` (by episode id) where it lacks one
+    (lists collected before the frame was recorded); an episode missing from `frames` is an error."""
+    missing = sorted({r.episode_id for r in records if r.features.episode_frame is None} - set(frames))
+    if missing:
+        raise ValueError(f"no episode frame for episode(s) {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    return [
+        r if r.features.episode_frame is not None
+        else dataclasses.replace(r, features=dataclasses.replace(r.features, episode_frame=frames[r.episode_id]))
+        for r in records
+    ]  # fmt: skip
 
 
 @dataclass
@@ -323,7 +360,10 @@ def _load_shard(directory: Path, shard: dict[str, Any], features: FeatureConfig)
             raise DecisionListError(f"{json_path}: decisions[{i}] is missing key(s) {missing}")
         obj = {key: arrays[key][o_off[i] : o_off[i + 1]] for key in _OBJECT_KEYS}
         fr = {key: arrays[key][f_off[i] : f_off[i + 1]] for key in _FRONTIER_KEYS}
-        record = DecisionRecord(features=SceneFeatures(**obj, **fr), **{k: entry[k] for k in _META_KEYS})
+        frame = _frame_from_metadata(entry, f"{json_path}: decisions[{i}]")
+        record = DecisionRecord(
+            features=SceneFeatures(**obj, **fr, episode_frame=frame), **{k: entry[k] for k in _META_KEYS}
+        )
         try:
             record.validate()
         except ValueError as err:

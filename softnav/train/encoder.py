@@ -8,7 +8,9 @@ say how the encoder does in homes it has not seen. Losses per batch:
 * frontier choice: cross-entropy over the decision's frontiers toward the teacher's best one;
 * decision: BCE of "go to an object" against the teacher's choice;
 * open vocabulary: cross-entropy of each labelled object's cosines to the training vocabulary's
-  category-name embeddings (CLIP-style; val uses train + val names, so unseen names are scored).
+  category-name embeddings (CLIP-style; val uses train + val names, so unseen names are scored);
+* position (only an encoder with `position_frame: episode`): Huber loss (metres, quadratic within
+  1 m) of the position head's episode-frame (x, y) of every entity.
 
 With `relabel_fraction` > 0 a seeded share of each batch's decisions is replaced by a hindsight
 relabelling (`relabel`): the instruction becomes the name of another object in view, which is
@@ -37,7 +39,8 @@ from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
 from softnav.encoders.features import collate
 from softnav.encoders.scene import SceneEncoder, SceneOutput
 from softnav.encoders.text import TextEncoder
-from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists
+from softnav.geometry import EpisodeFrame
+from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists, with_episode_frames
 
 LOG_NAME = "train_log.jsonl"
 SUMMARY_NAME = "train_summary.json"
@@ -138,6 +141,10 @@ def _losses(
         losses["open_vocab"] = F.cross_entropy(logits, labels["category"][known])
     else:
         losses["open_vocab"] = zero
+    if out.positions is not None:
+        mask = torch.cat([out.frontier_mask, out.object_mask], dim=1)
+        # Huber in metres (quadratic within 1 m): half a metre off still pulls, as the LM needs
+        losses["position"] = F.smooth_l1_loss(out.positions[mask], labels["episode_xy"][mask], beta=1.0)
     return losses
 
 
@@ -273,15 +280,21 @@ def train_encoder(
     seed: int,
     encoder_cfg: SceneEncoderConfig | None = None,
     text_encoder: TextEncoder | None = None,
+    frames: dict[str, EpisodeFrame] | None = None,
 ) -> dict[str, float]:
-    """Train a scene encoder on a decision list; returns the final validation metrics."""
+    """Train a scene encoder on a decision list; returns the final validation metrics. `frames` (by
+    episode id) fills in the episode frame of lists collected before it was recorded, which an
+    encoder with `position_frame: episode` needs."""
     if not 0.0 <= cfg.relabel_fraction <= 1.0:
         raise ValueError(f"encoder_training.relabel_fraction {cfg.relabel_fraction}: expected a share in [0, 1]")
     data = load_decision_lists(decision_dir)
     if not data.records:
         raise ValueError(f"decision list {decision_dir} holds no decisions to train on")
     enc_cfg = dataclasses.replace(encoder_cfg or SceneEncoderConfig(), features=data.features, seed=seed)
-    train, val = split_by_scene(data.records, cfg.val_fraction, seed)
+    records = data.records
+    if enc_cfg.position_frame == "episode":
+        records = with_episode_frames(records, frames or {})
+    train, val = split_by_scene(records, cfg.val_fraction, seed)
     train_vocab = _vocabulary(train)
     eval_vocab = sorted(set(train_vocab) | set(_vocabulary(val)))
     out_path = Path(out_dir)
@@ -300,6 +313,8 @@ def train_encoder(
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: _lr_factor(step, warmup, total_steps))
     weights = {"grounding": cfg.loss_grounding, "frontier": cfg.loss_frontier, "decision": cfg.loss_decision,
                "open_vocab": cfg.loss_open_vocab}  # fmt: skip
+    if model.episode_positions:
+        weights["position"] = cfg.loss_position
     generator = torch.Generator().manual_seed(seed)
     relabel_rng = np.random.default_rng([seed, 7])
     steps_per_epoch = (len(train) + cfg.batch_size - 1) // cfg.batch_size
@@ -315,6 +330,7 @@ def train_encoder(
             batch = collate([r.features for r in chunk]).to(device)
             out = model(batch, model.text_features([r.instruction for r in chunk]))
             labels = _labels(chunk, vocab_index, out.object_mask.shape[1], device)
+            labels["episode_xy"] = torch.cat([batch.frontier_episode_xy, batch.object_episode_xy], dim=1)
             losses = _losses(model, out, labels, names)
             total = sum(weights[k] * v for k, v in losses.items())
             opt.zero_grad(set_to_none=True)
