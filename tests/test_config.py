@@ -50,10 +50,24 @@ def test_digest_tracks_the_sections_asked_for():
 def test_a_setting_added_later_keeps_old_digests_at_its_neutral_value():
     off = load_config("tiny", ["encoder_training.relabel_fraction=0"])
     before = to_dict(off.encoder_training)
-    del before["relabel_fraction"]  # what the section looked like before the setting existed
+    del before["relabel_fraction"], before["loss_position"]  # the section before these settings existed
     old = hashlib.sha256(json.dumps({"encoder_training": before}, sort_keys=True).encode()).hexdigest()[:16]
     assert off.digest("encoder_training") == old and ADDED_LATER["encoder_training.relabel_fraction"] == 0.0
     assert load_config("tiny").digest("encoder_training") != old  # the default (0.5) is another training
     assert dataclasses.asdict(off.encoder_training)["relabel_fraction"] == 0.0  # the config itself keeps it
     with pytest.raises(ConfigError, match=r"relabel_fraction = 2\.0; expected a share in \[0, 1\]"):
         load_config("tiny", ["encoder_training.relabel_fraction=2"])
+
+
+def test_position_frame_keeps_egocentric_digests_and_is_checked():
+    ego = load_config("tiny", ["scene_encoder.position_frame=egocentric"])
+    before = to_dict(ego.scene_encoder)
+    del before["position_frame"]
+    old = hashlib.sha256(json.dumps({"scene_encoder": before}, sort_keys=True).encode()).hexdigest()[:16]
+    assert ego.digest("scene_encoder") == old
+    episode = load_config("tiny", ["scene_encoder.position_frame=episode"])
+    assert episode.digest("scene_encoder") != old
+    no_head = load_config("tiny", ["scene_encoder.position_frame=episode", "encoder_training.loss_position=0"])
+    assert no_head.digest("scene_encoder", "encoder_training") != episode.digest("scene_encoder", "encoder_training")
+    with pytest.raises(ConfigError, match=r"position_frame = 'world'; expected one of egocentric, episode"):
+        load_config("tiny", ["scene_encoder.position_frame=world"])

@@ -112,5 +112,12 @@ def test_collect_tokens_pairs_each_token_with_its_episode_coordinate(tmp_path) -
     single, _ = encoder.encode_features(first, records[0].instruction)
     assert np.allclose(raw[: first.n_objects], single.embeddings[first.n_frontiers :].numpy(), atol=1e-5)
     report = probe_report(tokens, tokens)
-    assert set(report) == {"frontier", "object"} and set(report["object"]) == {"raw", "projected", "mean"}
-    assert len(format_report(report)) == 6
+    assert set(report) == {"frontier", "object"} and set(report["object"]) == {
+        "raw",
+        "projected",
+        "mean",
+        "raw_egocentric",
+    }
+    assert len(format_report(report)) == 8
+    _, ego, _ = tokens.arrays("object", "raw", "egocentric")
+    assert np.allclose(ego[: first.n_objects], first.object_box[:, [0, 2]])

@@ -14,7 +14,10 @@ read from the encoder's `train_summary.json`): R² (the mean over x and y, again
 homes' own mean) and the median Euclidean error in metres. The ridge strength is chosen by
 cross-validation grouped by home within the fit homes, so the scored homes choose nothing.
 Features are standardised on the fit homes. The reference row "mean" predicts the fit homes'
-mean coordinate: the error a token without position information is held to.
+mean coordinate: the error a token without position information is held to. The diagnostic row
+"raw_egocentric" probes the raw tokens for the entity's (right, forward) offset from the agent
+instead: where the episode-frame probe fails and this one succeeds, the tokens know where an
+entity is, but only in the frame of the agent's pose at the decision.
 """
 
 from __future__ import annotations
@@ -128,13 +131,15 @@ class TokenSet:
     raw: dict[str, list[np.ndarray]] = field(default_factory=lambda: {k: [] for k in KINDS})
     projected: dict[str, list[np.ndarray]] = field(default_factory=lambda: {k: [] for k in KINDS})
     xy: dict[str, list[np.ndarray]] = field(default_factory=lambda: {k: [] for k in KINDS})
+    egocentric: dict[str, list[np.ndarray]] = field(default_factory=lambda: {k: [] for k in KINDS})
     scene: dict[str, list[np.ndarray]] = field(default_factory=lambda: {k: [] for k in KINDS})
 
-    def arrays(self, kind: str, which: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def arrays(self, kind: str, which: str, target: str = "xy") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(tokens, targets, homes) of one kind; `which` raw or projected, `target` xy or egocentric."""
         tokens = getattr(self, which)[kind]
         if not tokens:
             return np.zeros((0, 0)), np.zeros((0, 2)), np.zeros(0, dtype=object)
-        return np.concatenate(tokens), np.concatenate(self.xy[kind]), np.concatenate(self.scene[kind])
+        return np.concatenate(tokens), np.concatenate(getattr(self, target)[kind]), np.concatenate(self.scene[kind])
 
 
 @torch.no_grad()
@@ -158,10 +163,15 @@ def collect_tokens(
         queries = result.queries.float().cpu().numpy()
         for i, record in enumerate(chunk):
             nf, no = record.features.n_frontiers, record.features.n_objects
-            obj_xy, fr_xy = episode_xy(record.features)
-            for kind, rows, xy in (("frontier", slice(0, nf), fr_xy), ("object", slice(slots, slots + no), obj_xy)):
+            f = record.features
+            obj_xy, fr_xy = episode_xy(f)
+            for kind, rows, xy, ego in (
+                ("frontier", slice(0, nf), fr_xy, f.frontier_feats[:, [0, 2]]),
+                ("object", slice(slots, slots + no), obj_xy, f.object_box[:, [0, 2]]),
+            ):
                 if not len(xy):
                     continue
+                out.egocentric[kind].append(np.asarray(ego, np.float64))
                 out.raw[kind].append(queries[i, rows])
                 if projected is not None:
                     out.projected[kind].append(projected[i, rows])
@@ -171,19 +181,23 @@ def collect_tokens(
 
 
 def probe_report(fit: TokenSet, test: TokenSet) -> dict[str, dict[str, dict[str, Any]]]:
-    """{kind: {"raw" | "projected" | "mean": figures}} for frontiers and objects."""
+    """{kind: {"raw" | "projected" | "mean" | "raw_egocentric": figures}} for frontiers and objects."""
     report: dict[str, dict[str, dict[str, Any]]] = {}
     for kind in KINDS:
         rows: dict[str, dict[str, Any]] = {}
-        for which in ("raw", "projected"):
-            fx, fy, fg = fit.arrays(kind, which)
-            tx, ty, _ = test.arrays(kind, which)
+        for name, which, target in (("raw", "raw", "xy"), ("projected", "projected", "xy")):
+            fx, fy, fg = fit.arrays(kind, which, target)
+            tx, ty, _ = test.arrays(kind, which, target)
             if len(fy) >= 2 and len(ty):
-                rows[which] = probe(fx, fy, fg, tx, ty)
+                rows[name] = probe(fx, fy, fg, tx, ty)
         _, fy, _ = fit.arrays(kind, "raw")
         _, ty, _ = test.arrays(kind, "raw")
         if len(fy) and len(ty):
             rows["mean"] = {**score(np.broadcast_to(fy.mean(0), ty.shape), ty), "n_fit": len(fy)}
+        fx, fy, fg = fit.arrays(kind, "raw", "egocentric")
+        tx, ty, _ = test.arrays(kind, "raw", "egocentric")
+        if len(fy) >= 2 and len(ty):
+            rows["raw_egocentric"] = probe(fx, fy, fg, tx, ty)
         report[kind] = rows
     return report
 
@@ -224,7 +238,7 @@ def format_report(report: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
         for which, r in rows.items():
             alpha = f"  alpha {r['alpha']:g}" if "alpha" in r else ""
             lines.append(
-                f"{kind:9s} {which:10s} R² {r['r2']:6.3f}  median {r['median_error_m']:5.2f} m  p90"
+                f"{kind:9s} {which:15s} R² {r['r2']:6.3f}  median {r['median_error_m']:5.2f} m  p90"
                 f" {r['p90_error_m']:5.2f} m  (fit n={r['n_fit']}, held-out n={r['n']}){alpha}"
             )
     return lines
