@@ -64,6 +64,14 @@ def test_records_carry_the_teachers_labels(collected) -> None:
     labelled = [c for r in lists.records for c in r.object_categories if c]
     assert labelled and set(labelled) <= names
     assert any(r.is_object_decision for r in lists.records)
+    # the episode frame is recorded, and is the one `episode_frames` rebuilds for older lists
+    from softnav.evaluate.encoder_pipeline import episode_frames
+
+    frames = episode_frames(data_dir, "train")
+    for record in lists.records:
+        recorded, rebuilt = record.features.episode_frame, frames[record.episode_id]
+        assert recorded is not None and np.allclose(recorded.origin, rebuilt.origin)
+        assert np.allclose(np.cos(recorded.yaw - rebuilt.yaw), 1.0)
 
 
 def test_lists_round_trip_and_collection_is_deterministic(collected) -> None:
