@@ -259,7 +259,7 @@ def probe(
         _fail(str(err))
         return
     typer.echo(
-        f"encoder {result['encoder']} (position_frame {result['position_frame']}); projector: {result['projector']}"
+        f"encoder {result['encoder']} (episode_position {result['episode_position']}); projector: {result['projector']}"
     )
     typer.echo(
         f"fit on {result['fit_decisions']} decisions of {len(result['fit_homes'])} homes, scored on"

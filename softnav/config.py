@@ -18,7 +18,7 @@ from typing import Any
 import yaml
 
 from softnav._configbase import ConfigError, from_dict, merge, to_dict
-from softnav.encoders.config import POSITION_FRAMES, EncoderTrainConfig, SceneEncoderConfig, VisualConfig
+from softnav.encoders.config import EPISODE_POSITIONS, EncoderTrainConfig, SceneEncoderConfig, VisualConfig
 from softnav.evaluate.config import EvalConfig, ReproduceConfig
 from softnav.mapping.config import MappingConfig
 from softnav.policy.config import (
@@ -94,10 +94,10 @@ class Config:
         fbeta = self.encoder_training.decision_fbeta
         if not isinstance(fbeta, (int, float)) or not 0.0 <= fbeta < float("inf"):
             raise ConfigError(f"{where}: encoder_training.decision_fbeta = {fbeta!r}; expected a number >= 0")
-        if self.scene_encoder.position_frame not in POSITION_FRAMES:
+        if self.scene_encoder.episode_position not in EPISODE_POSITIONS:
             raise ConfigError(
-                f"{where}: scene_encoder.position_frame = {self.scene_encoder.position_frame!r}; expected one of"
-                f" {', '.join(POSITION_FRAMES)}"
+                f"{where}: scene_encoder.episode_position = {self.scene_encoder.episode_position!r}; expected one of"
+                f" {', '.join(EPISODE_POSITIONS)}"
             )
         share = self.encoder_training.relabel_fraction
         if not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
@@ -123,11 +123,11 @@ class Config:
 
 # settings added after outputs keyed by `Config.digest` were stored, with the value each had
 # implicitly before (section.name: value)
-# (encoder_training.loss_position weighs a head that only a position_frame "episode" encoder has, so
+# (encoder_training.loss_position weighs a head that only an encoder with an episode_position has, so
 # every value reproduces the egocentric encoders stored before it existed; its default is listed)
 ADDED_LATER: dict[str, Any] = {
     "encoder_training.relabel_fraction": 0.0,
-    "scene_encoder.position_frame": "egocentric",
+    "scene_encoder.episode_position": "none",
     "encoder_training.loss_position": 1.0,
 }
 

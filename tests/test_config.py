@@ -59,15 +59,15 @@ def test_a_setting_added_later_keeps_old_digests_at_its_neutral_value():
         load_config("tiny", ["encoder_training.relabel_fraction=2"])
 
 
-def test_position_frame_keeps_egocentric_digests_and_is_checked():
-    ego = load_config("tiny", ["scene_encoder.position_frame=egocentric"])
+def test_episode_position_keeps_egocentric_digests_and_is_checked():
+    ego = load_config("tiny", ["scene_encoder.episode_position=none"])
     before = to_dict(ego.scene_encoder)
-    del before["position_frame"]
+    del before["episode_position"]
     old = hashlib.sha256(json.dumps({"scene_encoder": before}, sort_keys=True).encode()).hexdigest()[:16]
     assert ego.digest("scene_encoder") == old
-    episode = load_config("tiny", ["scene_encoder.position_frame=episode"])
+    episode = load_config("tiny", ["scene_encoder.episode_position=output"])
     assert episode.digest("scene_encoder") != old
-    no_head = load_config("tiny", ["scene_encoder.position_frame=episode", "encoder_training.loss_position=0"])
+    no_head = load_config("tiny", ["scene_encoder.episode_position=output", "encoder_training.loss_position=0"])
     assert no_head.digest("scene_encoder", "encoder_training") != episode.digest("scene_encoder", "encoder_training")
-    with pytest.raises(ConfigError, match=r"position_frame = 'world'; expected one of egocentric, episode"):
-        load_config("tiny", ["scene_encoder.position_frame=world"])
+    with pytest.raises(ConfigError, match=r"episode_position = 'world'; expected one of none, output, input"):
+        load_config("tiny", ["scene_encoder.episode_position=world"])

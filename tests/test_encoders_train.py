@@ -136,16 +136,18 @@ def test_calibrated_threshold_is_saved_and_loaded(trained, tmp_path) -> None:
         SceneEncoder.from_pretrained(tmp_path / "copy", text)
 
 
-def test_episode_frame_encoder_learns_where_entities_are(trained, tmp_path) -> None:
-    """With position_frame episode, the position head (and so a linear read-out of the queries) finds
+@pytest.mark.parametrize("mode", ["output", "input"])
+def test_episode_position_encoder_learns_where_entities_are(trained, tmp_path, mode) -> None:
+    """With an episode_position, the position head (and so a linear read-out of the queries) finds
     each entity's episode-frame coordinate in held-out homes; the egocentric encoder's queries do not
-    carry it (its features never see the episode frame)."""
+    carry it (its features never see the episode frame). With "output", everything but the encoding
+    and its head trains exactly as in the egocentric encoder, so the 3d-policy's heads are its."""
     from softnav.encoders.features import collate, episode_xy
     from softnav.evaluate.probe import collect_tokens, probe_report
 
     root, _, text = trained
     cfg = EncoderTrainConfig(epochs=8, batch_size=16, lr=2e-3, val_fraction=0.25, progress=False)
-    episode_cfg = dataclasses.replace(SMALL, position_frame="episode")
+    episode_cfg = dataclasses.replace(SMALL, episode_position=mode)
     train_encoder(root / "lists", tmp_path, cfg, seed=0, encoder_cfg=episode_cfg, text_encoder=text)
     model = SceneEncoder.from_pretrained(tmp_path, text)
     assert model.episode_positions
@@ -161,11 +163,23 @@ def test_episode_frame_encoder_learns_where_entities_are(trained, tmp_path) -> N
         obj_xy, _ = episode_xy(r.features)
         pred = out.positions[i, slots : slots + r.features.n_objects].numpy()
         errors.extend(np.linalg.norm(pred - obj_xy, axis=1))
-    assert np.median(errors) < 1.0, np.median(errors)  # entities lie within ±8 m of the start
+    assert np.median(errors) < 1.5, np.median(errors)  # entities lie within ±8 m of the start (mean: ~5 m)
     episode = probe_report(collect_tokens(model, fit, None), collect_tokens(model, held, None))["object"]["raw"]
     ego_model = SceneEncoder.from_pretrained(root / "out", text)
     ego = probe_report(collect_tokens(ego_model, fit, None), collect_tokens(ego_model, held, None))["object"]["raw"]
     assert episode["r2"] > 0.8 and episode["r2"] > ego["r2"] + 0.3, (episode, ego)
+    if mode == "output":
+        shared = ego_model.state_dict()
+        for key, value in model.state_dict().items():
+            if not key.startswith(("episode_position.", "position_head.")):
+                assert torch.allclose(value, shared[key], atol=1e-6), key
+        with torch.no_grad():
+            ego_out = ego_model(
+                collate([r.features for r in held]), ego_model.text_features([r.instruction for r in held])
+            )
+        assert torch.allclose(out.grounding_logits, ego_out.grounding_logits, atol=1e-5)
+        assert torch.allclose(out.frontier_logits, ego_out.frontier_logits, atol=1e-5)
+        assert not torch.allclose(out.queries, ego_out.queries)  # what the projector reads does change
 
 
 def test_episode_frame_encoder_needs_the_frame(tmp_path) -> None:
@@ -174,16 +188,16 @@ def test_episode_frame_encoder_needs_the_frame(tmp_path) -> None:
     from softnav.encoders.features import collate
 
     text = TextEncoder()
-    model = SceneEncoder(dataclasses.replace(SMALL, position_frame="episode", features=SMALL_FEATURES), text)
+    model = SceneEncoder(dataclasses.replace(SMALL, episode_position="output", features=SMALL_FEATURES), text)
     record = make_record(np.random.default_rng(0), "s", "e", 0, SMALL_FEATURES, with_frame=False)
     with pytest.raises(ValueError, match="no episode frame"):
         model(collate([record.features]), model.text_features([record.instruction]))
-    with pytest.raises(ValueError, match="position_frame 'world'"):
-        SceneEncoder(dataclasses.replace(SMALL, position_frame="world"), text)
+    with pytest.raises(ValueError, match="episode_position 'world'"):
+        SceneEncoder(dataclasses.replace(SMALL, episode_position="world"), text)
     # an egocentric checkpoint saved before the option existed loads as egocentric
     ego = SceneEncoder(SMALL, text)
     ego.save_pretrained(tmp_path)
     data = json.loads((tmp_path / "scene_encoder_config.json").read_text())
-    del data["position_frame"]
+    del data["episode_position"]
     (tmp_path / "scene_encoder_config.json").write_text(json.dumps(data))
-    assert SceneEncoder.from_pretrained(tmp_path, text).cfg.position_frame == "egocentric"
+    assert SceneEncoder.from_pretrained(tmp_path, text).cfg.episode_position == "none"

@@ -78,7 +78,7 @@ def test_ridge_and_alpha_choice() -> None:
     fitted = RidgeProbe.fit(x, y, 1e-6)
     assert np.allclose(fitted.predict(x), y, atol=1e-4)
     groups = np.repeat(np.arange(6), 50)
-    assert choose_alpha(x, y, groups) == 1e-2  # exact linear data: the least shrinkage wins
+    assert choose_alpha(x, y, groups) == 1e-4  # exact linear data: the least shrinkage wins
     with pytest.raises(ValueError, match="finite"):
         RidgeProbe.fit(np.full((4, 2), np.nan), np.zeros((4, 2)), 1.0)
     with pytest.raises(ValueError, match="same n"):

@@ -55,7 +55,7 @@ class FeatureConfig:
     crop_channels: int = 2  # occupied, explored
 
 
-POSITION_FRAMES = ("egocentric", "episode")
+EPISODE_POSITIONS = ("none", "output", "input")
 
 
 @dataclass
@@ -71,10 +71,12 @@ class SceneEncoderConfig:
     crop_hidden: int = 32  # frontier-crop CNN width
     text_dim: int = 384  # MiniLM width
     position_scale: float = 5.0  # metres: egocentric coordinates are divided by this
-    # "episode": each entity's token also gets an absolute positional encoding of its episode-frame
-    # (x, y), the coordinate the LM writes, and a linear head regresses it (docs/deviations.md §10);
-    # "egocentric": positions only relative to the agent's pose at the decision, as before
-    position_frame: str = "egocentric"
+    # an absolute positional encoding of each entity's episode-frame (x, y), the coordinate the LM
+    # writes, with a linear head that regresses it (docs/deviations.md §10): "output" adds it to the
+    # final queries the projector reads (the heads read the queries before it, so the 3d-policy is
+    # the "none" encoder's); "input" adds it to the tokens before the layers, which every head then
+    # sees; "none": positions only relative to the agent's pose at the decision (egocentric)
+    episode_position: str = "none"
     features: FeatureConfig = field(default_factory=FeatureConfig)
     text: TextEncoderConfig = field(default_factory=TextEncoderConfig)
     seed: int = 0
@@ -96,7 +98,7 @@ class EncoderTrainConfig:
     loss_decision: float = 1.0
     loss_open_vocab: float = 0.5
     # weight of the position head's loss (Huber on episode-frame x, y in metres), as PQ3D and
-    # MTU3D train their queries to predict boxes; only an encoder with position_frame episode has it
+    # MTU3D train their queries to predict boxes; only an encoder with an episode_position has it
     loss_position: float = 1.0
     # hindsight relabelling: this share of training decisions is shown, per batch, with the
     # instruction changed to the name of an object in view (goal: that object; decision: object;

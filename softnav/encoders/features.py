@@ -202,7 +202,7 @@ def scene_features(
     frame: EpisodeFrame | None = None,
 ) -> SceneFeatures:
     """Everything the scene encoder needs for one decision; `maps` is (C, rows, cols) bool/uint8;
-    `frame` is the episode frame (needed by an encoder with `position_frame: episode`)."""
+    `frame` is the episode frame (needed by an encoder with an `episode_position`)."""
     pts, pmask, box, centres, oids = object_features(objects, pose, cfg)
     feats, crops, waypoints, fids = frontier_features(frontiers, maps, grid, pose, cfg)
     return SceneFeatures(pts, pmask, box, centres, oids, feats, crops, waypoints, fids, frame)

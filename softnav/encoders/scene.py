@@ -4,17 +4,21 @@ Entities are the agent's frontiers and fused objects (from `features.py`, egocen
 Tokens: an object is a PointNet over its points (offsets from the box centre + RGB), max- and
 mean-pooled, joined with its box (centre, size, distance); a frontier is its scalars (waypoint, distance,
 extent, unknown area, centroid) joined with a small CNN over the occupancy crop around it. A
-type embedding marks the kind. With `position_frame: episode` each token also gets an absolute
-positional encoding of its entity's episode-frame (x, y) (`EpisodePosition`), the coordinate the
-LM must write for it, and a linear position head regresses that coordinate from the final query,
-as PQ3D's queries carry world-frame positions (docs/deviations.md §10). Each layer then runs
-(pre-norm, residual):
+type embedding marks the kind. Each layer then runs (pre-norm, residual):
 
 * spatial self-attention between entities, with a per-head bias computed by an MLP from each
   pair's relative (right, forward) offset and distance (with the egocentric frame the only
   positional signal; the encoder is equivariant to the order of the entity set);
 * cross-attention to the instruction's MiniLM token states;
 * a feed-forward block.
+
+Episode-frame positions (`episode_position`, docs/deviations.md §10): the LM writes an entity's
+episode-frame (x, y), so, as PQ3D's queries carry world-frame positions, an absolute positional
+encoding of that coordinate (`EpisodePosition`) can be added to each entity: to the final query
+(`output`: the heads read the query before it, and the position loss reaches only the encoding and
+its head, so everything the 3d-policy uses is trained as without it) or to the token before the
+layers (`input`: every head sees it). A linear position head regresses the coordinate from the
+query, as PQ3D and MTU3D train their queries to predict boxes.
 
 The output is one D-dim query per entity, frontiers first (`types.SceneTokens`). Heads:
 grounding (per-object logit "this is the goal", plus a learned multiple of the cosine between
@@ -40,7 +44,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from softnav._configbase import from_dict, to_dict
-from softnav.encoders.config import POSITION_FRAMES, SceneEncoderConfig
+from softnav.encoders.config import EPISODE_POSITIONS, SceneEncoderConfig
 from softnav.encoders.features import (
     FRONTIER_DIM,
     OBJECT_BOX_DIM,
@@ -191,9 +195,9 @@ class SceneEncoder(nn.Module):
     def __init__(self, cfg: SceneEncoderConfig | None = None, text_encoder: TextEncoder | None = None) -> None:
         super().__init__()
         self.cfg = cfg or SceneEncoderConfig()
-        if self.cfg.position_frame not in POSITION_FRAMES:
-            frames = ", ".join(POSITION_FRAMES)
-            raise ValueError(f"scene_encoder.position_frame {self.cfg.position_frame!r}: expected one of {frames}")
+        if self.cfg.episode_position not in EPISODE_POSITIONS:
+            modes = ", ".join(EPISODE_POSITIONS)
+            raise ValueError(f"scene_encoder.episode_position {self.cfg.episode_position!r}: expected one of {modes}")
         d = self.cfg.embed_dim
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.cfg.seed)
@@ -223,8 +227,16 @@ class SceneEncoder(nn.Module):
 
     @property
     def episode_positions(self) -> bool:
-        """True when tokens carry their entity's episode-frame position (`position_frame: episode`)."""
-        return self.cfg.position_frame == "episode"
+        """True when tokens carry their entity's episode-frame position (`episode_position` not none)."""
+        return self.cfg.episode_position != "none"
+
+    def clip_groups(self) -> list[list[nn.Parameter]]:
+        """Parameter groups whose gradients are clipped each on its own: with `episode_position:
+        output` the positional encoding and its head apart, so they do not change the others' steps."""
+        if self.cfg.episode_position != "output":
+            return [list(self.parameters())]
+        own = {id(p) for m in (self.episode_position, self.position_head) for p in m.parameters()}
+        return [[p for p in self.parameters() if id(p) not in own], [p for p in self.parameters() if id(p) in own]]
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -254,11 +266,13 @@ class SceneEncoder(nn.Module):
             xy = torch.cat([batch.frontier_episode_xy, batch.object_episode_xy], dim=1)
             if torch.isnan(xy[mask]).any():
                 raise ValueError(
-                    "this scene encoder reads episode-frame positions (position_frame: episode) but the features"
+                    "this scene encoder reads episode-frame positions (episode_position) but the features"
                     " carry no episode frame; pass the frame to scene_features (decision lists collected before"
                     " it was recorded: fill it in with decision_lists.with_episode_frames)"
                 )
-            x = x + self.episode_position(torch.nan_to_num(xy))
+            xy = torch.nan_to_num(xy)
+            if self.cfg.episode_position == "input":
+                x = x + self.episode_position(xy)
         pos = torch.cat([batch.frontier_feats[..., [0, 2]], batch.object_box[..., [0, 2]]], dim=1)
         bias = self._attn_bias(pos, mask)
         for layer in self.layers:
@@ -281,9 +295,15 @@ class SceneEncoder(nn.Module):
         best_ground = grounding.max(1, keepdim=True).values.clamp_min(-20.0)
         decision = self.decision_head(torch.cat([mean, peak, best_ground], dim=-1)).squeeze(-1)
         decision = decision + self.decision_ground_scale * best_ground.squeeze(-1)  # "the goal is in view"
-        positions = self.position_head(x) * self.cfg.position_scale if self.episode_positions else None
+        queries, positions = x, None
+        if self.cfg.episode_position == "output":
+            code = self.episode_position(xy)
+            queries = x + code
+            positions = self.position_head(x.detach() + code) * self.cfg.position_scale
+        elif self.cfg.episode_position == "input":
+            positions = self.position_head(x) * self.cfg.position_scale
         return SceneOutput(
-            x, batch.frontier_mask, batch.object_mask, frontier, grounding, decision, object_text, positions
+            queries, batch.frontier_mask, batch.object_mask, frontier, grounding, decision, object_text, positions
         )
 
     def open_vocab_logits(self, output: SceneOutput, name_embeddings: torch.Tensor) -> torch.Tensor:
@@ -343,7 +363,7 @@ class SceneEncoder(nn.Module):
         frame: EpisodeFrame | None = None,
     ) -> SceneTokens:
         """The agent's view of the scene -> one query per entity (what the projector reads); `frame`
-        (the episode frame) is required by an encoder with `position_frame: episode`."""
+        (the episode frame) is required by an encoder with an `episode_position`."""
         feats = scene_features(frontiers, objects, maps, grid, pose, self.cfg.features, frame)
         return self.encode_features(feats, instruction)[0]
 
@@ -363,7 +383,7 @@ class SceneEncoder(nn.Module):
             if not (path / name).is_file():
                 raise FileNotFoundError(f"scene encoder checkpoint {str(path)!r} lacks {name}")
         data = json.loads((path / CONFIG_NAME).read_text())
-        data.setdefault("position_frame", "egocentric")  # checkpoints saved before the option existed
+        data.setdefault("episode_position", "none")  # checkpoints saved before the option existed
         cfg = from_dict(SceneEncoderConfig, data, "scene_encoder_config")
         model = cls(cfg, text_encoder)
         missing, unexpected = model.load_state_dict(load_file(str(path / WEIGHTS_NAME)), strict=False)

@@ -181,7 +181,7 @@ def run_encoder_pipeline(
         start = time.monotonic()
         train_cfg = dataclasses.replace(tcfg, progress=progress and tcfg.progress)
         # lists collected before the episode frame was recorded get it from the train episodes
-        frames = episode_frames(data_dir, "train") if cfg.scene_encoder.position_frame == "episode" else None
+        frames = episode_frames(data_dir, "train") if cfg.scene_encoder.episode_position != "none" else None
         report.val_metrics = train_encoder(
             decisions, encoder_dir, train_cfg, cfg.seed, cfg.scene_encoder, frames=frames
         )

@@ -38,7 +38,7 @@ from softnav.policy.projector import Projector
 from softnav.teacher.decision_lists import DecisionRecord
 from softnav.types import FRONTIER, OBJECT
 
-ALPHAS = (1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
+ALPHAS = (1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
 KINDS = {"frontier": FRONTIER, "object": OBJECT}
 
 
@@ -295,7 +295,7 @@ def run_probe(
     proj.eval()
     report = probe_report(collect_tokens(encoder, fit, proj), collect_tokens(encoder, test, proj))
     return {
-        "encoder": str(encoder_dir), "position_frame": encoder.cfg.position_frame, "decisions": str(decision_dir),
+        "encoder": str(encoder_dir), "episode_position": encoder.cfg.episode_position, "decisions": str(decision_dir),
         "projector": which, "fit_homes": sorted({r.scene_id for r in fit}),
         "held_out_homes": sorted({r.scene_id for r in test}), "fit_decisions": len(fit),
         "held_out_decisions": len(test),

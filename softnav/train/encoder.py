@@ -9,8 +9,10 @@ say how the encoder does in homes it has not seen. Losses per batch:
 * decision: BCE of "go to an object" against the teacher's choice;
 * open vocabulary: cross-entropy of each labelled object's cosines to the training vocabulary's
   category-name embeddings (CLIP-style; val uses train + val names, so unseen names are scored);
-* position (only an encoder with `position_frame: episode`): Huber loss (metres, quadratic within
-  1 m) of the position head's episode-frame (x, y) of every entity.
+* position (only an encoder with an `episode_position`): Huber loss (metres, quadratic within
+  1 m) of the position head's episode-frame (x, y) of every entity. With `episode_position:
+  output` it reaches only the positional encoding and the head, whose gradients are clipped on
+  their own, so the rest of the encoder trains as the `none` encoder does.
 
 With `relabel_fraction` > 0 a seeded share of each batch's decisions is replaced by a hindsight
 relabelling (`relabel`): the instruction becomes the name of another object in view, which is
@@ -284,7 +286,7 @@ def train_encoder(
 ) -> dict[str, float]:
     """Train a scene encoder on a decision list; returns the final validation metrics. `frames` (by
     episode id) fills in the episode frame of lists collected before it was recorded, which an
-    encoder with `position_frame: episode` needs."""
+    encoder with an `episode_position` needs."""
     if not 0.0 <= cfg.relabel_fraction <= 1.0:
         raise ValueError(f"encoder_training.relabel_fraction {cfg.relabel_fraction}: expected a share in [0, 1]")
     data = load_decision_lists(decision_dir)
@@ -292,7 +294,7 @@ def train_encoder(
         raise ValueError(f"decision list {decision_dir} holds no decisions to train on")
     enc_cfg = dataclasses.replace(encoder_cfg or SceneEncoderConfig(), features=data.features, seed=seed)
     records = data.records
-    if enc_cfg.position_frame == "episode":
+    if enc_cfg.episode_position != "none":
         records = with_episode_frames(records, frames or {})
     train, val = split_by_scene(records, cfg.val_fraction, seed)
     train_vocab = _vocabulary(train)
@@ -315,6 +317,7 @@ def train_encoder(
                "open_vocab": cfg.loss_open_vocab}  # fmt: skip
     if model.episode_positions:
         weights["position"] = cfg.loss_position
+    clip_groups = model.clip_groups()
     generator = torch.Generator().manual_seed(seed)
     relabel_rng = np.random.default_rng([seed, 7])
     steps_per_epoch = (len(train) + cfg.batch_size - 1) // cfg.batch_size
@@ -335,7 +338,8 @@ def train_encoder(
             total = sum(weights[k] * v for k, v in losses.items())
             opt.zero_grad(set_to_none=True)
             total.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            for params in clip_groups:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
             schedule.step()
             for key, value in losses.items():
