@@ -18,7 +18,7 @@ from typing import Any
 import yaml
 
 from softnav._configbase import ConfigError, from_dict, merge, to_dict
-from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig, VisualConfig
+from softnav.encoders.config import EPISODE_POSITIONS, EncoderTrainConfig, SceneEncoderConfig, VisualConfig
 from softnav.evaluate.config import EvalConfig, ReproduceConfig
 from softnav.mapping.config import MappingConfig, PerceptionConfig
 from softnav.policy.config import (
@@ -115,6 +115,11 @@ class Config:
         fbeta = self.encoder_training.decision_fbeta
         if not isinstance(fbeta, (int, float)) or not 0.0 <= fbeta < float("inf"):
             raise ConfigError(f"{where}: encoder_training.decision_fbeta = {fbeta!r}; expected a number >= 0")
+        if self.scene_encoder.episode_position not in EPISODE_POSITIONS:
+            raise ConfigError(
+                f"{where}: scene_encoder.episode_position = {self.scene_encoder.episode_position!r}; expected one of"
+                f" {', '.join(EPISODE_POSITIONS)}"
+            )
         share = self.encoder_training.relabel_fraction
         if not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
             raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")
@@ -154,12 +159,16 @@ class Config:
 
 # settings added after outputs keyed by `Config.digest` were stored, with the value each had
 # implicitly before (section.name: value)
+# (encoder_training.loss_position weighs a head that only an encoder with an episode_position has, so
+# every value reproduces the egocentric encoders stored before it existed; its default is listed)
 ADDED_LATER: dict[str, Any] = {
     "encoder_training.relabel_fraction": 0.0,
     "eval.geodesic_tolerance": 0.05,
     "sim.scenes_dir": "",  # the scan settings change nothing for generated homes
     "sim.scan_floor_tolerance": 0.1,
     "sim.scan_step_height": 0.1,
+    "scene_encoder.episode_position": "none",
+    "encoder_training.loss_position": 1.0,
 }
 
 

@@ -7,10 +7,18 @@ extent, unknown area, centroid) joined with a small CNN over the occupancy crop 
 type embedding marks the kind. Each layer then runs (pre-norm, residual):
 
 * spatial self-attention between entities, with a per-head bias computed by an MLP from each
-  pair's relative (right, forward) offset and distance (the only positional signal, so the
-  encoder is equivariant to the order of the entity set);
+  pair's relative (right, forward) offset and distance (with the egocentric frame the only
+  positional signal; the encoder is equivariant to the order of the entity set);
 * cross-attention to the instruction's MiniLM token states;
 * a feed-forward block.
+
+Episode-frame positions (`episode_position`, docs/deviations.md §10): the LM writes an entity's
+episode-frame (x, y), so, as PQ3D's queries carry world-frame positions, an absolute positional
+encoding of that coordinate (`EpisodePosition`) can be added to each entity: to the final query
+(`output`: the heads read the query before it, and the position loss reaches only the encoding and
+its head, so everything the 3d-policy uses is trained as without it) or to the token before the
+layers (`input`: every head sees it). A linear position head regresses the coordinate from the
+query, as PQ3D and MTU3D train their queries to predict boxes.
 
 The output is one D-dim query per entity, frontiers first (`types.SceneTokens`). Heads:
 grounding (per-object logit "this is the goal", plus a learned multiple of the cosine between
@@ -36,7 +44,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from softnav._configbase import from_dict, to_dict
-from softnav.encoders.config import SceneEncoderConfig
+from softnav.encoders.config import EPISODE_POSITIONS, SceneEncoderConfig
 from softnav.encoders.features import (
     FRONTIER_DIM,
     OBJECT_BOX_DIM,
@@ -47,7 +55,7 @@ from softnav.encoders.features import (
     scene_features,
 )
 from softnav.encoders.text import TextEncoder, TextFeatures, shared_text_encoder
-from softnav.geometry import MapGrid
+from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.types import FRONTIER, OBJECT, Frontier, Pose, SceneObject, SceneTokens
 
 CONFIG_NAME = "scene_encoder_config.json"
@@ -68,6 +76,7 @@ class SceneOutput:
     grounding_logits: torch.Tensor  # (B, No)
     decision_logits: torch.Tensor  # (B,) > 0 means "go to an object"
     object_text: torch.Tensor  # (B, No, text_dim), unit length
+    positions: torch.Tensor | None = None  # (B, Nf + No, 2) episode-frame (x, y) metres (position head)
 
     @property
     def n_frontier_slots(self) -> int:
@@ -134,6 +143,24 @@ class FrontierTokenizer(nn.Module):
         return self.out(torch.cat([crop_code, scalars], dim=-1))
 
 
+class EpisodePosition(nn.Module):
+    """Episode-frame (x, y) in metres -> D: the coordinates over `position_scale` and sinusoids of
+    wavelengths 1-32 m (room to home scale), through an MLP. Both are smooth in the position, so a
+    coordinate seen in one home means the same in another."""
+
+    WAVELENGTHS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+
+    def __init__(self, cfg: SceneEncoderConfig) -> None:
+        super().__init__()
+        self.scale = cfg.position_scale
+        self.register_buffer("freqs", 2 * math.pi / torch.tensor(self.WAVELENGTHS), persistent=False)
+        self.mlp = _mlp(2 + 4 * len(self.WAVELENGTHS), cfg.embed_dim, cfg.embed_dim)
+
+    def forward(self, xy: torch.Tensor) -> torch.Tensor:
+        angles = (xy[..., None] * self.freqs).flatten(-2)  # (..., 2K)
+        return self.mlp(torch.cat([xy / self.scale, torch.sin(angles), torch.cos(angles)], dim=-1))
+
+
 class SpatialLayer(nn.Module):
     """Self-attention with pairwise-distance bias, cross-attention to text, feed-forward."""
 
@@ -173,6 +200,9 @@ class SceneEncoder(nn.Module):
     def __init__(self, cfg: SceneEncoderConfig | None = None, text_encoder: TextEncoder | None = None) -> None:
         super().__init__()
         self.cfg = cfg or SceneEncoderConfig()
+        if self.cfg.episode_position not in EPISODE_POSITIONS:
+            modes = ", ".join(EPISODE_POSITIONS)
+            raise ValueError(f"scene_encoder.episode_position {self.cfg.episode_position!r}: expected one of {modes}")
         d = self.cfg.embed_dim
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.cfg.seed)
@@ -190,12 +220,28 @@ class SceneEncoder(nn.Module):
             self.ground_text_scale = nn.Parameter(torch.tensor(5.0))
             self.decision_ground_scale = nn.Parameter(torch.tensor(1.0))
             self.logit_scale = nn.Parameter(torch.tensor(math.log(1 / 0.07)))
+            if self.episode_positions:  # created last, so egocentric encoders keep their initialisation
+                self.episode_position = EpisodePosition(self.cfg)
+                self.position_head = nn.Linear(d, 2)
         self._text_encoder = text_encoder
         # decision logits above this mean "go to an object"; calibrated on held-out train homes
         self.decision_threshold = 0.0
         # the category names the open-vocabulary head was trained against (set by training)
         self.vocabulary: list[str] = []
         self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
+
+    @property
+    def episode_positions(self) -> bool:
+        """True when tokens carry their entity's episode-frame position (`episode_position` not none)."""
+        return self.cfg.episode_position != "none"
+
+    def clip_groups(self) -> list[list[nn.Parameter]]:
+        """Parameter groups whose gradients are clipped each on its own: with `episode_position:
+        output` the positional encoding and its head apart, so they do not change the others' steps."""
+        if self.cfg.episode_position != "output":
+            return [list(self.parameters())]
+        own = {id(p) for m in (self.episode_position, self.position_head) for p in m.parameters()}
+        return [[p for p in self.parameters() if id(p) not in own], [p for p in self.parameters() if id(p) in own]]
 
     @property
     def text_encoder(self) -> TextEncoder:
@@ -221,6 +267,17 @@ class SceneEncoder(nn.Module):
         ob = ob + self.type_embed.weight[OBJECT]
         x = torch.cat([fr, ob], dim=1)
         mask = torch.cat([batch.frontier_mask, batch.object_mask], dim=1)
+        if self.episode_positions:
+            xy = torch.cat([batch.frontier_episode_xy, batch.object_episode_xy], dim=1)
+            if torch.isnan(xy[mask]).any():
+                raise ValueError(
+                    "this scene encoder reads episode-frame positions (episode_position) but the features"
+                    " carry no episode frame; pass the frame to scene_features (decision lists collected before"
+                    " it was recorded: fill it in with decision_lists.with_episode_frames)"
+                )
+            xy = torch.nan_to_num(xy)
+            if self.cfg.episode_position == "input":
+                x = x + self.episode_position(xy)
         pos = torch.cat([batch.frontier_feats[..., [0, 2]], batch.object_box[..., [0, 2]]], dim=1)
         bias = self._attn_bias(pos, mask)
         for layer in self.layers:
@@ -243,7 +300,16 @@ class SceneEncoder(nn.Module):
         best_ground = grounding.max(1, keepdim=True).values.clamp_min(-20.0)
         decision = self.decision_head(torch.cat([mean, peak, best_ground], dim=-1)).squeeze(-1)
         decision = decision + self.decision_ground_scale * best_ground.squeeze(-1)  # "the goal is in view"
-        return SceneOutput(x, batch.frontier_mask, batch.object_mask, frontier, grounding, decision, object_text)
+        queries, positions = x, None
+        if self.cfg.episode_position == "output":
+            code = self.episode_position(xy)
+            queries = x + code
+            positions = self.position_head(x.detach() + code) * self.cfg.position_scale
+        elif self.cfg.episode_position == "input":
+            positions = self.position_head(x) * self.cfg.position_scale
+        return SceneOutput(
+            queries, batch.frontier_mask, batch.object_mask, frontier, grounding, decision, object_text, positions
+        )
 
     def open_vocab_logits(self, output: SceneOutput, name_embeddings: torch.Tensor) -> torch.Tensor:
         """(B, No, V) scaled cosines between each object and each category-name embedding."""
@@ -301,9 +367,11 @@ class SceneEncoder(nn.Module):
         grid: MapGrid,
         pose: Pose,
         instruction: str,
+        frame: EpisodeFrame | None = None,
     ) -> SceneTokens:
-        """The agent's view of the scene -> one query per entity (what the projector reads)."""
-        feats = scene_features(frontiers, objects, maps, grid, pose, self.cfg.features)
+        """The agent's view of the scene -> one query per entity (what the projector reads); `frame`
+        (the episode frame) is required by an encoder with an `episode_position`."""
+        feats = scene_features(frontiers, objects, maps, grid, pose, self.cfg.features, frame)
         return self.encode_features(feats, instruction)[0]
 
     def save_pretrained(self, directory: str | Path) -> None:
@@ -321,7 +389,9 @@ class SceneEncoder(nn.Module):
         for name in (CONFIG_NAME, WEIGHTS_NAME):
             if not (path / name).is_file():
                 raise FileNotFoundError(f"scene encoder checkpoint {str(path)!r} lacks {name}")
-        cfg = from_dict(SceneEncoderConfig, json.loads((path / CONFIG_NAME).read_text()), "scene_encoder_config")
+        data = json.loads((path / CONFIG_NAME).read_text())
+        data.setdefault("episode_position", "none")  # checkpoints saved before the option existed
+        cfg = from_dict(SceneEncoderConfig, data, "scene_encoder_config")
         model = cls(cfg, text_encoder)
         missing, unexpected = model.load_state_dict(load_file(str(path / WEIGHTS_NAME)), strict=False)
         if missing or unexpected:
