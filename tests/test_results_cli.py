@@ -301,12 +301,15 @@ def test_a_checkpoint_for_an_agent_that_reads_none_is_refused(bench: Path, tmp_p
     assert checksums(tmp_path / "ckpt", bench) == before and not (tmp_path / "r.jsonl").exists()
 
 
-def test_softnav_with_a_checkpoint_without_encoder_is_refused(bench: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize(("encoder", "expected"), [(False, "no encoder/"), (True, "no scene encoder there")])
+def test_softnav_with_a_checkpoint_without_encoder_is_refused(bench: Path, tmp_path: Path, encoder, expected) -> None:
     (tmp_path / "ckpt" / "policy").mkdir(parents=True)
+    if encoder:
+        (tmp_path / "ckpt" / "encoder").mkdir()  # there, but empty: refused here, not in every worker
     (tmp_path / "ckpt" / "policy" / "policy_config.json").write_text("{}")
     before = checksums(tmp_path / "ckpt", bench)
     result = run(*eval_args(bench, tmp_path / "r.jsonl", "--checkpoint", tmp_path / "ckpt", agent="softnav"))
-    assert_one_line_error(result, f"--checkpoint {tmp_path / 'ckpt'}", "no encoder/")
+    assert_one_line_error(result, f"--checkpoint {tmp_path / 'ckpt'}", expected)
     assert checksums(tmp_path / "ckpt", bench) == before and not (tmp_path / "r.jsonl").exists()
 
 

@@ -69,6 +69,12 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
                 f"--checkpoint {checkpoint}: no encoder/ directory; agent '{name}' needs a checkpoint with encoder/"
                 " and policy/ (written by `softnav train sft`, or a reproduction's checkpoints/<agent>/)"
             )
+        from softnav.policy.agents import resolve_encoder_dir
+
+        try:
+            resolve_encoder_dir(root / "encoder", "--checkpoint")
+        except FileNotFoundError as err:
+            raise AgentError(str(err)) from None
         if name != "text-hint" and not (root / "policy").is_dir():
             raise AgentError(
                 f"--checkpoint {checkpoint}: no policy/ directory; agent '{name}' is trained"
