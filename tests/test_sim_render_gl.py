@@ -21,6 +21,7 @@ from softnav.sim.mesh import build_mesh
 from softnav.sim.navigation import NavGrid
 from softnav.sim.render import Renderer
 from softnav.sim.render_gl import GLRenderer
+from softnav.sim.renderers import ANNOUNCED_ENV
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = SimConfig()
@@ -106,13 +107,15 @@ def test_a_frame_drawn_in_another_thread_is_the_same() -> None:
 
 
 def _python(code: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """Run `code` in a fresh interpreter that has not heard this process announce its renderer."""
+    inherited = {k: v for k, v in os.environ.items() if k != ANNOUNCED_ENV}
     return subprocess.run(
         [sys.executable, "-c", code],
         capture_output=True,
         text=True,
         timeout=120,
         cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
+        env={**inherited, "PYTHONPATH": str(ROOT), **(env or {})},
     )
 
 

@@ -23,7 +23,7 @@ from softnav.sim.render import Renderer
 from softnav.sim.render_gl import GLRenderer, GLUnavailableError, gl_context
 from softnav.sim.scene_mesh import SceneMesh
 
-_ANNOUNCED_ENV = "SOFTNAV_RENDERER_ANNOUNCED"  # inherited by spawned workers: they need not repeat it
+ANNOUNCED_ENV = "SOFTNAV_RENDERER_ANNOUNCED"  # inherited by spawned workers: they need not repeat it
 
 
 class FrameRenderer(Protocol):
@@ -86,9 +86,9 @@ def choose_renderer(setting: str) -> RendererChoice:
 
 def _announce(choice: RendererChoice) -> None:
     line = f"softnav: frames by the {choice.name} renderer ({choice.reason})"
-    if os.environ.get(_ANNOUNCED_ENV) == choice.name:
+    if os.environ.get(ANNOUNCED_ENV) == choice.name:
         return  # the process that spawned this one said the same
-    os.environ[_ANNOUNCED_ENV] = choice.name
+    os.environ[ANNOUNCED_ENV] = choice.name
     print(line, file=sys.stderr, flush=True)
 
 
