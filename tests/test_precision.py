@@ -102,3 +102,14 @@ def test_sft_autocasts_at_the_configured_precision_and_may_switch_in_one_process
             assert layer(torch.ones(1, 4)).dtype == dtype
     assert load_config("tiny", ["runtime.precision=fp32"]).sft_config("soft").mixed_precision == "no"
     assert load_config("tiny", ["runtime.precision=bf16"]).sft_config("soft").mixed_precision == "bf16"
+
+
+def test_an_fp32_agent_refuses_components_a_bf16_agent_has_set_up():
+    from softnav.policy.softnav_agent import AgentSetupError
+
+    cfg = load_config("micro", ["runtime.precision=bf16"])
+    parts = build_random_components(cfg, "soft")
+    SoftNavAgent(parts, cfg, "soft")
+    SoftNavAgent(parts, cfg, "soft")  # a second bf16 agent on them is fine
+    with pytest.raises(AgentSetupError, match="components of its own"):
+        SoftNavAgent(parts, load_config("micro", ["runtime.precision=fp32"]), "soft")

@@ -145,6 +145,11 @@ class SoftNavAgent:
         # runtime.precision (module docstring): the parts that only ever run over many positions
         # hold their weights in the compute dtype; the LM keeps lm.dtype and autocasts its prefill
         self.dtype = resolve_precision(cfg.runtime, components.device)
+        if self.dtype == torch.float32 and isinstance(components.lm, PeftModel) and merged(components.lm):
+            raise AgentSetupError(
+                "these components were set up for a bf16 agent (LoRA merged into the LM); an fp32 agent needs"
+                " components of its own (load or build them again)"
+            )
         cast_frozen(self.dtype, components.visual, components.scene_encoder, components.projector, components.selector)
         if self.dtype != torch.float32 and isinstance(components.lm, PeftModel) and not merged(components.lm):
             components.lm.merge_adapter()  # in the LM's own dtype: half the matrix products per step
