@@ -30,9 +30,10 @@ runs its prefill under autocast in the compute dtype; the one-position decoding 
 run in the weights' dtype. On an AMX CPU a bf16 matrix product over the prompt's ~300 positions
 is about 7x faster than fp32, but over one position it is about 6x slower (oneDNN's small-M
 path), so a bf16 copy of the tiny LM would lose more in decoding than it gains in the prefill.
-Outside fp32 the LoRA adapters are also merged into the LM's weights (in their own dtype, so
-exact to that dtype's rounding): a decoding step then runs 7 matrix products per layer instead
-of 15. In fp32 nothing is merged and every decision is the one of the unmerged model.
+Outside fp32 the LoRA adapters are also merged into fp32 LM weights (exact to fp32 rounding):
+a decoding step then runs 7 matrix products per layer instead of 15. bf16 weights (the paper
+preset) keep LoRA separate, since a merge would round most of its small update away; in fp32
+nothing is merged and every decision is the one of the unmerged model.
 """
 
 from __future__ import annotations
@@ -151,8 +152,10 @@ class SoftNavAgent:
                 " components of its own (load or build them again)"
             )
         cast_frozen(self.dtype, components.visual, components.scene_encoder, components.projector, components.selector)
-        if self.dtype != torch.float32 and isinstance(components.lm, PeftModel) and not merged(components.lm):
-            components.lm.merge_adapter()  # in the LM's own dtype: half the matrix products per step
+        fp32_lm = components.lm.get_input_embeddings().weight.dtype == torch.float32
+        lora = isinstance(components.lm, PeftModel)
+        if self.dtype != torch.float32 and fp32_lm and lora and not merged(components.lm):
+            components.lm.merge_adapter()  # exact to fp32 rounding: half the matrix products per step
         self.components = components
         self.name = name or {"soft": "softnav"}.get(interface, interface)
         self.interface = interface
