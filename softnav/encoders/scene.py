@@ -84,7 +84,7 @@ class SceneOutput:
 
     def float(self) -> SceneOutput:
         """The outputs in fp32 (a bf16 encoder's, for readers that go on in numpy)."""
-        return SceneOutput(*(t.float() if t.is_floating_point() else t for t in
+        return SceneOutput(*(t.float() if t is not None and t.is_floating_point() else t for t in
                              (getattr(self, f) for f in self.__dataclass_fields__)))  # fmt: skip
 
 
