@@ -14,6 +14,7 @@ import pytest
 
 from softnav.config import load_config
 from softnav.evaluate.evaluation import evaluate, plan_eval
+from softnav.evaluate.results import read_results
 from softnav.sim.benchmark import ensure_benchmark, load_episodes
 from softnav.sim.env import SceneStore
 from softnav.sim.hm3d import SceneFileError, read_semantic_txt, resolve_scene
@@ -159,7 +160,7 @@ def test_eval_cli_runs_a_released_split_under_scenes_dir_and_names_a_missing_one
     assert missing.exit_code == 2 and "--scenes-dir" in missing.output and missing.output.count("\n") == 1
     result = CliRunner().invoke(app, [*command, "--scenes-dir", str(released / "scene_datasets")])
     assert result.exit_code == 0, result.output
-    (line,) = [json.loads(text) for text in (tmp_path / "r.jsonl").read_text().splitlines()]
+    (line,) = read_results(tmp_path / "r.jsonl")
     assert line["episode_id"] in renamed.values() and line["scene_id"].endswith(".basis.glb")
     assert not (released / "episodes" / "MANIFEST.json").exists()  # a released split is used, never generated into
     # OVON's ids repeat across splits, so a file of another split's lines is refused, not resumed from
@@ -198,9 +199,9 @@ def test_an_imported_mtu3d_run_and_an_eval_of_its_episodes_compare(exported, tmp
         "--episodes-of", str(tmp_path / "m.jsonl"), "--out", str(tmp_path / "r.jsonl"),
     ])  # fmt: skip
     assert evaluated.exit_code == 0, evaluated.output
-    ids = {json.loads(line)["episode_id"] for line in (tmp_path / "r.jsonl").read_text().splitlines()}
+    ids = {line["episode_id"] for line in read_results(tmp_path / "r.jsonl")}
     assert ids == {f"{scans[0].split('-', 1)[1]}:2", f"{scans[1].split('-', 1)[1]}:0"}
     compared = runner.invoke(app, ["compare", str(tmp_path / "m.jsonl"), str(tmp_path / "r.jsonl"), "--split",
                                    "val_seen", "--json", "--resamples", "200"])  # fmt: skip
     assert compared.exit_code == 0, compared.output
-    assert json.loads(compared.output)["n"] == 2 and json.loads(compared.output)["sr"]["mean_a"] == 1.0
+    assert json.loads(compared.stdout)["n"] == 2 and json.loads(compared.stdout)["sr"]["mean_a"] == 1.0

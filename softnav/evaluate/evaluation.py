@@ -203,7 +203,6 @@ def plan_eval(
         raise ConfigError(f"--workers {workers!r}: expected a positive integer")
     if Path(out).is_dir():
         raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
-    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     chosen = select_episodes(load_episodes(data_dir, split), None if episode_ids is not None else episodes)
     if episode_ids is not None:
         unknown = sorted(set(episode_ids) - {e.episode_id for e in chosen})
@@ -212,6 +211,7 @@ def plan_eval(
         wanted = set(episode_ids)
         chosen = [e for e in chosen if e.episode_id in wanted]
     check_scenes([e.scene_id for e in chosen if is_scan_scene(e.scene_id)], cfg.sim.scenes_dir)
+    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     _check_planned(chosen, data_dir, cfg, workers)
     ids = [e.episode_id for e in chosen]
     job = EvalJob(
