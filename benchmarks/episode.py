@@ -112,6 +112,19 @@ def _child(spec: dict[str, Any], source: Path) -> dict[str, Any]:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+def _describe(source: Path) -> str:
+    """The code a path ran: its git commit (and whether it had changes), not a machine's path."""
+    git = ["git", "-C", str(source)]
+    try:
+        commit = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True)
+    except OSError:
+        return "this checkout" if source == ROOT else "another checkout"
+    if commit.returncode != 0:
+        return "this checkout" if source == ROOT else "another checkout"
+    return f"git {commit.stdout.strip()}" + (" with uncommitted changes" if dirty.stdout.strip() else "")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", type=Path, help="a `softnav train encoder --out` directory")
@@ -150,7 +163,7 @@ def main() -> None:
         "preset": args.preset,
         "split": args.split,
         "episodes_per_agent": args.episodes,
-        "checkpoint": str(args.checkpoint),
+        "checkpoint": args.checkpoint.name,
         "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "load_average_1m_before": round(os.getloadavg()[0], 2),
@@ -163,7 +176,7 @@ def main() -> None:
         figures = _child(spec, source)
         for gone in figures["missing_overrides"]:
             print(f"note: {name} path: override {gone['override']} left out: {gone['why']}", file=sys.stderr)
-        result[name] = {"source": str(source), **figures}
+        result[name] = {"source": _describe(source), **figures}
         print(f"{name}: {figures['worker_seconds_per_episode']} worker-s per episode", file=sys.stderr)
     result["load_average_1m_after"] = round(os.getloadavg()[0], 2)
     default, baseline = result["default"], result["baseline"]
