@@ -18,9 +18,9 @@ from typing import Any
 import yaml
 
 from softnav._configbase import ConfigError, from_dict, merge, to_dict
-from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig, VisualConfig
+from softnav.encoders.config import EPISODE_POSITIONS, EncoderTrainConfig, SceneEncoderConfig, VisualConfig
 from softnav.evaluate.config import EvalConfig, ReproduceConfig
-from softnav.mapping.config import MappingConfig
+from softnav.mapping.config import MappingConfig, PerceptionConfig
 from softnav.policy.config import (
     DecisionConfig,
     LMConfig,
@@ -31,12 +31,16 @@ from softnav.policy.config import (
     SelectorConfig,
     default_projector,
 )
-from softnav.sim.config import DatasetConfig, HomeConfig, SimConfig
+from softnav.runtime import PRECISIONS, RuntimeConfig, mixed_precision, resolve_precision
+from softnav.serve.config import ServeConfig
+from softnav.sim.config import RENDERERS, DatasetConfig, HomeConfig, SimConfig
 from softnav.train.config import BaseLMConfig, SFTConfig
 
 # Sections of `sft` and `base_lm` that the top level owns: a trained directory stores the full
 # SFTConfig (so it rebuilds itself), but a preset sets these once, at the top.
 _SHARED_PARTS = {"sft": ("lm", "lora", "projector", "prompt", "selector"), "base_lm": ("lm",)}
+# counts that must be positive in every command: refused when the config loads, before any work
+_POSITIVE_COUNTS = ("sim.max_steps", "eval.episodes_per_split", "eval.workers", "reproduce.sft_samples")
 
 
 @dataclass
@@ -47,6 +51,7 @@ class Config:
     homes: HomeConfig = field(default_factory=HomeConfig)
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     scene_encoder: SceneEncoderConfig = field(default_factory=SceneEncoderConfig)
     encoder_training: EncoderTrainConfig = field(default_factory=EncoderTrainConfig)
@@ -61,6 +66,8 @@ class Config:
     base_lm: BaseLMConfig = field(default_factory=BaseLMConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     reproduce: ReproduceConfig = field(default_factory=ReproduceConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    serve: ServeConfig = field(default_factory=ServeConfig)
 
     def sft_config(self, interface: str, selector_k: int | None = None, base_lm_dir: str = "") -> SFTConfig:
         """The SFT recipe for one variant, with the policy's parts from the top-level sections."""
@@ -68,8 +75,17 @@ class Config:
         return dataclasses.replace(
             self.sft, base_lm=base_lm_dir or self.sft.base_lm, seed=self.seed, lm=self.lm, lora=self.lora,
             projector=self.projector, prompt=dataclasses.replace(self.prompt, interface=interface), selector=selector,
-            val_constrained=self.decision.constrained,
+            val_constrained=self.decision.constrained, mixed_precision=mixed_precision(self.compute_dtype()),
         )  # fmt: skip
+
+    def compute_dtype(self, device: str | None = None) -> Any:
+        """`runtime.precision` resolved for `device` (default: CUDA when there is one, as the trainer
+        and `softnav eval` pick it, else the CPU)."""
+        import torch
+
+        if device is None:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        return resolve_precision(self.runtime, device)
 
     def base_lm_config(self) -> BaseLMConfig:
         """The base-LM recipe with the LM architecture and special tokens of the top-level sections."""
@@ -92,12 +108,30 @@ class Config:
         for name_a, a, name_b, b in pairs:
             if a != b:
                 raise ConfigError(f"{where}: {name_a} = {a} but {name_b} = {b}; they must be equal")
+        for name in _POSITIVE_COUNTS:
+            section, key = name.split(".")
+            value = getattr(getattr(self, section), key)
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ConfigError(f"{where}: {name} = {value!r}; expected a positive integer")
         fbeta = self.encoder_training.decision_fbeta
         if not isinstance(fbeta, (int, float)) or not 0.0 <= fbeta < float("inf"):
             raise ConfigError(f"{where}: encoder_training.decision_fbeta = {fbeta!r}; expected a number >= 0")
+        if self.scene_encoder.episode_position not in EPISODE_POSITIONS:
+            raise ConfigError(
+                f"{where}: scene_encoder.episode_position = {self.scene_encoder.episode_position!r}; expected one of"
+                f" {', '.join(EPISODE_POSITIONS)}"
+            )
         share = self.encoder_training.relabel_fraction
         if not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
             raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")
+        if self.runtime.precision not in PRECISIONS:
+            raise ConfigError(
+                f"{where}: runtime.precision = {self.runtime.precision!r}; expected one of {', '.join(PRECISIONS)}"
+            )
+        if self.sft.mixed_precision != SFTConfig().mixed_precision:
+            raise ConfigError(f"{where}: set runtime.precision at the top level, not sft.mixed_precision")
+        if self.sim.renderer not in RENDERERS:
+            raise ConfigError(f"{where}: sim.renderer = {self.sim.renderer!r}; expected one of {', '.join(RENDERERS)}")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
         for section, parts in _SHARED_PARTS.items():
             for part in parts:
@@ -105,11 +139,18 @@ class Config:
                     raise ConfigError(f"{where}: set '{part}' at the top level, not under '{section}.{part}'")
         return self
 
-    def digest(self, *sections: str) -> str:
+    def digest(self, *sections: str, leave_out: tuple[str, ...] = ()) -> str:
         """A short hash of some sections, to tell whether stored outputs match this config. A
         setting in `ADDED_LATER` at the value that reproduces earlier outputs is left out, so that
-        adding a setting does not invalidate what was stored before it existed."""
+        adding a setting does not invalidate what was stored before it existed; so is each
+        `leave_out` name (a section, or section.key)."""
         data = {name: to_dict(getattr(self, name)) for name in (sections or [f.name for f in dataclasses.fields(self)])}
+        for name in leave_out:
+            section, _, key = name.partition(".")
+            if key and isinstance(data.get(section), dict):
+                data[section].pop(key, None)
+            elif not key:
+                data.pop(section, None)
         for key, neutral in ADDED_LATER.items():
             section, name = key.split(".", 1)
             if section in data and data[section].get(name) == neutral:
@@ -119,7 +160,17 @@ class Config:
 
 # settings added after outputs keyed by `Config.digest` were stored, with the value each had
 # implicitly before (section.name: value)
-ADDED_LATER: dict[str, Any] = {"encoder_training.relabel_fraction": 0.0}
+# (encoder_training.loss_position weighs a head that only an encoder with an episode_position has, so
+# every value reproduces the egocentric encoders stored before it existed; its default is listed)
+ADDED_LATER: dict[str, Any] = {
+    "encoder_training.relabel_fraction": 0.0,
+    "eval.geodesic_tolerance": 0.05,
+    "sim.scenes_dir": "",  # the scan settings change nothing for generated homes
+    "sim.scan_floor_tolerance": 0.1,
+    "sim.scan_step_height": 0.1,
+    "scene_encoder.episode_position": "none",
+    "encoder_training.loss_position": 1.0,
+}
 
 
 def available_presets() -> list[str]:
@@ -142,9 +193,11 @@ def _preset_data(name_or_path: str, seen: tuple[str, ...] = ()) -> dict[str, Any
     if label in seen:
         raise ConfigError(f"{label}: 'extends' forms a cycle through {list(seen)}")
     try:
-        data = yaml.safe_load(text) or {}
+        data = yaml.safe_load(text)
     except yaml.YAMLError as err:
         raise ConfigError(f"{label}: not valid YAML ({err})") from None
+    if data is None:
+        raise ConfigError(f"{label}: empty; expected a mapping of config sections (e.g. `extends: tiny` and overrides)")
     if not isinstance(data, dict):
         raise ConfigError(f"{label}: expected a mapping at the top level")
     parent = data.pop("extends", None)

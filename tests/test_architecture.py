@@ -1,7 +1,7 @@
 """The import rules of docs/architecture.md §2 hold: the test reads the rules table from the doc
 and every `softnav` import from the source (also those inside functions and TYPE_CHECKING
-blocks), so the doc and the code cannot drift apart. Also: no import cycle between modules, and
-no private name imported from another module."""
+blocks), so the doc and the code cannot drift apart. Also: no import cycle between modules (at
+import time or in type annotations), and no private name imported from another module."""
 
 from __future__ import annotations
 
@@ -30,11 +30,27 @@ def _modules() -> dict[str, Path]:
     return out
 
 
-def _imports(module: str, path: Path) -> list[tuple[str, list[str], int]]:
-    """(imported module, names taken from it, line) for every softnav import of one file."""
+def _deferred(tree: ast.AST) -> set[int]:
+    """The ids of import nodes inside a function body (run when called, not when imported)."""
+    return {
+        id(node)
+        for fn in ast.walk(tree)
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef))
+        for node in ast.walk(fn)
+        if isinstance(node, (ast.Import, ast.ImportFrom))
+    }
+
+
+def _imports(module: str, path: Path, deferred: bool = True) -> list[tuple[str, list[str], int]]:
+    """(imported module, names taken from it, line) for every softnav import of one file; with
+    `deferred=False`, not those inside function bodies."""
     package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
     found = []
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    tree = ast.parse(path.read_text(), str(path))
+    skip = set() if deferred else _deferred(tree)
+    for node in ast.walk(tree):
+        if id(node) in skip:
+            continue
         if isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:  # a relative import: resolve it against the file's package
@@ -90,10 +106,14 @@ def test_evaluate_imports_nothing_from_train():
 
 
 def test_no_import_cycle_between_modules():
+    """Module-level and TYPE_CHECKING imports form no cycle; an import deferred into a function
+    (an optional backend loaded only when asked for) may point back."""
     modules = _modules()
-    graph = {m: {t for t, _, _ in _imports(m, p) if t in modules and t != m} for m, p in modules.items()}
+    graph = {
+        m: {t for t, _, _ in _imports(m, p, deferred=False) if t in modules and t != m} for m, p in modules.items()
+    }
     for module, path in modules.items():  # `from softnav.x import y` may take the submodule softnav.x.y
-        for target, names, _ in _imports(module, path):
+        for target, names, _ in _imports(module, path, deferred=False):
             graph[module] |= {f"{target}.{n}" for n in names if f"{target}.{n}" in modules}
         graph[module] -= {m for m in graph[module] if module.startswith(m + ".")}  # a package's own __init__
     state: dict[str, int] = {}

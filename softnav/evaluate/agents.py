@@ -7,15 +7,22 @@ from pathlib import Path
 from typing import Any
 
 from softnav.config import Config
-from softnav.evaluate.variants import AGENTS, ENCODER, FRONTIER, SOFTNAV, variant
+from softnav.errors import SoftNavError
+from softnav.evaluate.variants import AGENTS, ENCODER, FRONTIER, SOFTNAV, STEP, TEACHER, variant
 from softnav.policy.baselines import FrontierAgent, RandomAgent
 from softnav.teacher.privileged import GroundTruthRecogniser, OracleAgent, TeacherAgent
 
 RECOGNISERS = ("ground-truth", "encoder")
 
 
-class AgentError(ValueError):
+class AgentError(SoftNavError, ValueError):
     """An unknown agent, or one asked for without what it needs."""
+
+
+def reads_encoder_only(name: str) -> bool:
+    """Whether the agent's checkpoint is read for its scene encoder alone (a `train encoder --out`
+    directory or the encoder directory itself), rather than as a trained-agent directory."""
+    return variant(name).family in (ENCODER, FRONTIER)
 
 
 @dataclass
@@ -33,6 +40,13 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
         raise AgentError(f"agent '{name}' needs --checkpoint DIR (a directory written by `softnav train`)")
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise AgentError(f"--checkpoint {checkpoint}: no such directory")
+    if cfg is not None:
+        from softnav.mapping.segmenter import check_perception
+
+        try:
+            check_perception(cfg.perception)
+        except ValueError as err:
+            raise AgentError(str(err)) from None
     family = variant(name).family
     uses_encoder = family == ENCODER
     if cfg is not None and family == FRONTIER:
@@ -41,6 +55,31 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
         uses_encoder = cfg.eval.recogniser == "encoder"
         if uses_encoder and checkpoint is None:
             raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
+        if not uses_encoder and checkpoint is not None:
+            raise AgentError(
+                f"--checkpoint {checkpoint}: agent '{name}' with eval.recogniser={cfg.eval.recogniser} reads no"
+                " checkpoint (set eval.recogniser=encoder to use its encoder, or leave --checkpoint out)"
+            )
+    if checkpoint is not None and family in (STEP, TEACHER):
+        raise AgentError(f"--checkpoint {checkpoint}: agent '{name}' reads no checkpoint; leave --checkpoint out")
+    if checkpoint is not None and family == SOFTNAV:
+        root = Path(checkpoint)
+        if not (root / "encoder").is_dir():
+            raise AgentError(
+                f"--checkpoint {checkpoint}: no encoder/ directory; agent '{name}' needs a checkpoint with encoder/"
+                " and policy/ (written by `softnav train sft`, or a reproduction's checkpoints/<agent>/)"
+            )
+        from softnav.policy.agents import resolve_encoder_dir
+
+        try:
+            resolve_encoder_dir(root / "encoder", "--checkpoint")
+        except FileNotFoundError as err:
+            raise AgentError(str(err)) from None
+        if variant(name).trained and not (root / "policy").is_dir():
+            raise AgentError(
+                f"--checkpoint {checkpoint}: no policy/ directory; agent '{name}' is trained"
+                f" (`softnav train sft --agent {name} --out DIR`)"
+            )
     if uses_encoder and checkpoint is not None:
         from softnav.policy.agents import resolve_encoder_dir
 
@@ -73,7 +112,7 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
         weight = cfg.eval.frontier_distance_weight
         if not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
             raise AgentError(f"eval.frontier_distance_weight {weight!r}: expected a number >= 0 (logit per metre)")
-        encoder = _frozen_encoder(str(checkpoint))
+        encoder = _frozen_encoder(str(checkpoint), cfg)
         try:
             agent = three_d_policy(encoder, cfg.eval)
         except ValueError as err:
@@ -89,30 +128,35 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
     return BuiltAgent(TeacherAgent(env, strategy=strategy, seed=seed), steps_itself=False)
 
 
-def _frozen_encoder(checkpoint: str) -> Any:
-    """The trained scene encoder, frozen; one torch thread (each eval worker is one process)."""
+def _frozen_encoder(checkpoint: str, cfg: Config) -> Any:
+    """The trained scene encoder, frozen, in `runtime.precision`; one torch thread (each eval
+    worker is one process)."""
     import torch
 
     from softnav.policy.agents import load_frozen_encoder
+    from softnav.runtime import cast_frozen
 
     torch.set_num_threads(1)
     try:
-        return load_frozen_encoder(checkpoint)
+        encoder = load_frozen_encoder(checkpoint)
     except (FileNotFoundError, ValueError) as err:
         raise AgentError(str(err)) from None
+    cast_frozen(cfg.compute_dtype("cpu"), encoder)
+    return encoder
 
 
 def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any]]:
     """`eval.recogniser`: the privileged ground truth, or the encoder's grounding head (after `check_agent`)."""
     kind = cfg.eval.recogniser  # checked by check_agent
     if kind == "ground-truth":
-        return GroundTruthRecogniser(), {"recogniser": kind}
+        by_position = cfg.perception.segmenter == "geometric"
+        return GroundTruthRecogniser(by_position=by_position), {"recogniser": kind}
     assert checkpoint is not None  # check_agent: eval.recogniser=encoder needs --checkpoint
     from softnav.policy.agents import EncoderRecogniser
 
     rule, extra = _stop_rule(cfg)
     try:
-        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint), rule)
+        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint, cfg), rule)
     except ValueError as err:
         raise AgentError(f"--checkpoint {checkpoint}: {err}") from None
     return recogniser, {"recogniser": kind, **extra, "checkpoint": checkpoint}

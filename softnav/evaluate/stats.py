@@ -24,16 +24,20 @@ from typing import Any
 import numpy as np
 from scipy import stats as scipy_stats
 
-from softnav.evaluate.results import read_results, select
+from softnav.errors import SoftNavError
+from softnav.evaluate.results import read_results_file, select
 
 # Metric name -> result field; any other name is read from the field of the same name.
 METRIC_FIELDS = {"sr": "success"}
+# fields that say which episode a line is: two lines under one id must agree on them to be paired
+EPISODE_FIELDS = ("scene_id", "object_category", "geodesic_distance")
+_GEODESIC_TOLERANCE = 1e-3  # metres; both runs store the episode's own value (4 decimals)
 # A resampled delta this close to 0 is a tie (counts as <= 0): float sums of ±x need not cancel exactly.
 _TIES = 1e-12
 P_VALUE_DEFINITION = "(1 + #{delta* <= 0}) / (resamples + 1), one-sided, H1: B > A"
 
 
-class PairingError(ValueError):
+class PairingError(SoftNavError, ValueError):
     """Two runs do not cover the same episodes, so they cannot be paired."""
 
 
@@ -106,10 +110,13 @@ def pair_records(
     Raises `PairingError` naming the ids each run lacks, or an id a run lists twice.
     """
     by_id = []
+    splits = {str(r.get("split")) for records in (a_records, b_records) for r in records}
     for label, records in ((label_a, a_records), (label_b, b_records)):
         index: dict[str, Mapping[str, Any]] = {}
         for record in records:
-            episode_id = record["episode_id"]
+            # an episode is one split's (pooled OVON splits reuse scene:id), so pooled files pair
+            # by split and id; a single split keeps its plain ids
+            episode_id = record["episode_id"] if len(splits) == 1 else f"{record.get('split')}/{record['episode_id']}"
             if episode_id in index:
                 raise PairingError(f"{label} holds episode {episode_id!r} twice")
             index[episode_id] = record
@@ -131,7 +138,27 @@ def pair_records(
     if not ids_a:
         raise PairingError(f"{label_a} and {label_b} hold no episodes to compare")
     ids = sorted(ids_a)
+    for episode_id in ids:
+        _check_same_episode(episode_id, by_id[0][episode_id], by_id[1][episode_id], label_a, label_b)
     return ids, [by_id[0][i] for i in ids], [by_id[1][i] for i in ids]
+
+
+def _check_same_episode(
+    episode_id: str, a: Mapping[str, Any], b: Mapping[str, Any], label_a: str, label_b: str
+) -> None:
+    """Refuse a pair whose lines share an id but not an episode (another benchmark or seed)."""
+    for name in EPISODE_FIELDS:
+        x, y = a.get(name), b.get(name)
+        same = (
+            abs(x - y) <= _GEODESIC_TOLERANCE
+            if name == "geodesic_distance" and isinstance(x, (int, float)) and isinstance(y, (int, float))
+            else x == y
+        )
+        if not same:
+            raise PairingError(
+                f"episode {episode_id!r} is another episode in {label_b} than in {label_a} ({name} {y!r} vs {x!r}):"
+                " the files share ids but not episodes (another benchmark or seed); compare runs on the same episodes"
+            )
 
 
 def _values(records: Sequence[Mapping[str, Any]], metric: str, label: str) -> np.ndarray:
@@ -141,6 +168,11 @@ def _values(records: Sequence[Mapping[str, Any]], metric: str, label: str) -> np
         value = record.get(name)
         if isinstance(value, bool):
             value = float(value)
+        if value is None:
+            raise ValueError(
+                f"{label} episode {record.get('episode_id')!r}: metric {metric!r} (field {name!r}) is null: that"
+                " run did not record it, so it cannot be compared on it"
+            )
         if not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ValueError(
                 f"{label} episode {record.get('episode_id')!r}: metric {metric!r} (field {name!r}) must be a finite"
@@ -253,9 +285,21 @@ def compare_files(
     label_a: str | None = None,
     label_b: str | None = None,
 ) -> Comparison:
-    """`paired_bootstrap` of two results files (optionally one split); labels default to the paths."""
-    a = select(read_results(path_a), split=split)
-    b = select(read_results(path_b), split=split)
+    """`paired_bootstrap` of two results files (optionally one split); labels default to the paths.
+
+    Files whose headers name different benchmarks are refused: their episodes differ even where
+    their ids agree."""
+    file_a, file_b = read_results_file(path_a), read_results_file(path_b)
+    run_a, run_b = file_a.identity, file_b.identity
+    if run_a is not None and run_b is not None:
+        bench_a, bench_b, split_a = run_a["benchmark"], run_b["benchmark"], run_a["split"]
+        if bench_a != bench_b and split_a == run_b["split"]:
+            raise PairingError(
+                f"{path_a} was run on benchmark {bench_a} but {path_b} on {bench_b} ({split_a}): their episodes"
+                " differ even where their ids agree; compare runs on the same benchmark"
+            )
+    a = select(file_a.records, split=split)
+    b = select(file_b.records, split=split)
     return paired_bootstrap(
         a,
         b,

@@ -29,7 +29,7 @@ from softnav.encoders.scene import WEIGHTS_NAME, SceneEncoder
 from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
 from softnav.sim.task import OBJECT_GOAL
 from softnav.teacher.collect import collect_decision_lists, is_collected
-from softnav.teacher.decision_lists import MANIFEST, DecisionRecord, load_decision_lists
+from softnav.teacher.decision_lists import MANIFEST, DecisionRecord, load_decision_lists, with_episode_frames
 from softnav.train.encoder import SUMMARY_NAME, evaluate_encoder, train_encoder, vocabulary
 
 PIPELINE_NAME = "pipeline.json"
@@ -169,7 +169,11 @@ def run_encoder_pipeline(
     else:
         start = time.monotonic()
         train_cfg = dataclasses.replace(tcfg, progress=progress and tcfg.progress)
-        report.val_metrics = train_encoder(decisions, encoder_dir, train_cfg, cfg.seed, cfg.scene_encoder)
+        # lists collected before the episode frame was recorded get it from the train episodes
+        frames = OBJECT_GOAL.episode_frames(data_dir, "train") if cfg.scene_encoder.episode_position != "none" else None
+        report.val_metrics = train_encoder(
+            decisions, encoder_dir, train_cfg, cfg.seed, cfg.scene_encoder, frames=frames
+        )
         report.ran.append("train")
         report.seconds["train"] = time.monotonic() - start
         state["train"] = {"stamp": stamp, "val": report.val_metrics, "seconds": report.seconds["train"]}
@@ -192,7 +196,10 @@ def run_encoder_pipeline(
                 strategies=tuple(tcfg.collect_strategies), workers=tcfg.collect_workers, progress=progress,
             )  # fmt: skip
             model = model or load_frozen_encoder(encoder_dir)
-            report.zero_shot[split] = zero_shot_metrics(model, load_decision_lists(split_dir).records, train_vocab)
+            records = load_decision_lists(split_dir).records
+            if model.episode_positions:
+                records = with_episode_frames(records, OBJECT_GOAL.episode_frames(data_dir, split))
+            report.zero_shot[split] = zero_shot_metrics(model, records, train_vocab)
             report.ran.append(f"zero-shot {split}")
             report.seconds[f"zero-shot {split}"] = time.monotonic() - start
             stored[split] = report.zero_shot[split]

@@ -28,9 +28,11 @@ import os
 import shutil
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from softnav._configbase import ConfigError
 from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval, planned_lines
 from softnav.evaluate.variants import ENCODER, FRONTIER, Variant, reproduced_agents, trained_variants, variant
 from softnav.persistence import write_durable
@@ -43,8 +45,12 @@ SPLITS = OBJECT_GOAL.eval_splits
 TRAJECTORY_FIGURES = 3  # SoftNav episodes on val_unseen drawn on the top-down map
 
 
+@dataclass
 class Reproduction(ReproductionSetup):
     """The stages of one reproduction (module docstring); each is skipped when complete."""
+
+    # checkpoint and benchmark digests of the results headers, each computed once for all plans
+    _digests: dict[Any, str] = field(default_factory=dict, repr=False)
 
     # -- bookkeeping -------------------------------------------------------------------------
 
@@ -71,7 +77,16 @@ class Reproduction(ReproductionSetup):
 
     # -- stages ------------------------------------------------------------------------------
 
+    def check(self) -> None:
+        """Refuse what would fail only after minutes of training: counts must be positive."""
+        for name, value in (("--episodes", self.episodes), ("--workers", self.workers)):
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ConfigError(f"{name} {value!r}: expected a positive integer")
+        if self.out.exists() and not self.out.is_dir():
+            raise ConfigError(f"--out {self.out}: is a file; expected a report directory")
+
     def run(self) -> Path:
+        self.check()
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         self._stage("benchmark", self.benchmark)
@@ -170,6 +185,7 @@ class Reproduction(ReproductionSetup):
             cfg, self.preset, overrides, self.data_dir, split, agent, self.episodes,
             self.results_file(agent, split), self.workers, checkpoint=checkpoint,
             figures_dir=self.out / "trajectories" if drawn else None, n_figures=TRAJECTORY_FIGURES if drawn else 0,
+            digests=self._digests,
         )  # fmt: skip
 
     def evaluate(self) -> dict[str, Any]:

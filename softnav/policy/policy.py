@@ -46,6 +46,7 @@ from softnav.encoders.config import VisualConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.encoders.visual import VisualStream
+from softnav.errors import SoftNavError
 from softnav.geometry import format_coordinate
 from softnav.persistence import read_json, write_durable, write_json
 from softnav.policy.config import LMConfig, LoRAConfig, ProjectorConfig, PromptConfig, SelectorConfig, default_projector
@@ -76,7 +77,7 @@ RANDOM_TOKENIZER_VOCAB = 512  # the random build's BPE vocabulary (the trained b
 Batcher = Callable[[Sequence[Any], "TokenSelector | None"], PromptBatch]
 
 
-class ComponentError(ValueError):
+class ComponentError(SoftNavError, ValueError):
     """A checkpoint directory lacks a part, or its parts disagree with each other or the config."""
 
 
@@ -267,12 +268,19 @@ class SoftNavPolicy(nn.Module):
         return embed_with_injection(self.lm, batch.input_ids, vectors, placeholder_id=self.ids.placeholder)
 
     def generate(
-        self, embeds: torch.Tensor, attention_mask: torch.Tensor, *, max_new_tokens: int, constrained: bool
+        self,
+        embeds: torch.Tensor,
+        attention_mask: torch.Tensor,
+        *,
+        max_new_tokens: int,
+        constrained: bool,
+        **options: Any,
     ) -> Generation:
-        """Greedy answers (constrained: under the coordinate grammar) from a left-padded batch."""
+        """Greedy answers (constrained: under the coordinate grammar) from a left-padded batch;
+        `options` go on to `generate_from_embeds` (`skip_forced`, `prefill_dtype`)."""
         return generate_from_embeds(
             self.lm, embeds, attention_mask, tokenizer=self.tokenizer, delimiter_id=self.ids.delimiter,
-            pad_id=self.ids.pad, max_new_tokens=max_new_tokens, constrained=constrained,
+            pad_id=self.ids.pad, max_new_tokens=max_new_tokens, constrained=constrained, **options,
         )  # fmt: skip
 
     def forward(self, examples: Sequence[Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -470,6 +478,6 @@ def _random_lm(cfg: LMConfig, vocab_size: int, device: torch.device) -> nn.Modul
 
         with torch.random.fork_rng(devices=[]), torch.device(device):
             torch.manual_seed(cfg.seed)
-            model = Qwen2_5_VLForConditionalGeneration(qwen2_5_vl_3b_config())
-        return model.to(torch_dtype(cfg.dtype))
+            # directly in lm.dtype: building the 3B in fp32 and casting peaked at 16.8 GB
+            return Qwen2_5_VLForConditionalGeneration._from_config(qwen2_5_vl_3b_config(), dtype=torch_dtype(cfg.dtype))
     raise ComponentError(f"LM preset {cfg.preset!r} is unknown; expected 'tiny' or 'qwen2_5_vl_3b'")

@@ -13,6 +13,7 @@ one home at a time and skips homes whose files exist, so a killed run resumes.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -22,8 +23,9 @@ import numpy as np
 from tqdm import tqdm
 
 from softnav._configbase import to_dict
+from softnav.errors import SoftNavError
 from softnav.sim.config import SimConfig
-from softnav.sim.env import build_scene
+from softnav.sim.env import SceneFileError, build_scene
 from softnav.sim.episode_files import content_path, write_scene_episodes
 from softnav.sim.episodes import scene_episodes
 from softnav.sim.homes import HomeSpec, generate_home
@@ -38,8 +40,8 @@ GENERATOR_VERSION = 3  # 2: dense view points (no cap); 3: homes of more than 10
 EMBODIMENT_KEYS = ("camera_height", "agent_height", "agent_radius", "nav_cell")
 
 
-class BenchmarkMismatchError(RuntimeError):
-    """A data directory holds a benchmark made from another configuration."""
+class BenchmarkMismatchError(SoftNavError, RuntimeError):
+    """A data directory holds a benchmark made from another configuration, or is not one."""
 
 
 def _identity(cfg: Config) -> dict:
@@ -68,13 +70,34 @@ def _home_seed(seed: int, split: str, index: int) -> int:
     return int(np.random.SeedSequence([seed, SPLITS.index(split), index]).generate_state(1)[0])
 
 
-def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path:
-    """Generate whatever part of the benchmark is missing; check the rest matches `cfg`."""
+def is_released_dataset(data_dir: Path) -> bool:
+    """Whether `data_dir` holds episodes made elsewhere (HM3D-OVON's ``<split>/content/*.json.gz``)
+    rather than a benchmark this project generates: no manifest, no homes, some split's files."""
     data_dir = Path(data_dir)
+    if (data_dir / "MANIFEST.json").exists() or (data_dir / "homes").exists():
+        return False
+    return any(any((data_dir / split / "content").glob("*.json.gz")) for split in SPLITS)
+
+
+def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path:
+    """Generate whatever part of the benchmark is missing; check the rest matches `cfg`. A
+    released episode dataset (`is_released_dataset`) is used as it is."""
+    data_dir = Path(data_dir)
+    if is_released_dataset(data_dir):
+        return data_dir
     manifest_path = data_dir / "MANIFEST.json"
     identity = _identity(cfg)
+    if data_dir.exists() and not data_dir.is_dir():
+        raise BenchmarkMismatchError(f"--data-dir {data_dir}: is a file; expected a benchmark directory or a new path")
     if manifest_path.exists():
-        stored = json.loads(manifest_path.read_text())
+        try:
+            stored = json.loads(manifest_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise BenchmarkMismatchError(
+                f"{manifest_path}: not valid JSON ({err}); expected the manifest `softnav generate` writes"
+            ) from None
+        if not isinstance(stored, dict):
+            raise BenchmarkMismatchError(f"{manifest_path}: expected a JSON object, got {type(stored).__name__}")
         if stored.get("identity") != identity:
             raise BenchmarkMismatchError(
                 f"{data_dir} holds a benchmark made from another configuration (see {manifest_path});"
@@ -84,6 +107,7 @@ def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path
             return data_dir
     data_dir.mkdir(parents=True, exist_ok=True)
     manifest_path.write_text(json.dumps({"identity": identity, "complete": False}, indent=2, sort_keys=True))
+    caster = dataclasses.replace(cfg.sim, renderer="embree")  # generation casts rays only; it draws no frame
     jobs = [(split, index, scene_id) for split in SPLITS for index, scene_id in enumerate(scene_ids(cfg, split))]
     homes_dir = data_dir / "homes"
     homes_dir.mkdir(exist_ok=True)
@@ -94,7 +118,7 @@ def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path
         seed = _home_seed(cfg.seed, split, index)
         spec = generate_home(scene_id, split, seed, cfg.homes)
         (homes_dir / f"{scene_id}.json").write_text(spec.to_json())
-        scene = build_scene(spec, cfg.sim)
+        scene = build_scene(spec, caster)
         episodes, goals = scene_episodes(scene, split, goal_categories(split), cfg.sim, cfg.dataset, seed)
         write_scene_episodes(out, episodes, goals)
     manifest_path.write_text(json.dumps({"identity": identity, "complete": True}, indent=2, sort_keys=True))
@@ -109,4 +133,7 @@ def load_home(data_dir: Path, scene_id: str) -> HomeSpec:
     path = Path(data_dir) / "homes" / f"{scene_id}.json"
     if not path.exists():
         raise FileNotFoundError(f"scene '{scene_id}': no home file at {path}")
-    return HomeSpec.from_json(path.read_text())
+    try:
+        return HomeSpec.from_json(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise SceneFileError(f"{path}: not a valid home file ({err})") from None

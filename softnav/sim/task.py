@@ -22,6 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
+from softnav.geometry import EpisodeFrame
 from softnav.sim.episode_files import read_split
 from softnav.sim.metrics import NavigationMetrics
 from softnav.sim.vocabulary import SPLITS
@@ -51,6 +52,7 @@ class Task(Protocol):
 
     def split(self, name: str) -> Split: ...
     def episodes(self, data_dir: Path, split: str) -> list[EpisodeSpec]: ...
+    def episode_frames(self, data_dir: Path, split: str) -> dict[str, EpisodeFrame]: ...
     def goal_observation(self, episode: EpisodeSpec) -> str: ...
     def goal_points(self, episode: EpisodeSpec) -> np.ndarray: ...
     def episode_over(self, stop_called: bool, steps: int, max_steps: int) -> bool: ...
@@ -91,6 +93,14 @@ class ObjectGoalTask:
     def episodes(self, data_dir: Path, split: str) -> list[EpisodeSpec]:
         self.split(split)
         return read_split(Path(data_dir), split)
+
+    def episode_frames(self, data_dir: Path, split: str) -> dict[str, EpisodeFrame]:
+        """Each episode's frame (by id) as the environment sets it at reset: start position and heading."""
+        frames = {}
+        for episode in self.episodes(data_dir, split):
+            x, y, z = (float(v) for v in episode.start_pose.xyz)
+            frames[episode.episode_id] = EpisodeFrame((x, y, z), float(episode.start_pose.yaw))
+        return frames
 
     def goal_observation(self, episode: EpisodeSpec) -> str:
         """How the goal is given: the category name, as Habitat's `objectgoal` sensor gives it."""

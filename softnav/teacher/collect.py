@@ -37,6 +37,7 @@ from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
 from softnav.policy.scene_encoding import view_features
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import make_env
+from softnav.sim.renderers import choose_renderer
 from softnav.teacher.decision_lists import MANIFEST, DecisionListWriter, DecisionRecord
 from softnav.teacher.privileged import STRATEGIES, TeacherAgent
 from softnav.types import Decision, EpisodeSpec, Frame
@@ -169,7 +170,7 @@ def collect_episode(
     env: NavigationEnv, cfg: Config, episode: EpisodeSpec, strategy: str, seed: int
 ) -> list[DecisionRecord]:
     """Run the teacher on one episode; its decisions as records (privileged labels)."""
-    categories = env.privileged_object_categories(episode.scene_id)
+    categories = env.privileged_object_categories(episode)
     teacher = TeacherAgent(env, strategy=strategy, seed=seed, mix_best_probability=0.5)
     agent = RecordingTeacher(teacher, episode, categories, cfg.scene_encoder.features)
     run_decision_agent(env, agent, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height)
@@ -242,6 +243,7 @@ def collect_decision_lists(
     """Collect (or resume collecting) the teacher's decisions on `episodes` episodes of `split`."""
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"collect workers {workers!r}: expected an integer >= 1")
+    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     chosen = choose_episodes(load_episodes(Path(data_dir), split), episodes)
     items = [(e.episode_id, strategy_for(i, tuple(strategies))) for i, e in enumerate(chosen)]
     writer = DecisionListWriter(out_dir, cfg.scene_encoder.features, episodes_per_shard=episodes_per_shard)

@@ -35,6 +35,7 @@ from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
 from softnav.policy.scene_encoding import ViewEncoder, as_view_encoder
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import make_env
+from softnav.sim.renderers import choose_renderer
 from softnav.teacher.collect import choose_episodes, ordered_in_workers, seed_episode
 from softnav.teacher.privileged import TeacherAgent
 from softnav.teacher.sft_samples import MANIFEST, SFTSample, SFTSampleWriter
@@ -169,6 +170,7 @@ def collect_sft_samples(
     """Collect (or resume) until `out_dir` holds at least `target_samples` samples or train runs out."""
     if target_samples <= 0:
         raise ValueError(f"target_samples {target_samples}: expected a positive number")
+    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     writer = SFTSampleWriter(out_dir)
     have = samples_on_disk(Path(out_dir))
     chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), "train"), None)]
