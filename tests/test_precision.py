@@ -67,7 +67,7 @@ def test_bf16_decisions_agree_with_fp32_on_a_fixed_set():
     Measured on an AMX CPU: 16 of 16 targets, 14 of 16 texts, at most 0.8 % (visual) and 0.6 % (scene)."""
     fp32, bf16 = _agent("fp32"), _agent("bf16")
     assert bf16.dtype == torch.bfloat16 and fp32.dtype == torch.float32
-    assert next(bf16.components.scene_encoder.parameters()).dtype == torch.bfloat16
+    assert next(bf16.policy.scene_encoder.parameters()).dtype == torch.bfloat16
     same_target = same_text = 0
     for seed in range(16):
         config = load_config("micro")
