@@ -66,6 +66,10 @@ def main() -> None:
             line_times.append(time.monotonic() - began)
         time.sleep(0.005)
     total = time.monotonic() - began
+    # how far apart result lines come: a kill "while lines are written" must land within one gap,
+    # however fast episodes run on this machine
+    gaps = sorted(b - a for a, b in zip(line_times[1:], line_times[2:]))
+    gap = gaps[len(gaps) // 2] if gaps else 0.03
     trials = []
     for trial in range(spec["trials"]):
         out = out_dir / f"trial{trial:02d}.jsonl"
@@ -79,7 +83,7 @@ def main() -> None:
             while code is None and _lines(out) < after:
                 time.sleep(0.002)
                 code = _wait(pid, block=False)
-            time.sleep(rng.uniform(0.0, 0.03))
+            time.sleep(rng.uniform(0.0, gap))
         moment = time.monotonic() - started
         code = code if code is not None else _wait(pid, block=False)
         if code is None:  # still running: kill it now

@@ -49,7 +49,8 @@ def _env() -> dict[str, str]:
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="forks each `softnav eval` run from a warm process")
 def test_twenty_randomly_killed_evals_each_resume_to_exactly_n_lines(one_home: Path, tmp_path: Path) -> None:
-    spec = {"args": eval_args(one_home), "dir": str(tmp_path), "trials": 20, "seed": 0}
+    # 48 steps an episode: long enough that a kill can land between two lines on a fast renderer
+    spec = {"args": eval_args(one_home, max_steps=48), "dir": str(tmp_path), "trials": 20, "seed": 0}
     done = subprocess.run(
         [sys.executable, str(HERE / "eval_kill_random_script.py"), json.dumps(spec)],
         capture_output=True, text=True, timeout=600, env=_env(),
