@@ -11,6 +11,7 @@ from conftest import MICRO_OVERRIDES
 
 from softnav.config import load_config
 from softnav.evaluate.evaluation import evaluate, plan_eval
+from softnav.evaluate.results import read_header
 
 
 def _plan(data_dir: Path, out: Path, backend: str, episodes: int = 3, workers: int = 2):
@@ -20,7 +21,9 @@ def _plan(data_dir: Path, out: Path, backend: str, episodes: int = 3, workers: i
 
 
 def _lines(path: Path) -> dict[str, str]:
-    return {json.loads(line)["episode_id"]: line for line in path.read_text().splitlines() if line.strip()}
+    """Result lines by episode id; the run header (first record) is compared separately."""
+    records = [(json.loads(line), line) for line in path.read_text().splitlines() if line.strip()]
+    return {record["episode_id"]: line for record, line in records if "episode_id" in record}
 
 
 @pytest.mark.slow
@@ -34,6 +37,8 @@ def test_ray_backend_gives_the_process_pools_lines_and_resumes(micro_benchmark, 
     assert pool_report.ran == 3
     assert (ray_report.already_done, ray_report.ran) == (2, 1)
     assert _lines(tmp_path / "ray.jsonl") == _lines(tmp_path / "pool.jsonl")
+    # where the episodes ran is not part of a run's identity: either backend resumes the other's file
+    assert read_header(tmp_path / "ray.jsonl")["run"] == read_header(tmp_path / "pool.jsonl")["run"]
     import ray
 
     assert not ray.is_initialized(), "the local Ray this run started is shut down after it"

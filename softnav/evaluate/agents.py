@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from softnav.config import Config
+from softnav.errors import SoftNavError
 from softnav.policy.baselines import FrontierAgent, RandomAgent
 from softnav.teacher.privileged import GroundTruthRecogniser, OracleAgent, TeacherAgent
 
@@ -19,10 +20,17 @@ RECOGNISERS = ("ground-truth", "encoder")
 SOFTNAV_AGENTS = ("softnav", "text-hint", "rich-text", "text-hint-lora", "softnav-select-32", "softnav-select-96")
 AGENTS = STEP_AGENTS + DECISION_AGENTS + ENCODER_AGENTS + SOFTNAV_AGENTS
 NEEDS_CHECKPOINT: tuple[str, ...] = ENCODER_AGENTS + SOFTNAV_AGENTS
+_READ_NO_CHECKPOINT = STEP_AGENTS + tuple(name for name in DECISION_AGENTS if name.startswith("teacher"))
 
 
-class AgentError(ValueError):
+class AgentError(SoftNavError, ValueError):
     """An unknown agent, or one asked for without what it needs."""
+
+
+def reads_encoder_only(name: str) -> bool:
+    """Whether the agent's checkpoint is read for its scene encoder alone (a `train encoder --out`
+    directory or the encoder directory itself), rather than as a trained-agent directory."""
+    return name in ENCODER_AGENTS or name in ("random-frontier", "nearest-frontier")
 
 
 @dataclass
@@ -40,6 +48,13 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
         raise AgentError(f"agent '{name}' needs --checkpoint DIR (a directory written by `softnav train`)")
     if checkpoint is not None and not Path(checkpoint).is_dir():
         raise AgentError(f"--checkpoint {checkpoint}: no such directory")
+    if cfg is not None:
+        from softnav.mapping.segmenter import check_perception
+
+        try:
+            check_perception(cfg.perception)
+        except ValueError as err:
+            raise AgentError(str(err)) from None
     uses_encoder = name in ENCODER_AGENTS
     if cfg is not None and name in ("random-frontier", "nearest-frontier"):
         if cfg.eval.recogniser not in RECOGNISERS:
@@ -47,6 +62,31 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
         uses_encoder = cfg.eval.recogniser == "encoder"
         if uses_encoder and checkpoint is None:
             raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
+        if not uses_encoder and checkpoint is not None:
+            raise AgentError(
+                f"--checkpoint {checkpoint}: agent '{name}' with eval.recogniser={cfg.eval.recogniser} reads no"
+                " checkpoint (set eval.recogniser=encoder to use its encoder, or leave --checkpoint out)"
+            )
+    if checkpoint is not None and name in _READ_NO_CHECKPOINT:
+        raise AgentError(f"--checkpoint {checkpoint}: agent '{name}' reads no checkpoint; leave --checkpoint out")
+    if checkpoint is not None and name in SOFTNAV_AGENTS:
+        root = Path(checkpoint)
+        if not (root / "encoder").is_dir():
+            raise AgentError(
+                f"--checkpoint {checkpoint}: no encoder/ directory; agent '{name}' needs a checkpoint with encoder/"
+                " and policy/ (written by `softnav train sft`, or a reproduction's checkpoints/<agent>/)"
+            )
+        from softnav.policy.agents import resolve_encoder_dir
+
+        try:
+            resolve_encoder_dir(root / "encoder", "--checkpoint")
+        except FileNotFoundError as err:
+            raise AgentError(str(err)) from None
+        if name != "text-hint" and not (root / "policy").is_dir():
+            raise AgentError(
+                f"--checkpoint {checkpoint}: no policy/ directory; agent '{name}' is trained"
+                f" (`softnav train sft --agent {name} --out DIR`)"
+            )
     if uses_encoder and checkpoint is not None:
         from softnav.policy.agents import resolve_encoder_dir
 
@@ -78,7 +118,7 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
         weight = cfg.eval.frontier_distance_weight
         if not isinstance(weight, (int, float)) or not 0 <= weight < float("inf"):
             raise AgentError(f"eval.frontier_distance_weight {weight!r}: expected a number >= 0 (logit per metre)")
-        encoder = _frozen_encoder(str(checkpoint))
+        encoder = _frozen_encoder(str(checkpoint), cfg)
         try:
             agent = three_d_policy(encoder, cfg.eval)
         except ValueError as err:
@@ -94,17 +134,21 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
     return BuiltAgent(TeacherAgent(env, strategy=strategy, seed=seed), steps_itself=False)
 
 
-def _frozen_encoder(checkpoint: str) -> Any:
-    """The trained scene encoder, frozen; one torch thread (each eval worker is one process)."""
+def _frozen_encoder(checkpoint: str, cfg: Config) -> Any:
+    """The trained scene encoder, frozen, in `runtime.precision`; one torch thread (each eval
+    worker is one process)."""
     import torch
 
     from softnav.policy.agents import load_frozen_encoder
+    from softnav.runtime import cast_frozen
 
     torch.set_num_threads(1)
     try:
-        return load_frozen_encoder(checkpoint)
+        encoder = load_frozen_encoder(checkpoint)
     except (FileNotFoundError, ValueError) as err:
         raise AgentError(str(err)) from None
+    cast_frozen(cfg.compute_dtype("cpu"), encoder)
+    return encoder
 
 
 def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any]]:
@@ -113,14 +157,15 @@ def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any
     if kind not in RECOGNISERS:
         raise AgentError(f"eval.recogniser '{kind}': expected one of {', '.join(RECOGNISERS)}")
     if kind == "ground-truth":
-        return GroundTruthRecogniser(), {"recogniser": kind}
+        by_position = cfg.perception.segmenter == "geometric"
+        return GroundTruthRecogniser(by_position=by_position), {"recogniser": kind}
     if checkpoint is None:
         raise AgentError("eval.recogniser=encoder needs --checkpoint DIR (written by `softnav train encoder`)")
     from softnav.policy.agents import EncoderRecogniser
 
     rule, extra = _stop_rule(cfg)
     try:
-        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint), rule)
+        recogniser = EncoderRecogniser(_frozen_encoder(checkpoint, cfg), rule)
     except ValueError as err:
         raise AgentError(f"--checkpoint {checkpoint}: {err}") from None
     return recogniser, {"recogniser": kind, **extra, "checkpoint": checkpoint}

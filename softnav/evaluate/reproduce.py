@@ -28,10 +28,11 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from softnav._configbase import ConfigError
 from softnav.config import Config
 from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval, planned_lines
 from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
@@ -64,6 +65,8 @@ class Reproduction:
     sft_samples: int
     progress: bool = True
     reuse_encoder: Path | None = None  # a `softnav train encoder --out` directory to start the encoder stage from
+    # checkpoint and benchmark digests of the results headers, each computed once for all plans
+    _digests: dict[Any, str] = field(default_factory=dict, repr=False)
 
     # -- bookkeeping -------------------------------------------------------------------------
 
@@ -99,7 +102,16 @@ class Reproduction:
 
     # -- stages ------------------------------------------------------------------------------
 
+    def check(self) -> None:
+        """Refuse what would fail only after minutes of training: counts must be positive."""
+        for name, value in (("--episodes", self.episodes), ("--workers", self.workers)):
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise ConfigError(f"{name} {value!r}: expected a positive integer")
+        if self.out.exists() and not self.out.is_dir():
+            raise ConfigError(f"--out {self.out}: is a file; expected a report directory")
+
     def run(self) -> Path:
+        self.check()
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.json").write_text(json.dumps(self.cfg.to_dict(), indent=2))
         self._stage("benchmark", self.benchmark)
@@ -199,6 +211,7 @@ class Reproduction:
             cfg, self.preset, overrides, self.data_dir, split, agent, self.episodes,
             self.out / "results" / agent / f"{split}.jsonl", self.workers, checkpoint=checkpoint,
             figures_dir=self.out / "trajectories" if drawn else None, n_figures=TRAJECTORY_FIGURES if drawn else 0,
+            digests=self._digests,
         )  # fmt: skip
 
     def evaluate(self) -> dict[str, Any]:
