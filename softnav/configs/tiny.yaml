@@ -16,6 +16,9 @@ eval:
   workers: 2
 scene_encoder:
   embed_dim: 256
+  # each token also carries its entity's episode-frame (x, y), the coordinate the LM writes; the
+  # 3d-policy's heads are unchanged by it (docs/deviations.md §10, docs/results-soft-tokens.md)
+  episode_position: output
 visual:
   lm_width: 256
   # K = 4 frames (60 tokens) instead of the paper's 16 (240): at 16 the visual memory is 2/3 of a
