@@ -7,7 +7,7 @@ sim:
   height: 640
 scene_encoder:
   embed_dim: 768
-  episode_position: output  # tokens carry their episode-frame position, as PQ3D's (docs/deviations.md §10)
+  episode_position: output  # tokens carry their episode-frame position, as PQ3D's (docs/deviations.md §13)
   num_layers: 4
   num_heads: 12
   point_hidden: 128

@@ -17,7 +17,7 @@ eval:
 scene_encoder:
   embed_dim: 256
   # each token also carries its entity's episode-frame (x, y), the coordinate the LM writes; the
-  # 3d-policy's heads are unchanged by it (docs/deviations.md §10, docs/results-soft-tokens.md)
+  # 3d-policy's heads are unchanged by it (docs/deviations.md §13, docs/results-soft-tokens.md)
   episode_position: output
 visual:
   lm_width: 256

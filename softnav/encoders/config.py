@@ -72,7 +72,7 @@ class SceneEncoderConfig:
     text_dim: int = 384  # MiniLM width
     position_scale: float = 5.0  # metres: egocentric coordinates are divided by this
     # an absolute positional encoding of each entity's episode-frame (x, y), the coordinate the LM
-    # writes, with a linear head that regresses it (docs/deviations.md §10): "output" adds it to the
+    # writes, with a linear head that regresses it (docs/deviations.md §13): "output" adds it to the
     # final queries the projector reads (the heads read the queries before it, so the 3d-policy is
     # the "none" encoder's); "input" adds it to the tokens before the layers, which every head then
     # sees; "none": positions only relative to the agent's pose at the decision (egocentric)

@@ -12,7 +12,7 @@ type embedding marks the kind. Each layer then runs (pre-norm, residual):
 * cross-attention to the instruction's MiniLM token states;
 * a feed-forward block.
 
-Episode-frame positions (`episode_position`, docs/deviations.md §10): the LM writes an entity's
+Episode-frame positions (`episode_position`, docs/deviations.md §13): the LM writes an entity's
 episode-frame (x, y), so, as PQ3D's queries carry world-frame positions, an absolute positional
 encoding of that coordinate (`EpisodePosition`) can be added to each entity: to the final query
 (`output`: the heads read the query before it, and the position loss reaches only the encoding and
