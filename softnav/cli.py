@@ -4,15 +4,63 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
+import click
 import typer
+from typer.core import TyperGroup
 
 from softnav._configbase import ConfigError
 from softnav.config import Config, load_config
+from softnav.errors import SoftNavError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__, pretty_exceptions_enable=False)
+_DEBUG = "softnav.debug"  # key of `--debug` in the click context's meta, shared by every subcommand
+
+
+def _one_line(err: BaseException) -> str:
+    """The message of a project error or an OSError on one line, naming the path where there is one."""
+    if isinstance(err, OSError) and err.strerror:
+        paths = [str(p) for p in (err.filename, err.filename2) if p is not None]
+        text = f"{' -> '.join(paths)}: {err.strerror}" if paths else err.strerror
+    else:
+        text = str(err) or type(err).__name__
+    return " ".join(text.split())
+
+
+def _show_warning(message: Any, category: Any, filename: str, lineno: int, file: Any = None, line: Any = None) -> None:
+    typer.secho(f"warning: {message}", fg=typer.colors.YELLOW, err=True)
+
+
+class _Commands(TyperGroup):
+    """Every command's input errors (`SoftNavError`) and OSErrors print as one line and exit 2,
+    and warnings as one line; `softnav --debug` lets errors through with their traceback."""
+
+    def invoke(self, ctx: click.Context) -> Any:
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            try:
+                return super().invoke(ctx)
+            except (SoftNavError, OSError) as err:
+                if ctx.meta.get(_DEBUG):
+                    raise
+                typer.secho(f"error: {_one_line(err)}", fg=typer.colors.RED, err=True)
+                raise typer.Exit(2) from None
+
+
+app = typer.Typer(
+    cls=_Commands, add_completion=False, no_args_is_help=True, help=__doc__, pretty_exceptions_enable=False
+)
+
+
+@app.callback()
+def _options(
+    ctx: typer.Context,
+    debug: Annotated[bool, typer.Option("--debug", help="Show the traceback of an error instead of one line.")] = False,
+) -> None:
+    ctx.meta[_DEBUG] = debug
+
 
 Preset = Annotated[str, typer.Option("--preset", help="Preset name (micro, tiny, paper) or a YAML file.")]
 Seed = Annotated[int, typer.Option("--seed", help="Seed for scenes, episodes, sampling and numbers.")]
@@ -25,6 +73,23 @@ DataDir = Annotated[
         "Default: data/benchmark-seed<SEED>-<config digest> under the current directory.",
     ),
 ]
+ScenesDir = Annotated[
+    Path | None,
+    typer.Option(
+        "--scenes-dir",
+        help="Where scanned scenes live (HM3D: the directory holding hm3d/<split>/<NNNNN-name>/), for "
+        "episodes whose scene_id names a scene file, e.g. an HM3D-OVON split given as --data-dir.",
+    ),
+]
+
+
+def _with_scenes_dir(sets: list[str] | None, scenes_dir: Path | None) -> list[str]:
+    """The overrides, plus sim.scenes_dir when --scenes-dir was given (workers rebuild the config)."""
+    if scenes_dir is None:
+        return list(sets or [])
+    if not scenes_dir.is_dir():
+        _fail(f"--scenes-dir {scenes_dir}: not a directory")
+    return [*(sets or []), f"sim.scenes_dir={json.dumps(str(scenes_dir.resolve()))}"]
 
 
 def _config(preset: str, sets: list[str] | None, seed: int) -> Config:
@@ -35,9 +100,43 @@ def _config(preset: str, sets: list[str] | None, seed: int) -> Config:
         raise  # unreachable
 
 
+Backend = Annotated[
+    str | None,
+    typer.Option("--backend", help="Where episodes run: process (a pool here) or ray. Sets eval.backend."),
+]
+RayAddress = Annotated[
+    str | None,
+    typer.Option("--ray-address", help="With --backend ray: a running cluster's address (default: a local Ray)."),
+]
+
+
+def _backend_sets(sets: list[str] | None, backend: str | None, ray_address: str | None) -> list[str]:
+    """`--backend` and `--ray-address` as the `--set eval.*` overrides they stand for."""
+    extra = [f"eval.backend={json.dumps(backend)}"] if backend is not None else []
+    extra += [f"eval.ray_address={json.dumps(ray_address)}"] if ray_address is not None else []
+    return [*(sets or []), *extra]
+
+
+def _check_backend(cfg: Config) -> None:
+    """Fail at once, in one line, when Ray is asked for and not installed."""
+    if cfg.eval.backend == "ray":
+        from softnav.evaluate.ray_runner import RayUnavailableError, require_ray
+
+        try:
+            require_ray()
+        except RayUnavailableError as err:
+            _fail(str(err))
+
+
 def _fail(message: str) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(2)
+
+
+def _positive(option: str, value: int | None) -> None:
+    """A count given on the command line must be positive: refused before any work starts."""
+    if value is not None and value <= 0:
+        _fail(f"{option} {value}: expected a positive integer")
 
 
 def _data_dir(cfg: Config, data_dir: Path | None) -> Path:
@@ -70,31 +169,55 @@ def eval_command(
     checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="Directory of a trained agent.")] = None,
     figures: Annotated[Path | None, typer.Option("--figures", help="Write top-down episode PNGs here.")] = None,
     n_figures: Annotated[int, typer.Option("--n-figures", help="How many episodes to draw.")] = 5,
+    backend: Backend = None,
+    ray_address: RayAddress = None,
     preset: Preset = "tiny",
     seed: Seed = 0,
     sets: Sets = None,
     data_dir: DataDir = None,
+    scenes_dir: ScenesDir = None,
+    episodes_of: Annotated[
+        Path | None,
+        typer.Option(
+            "--episodes-of",
+            help="Run exactly the episodes of --split that this results file holds "
+            "(e.g. an imported MTU3D run), so that the two can be compared.",
+        ),
+    ] = None,
 ) -> None:
     """Evaluate an agent on a split; print SR / SPL / SoftSPL. Killed and rerun, it resumes."""
     from softnav.evaluate.agents import AgentError, check_agent
     from softnav.evaluate.evaluation import evaluate, plan_eval
+    from softnav.evaluate.results import ResultsFileError, read_results
     from softnav.evaluate.tables import summarize, summary_table
     from softnav.sim.benchmark import ensure_benchmark
 
+    _positive("--episodes", episodes)
+    _positive("--workers", workers)
+    sets = _backend_sets(sets, backend, ray_address)
+    sets = _with_scenes_dir(sets, scenes_dir)
     cfg = _config(preset, sets, seed)
+    _check_backend(cfg)
     out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
+    if out.is_dir():
+        _fail(f"--out {out}: is a directory; expected a results file (JSON lines)")
     root = _data_dir(cfg, data_dir)
     try:
+        ids = (
+            None if episodes_of is None else [r["episode_id"] for r in read_results(episodes_of) if r["split"] == split]
+        )
+        if ids is not None and not ids:
+            raise ValueError(f"--episodes-of {episodes_of}: no episodes of split '{split}' in it")
         check_agent(agent, checkpoint, cfg)  # before generating a benchmark: a bad agent fails at once
         ensure_benchmark(root, cfg)
         plan = plan_eval(
             cfg, preset, sets or [], root, split, agent,
             episodes if episodes is not None else cfg.eval.episodes_per_split, out,
             workers if workers is not None else cfg.eval.workers,
-            checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0,
+            checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0, episode_ids=ids,
         )  # fmt: skip
         report, lines = evaluate(plan)
-    except (AgentError, ValueError, FileNotFoundError) as err:
+    except (AgentError, ResultsFileError, ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return
     typer.echo(summary_table(summarize(lines), fmt="text"))
@@ -147,7 +270,12 @@ def table(
     from softnav.evaluate.tables import summarize, summary_table
 
     try:
-        lines = [line for path in files for line in read_results(path)]
+        lines = []
+        for path in files:
+            records = read_results(path)
+            if not records:
+                _fail(f"{path}: holds no result lines; expected a results file with at least one episode")
+            lines.extend(records)
         rows = summarize(lines)
     except (ResultsFileError, FileNotFoundError, ValueError) as err:
         _fail(str(err))
@@ -162,14 +290,17 @@ def compare(
     resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
     seed: Seed = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON with keys sr and spl.")] = False,
+    split: Annotated[
+        str | None, typer.Option("--split", help="Compare only this split of files that pool several.")
+    ] = None,
 ) -> None:
-    """Paired bootstrap of B - A on SR and SPL, paired by episode_id."""
+    """Paired bootstrap of B - A on SR and SPL, paired by episode_id (and split)."""
     from softnav.evaluate.results import ResultsFileError
     from softnav.evaluate.stats import PairingError, compare_files
     from softnav.evaluate.tables import comparison_table
 
     try:
-        comparison = compare_files(a, b, resamples=resamples, seed=seed)
+        comparison = compare_files(a, b, split=split, resamples=resamples, seed=seed)
     except (PairingError, ResultsFileError, FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
@@ -191,6 +322,8 @@ def reproduce(
             help="Start from a `softnav train encoder --out` dir (copied; parts made from other inputs are redone).",
         ),
     ] = None,
+    backend: Backend = None,
+    ray_address: RayAddress = None,
     preset: Preset = "tiny",
     seed: Seed = 0,
     sets: Sets = None,
@@ -199,7 +332,11 @@ def reproduce(
     """The paper's experiments end to end: benchmark, encoder, base LM, SFT, variants, evaluation, report."""
     from softnav.evaluate.reproduce import Reproduction
 
+    _positive("--episodes", episodes)
+    _positive("--workers", workers)
+    sets = _backend_sets(sets, backend, ray_address)
     cfg = _config(preset, sets, seed)
+    _check_backend(cfg)
     rep = Reproduction(
         cfg=cfg, preset=preset, overrides=sets or [], data_dir=_data_dir(cfg, data_dir), out=out,
         episodes=episodes if episodes is not None else cfg.eval.episodes_per_split,
@@ -231,6 +368,42 @@ def show_home(
         return
     for path in written:
         typer.echo(str(path))
+
+
+import_app = typer.Typer(no_args_is_help=True, help="Turn other systems' per-episode results into result lines.")
+app.add_typer(import_app, name="import")
+
+
+@import_app.command("mtu3d")
+def import_mtu3d_command(
+    file: Annotated[Path, typer.Argument(help="MTU3D's results JSON: {split: [{scan_id, episode_index, sr, spl}]}.")],
+    out: Annotated[Path, typer.Option("--out", help="The results file to write (must not exist).")],
+    split: Annotated[
+        list[str] | None, typer.Option("--split", help="Import only this split of the file (repeatable; default all).")
+    ] = None,
+    agent: Annotated[str, typer.Option("--agent", help="The agent name the lines carry.")] = "mtu3d",
+    data_dir: Annotated[
+        Path | None,
+        typer.Option(
+            "--data-dir",
+            help="The HM3D-OVON episodes MTU3D ran (<split>/content/): checks each "
+            "episode's category and uses its id and scene instead of the index.",
+        ),
+    ] = None,
+) -> None:
+    """Import MTU3D's per-episode OVON results, keeping their SR and SPL (their success rule is noted in `extra`)."""
+    from softnav.evaluate.importers import ImportFileError, mtu3d_lines, write_lines
+    from softnav.evaluate.results import ResultsFileError
+    from softnav.evaluate.tables import summarize, summary_table
+
+    try:
+        lines = mtu3d_lines(file, split, agent=agent, data_dir=data_dir)
+        write_lines(out, lines)
+    except (ImportFileError, ResultsFileError) as err:
+        _fail(str(err))
+        return
+    typer.echo(summary_table(summarize(lines), fmt="text"))
+    typer.echo(f"{len(lines)} episodes imported into {out}")
 
 
 @app.command()
@@ -338,6 +511,8 @@ def train_decisions_command(
     from softnav.sim.benchmark import ensure_benchmark
     from softnav.teacher.collect import collect_decision_lists
 
+    _positive("--episodes", episodes)
+    _positive("--workers", workers)
     cfg = _config(preset, sets, seed)
     path = _data_dir(cfg, data_dir)
     try:
@@ -407,6 +582,140 @@ def train_sft_command(
         for key, value in result.val.items():
             typer.echo(f"  {key:26s} {value if value is None or isinstance(value, int) else f'{value:.4f}'}")
     typer.echo(f"checkpoint {out}; evaluate with `softnav eval --agent {agent} --checkpoint {out}`")
+
+
+def _token(cfg: Config, token_file: Path | None) -> str:
+    """The bearer token from --token-file or the environment variable `serve.token_env` names."""
+    import os
+
+    if token_file is not None:
+        if not token_file.is_file():
+            _fail(f"--token-file {token_file}: no such file")
+        token = token_file.read_text().strip()
+    else:
+        token = os.environ.get(cfg.serve.token_env, "").strip()
+    if not token:
+        _fail(f"no bearer token: set {cfg.serve.token_env} or pass --token-file FILE")
+    return token
+
+
+TokenFile = Annotated[
+    Path | None, typer.Option("--token-file", help="File holding the bearer token (else $SOFTNAV_SERVE_TOKEN).")
+]
+Url = Annotated[str, typer.Option("--url", help="The server, e.g. http://127.0.0.1:8765.")]
+
+
+@app.command()
+def serve(
+    agent: Annotated[str, typer.Option("--agent", help="Agent to serve (see `softnav agents`).")],
+    checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="Directory of a trained agent.")] = None,
+    token_file: TokenFile = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+) -> None:
+    """Serve an agent to robots over HTTP (sessions of frames in, waypoints out; docs/deployment.md)."""
+    from softnav.evaluate.agents import AgentError
+    from softnav.serve.sessions import build_manager
+
+    cfg = _config(preset, sets, seed)
+    token = _token(cfg, token_file)
+    try:
+        import uvicorn
+
+        from softnav.serve.app import create_app
+    except ImportError:
+        _fail("softnav serve needs the serve extra: pip install -e '.[serve]'")
+    try:
+        manager = build_manager(cfg, agent, checkpoint, cfg.serve)
+    except (AgentError, ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(f"serving {agent} on http://{cfg.serve.host}:{cfg.serve.port} (schema v1)")
+    uvicorn.run(create_app(manager, token), host=cfg.serve.host, port=cfg.serve.port, log_level="info")
+
+
+client_app = typer.Typer(no_args_is_help=True, help="Drive a robot (or its stand-in) through `softnav serve`.")
+app.add_typer(client_app, name="client")
+
+
+@client_app.command("sim")
+def client_sim(
+    url: Url,
+    split: Annotated[str, typer.Option("--split")] = "val_seen",
+    episodes: Annotated[
+        int | None, typer.Option("--episodes", help="How many episodes (default: the preset's).")
+    ] = None,
+    out: Annotated[Path, typer.Option("--out", help="Results file (JSON lines); resumed if it exists.")] = Path(
+        "runs/client-sim.jsonl"
+    ),
+    instance_ids: Annotated[
+        bool, typer.Option("--instance-ids", help="Also send the simulator's instance ids (ground-truth segmenter).")
+    ] = False,
+    record: Annotated[Path | None, typer.Option("--record", help="Write a recording of each episode here.")] = None,
+    token_file: TokenFile = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """The simulator as a robot: send its frames, execute the waypoints with its follower, write result lines."""
+    from softnav.evaluate.evaluation import select_episodes
+    from softnav.evaluate.tables import summarize, summary_table
+    from softnav.serve.client import ServeClient, ServeClientError, run_sim_client
+    from softnav.sim.benchmark import ensure_benchmark, load_episodes
+    from softnav.sim.env import NavEnv, SceneStore
+
+    cfg = _config(preset, sets, seed)
+    token = _token(cfg, token_file)
+    root = _data_dir(cfg, data_dir)
+    try:
+        ensure_benchmark(root, cfg)
+        chosen = select_episodes(load_episodes(root, split), episodes or cfg.eval.episodes_per_split)
+        env = NavEnv(cfg.sim, SceneStore(root / "homes", cfg.sim))
+        lines = run_sim_client(ServeClient(url, token), env, chosen, out, cfg.seed, instance_ids, record_dir=record)
+    except (ServeClientError, ValueError, FileNotFoundError, OSError) as err:
+        _fail(str(err))
+        return
+    typer.echo(summary_table(summarize(lines), fmt="text"))
+    typer.echo(f"{len(lines)} episodes in {out}")
+
+
+@client_app.command("realsense")
+def client_realsense(
+    url: Url,
+    replay: Annotated[Path | None, typer.Option("--replay", help="A recording directory to replay.")] = None,
+    instruction: Annotated[str, typer.Option("--instruction", help="Goal category (live camera).")] = "",
+    poses: Annotated[
+        Path | None, typer.Option("--poses", help="JSON lines of camera_to_world from odometry (live camera).")
+    ] = None,
+    token_file: TokenFile = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+) -> None:
+    """A D435i through `pyrealsense2` (untested hardware) or a recording; prints each command as JSON."""
+    from softnav.serve.client import ServeClient, ServeClientError
+    from softnav.serve.realsense import replay as replay_recording
+    from softnav.serve.realsense import run_live
+    from softnav.serve.recording import Recording, RecordingError
+
+    cfg = _config(preset, sets, seed)
+    client = ServeClient(url, _token(cfg, token_file))
+
+    def emit(command: object) -> None:
+        typer.echo(command.model_dump_json())  # type: ignore[attr-defined]
+
+    try:
+        if replay is not None:
+            _, _, counters = replay_recording(client, Recording.open(replay), emit)
+            typer.echo(json.dumps({"counters": counters}))
+        elif instruction and poses is not None:
+            run_live(client, instruction, poses, emit)
+        else:
+            _fail("give --replay DIR, or --instruction NAME and --poses FILE for the live camera")
+    except (ServeClientError, RecordingError, RuntimeError, OSError) as err:
+        _fail(str(err))
 
 
 def main() -> None:  # pragma: no cover - console entry for `python -m softnav.cli`

@@ -12,7 +12,7 @@ type embedding marks the kind. Each layer then runs (pre-norm, residual):
 * cross-attention to the instruction's MiniLM token states;
 * a feed-forward block.
 
-Episode-frame positions (`episode_position`, docs/deviations.md §10): the LM writes an entity's
+Episode-frame positions (`episode_position`, docs/deviations.md §13): the LM writes an entity's
 episode-frame (x, y), so, as PQ3D's queries carry world-frame positions, an absolute positional
 encoding of that coordinate (`EpisodePosition`) can be added to each entity: to the final query
 (`output`: the heads read the query before it, and the position loss reaches only the encoding and
@@ -54,7 +54,7 @@ from softnav.encoders.features import (
     collate,
     scene_features,
 )
-from softnav.encoders.text import TextEncoder, TextFeatures
+from softnav.encoders.text import TextEncoder, TextFeatures, shared_text_encoder
 from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.types import FRONTIER, OBJECT, Frontier, Pose, SceneObject, SceneTokens
 
@@ -81,6 +81,11 @@ class SceneOutput:
     @property
     def n_frontier_slots(self) -> int:
         return int(self.frontier_mask.shape[1])
+
+    def float(self) -> SceneOutput:
+        """The outputs in fp32 (a bf16 encoder's, for readers that go on in numpy)."""
+        return SceneOutput(*(t.float() if t is not None and t.is_floating_point() else t for t in
+                             (getattr(self, f) for f in self.__dataclass_fields__)))  # fmt: skip
 
 
 def _mlp(inp: int, hidden: int, out: int) -> nn.Sequential:
@@ -152,8 +157,10 @@ class EpisodePosition(nn.Module):
         self.mlp = _mlp(2 + 4 * len(self.WAVELENGTHS), cfg.embed_dim, cfg.embed_dim)
 
     def forward(self, xy: torch.Tensor) -> torch.Tensor:
-        angles = (xy[..., None] * self.freqs).flatten(-2)  # (..., 2K)
-        return self.mlp(torch.cat([xy / self.scale, torch.sin(angles), torch.cos(angles)], dim=-1))
+        xy = xy.float()  # the angles in fp32 whatever the weights' dtype (a bf16 encoder's: runtime.cast_frozen)
+        angles = (xy[..., None] * self.freqs.float()).flatten(-2)  # (..., 2K)
+        features = torch.cat([xy / self.scale, torch.sin(angles), torch.cos(angles)], dim=-1)
+        return self.mlp(features.to(self.mlp[0].weight.dtype))
 
 
 class SpatialLayer(nn.Module):
@@ -240,9 +247,9 @@ class SceneEncoder(nn.Module):
 
     @property
     def text_encoder(self) -> TextEncoder:
-        """MiniLM, loaded on first use (frozen, not part of this module's weights)."""
+        """MiniLM, loaded on first use (frozen, not part of this module's weights; one per process)."""
         if self._text_encoder is None:
-            self._text_encoder = TextEncoder(self.cfg.text)
+            self._text_encoder = shared_text_encoder(self.cfg.text)
         return self._text_encoder
 
     def _attn_bias(self, pos: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -289,7 +296,7 @@ class SceneEncoder(nn.Module):
         grounding = grounding.masked_fill(~batch.object_mask, _NEG)
         frontier = self.frontier_head(q_fr).squeeze(-1).masked_fill(~batch.frontier_mask, _NEG)
 
-        weights = mask.unsqueeze(-1).float()
+        weights = mask.unsqueeze(-1).to(x.dtype)
         mean = (x * weights).sum(1) / weights.sum(1).clamp_min(1.0)
         peak = x.masked_fill(~mask.unsqueeze(-1), _NEG).max(1).values
         best_ground = grounding.max(1, keepdim=True).values.clamp_min(-20.0)
@@ -330,14 +337,16 @@ class SceneEncoder(nn.Module):
         return probs[..., names.index(name)]
 
     def text_features(self, instructions: list[str]) -> TextFeatures:
-        device = next(self.parameters()).device
-        return self.text_encoder.encode_features(instructions).to(device)
+        first = next(self.parameters())
+        return self.text_encoder.encode_features(instructions).to(first.device, first.dtype)
 
     @torch.no_grad()
     def encode_features(self, features: SceneFeatures, instruction: str) -> tuple[SceneTokens, SceneOutput]:
-        """One decision's stored features -> `SceneTokens` (frontiers first) and the raw heads."""
-        device = next(self.parameters()).device
-        out = self(collate([features]).to(device), self.text_features([instruction]))
+        """One decision's stored features -> `SceneTokens` (frontiers first) and the raw heads, in
+        one forward over all its entities. Runs in the weights' dtype (`runtime.cast_frozen`);
+        everything comes back in fp32."""
+        first = next(self.parameters())
+        out = self(collate([features]).to(first.device, first.dtype), self.text_features([instruction])).float()
         nf, no = features.n_frontiers, features.n_objects
         slots = out.n_frontier_slots
         queries = torch.cat([out.queries[0, :nf], out.queries[0, slots : slots + no]], dim=0).cpu()

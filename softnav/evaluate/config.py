@@ -11,6 +11,8 @@ class EvalConfig:
 
     episodes_per_split: int = 120  # the paper's protocol
     workers: int = 2
+    backend: str = "process"  # where episodes run: "process" (a pool on this machine) | "ray" (pip install -e ".[ray]")
+    ray_address: str = ""  # backend "ray": a running cluster's address; empty = a local Ray with `workers` CPUs
     recogniser: str = "ground-truth"  # frontier baselines: "ground-truth" (privileged) | "encoder" (--checkpoint)
     recogniser_threshold: float = 0.5  # least grounding probability of a goal (encoder recogniser, 3d-policy)
     # least open-vocabulary probability that the goal is the instruction's name, against every training
@@ -19,6 +21,9 @@ class EvalConfig:
     # 3d-policy: frontier score = frontier-head logit - this x metres to the frontier; 0 = MTU3D's argmax
     # (chosen on held-out train homes: docs/deviations.md §5)
     frontier_distance_weight: float = 0.0
+    # an episode whose stored geodesic differs from the one recomputed on its home by more than
+    # this (metres) is refused before the run: its start or goals moved since it was written
+    geodesic_tolerance: float = 0.05
 
 
 @dataclass

@@ -11,19 +11,25 @@ from __future__ import annotations
 
 import functools
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from softnav._configbase import ConfigError
 from softnav.config import Config, load_config
 from softnav.evaluate.agents import BuiltAgent, build_agent, check_agent
-from softnav.evaluate.results import read_results
-from softnav.evaluate.runner import EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
+from softnav.evaluate.identity import run_identity
+from softnav.evaluate.results import ResultsFileError, read_results, read_results_file
+from softnav.evaluate.runner import BACKENDS, EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, result_record, run_decision_agent, run_step_agent
 from softnav.sim.benchmark import load_episodes
-from softnav.sim.env import NavEnv, SceneStore
+from softnav.sim.env import NavEnv, SceneStore, is_scan_scene
+from softnav.sim.episode_checks import check_episodes
+from softnav.sim.hm3d import check_scenes
+from softnav.sim.renderers import choose_renderer
 from softnav.types import EpisodeSpec
 
 
@@ -64,20 +70,44 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
         _JOBS.move_to_end(job)
         return _JOBS[job]
     cfg = job.config()
-    env_key = (job.data_dir, cfg.digest("sim"))
-    if env_key not in _ENVS:
-        threads = 1 if job.workers > 1 else None  # one ray-casting thread per worker process
-        _ENVS[env_key] = NavEnv(cfg.sim, SceneStore(Path(job.data_dir) / "homes", cfg.sim, render_threads=threads))
-    env = _ENVS[env_key]
+    env = _env(job.data_dir, cfg, job.workers)
+    episodes = {e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)}
+    # Planned episodes visit the split's homes in turn (`select_episodes`), so a cache smaller
+    # than the split rebuilds a home (navmesh, BVH: about 0.3 s) for almost every episode.
+    # A built home holds a few MB, so a worker keeps every home of the split it runs.
+    env.scenes.capacity = max(env.scenes.capacity, len({e.scene_id for e in episodes.values()}))
     _JOBS[job] = dict(
         cfg=cfg,
         env=env,
         built=build_agent(job.agent, env, cfg, job.seed, job.checkpoint),
-        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
+        episodes=episodes,
     )
     while len(_JOBS) > _KEEP_JOBS:
         _JOBS.popitem(last=False)
     return _JOBS[job]
+
+
+def _env(data_dir: str, cfg: Config, workers: int) -> NavEnv:
+    """This process's environment for a data directory and sim config, with its scene cache."""
+    env_key = (data_dir, cfg.digest("sim"))
+    if env_key not in _ENVS:
+        threads = 1 if workers > 1 else None  # one ray-casting thread per worker process
+        _ENVS[env_key] = NavEnv(cfg.sim, SceneStore(Path(data_dir) / "homes", cfg.sim, render_threads=threads))
+    return _ENVS[env_key]
+
+
+_CHECKED: set[tuple[str, str, float, str]] = set()  # per process: (data dir, sim digest, tolerance, episode id)
+
+
+def _check_planned(episodes: list[EpisodeSpec], data_dir: Path, cfg: Config, workers: int) -> None:
+    """`check_episodes` on the planned episodes, each once per process (a reproduction plans every
+    split nine times); the scenes built go to the environment a serial run then uses."""
+    tolerance = cfg.eval.geodesic_tolerance
+    key = (str(Path(data_dir).resolve()), cfg.digest("sim"), tolerance)
+    todo = [e for e in episodes if (*key, e.episode_id) not in _CHECKED]
+    if todo:
+        check_episodes(todo, Path(data_dir), _env(str(data_dir), cfg, workers).scenes, tolerance)
+        _CHECKED.update((*key, e.episode_id) for e in todo)
 
 
 def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
@@ -91,12 +121,14 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
         counters, trace = run_step_agent(env, built.agent, episode)
     else:
         counters, trace = run_decision_agent(
-            env, built.agent, episode, cfg.protocol, cfg.mapping, camera_height=cfg.sim.camera_height
+            env, built.agent, episode, cfg.protocol, cfg.mapping, cfg.sim.camera_height, cfg.perception
         )
     record = result_record(
         episode, job.agent, job.seed, env.get_metrics(), counters, steps=env.steps, stop_called=env.stop_called
     )
     record.extra.update(built.extra)
+    if cfg.perception.segmenter != "ground-truth":  # lines of earlier runs carry no key: ground truth
+        record.extra["segmenter"] = cfg.perception.segmenter
     if job.figures_dir and episode_id in job.figure_ids:
         outcome = "success" if record.success else "failure"
         title = f"{job.agent} | {episode_id}: find the {episode.object_category} | {outcome}, SPL {record.spl:.2f}"
@@ -136,11 +168,15 @@ def draw_episode(env: NavEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png
 
 @dataclass(frozen=True)
 class PlannedEval:
-    """One job, the episode ids it runs, and the results file they go to."""
+    """One job, the episode ids it runs, the results file they go to, and the run identity that
+    file's header records (`identity.run_identity`)."""
 
     job: EvalJob
     episode_ids: tuple[str, ...]
     out: Path
+    identity: dict[str, Any] | None = None
+    backend: str = "process"  # eval.backend: where the episodes run (runner.BACKENDS)
+    ray_address: str = ""  # eval.ray_address
 
 
 def plan_eval(
@@ -156,10 +192,28 @@ def plan_eval(
     checkpoint: str | None = None,
     figures_dir: Path | None = None,
     n_figures: int = 0,
+    digests: dict[Any, str] | None = None,
+    episode_ids: Sequence[str] | None = None,
 ) -> PlannedEval:
-    """Check the agent and choose the episodes; nothing runs yet (the benchmark must exist)."""
-    check_agent(agent, checkpoint, cfg)
-    ids = [e.episode_id for e in select_episodes(load_episodes(data_dir, split), episodes)]
+    """Check the agent, the output and the config; choose (the first `episodes`, or exactly
+    `episode_ids`, e.g. those another system's imported run covers) and check the episodes; take
+    the run's identity. Nothing runs yet (the benchmark must exist)."""
+    check_agent(agent, checkpoint, cfg)  # the config's own counts (sim.max_steps, ...) were checked when it loaded
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers <= 0:
+        raise ConfigError(f"--workers {workers!r}: expected a positive integer")
+    if Path(out).is_dir():
+        raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
+    chosen = select_episodes(load_episodes(data_dir, split), None if episode_ids is not None else episodes)
+    if episode_ids is not None:
+        unknown = sorted(set(episode_ids) - {e.episode_id for e in chosen})
+        if unknown:
+            raise ConfigError(f"{len(unknown)} episode(s) are not in split '{split}' of {data_dir}: {unknown[:5]}")
+        wanted = set(episode_ids)
+        chosen = [e for e in chosen if e.episode_id in wanted]
+    check_scenes([e.scene_id for e in chosen if is_scan_scene(e.scene_id)], cfg.sim.scenes_dir)
+    choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
+    _check_planned(chosen, data_dir, cfg, workers)
+    ids = [e.episode_id for e in chosen]
     job = EvalJob(
         preset=preset,
         overrides=tuple(overrides),
@@ -172,7 +226,10 @@ def plan_eval(
         figures_dir=str(figures_dir) if figures_dir else None,
         figure_ids=tuple(ids[:n_figures]),
     )
-    return PlannedEval(job, tuple(ids), out)
+    if cfg.eval.backend not in BACKENDS:
+        raise ConfigError(f"eval.backend {cfg.eval.backend!r}: expected one of {', '.join(BACKENDS)}")
+    identity = run_identity(cfg, agent, split, data_dir, checkpoint, digests)
+    return PlannedEval(job, tuple(ids), out, identity, cfg.eval.backend, cfg.eval.ray_address)
 
 
 def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunReport]:
@@ -180,11 +237,29 @@ def evaluate_jobs(plans: list[PlannedEval], progress: bool = True) -> list[RunRe
     planned for; one report per plan."""
     if len({plan.job.workers for plan in plans}) > 1:
         raise ValueError("every planned evaluation of one pool must be planned with the same number of workers")
+    if len({(plan.backend, plan.ray_address) for plan in plans}) > 1:
+        raise ValueError("every planned evaluation of one pool must be planned with the same backend and Ray address")
+    for plan in plans:  # OVON's ids repeat across splits: a resume must not take another split's line for done
+        stored = read_results_file(plan.out) if plan.out.is_file() else None
+        # a file with a header is checked whole against the run's identity by its writer
+        other = {r["split"] for r in stored.records} - {plan.job.split} if stored and stored.header is None else set()
+        if other:
+            raise ResultsFileError(
+                f"{plan.out} holds lines of split(s) {sorted(other)}, not '{plan.job.split}'; an evaluation writes one"
+                " split per results file (pick another --out)"
+            )
     for plan in plans:
         plan.out.parent.mkdir(parents=True, exist_ok=True)
-    batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job) for plan in plans]
+    batches = [EpisodeBatch(plan.out, plan.episode_ids, plan.job, plan.identity, about(plan.job)) for plan in plans]
     workers, seed = (plans[0].job.workers, plans[0].job.seed) if plans else (1, 0)
-    return run_batches(batches, _run, workers, functools.partial(_init_worker, workers), progress, seed)
+    backend, address = (plans[0].backend, plans[0].ray_address) if plans else ("process", "")
+    init = functools.partial(_init_worker, workers)
+    return run_batches(batches, _run, workers, init, progress, seed, backend=backend, ray_address=address)
+
+
+def about(job: EvalJob) -> dict[str, Any]:
+    """What a results header says for people: how the run was asked for (not part of its identity)."""
+    return {"preset": job.preset, "overrides": list(job.overrides)}
 
 
 def evaluate(plan: PlannedEval, progress: bool = True) -> tuple[RunReport, list[dict[str, Any]]]:
@@ -202,8 +277,8 @@ def planned_lines(plan: PlannedEval) -> list[dict[str, Any]]:
 def select_episodes(episodes: list[EpisodeSpec], n: int | None) -> list[EpisodeSpec]:
     """The first `n` episodes in a fixed interleaved order: one per home in turn, so a short run
     still covers many homes rather than all episodes of the first few."""
-    if n is not None and n <= 0:
-        raise ValueError(f"--episodes {n}: expected a positive number")
+    if n is not None and (isinstance(n, bool) or not isinstance(n, int) or n <= 0):
+        raise ConfigError(f"--episodes {n!r}: expected a positive integer")
     by_scene: dict[str, list[EpisodeSpec]] = {}
     for e in episodes:
         by_scene.setdefault(e.scene_id, []).append(e)

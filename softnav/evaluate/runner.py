@@ -24,9 +24,10 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable, Hashable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,9 +35,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from softnav.evaluate.results import append_result, completed_ids
+from softnav.evaluate.results import ResultsWriter
 from softnav.workers import spawn_pool, stop_pool
 
+BACKENDS = ("process", "ray")  # where episodes run: this machine's process pool, or Ray actors
 Worker = Callable[[str], dict[str, Any]]
 BatchWorker = Callable[[Hashable, str], dict[str, Any]]  # (batch key, episode id) -> record
 
@@ -47,11 +49,17 @@ class EpisodeFailedError(RuntimeError):
 
 @dataclass(frozen=True)
 class EpisodeBatch:
-    """The episodes one results file must hold; `key` tells the worker which run they belong to."""
+    """The episodes one results file must hold; `key` tells the worker which run they belong to.
+
+    `identity` is the run the file must belong to (`results.IDENTITY_FIELDS`; written as its
+    header when the file is new, checked against it when resuming); None skips the check.
+    """
 
     out_path: Path
     episode_ids: Sequence[str]
     key: Hashable = None
+    identity: Mapping[str, Any] | None = None
+    about: Mapping[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -223,16 +231,45 @@ def run_batches(
     worker_init: Callable[[], Any] | None = None,
     progress: bool = True,
     seed: int = 0,
+    backend: str = "process",
+    ray_address: str = "",
 ) -> list[RunReport]:
     """`run_episodes` for several results files through one pool of worker processes.
 
     `worker(batch.key, episode_id)` returns the record of an episode of that batch; a worker
     builds what a key needs on first use and keeps it. Reports come back in batch order.
+    `backend="ray"` runs the episodes on `workers` Ray actors instead (`evaluate.ray_runner`;
+    at `ray_address`, else a local Ray); this process still writes every line.
     """
     _check_inputs(batches, worker, workers)
+    if backend not in BACKENDS:
+        raise ValueError(f"backend {backend!r}: expected one of {', '.join(BACKENDS)}")
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise TypeError(f"seed must be an integer, got {seed!r}")
-    done = [completed_ids(Path(batch.out_path)) for batch in batches]
+    with ExitStack() as files:
+        writers = open_writers(batches, files)
+        return _run_batches(batches, writers, worker, workers, worker_init, progress, seed, backend, ray_address)
+
+
+def open_writers(batches: Sequence[EpisodeBatch], stack: ExitStack) -> list[ResultsWriter]:
+    """Lock, check and open every batch's results file before any episode runs, so that a file
+    that is not results, holds another run or has another writer stops the run at once. The
+    files close (and unlock) with `stack`; any backend that runs episodes appends through these."""
+    return [stack.enter_context(ResultsWriter.open(b.out_path, b.identity, b.about)) for b in batches]
+
+
+def _run_batches(
+    batches: Sequence[EpisodeBatch],
+    writers: list[ResultsWriter],
+    worker: BatchWorker,
+    workers: int,
+    worker_init: Callable[[], Any] | None,
+    progress: bool,
+    seed: int,
+    backend: str = "process",
+    ray_address: str = "",
+) -> list[RunReport]:
+    done = [writer.done_ids.copy() for writer in writers]
     todo: list[_Task] = [
         (index, batch.key, eid) for index, batch in enumerate(batches) for eid in batch.episode_ids
         if eid not in done[index]
@@ -259,8 +296,14 @@ def run_batches(
     bar = tqdm(total=requested, initial=requested - len(todo), disable=not progress, desc="episodes", unit="ep")
     successes = 0.0
     pool: ProcessPoolExecutor | None = None
+    ray_session = None
     try:
-        if workers == 1:
+        if backend == "ray":
+            from softnav.evaluate.ray_runner import RaySession
+
+            ray_session = RaySession(min(workers, len(todo)), worker, worker_init, seed, ray_address)
+            results = ray_session.outcomes(todo)
+        elif workers == 1:
             results: Iterator[_Outcome] = _serial(todo, worker, worker_init, seed)
         else:
             _check_picklable("worker", worker)
@@ -276,7 +319,7 @@ def run_batches(
                     f"worker returned a record for {got!r} when asked for episode {episode_id!r};"
                     " it must return a dict whose episode_id is the one it was given"
                 )
-            append_result(Path(batches[index].out_path), record)
+            writers[index].append(record)
             ran[index] += 1
             seconds[index] += elapsed
             successes += float(record["success"])
@@ -288,6 +331,8 @@ def run_batches(
     finally:
         if pool is not None:
             stop_pool(pool)
+        if ray_session is not None:
+            ray_session.stop()
         bar.close()
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous_handler if previous_handler is not None else signal.SIG_DFL)

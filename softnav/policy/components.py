@@ -24,6 +24,7 @@ from softnav.encoders.config import VisualConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.text import TextEncoder, default_model_path
 from softnav.encoders.visual import VisualStream
+from softnav.errors import SoftNavError
 from softnav.geometry import format_coordinate
 from softnav.policy.config import LMConfig, PromptConfig
 from softnav.policy.info import count, parameter_counts
@@ -46,7 +47,7 @@ RANDOM_TOKENIZER_VOCAB = 512  # the random components' BPE vocabulary (the train
 TINY_BASE_VOCAB = 1024  # BaseLMConfig.vocab_size: the tiny LM's vocabulary for parameter counts
 
 
-class ComponentError(ValueError):
+class ComponentError(SoftNavError, ValueError):
     """A checkpoint directory lacks a part, or its parts disagree with each other or the config."""
 
 
@@ -111,8 +112,8 @@ def _random_lm(cfg: LMConfig, vocab_size: int, device: torch.device) -> nn.Modul
 
         with torch.random.fork_rng(devices=[]), torch.device(device):
             torch.manual_seed(cfg.seed)
-            model = Qwen2_5_VLForConditionalGeneration(qwen2_5_vl_3b_config())
-        return model.to(torch_dtype(cfg.dtype))
+            # directly in lm.dtype: building the 3B in fp32 and casting peaked at 16.8 GB
+            return Qwen2_5_VLForConditionalGeneration._from_config(qwen2_5_vl_3b_config(), dtype=torch_dtype(cfg.dtype))
     raise ComponentError(f"LM preset {cfg.preset!r} is unknown; expected 'tiny' or 'qwen2_5_vl_3b'")
 
 

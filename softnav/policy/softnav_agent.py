@@ -22,6 +22,18 @@ SFT samples must carry as their `instruction`.
 Timings: `last_timing` and `timings` (one `DecisionTiming` per decision) hold seconds per part;
 the latency benchmark reads them. Visual time is what `observe` spent since the previous
 decision. On CUDA every part is timed after a synchronize.
+
+Precision (`runtime.precision`, bf16 where the device has it): the visual stream, the scene
+encoder, the projector and the selector are cast to the compute dtype when the agent is built
+(`runtime.cast_frozen`). The LM keeps its weights in `lm.dtype` (tiny: fp32; paper: bf16) and
+runs its prefill under autocast in the compute dtype; the one-position decoding steps after it
+run in the weights' dtype. On an AMX CPU a bf16 matrix product over the prompt's ~300 positions
+is about 7x faster than fp32, but over one position it is about 6x slower (oneDNN's small-M
+path), so a bf16 copy of the tiny LM would lose more in decoding than it gains in the prefill.
+Outside fp32 the LoRA adapters are also merged into fp32 LM weights (exact to fp32 rounding):
+a decoding step then runs 7 matrix products per layer instead of 15. bf16 weights (the paper
+preset) keep LoRA separate, since a merge would round most of its small update away; in fp32
+nothing is merged and every decision is the one of the unmerged model.
 """
 
 from __future__ import annotations
@@ -33,8 +45,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+from peft import PeftModel
 
 from softnav.encoders.visual import FrameMemory
+from softnav.errors import SoftNavError
 from softnav.policy.agents import view_features
 from softnav.policy.components import PolicyComponents
 from softnav.policy.config import DecisionConfig, PromptConfig
@@ -43,10 +57,11 @@ from softnav.policy.injection import collate, embed_with_injection
 from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, special_ids
 from softnav.policy.protocol import AgentView
 from softnav.policy.selector import select_scene_tokens
+from softnav.runtime import cast_frozen, resolve_precision
 from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneTokens
 
 
-class AgentSetupError(ValueError):
+class AgentSetupError(SoftNavError, ValueError):
     """The agent was asked for an interface its components were not trained for."""
 
 
@@ -101,6 +116,12 @@ class _ForwardLog:
         self.spans.append((self._start, self.clock.now()))
 
 
+def merged(lm: PeftModel) -> bool:
+    """Whether every LoRA layer of `lm` is merged into its base weights."""
+    layers = [m for m in lm.modules() if hasattr(m, "merged") and hasattr(m, "lora_A")]
+    return bool(layers) and all(m.merged for m in layers)
+
+
 class SoftNavAgent:
     """SoftNav (soft tokens), Text-Hint or Rich-Text, one code path; `interface` picks the prompt."""
 
@@ -123,6 +144,19 @@ class SoftNavAgent:
             )
         if interface == "soft" and components.projector is None:
             raise AgentSetupError("the soft interface needs a projector; the components hold none")
+        # runtime.precision (module docstring): the parts that only ever run over many positions
+        # hold their weights in the compute dtype; the LM keeps lm.dtype and autocasts its prefill
+        self.dtype = resolve_precision(cfg.runtime, components.device)
+        if self.dtype == torch.float32 and isinstance(components.lm, PeftModel) and merged(components.lm):
+            raise AgentSetupError(
+                "these components were set up for a bf16 agent (LoRA merged into the LM); an fp32 agent needs"
+                " components of its own (load or build them again)"
+            )
+        cast_frozen(self.dtype, components.visual, components.scene_encoder, components.projector, components.selector)
+        fp32_lm = components.lm.get_input_embeddings().weight.dtype == torch.float32
+        lora = isinstance(components.lm, PeftModel)
+        if self.dtype != torch.float32 and fp32_lm and lora and not merged(components.lm):
+            components.lm.merge_adapter()  # exact to fp32 rounding: half the matrix products per step
         self.components = components
         self.name = name or {"soft": "softnav"}.get(interface, interface)
         self.interface = interface
@@ -239,6 +273,8 @@ class SoftNavAgent:
                 pad_id=self.ids.pad,
                 max_new_tokens=self.decision_cfg.max_new_tokens,
                 constrained=self.decision_cfg.constrained,
+                skip_forced=self.decision_cfg.skip_forced_tokens,
+                prefill_dtype=self.dtype,
             )
             end = self._clock.now()
         finally:
