@@ -157,8 +157,10 @@ class EpisodePosition(nn.Module):
         self.mlp = _mlp(2 + 4 * len(self.WAVELENGTHS), cfg.embed_dim, cfg.embed_dim)
 
     def forward(self, xy: torch.Tensor) -> torch.Tensor:
-        angles = (xy[..., None] * self.freqs).flatten(-2)  # (..., 2K)
-        return self.mlp(torch.cat([xy / self.scale, torch.sin(angles), torch.cos(angles)], dim=-1))
+        xy = xy.float()  # the angles in fp32 whatever the weights' dtype (a bf16 encoder's: runtime.cast_frozen)
+        angles = (xy[..., None] * self.freqs.float()).flatten(-2)  # (..., 2K)
+        features = torch.cat([xy / self.scale, torch.sin(angles), torch.cos(angles)], dim=-1)
+        return self.mlp(features.to(self.mlp[0].weight.dtype))
 
 
 class SpatialLayer(nn.Module):
