@@ -12,6 +12,7 @@ moment, the lines the file held after the kill, and the exit codes.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import random
@@ -66,6 +67,8 @@ def main() -> None:
             line_times.append(time.monotonic() - began)
         time.sleep(0.005)
     total = time.monotonic() - began
+    gaps = sorted(b - a for a, b in itertools.pairwise(line_times[1:]))
+    gap = gaps[len(gaps) // 2] if gaps else 0.0  # the median time between two result lines
     trials = []
     for trial in range(spec["trials"]):
         out = out_dir / f"trial{trial:02d}.jsonl"
@@ -74,12 +77,12 @@ def main() -> None:
         code = None
         if trial % 2 == 0:  # anywhere in a run, startup included
             time.sleep(rng.uniform(0.0, total))
-        else:  # while lines are written: a random moment after a random number of them
-            after = rng.randint(1, len(line_times) - 1)
+        else:  # while result lines are written: a random moment after the header and 1 to N-1 of them
+            after = rng.randint(2, len(line_times) - 1)
             while code is None and _lines(out) < after:
-                time.sleep(0.002)
+                time.sleep(0.001)
                 code = _wait(pid, block=False)
-            time.sleep(rng.uniform(0.0, 0.03))
+            time.sleep(rng.uniform(0.0, gap))
         moment = time.monotonic() - started
         code = code if code is not None else _wait(pid, block=False)
         if code is None:  # still running: kill it now
