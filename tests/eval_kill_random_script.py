@@ -63,12 +63,15 @@ def main() -> None:
     pid = _launch([*args, "--out", str(reference)])
     line_times: list[float] = []
     while _wait(pid, block=False) is None:
-        if _lines(reference) > len(line_times):
-            line_times.append(time.monotonic() - began)
-        time.sleep(0.005)
+        lines, now = _lines(reference), time.monotonic() - began
+        line_times += [now] * (lines - len(line_times))  # lines that came within one poll share its time
+        time.sleep(0.001)
     total = time.monotonic() - began
+    line_times += [total] * (_lines(reference) - len(line_times))
+    # how far apart result lines come: a kill "while lines are written" must land within one gap,
+    # however fast episodes run on this machine
     gaps = sorted(b - a for a, b in itertools.pairwise(line_times[1:]))
-    gap = gaps[len(gaps) // 2] if gaps else 0.0  # the median time between two result lines
+    gap = gaps[len(gaps) // 2] if gaps else 0.03
     trials = []
     for trial in range(spec["trials"]):
         out = out_dir / f"trial{trial:02d}.jsonl"
@@ -80,7 +83,7 @@ def main() -> None:
         else:  # while result lines are written: a random moment after the header and 1 to N-1 of them
             after = rng.randint(2, len(line_times) - 1)
             while code is None and _lines(out) < after:
-                time.sleep(0.001)
+                time.sleep(0.002)
                 code = _wait(pid, block=False)
             time.sleep(rng.uniform(0.0, gap))
         moment = time.monotonic() - started
