@@ -12,6 +12,7 @@ moment, the lines the file held after the kill, and the exit codes.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import random
@@ -62,13 +63,14 @@ def main() -> None:
     pid = _launch([*args, "--out", str(reference)])
     line_times: list[float] = []
     while _wait(pid, block=False) is None:
-        if _lines(reference) > len(line_times):
-            line_times.append(time.monotonic() - began)
-        time.sleep(0.005)
+        lines, now = _lines(reference), time.monotonic() - began
+        line_times += [now] * (lines - len(line_times))  # lines that came within one poll share its time
+        time.sleep(0.001)
     total = time.monotonic() - began
+    line_times += [total] * (_lines(reference) - len(line_times))
     # how far apart result lines come: a kill "while lines are written" must land within one gap,
     # however fast episodes run on this machine
-    gaps = sorted(b - a for a, b in zip(line_times[1:], line_times[2:]))
+    gaps = sorted(b - a for a, b in itertools.pairwise(line_times[1:]))
     gap = gaps[len(gaps) // 2] if gaps else 0.03
     trials = []
     for trial in range(spec["trials"]):
@@ -78,8 +80,8 @@ def main() -> None:
         code = None
         if trial % 2 == 0:  # anywhere in a run, startup included
             time.sleep(rng.uniform(0.0, total))
-        else:  # while lines are written: a random moment after a random number of them
-            after = rng.randint(1, len(line_times) - 1)
+        else:  # while result lines are written: a random moment after the header and 1 to N-1 of them
+            after = rng.randint(2, len(line_times) - 1)
             while code is None and _lines(out) < after:
                 time.sleep(0.002)
                 code = _wait(pid, block=False)
