@@ -202,3 +202,18 @@ def test_episode_frame_encoder_needs_the_frame(tmp_path) -> None:
     del data["episode_position"]
     (tmp_path / "scene_encoder_config.json").write_text(json.dumps(data))
     assert SceneEncoder.from_pretrained(tmp_path, text).cfg.episode_position == "none"
+
+
+def test_episode_position_encoder_runs_in_bf16() -> None:
+    """A frozen encoder cast to bf16 (runtime.cast_frozen keeps buffers fp32) still encodes."""
+    from test_encoders_synthetic import SMALL_FEATURES, make_record
+
+    from softnav.runtime import cast_frozen
+
+    model = SceneEncoder(dataclasses.replace(SMALL, episode_position="output", features=SMALL_FEATURES), TextEncoder())
+    record = make_record(np.random.default_rng(0), "s", "e", 0, SMALL_FEATURES)
+    reference, _ = model.eval().encode_features(record.features, record.instruction)
+    cast_frozen(torch.bfloat16, model)
+    tokens, out = model.encode_features(record.features, record.instruction)
+    assert out.positions is not None and out.positions.dtype == torch.float32
+    assert np.allclose(tokens.embeddings.numpy(), reference.embeddings.numpy(), atol=0.1)
