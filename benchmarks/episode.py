@@ -73,7 +73,10 @@ def run_path(spec: dict[str, Any]) -> dict[str, Any]:
     for name, agent, extra in AGENTS:
         overrides = (*kept, *extra)
         # workers=2 in the job: one ray-casting thread, as each worker of `softnav eval --workers 2` has
-        job = evaluation.EvalJob(preset, overrides, str(data_dir), spec["split"], agent, seed, 2, spec["checkpoint"])
+        job = evaluation.EvalJob(
+            preset=preset, overrides=overrides, seed=seed, data_dir=str(data_dir), split=spec["split"], agent=agent,
+            workers=2, checkpoint=spec["checkpoint"],
+        )  # fmt: skip
         evaluation._job_state(job)
         wall = cpu = 0.0
         lines = []

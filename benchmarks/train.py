@@ -115,7 +115,7 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
             chunk = samples[step * per_step : (step + 1) * per_step]
             return [chunk[i : i + args.batch_size] for i in range(0, per_step, args.batch_size)]
 
-        seq_len = int(module.collator(samples[: args.batch_size]).input_ids.shape[1])
+        seq_len = int(module.batcher(samples[: args.batch_size]).input_ids.shape[1])
         train_step(accelerator, module, optimizer, scheduler, micro_batches(0), cfg.grad_clip)  # warm-up
         if args.device == "cuda":
             torch.cuda.synchronize()

@@ -121,9 +121,7 @@ class Config:
                 f"{where}: scene_encoder.episode_position = {self.scene_encoder.episode_position!r}; expected one of"
                 f" {', '.join(EPISODE_POSITIONS)}"
             )
-        share = self.encoder_training.relabel_fraction
-        if not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
-            raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")
+        self.encoder_training.check(where)
         if self.runtime.precision not in PRECISIONS:
             raise ConfigError(
                 f"{where}: runtime.precision = {self.runtime.precision!r}; expected one of {', '.join(PRECISIONS)}"

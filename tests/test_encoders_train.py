@@ -81,7 +81,7 @@ def test_relabelling_names_another_object_in_view(tmp_path) -> None:
 def test_relabelling_share_is_checked(tmp_path) -> None:
     write_synthetic(tmp_path / "lists", n_scenes=2, decisions_per_scene=2)
     cfg = EncoderTrainConfig(epochs=1, progress=False, relabel_fraction=1.5)
-    with pytest.raises(ValueError, match=r"relabel_fraction 1\.5: expected a share in \[0, 1\]"):
+    with pytest.raises(ValueError, match=r"relabel_fraction = 1\.5; expected a share in \[0, 1\]"):
         train_encoder(tmp_path / "lists", tmp_path / "out", cfg, seed=0, encoder_cfg=SMALL)
 
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from softnav._configbase import ConfigError
+
 
 @dataclass
 class TextEncoderConfig:
@@ -117,3 +119,10 @@ class EncoderTrainConfig:
     # relabelled encoder, F0.5's threshold missed most right stops (SR 45.0 against 62.5 at F1 on
     # 40 held-out train episodes; docs/deviations.md §6)
     decision_fbeta: float = 1.0  # per validation split, only to measure zero-shot grounding
+
+    def check(self, where: str = "encoder_training") -> None:
+        """The checks of this section's values, for the config loader and for `train_encoder` called
+        directly alike (a ConfigError naming `where`)."""
+        share = self.relabel_fraction
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
+            raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")

@@ -4,8 +4,8 @@
 to its process pool; everything else is the runner's: it writes every line, through the same
 writer, as each episode's outcome comes back, so a kill at any moment loses at most the episodes
 in flight and a rerun resumes exactly as with the process pool. Each actor is one worker: it runs
-`worker_init` once and builds each agent on its first episode (`runner._init_process`), then runs
-episodes one at a time with the runner's per-episode seeding (`runner._run_one`), so a line does
+`worker_init` once and builds each agent on its first episode (`runner.init_process`), then runs
+episodes one at a time with the runner's per-episode seeding (`runner.run_one`), so a line does
 not depend on which actor ran it.
 
 Ray is imported only when this backend is asked for (`pip install -e ".[ray]"`). With no address
@@ -52,10 +52,10 @@ class _EpisodeActor:
     """One Ray worker: the runner's per-process state, built once, then episodes on request."""
 
     def __init__(self, worker: runner.BatchWorker, worker_init: Callable[[], Any] | None, seed: int) -> None:
-        runner._init_process(worker, worker_init, seed)
+        runner.init_process(worker, worker_init, seed)
 
     def run(self, batch: int, key: Hashable, episode_id: str) -> tuple:
-        return runner._run_one(batch, key, episode_id)
+        return runner.run_one(batch, key, episode_id)
 
 
 class RaySession:

@@ -91,11 +91,12 @@ def seed_everything(seed: int) -> None:
         torch.manual_seed(seed)
 
 
-# Per-process state of a spawned worker: set once by `_init_process`.
+# Per-process state of a spawned worker: set once by `init_process`.
 _STATE: dict[str, Any] = {}
 
 
-def _init_process(worker: Worker, worker_init: Callable[[], Any] | None, seed: int) -> None:
+def init_process(worker: Worker, worker_init: Callable[[], Any] | None, seed: int) -> None:
+    """Set up one worker process (a pool's or a Ray actor's): its worker, seed and `worker_init`."""
     _STATE.update(worker=worker, seed=seed)
     seed_everything(episode_seed("__worker_init__", seed))
     try:
@@ -109,7 +110,7 @@ def _init_process(worker: Worker, worker_init: Callable[[], Any] | None, seed: i
 _Outcome = tuple[int, str, "dict[str, Any] | None", "str | None", float]  # batch, id, record, error, seconds
 
 
-def _run_one(batch: int, key: Hashable, episode_id: str) -> _Outcome:
+def run_one(batch: int, key: Hashable, episode_id: str) -> _Outcome:
     """Run one episode in a worker; a failure comes back as its traceback text, not an exception."""
     if "init_error" in _STATE:
         return batch, episode_id, None, "worker_init failed in this worker process:\n" + _STATE["init_error"], 0.0
@@ -172,14 +173,14 @@ def _serial(
     _STATE.update(worker=worker, seed=seed)
     try:
         for task in todo:
-            yield _run_one(*task)
+            yield run_one(*task)
     finally:
         _STATE.clear()
 
 
 def _as_completed(pool: ProcessPoolExecutor, todo: list[_Task]) -> Iterator[_Outcome]:
     """Results as episodes finish; a worker process that dies is an error, never a hang."""
-    pending: dict[Future, str] = {pool.submit(_run_one, *task): task[2] for task in todo}
+    pending: dict[Future, str] = {pool.submit(run_one, *task): task[2] for task in todo}
     for future in as_completed(pending):
         try:
             yield future.result()
@@ -308,7 +309,7 @@ def _run_batches(
         else:
             _check_picklable("worker", worker)
             _check_picklable("worker_init", worker_init)
-            pool = spawn_pool(min(workers, len(todo)), _init_process, (worker, worker_init, seed))
+            pool = spawn_pool(min(workers, len(todo)), init_process, (worker, worker_init, seed))
             results = _as_completed(pool, todo)
         for index, episode_id, record, error, elapsed in results:
             if error is not None:

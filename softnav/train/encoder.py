@@ -274,8 +274,7 @@ def train_encoder(
     """Train a scene encoder on a decision list; returns the final validation metrics. `frames` (by
     episode id) fills in the episode frame of lists collected before it was recorded, which an
     encoder with an `episode_position` needs."""
-    if not 0.0 <= cfg.relabel_fraction <= 1.0:
-        raise ValueError(f"encoder_training.relabel_fraction {cfg.relabel_fraction}: expected a share in [0, 1]")
+    cfg.check("train_encoder")
     data = load_decision_lists(decision_dir)
     if not data.records:
         raise ValueError(f"decision list {decision_dir} holds no decisions to train on")
