@@ -54,6 +54,20 @@ def validate_mesh(mesh: SceneMesh) -> None:
 _EYE3 = np.eye(3)
 
 
+def validate_request(
+    camera_to_world: np.ndarray, intrinsics: Intrinsics, rgb: bool, depth: bool, semantic: bool,
+    min_depth: float, max_depth: float,
+) -> np.ndarray:
+    """The checks every renderer's `render` makes of its arguments; returns the pose as float64."""
+    if not isinstance(intrinsics, Intrinsics):
+        raise TypeError(f"intrinsics must be a geometry.Intrinsics, got {type(intrinsics).__name__}")
+    if not (0.0 <= min_depth < max_depth):
+        raise ValueError(f"need 0 <= min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
+    if not (rgb or depth or semantic):
+        raise ValueError("render() was asked for nothing: set at least one of rgb, depth, semantic")
+    return validate_pose(camera_to_world)
+
+
 def validate_pose(camera_to_world: np.ndarray) -> np.ndarray:
     matrix = np.asarray(camera_to_world, dtype=np.float64)
     if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
@@ -125,13 +139,7 @@ class Renderer:
         Depth is planar (along the optical axis), clipped to [min_depth, max_depth], and max_depth
         where no surface is hit. Semantic is the face's instance id, 0 for structure and misses.
         """
-        if not isinstance(intrinsics, Intrinsics):
-            raise TypeError(f"intrinsics must be a geometry.Intrinsics, got {type(intrinsics).__name__}")
-        if not (0.0 <= min_depth < max_depth):
-            raise ValueError(f"need 0 <= min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
-        if not (rgb or depth or semantic):
-            raise ValueError("render() was asked for nothing: set at least one of rgb, depth, semantic")
-        matrix = validate_pose(camera_to_world)
+        matrix = validate_request(camera_to_world, intrinsics, rgb, depth, semantic, min_depth, max_depth)
         cache = self._ray_cache(intrinsics)
         h, w = intrinsics.height, intrinsics.width
         out: dict[str, np.ndarray] = {}

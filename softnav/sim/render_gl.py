@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from softnav.geometry import Intrinsics
-from softnav.sim.render import Lighting, Renderer, validate_mesh, validate_pose
+from softnav.sim.render import Lighting, Renderer, validate_mesh, validate_request
 from softnav.sim.scene_mesh import SceneMesh
 
 NEAR_PLANE = 0.01  # metres; the agent's radius keeps every surface much farther from the camera
@@ -269,13 +269,7 @@ class GLRenderer:
         Depth is planar (along the optical axis), clipped to [min_depth, max_depth], and max_depth
         where no surface is hit. Semantic is the face's instance id, 0 for structure and misses.
         """
-        if not isinstance(intrinsics, Intrinsics):
-            raise TypeError(f"intrinsics must be a geometry.Intrinsics, got {type(intrinsics).__name__}")
-        if not (0.0 <= min_depth < max_depth):
-            raise ValueError(f"need 0 <= min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
-        if not (rgb or depth or semantic):
-            raise ValueError("render() was asked for nothing: set at least one of rgb, depth, semantic")
-        matrix = validate_pose(camera_to_world)
+        matrix = validate_request(camera_to_world, intrinsics, rgb, depth, semantic, min_depth, max_depth)
         return self._draw(gl_context(), matrix, intrinsics, rgb, depth, semantic, min_depth, max_depth)
 
     def _draw(
