@@ -118,3 +118,25 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+def write_random_checkpoint(root: Path, cfg) -> Path:
+    """A SoftNav checkpoint of random parts (scene encoder, base LM, projector, LoRA) laid out as
+    the SFT trainer writes it: encoder/, base_lm/, policy/final/."""
+    from softnav._configbase import to_dict
+    from softnav.policy.lm import apply_lora
+    from softnav.policy.policy import PolicyConfig, SoftNavPolicy, load_base_lm
+    from softnav.train.data import SFTCollator
+
+    parts = SoftNavPolicy.random(cfg, "soft", lora=False)
+    parts.scene_encoder.save_pretrained(root / "encoder")
+    parts.lm.save_pretrained(str(root / "base_lm"))
+    parts.tokenizer.save_pretrained(str(root / "base_lm"))
+    sft = SFTConfig(base_lm=str(root / "base_lm"), lm=cfg.lm, lora=cfg.lora, projector=cfg.projector, prompt=cfg.prompt)
+    lm, tokenizer = load_base_lm(sft.lm, sft.base_lm)
+    policy = SoftNavPolicy(
+        apply_lora(lm, cfg.lora), tokenizer, PolicyConfig.of(sft), projector=parts.projector,
+        trained_interface="soft", recipe=to_dict(sft), batcher=SFTCollator(tokenizer, cfg.prompt),
+    )  # fmt: skip
+    policy.save_pretrained(root / "policy" / "final")
+    return root

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _train_helpers import one_thread
 
 from softnav.config import load_config
 from softnav.geometry import parse_coordinate
@@ -18,13 +19,7 @@ from softnav.runtime import PrecisionError, RuntimeConfig, bf16_support, cast_fr
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from latency import synthetic_frame, synthetic_view
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)  # tiny matmuls: one thread
 
 
 def test_auto_picks_bf16_only_where_the_hardware_has_it(tmp_path):

@@ -80,26 +80,10 @@ def test_a_recording_of_the_simulator_replays_to_the_same_commands(micro_benchma
 
 
 def softnav_checkpoint(root: Path) -> Path:
-    """A SoftNav checkpoint of random parts (encoder, base LM, projector, LoRA) as the SFT trainer writes it."""
-    from softnav._configbase import to_dict
-    from softnav.policy.lm import apply_lora
-    from softnav.policy.policy import PolicyConfig, SoftNavPolicy, load_base_lm
-    from softnav.train.config import SFTConfig
-    from softnav.train.data import SFTCollator
+    """A SoftNav checkpoint of random parts, as the SFT trainer writes it."""
+    from _train_helpers import write_random_checkpoint
 
-    cfg = config([*GEOMETRIC, "decision.constrained=true"])
-    parts = SoftNavPolicy.random(cfg, "soft", lora=False)
-    parts.scene_encoder.save_pretrained(root / "encoder")
-    parts.lm.save_pretrained(str(root / "base_lm"))
-    parts.tokenizer.save_pretrained(str(root / "base_lm"))
-    sft = SFTConfig(base_lm=str(root / "base_lm"), lm=cfg.lm, lora=cfg.lora, projector=cfg.projector, prompt=cfg.prompt)
-    lm, tokenizer = load_base_lm(sft.lm, sft.base_lm)
-    policy = SoftNavPolicy(
-        apply_lora(lm, cfg.lora), tokenizer, PolicyConfig.of(sft), projector=parts.projector,
-        trained_interface="soft", recipe=to_dict(sft), batcher=SFTCollator(tokenizer, cfg.prompt),
-    )  # fmt: skip
-    policy.save_pretrained(root / "policy" / "final")
-    return root
+    return write_random_checkpoint(root, config([*GEOMETRIC, "decision.constrained=true"]))
 
 
 def test_client_sim_equals_eval_for_softnav(micro_benchmark, tmp_path) -> None:

@@ -8,31 +8,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from _train_helpers import one_thread, write_random_checkpoint
 from typer.testing import CliRunner
 
-from softnav._configbase import to_dict
 from softnav.cli import app
 from softnav.config import load_config
 from softnav.evaluate.agents import AgentError, build_agent
 from softnav.evaluate.variants import SOFTNAV, VARIANTS
 from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.mapping.occupancy import OccupancyMap
-from softnav.policy.lm import apply_lora
-from softnav.policy.policy import ComponentError, PolicyConfig, SoftNavPolicy, load_base_lm
+from softnav.policy.policy import ComponentError, SoftNavPolicy
 from softnav.policy.protocol import AgentView
 from softnav.policy.softnav_agent import SoftNavAgent
-from softnav.train.config import SFTConfig
-from softnav.train.data import SFTCollator
 from softnav.types import Frontier
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)  # tiny matmuls: one thread
 
 
 def _view(cfg) -> AgentView:
@@ -51,19 +41,7 @@ def _view(cfg) -> AgentView:
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
     """A checkpoint with a random encoder, a random base LM and a policy saved by the SFT trainer's writer."""
     cfg = load_config("micro", ["decision.constrained=true"])
-    root = tmp_path_factory.mktemp("ckpt")
-    parts = SoftNavPolicy.random(cfg, "soft", lora=False)
-    parts.scene_encoder.save_pretrained(root / "encoder")
-    parts.lm.save_pretrained(str(root / "base_lm"))
-    parts.tokenizer.save_pretrained(str(root / "base_lm"))
-    sft = SFTConfig(base_lm=str(root / "base_lm"), lm=cfg.lm, lora=cfg.lora, projector=cfg.projector, prompt=cfg.prompt)
-    lm, tokenizer = load_base_lm(sft.lm, sft.base_lm)
-    policy = SoftNavPolicy(
-        apply_lora(lm, cfg.lora), tokenizer, PolicyConfig.of(sft), projector=parts.projector,
-        trained_interface="soft", recipe=to_dict(sft), batcher=SFTCollator(tokenizer, cfg.prompt),
-    )  # fmt: skip
-    policy.save_pretrained(root / "policy" / "final")
-    return root, cfg
+    return write_random_checkpoint(tmp_path_factory.mktemp("ckpt"), cfg), cfg
 
 
 def test_loaded_policy_decides_like_the_parts_it_was_saved_from(checkpoint) -> None:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from _train_helpers import one_thread
 
 from softnav.config import load_config
 from softnav.geometry import EpisodeFrame, MapGrid
@@ -27,12 +27,7 @@ MICRO = [
 ]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # two shared cores: more threads only contend
-    yield
-    torch.set_num_threads(before)
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)  # tiny matmuls: one thread
 
 
 @pytest.fixture(scope="module")
