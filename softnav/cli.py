@@ -145,14 +145,44 @@ def _data_dir(cfg: Config, data_dir: Path | None) -> Path:
     return data_dir if data_dir is not None else default_data_dir(cfg)
 
 
-@app.command()
-def generate(preset: Preset = "tiny", seed: Seed = 0, sets: Sets = None, data_dir: DataDir = None) -> None:
-    """Generate the embedded benchmark (homes and OVON-layout episodes for every split)."""
+TaskName = Annotated[
+    str,
+    typer.Option(
+        "--task",
+        help="ovon (object goals), goat (GOAT-Bench-style multi-modal lifelong) or sg3d (sequential steps).",
+    ),
+]
+
+
+def _check_task(task: str) -> None:
+    from softnav.sim.task import TASKS
+
+    if task not in TASKS:
+        _fail(f"--task {task!r}: expected one of {', '.join(TASKS)}")
+
+
+def _ensure(root: Path, cfg: Config, task: str) -> Path:
+    """The benchmark (and the task's episodes on its homes) at `root`, generated where missing."""
     from softnav.sim.benchmark import ensure_benchmark
 
+    path = ensure_benchmark(root, cfg)
+    if task != "ovon":
+        from softnav.sim.multigoal import ensure_task_benchmark
+
+        return ensure_task_benchmark(path, cfg, task)
+    return path
+
+
+@app.command()
+def generate(
+    preset: Preset = "tiny", seed: Seed = 0, sets: Sets = None, data_dir: DataDir = None, task: TaskName = "ovon"
+) -> None:
+    """Generate the embedded benchmark (homes and OVON-layout episodes for every split); with
+    --task goat|sg3d, also that task's episodes on the same homes."""
+    _check_task(task)
     cfg = _config(preset, sets, seed)
-    path = ensure_benchmark(_data_dir(cfg, data_dir), cfg, progress=True)
-    typer.echo(f"benchmark ready at {path}")
+    path = _ensure(_data_dir(cfg, data_dir), cfg, task)
+    typer.echo(f"{task} benchmark ready at {path}")
 
 
 @app.command("eval")
@@ -184,21 +214,23 @@ def eval_command(
             "(e.g. an imported MTU3D run), so that the two can be compared.",
         ),
     ] = None,
+    task: TaskName = "ovon",
 ) -> None:
-    """Evaluate an agent on a split; print SR / SPL / SoftSPL. Killed and rerun, it resumes."""
+    """Evaluate an agent on a split; print SR / SPL / SoftSPL (and a multi-goal task's sub-task
+    table). Killed and rerun, it resumes."""
     from softnav.evaluate.agents import AgentError, check_agent
     from softnav.evaluate.evaluation import evaluate, plan_eval
     from softnav.evaluate.results import ResultsFileError, read_results
     from softnav.evaluate.tables import summarize, summary_table
-    from softnav.sim.benchmark import ensure_benchmark
 
     _positive("--episodes", episodes)
     _positive("--workers", workers)
+    _check_task(task)
     sets = _backend_sets(sets, backend, ray_address)
     sets = _with_scenes_dir(sets, scenes_dir)
     cfg = _config(preset, sets, seed)
     _check_backend(cfg)
-    out = out or Path("runs") / f"{agent}-{split}-seed{seed}.jsonl"
+    out = out or Path("runs") / f"{agent}-{'' if task == 'ovon' else task + '-'}{split}-seed{seed}.jsonl"
     if out.is_dir():
         _fail(f"--out {out}: is a directory; expected a results file (JSON lines)")
     root = _data_dir(cfg, data_dir)
@@ -209,18 +241,24 @@ def eval_command(
         if ids is not None and not ids:
             raise ValueError(f"--episodes-of {episodes_of}: no episodes of split '{split}' in it")
         check_agent(agent, checkpoint, cfg)  # before generating a benchmark: a bad agent fails at once
-        ensure_benchmark(root, cfg)
+        _ensure(root, cfg, task)
         plan = plan_eval(
             cfg, preset, sets or [], root, split, agent,
             episodes if episodes is not None else cfg.eval.episodes_per_split, out,
             workers if workers is not None else cfg.eval.workers,
             checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0, episode_ids=ids,
+            task=task,
         )  # fmt: skip
         report, lines = evaluate(plan)
     except (AgentError, ResultsFileError, ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return
-    typer.echo(summary_table(summarize(lines), fmt="text"))
+    if task != "ovon":
+        from softnav.evaluate.multigoal_tables import multigoal_table
+
+        typer.echo(multigoal_table(lines, fmt="text"))
+    else:
+        typer.echo(summary_table(summarize(lines), fmt="text"))
     typer.echo(f"{len(lines)} episodes in {out} ({report.already_done} resumed, {report.ran} run now)")
 
 

@@ -33,7 +33,7 @@ from softnav.policy.config import (
 )
 from softnav.runtime import PRECISIONS, RuntimeConfig, mixed_precision, resolve_precision
 from softnav.serve.config import ServeConfig
-from softnav.sim.config import RENDERERS, DatasetConfig, HomeConfig, SimConfig
+from softnav.sim.config import RENDERERS, DatasetConfig, HomeConfig, MultiGoalConfig, SimConfig
 from softnav.train.config import BaseLMConfig, SFTConfig
 
 # Sections of `sft` and `base_lm` that the top level owns: a trained directory stores the full
@@ -50,6 +50,7 @@ class Config:
     sim: SimConfig = field(default_factory=SimConfig)
     homes: HomeConfig = field(default_factory=HomeConfig)
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
+    multigoal: MultiGoalConfig = field(default_factory=MultiGoalConfig)
     mapping: MappingConfig = field(default_factory=MappingConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)

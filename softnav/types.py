@@ -168,9 +168,45 @@ class GoalInstance:
     view_points: np.ndarray  # (V, 3) floor positions
 
 
+GOAL_TYPES = ("object", "description", "image")  # GOAT-Bench's sub-task goal types
+
+
+@dataclass(frozen=True)
+class ImageGoal:
+    """How an image goal's view was taken (habitat-lab's InstanceImageParameters): the camera's
+    position and [x, y, z, w] rotation, hfov in degrees, image size [height, width], and the
+    share of the frame and of the object's own pixels that the instance covers."""
+
+    position: tuple[float, float, float]
+    rotation: tuple[float, float, float, float]
+    hfov: float
+    image_dimensions: tuple[int, int]
+    frame_coverage: float
+    object_coverage: float
+
+
+@dataclass
+class SubTask:
+    """One goal of a multi-goal episode (GOAT-Bench's `tasks` entry, SG3D's step).
+
+    `goals` are the instances whose view points count for it: every instance of the category for
+    an object goal, the one instance for a description or image goal. `text` is the goal as the
+    format states it: the category, the instance's `lang_desc`, or an SG3D step sentence.
+    """
+
+    goal_type: str  # one of GOAL_TYPES
+    category: str
+    object_id: str | None  # the instance's id as the file writes it; None for an object goal
+    text: str
+    goals: list[GoalInstance]
+    image: ImageGoal | None = None
+
+
 @dataclass
 class EpisodeSpec:
-    """One OVON-style episode (docs/architecture.md §4), resolved against its goals."""
+    """One OVON-style episode (docs/architecture.md §4), resolved against its goals. A multi-goal
+    episode also lists its `subtasks`; then `object_category`, `goals` and `geodesic_distance`
+    are its first sub-task's."""
 
     episode_id: str
     scene_id: str
@@ -181,6 +217,7 @@ class EpisodeSpec:
     geodesic_distance: float
     goals: list[GoalInstance]  # of the category and of its children_object_categories, as OVON counts them
     children_object_categories: tuple[str, ...] = ()
+    subtasks: tuple[SubTask, ...] = ()
 
     @property
     def start_pose(self) -> Pose:

@@ -25,10 +25,11 @@ from softnav.evaluate.identity import run_identity
 from softnav.evaluate.results import ResultsFileError, read_results, read_results_file
 from softnav.evaluate.runner import BACKENDS, EpisodeBatch, RunReport, episode_seed, run_batches, seed_everything
 from softnav.policy.protocol import EpisodeTrace, NavigationEnv, result_record, run_decision_agent, run_step_agent
-from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import is_scan_scene, make_env
 from softnav.sim.hm3d import check_scenes
+from softnav.sim.metrics import episode_scores
 from softnav.sim.renderers import choose_renderer
+from softnav.sim.task import task_named
 from softnav.types import EpisodeSpec
 from softnav.workers import WorkerJob
 
@@ -43,9 +44,15 @@ class EvalJob(WorkerJob):
     checkpoint: str | None = None
     figures_dir: str | None = None
     figure_ids: tuple[str, ...] = ()
+    task: str = "ovon"  # sim.task.TASKS: ovon, goat, sg3d
 
 
-_ENVS: dict[tuple[str, str], NavigationEnv] = {}  # per process: (data dir, sim digest) -> env with its scene cache
+def load_episodes(data_dir: Path, split: str, task: str = "ovon") -> list[EpisodeSpec]:
+    """A split's episodes of a task (OVON's object goals by default)."""
+    return task_named(task).episodes(Path(data_dir), split)
+
+
+_ENVS: dict[tuple[str, str, str], NavigationEnv] = {}  # per process: (data dir, sim digest) -> env with its scene cache
 _JOBS: OrderedDict[EvalJob, dict[str, Any]] = OrderedDict()  # per process: the newest jobs' agents
 _KEEP_JOBS = 2  # jobs arrive in order, so a worker rarely goes back further than the previous one
 
@@ -63,8 +70,8 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
         _JOBS.move_to_end(job)
         return _JOBS[job]
     cfg = job.config()
-    env = _env(job.data_dir, cfg, job.workers)
-    episodes = {e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)}
+    env = _env(job.data_dir, cfg, job.workers, job.task)
+    episodes = {e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split, job.task)}
     # Planned episodes visit the split's homes in turn (`select_episodes`), so a cache smaller
     # than the split rebuilds a home (navmesh, BVH: about 0.3 s) for almost every episode.
     # A built home holds a few MB, so a worker keeps every home of the split it runs.
@@ -80,26 +87,26 @@ def _job_state(job: EvalJob) -> dict[str, Any]:
     return _JOBS[job]
 
 
-def _env(data_dir: str, cfg: Config, workers: int) -> NavigationEnv:
-    """This process's environment for a data directory and sim config, with its scene cache."""
-    env_key = (data_dir, cfg.digest("sim"))
+def _env(data_dir: str, cfg: Config, workers: int, task: str = "ovon") -> NavigationEnv:
+    """This process's environment for a data directory, sim config and task, with its scene cache."""
+    env_key = (data_dir, cfg.digest("sim"), task)
     if env_key not in _ENVS:
         threads = 1 if workers > 1 else None  # one ray-casting thread per worker process
-        _ENVS[env_key] = make_env(cfg.sim, data_dir, render_threads=threads)
+        _ENVS[env_key] = make_env(cfg.sim, data_dir, render_threads=threads, task=task_named(task))
     return _ENVS[env_key]
 
 
 _CHECKED: set[tuple[str, str, float, str]] = set()  # per process: (data dir, sim digest, tolerance, episode id)
 
 
-def _check_planned(episodes: list[EpisodeSpec], data_dir: Path, cfg: Config, workers: int) -> None:
+def _check_planned(episodes: list[EpisodeSpec], data_dir: Path, cfg: Config, workers: int, task: str = "ovon") -> None:
     """`check_episodes` on the planned episodes, each once per process (a reproduction plans every
     split nine times); the scenes built go to the environment a serial run then uses."""
     tolerance = cfg.eval.geodesic_tolerance
     key = (str(Path(data_dir).resolve()), cfg.digest("sim"), tolerance)
     todo = [e for e in episodes if (*key, e.episode_id) not in _CHECKED]
     if todo:
-        _env(str(data_dir), cfg, workers).privileged_check_episodes(todo, tolerance)
+        _env(str(data_dir), cfg, workers, task).privileged_check_episodes(todo, tolerance)
         _CHECKED.update((*key, e.episode_id) for e in todo)
 
 
@@ -120,6 +127,8 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
         episode, job.agent, job.seed, env.get_metrics(), counters, steps=env.steps, stop_called=env.stop_called
     )
     record.extra.update(built.extra)
+    if job.task != "ovon":
+        add_subtasks(record, env, episode, job.task)
     if cfg.perception.segmenter != "ground-truth":  # lines of earlier runs carry no key: ground truth
         record.extra["segmenter"] = cfg.perception.segmenter
     if job.figures_dir and episode_id in job.figure_ids:
@@ -127,6 +136,19 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
         title = f"{job.agent} | {episode_id}: find the {episode.object_category} | {outcome}, SPL {record.spl:.2f}"
         draw_episode(env, episode, trace, Path(job.figures_dir) / f"{episode_id}.png", title=title)
     return record.to_json_dict()
+
+
+def add_subtasks(record: Any, env: NavigationEnv, episode: EpisodeSpec, task: str) -> None:
+    """A multi-goal line: its task, each sub-task's metrics (goal type, category, success, SPL,
+    SoftSPL, distances, steps) and the episode's task and partial success (`sim.metrics`). The
+    line's `success`, `spl` and `soft_spl` are the means over its sub-tasks, its
+    `geodesic_distance` the first sub-task's from the start."""
+    subtasks = env.subtask_metrics()  # type: ignore[attr-defined]
+    for sub, spec in zip(subtasks, episode.subtasks, strict=True):
+        sub["category"] = spec.category
+    scores = episode_scores(subtasks)
+    record.extra.update(task=task, subtasks=subtasks, task_success=scores["task_success"])
+    record.geodesic_distance = float(subtasks[0]["start_distance"])
 
 
 def draw_episode(env: NavigationEnv, episode: EpisodeSpec, trace: EpisodeTrace, out_png: Path, title: str = "") -> None:
@@ -186,6 +208,7 @@ def plan_eval(
     n_figures: int = 0,
     digests: dict[Any, str] | None = None,
     episode_ids: Sequence[str] | None = None,
+    task: str = "ovon",
 ) -> PlannedEval:
     """Check the agent, the output and the config; choose (the first `episodes`, or exactly
     `episode_ids`, e.g. those another system's imported run covers) and check the episodes; take
@@ -195,7 +218,7 @@ def plan_eval(
         raise ConfigError(f"--workers {workers!r}: expected a positive integer")
     if Path(out).is_dir():
         raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
-    chosen = select_episodes(load_episodes(data_dir, split), None if episode_ids is not None else episodes)
+    chosen = select_episodes(load_episodes(data_dir, split, task), None if episode_ids is not None else episodes)
     if episode_ids is not None:
         unknown = sorted(set(episode_ids) - {e.episode_id for e in chosen})
         if unknown:
@@ -204,7 +227,7 @@ def plan_eval(
         chosen = [e for e in chosen if e.episode_id in wanted]
     check_scenes([e.scene_id for e in chosen if is_scan_scene(e.scene_id)], cfg.sim.scenes_dir)
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
-    _check_planned(chosen, data_dir, cfg, workers)
+    _check_planned(chosen, data_dir, cfg, workers, task)
     ids = [e.episode_id for e in chosen]
     job = EvalJob(
         preset=preset,
@@ -217,10 +240,11 @@ def plan_eval(
         checkpoint=checkpoint,
         figures_dir=str(figures_dir) if figures_dir else None,
         figure_ids=tuple(ids[:n_figures]),
+        task=task,
     )
     if cfg.eval.backend not in BACKENDS:
         raise ConfigError(f"eval.backend {cfg.eval.backend!r}: expected one of {', '.join(BACKENDS)}")
-    identity = run_identity(cfg, agent, split, data_dir, checkpoint, digests)
+    identity = run_identity(cfg, agent, split, data_dir, checkpoint, digests, task)
     return PlannedEval(job, tuple(ids), out, identity, cfg.eval.backend, cfg.eval.ray_address)
 
 

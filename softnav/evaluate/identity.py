@@ -21,8 +21,14 @@ from softnav.sim.episode_files import content_path
 # reproduction distils, the preset's name (its values are in the digest), the seed (its own field),
 # where the episodes run (a process pool and Ray write the same lines).
 NOT_OUTCOME = (
-    "preset", "seed", "reproduce", "eval.workers", "eval.episodes_per_split", "eval.geodesic_tolerance",
-    "eval.backend", "eval.ray_address",
+    "preset",
+    "seed",
+    "reproduce",
+    "eval.workers",
+    "eval.episodes_per_split",
+    "eval.geodesic_tolerance",
+    "eval.backend",
+    "eval.ray_address",
 )
 _CHUNK = 1 << 20
 
@@ -53,13 +59,17 @@ def directory_digest(root: str | os.PathLike[str]) -> str:
     return digest.hexdigest()[:16]
 
 
-def benchmark_digest(data_dir: str | os.PathLike[str], split: str) -> str:
-    """sha256 over a split's episode files and the homes they name: the episodes a run saw."""
+def benchmark_digest(data_dir: str | os.PathLike[str], split: str, task: str = "ovon") -> str:
+    """sha256 over a split's episode files and the homes they name: the episodes a run saw (a
+    multi-goal task's episode files lie in `<data>/<task>/`, on the benchmark's homes)."""
     data_dir = Path(data_dir)
+    episode_root = data_dir if task == "ovon" else data_dir / task
     digest = hashlib.sha256()
-    for episodes in sorted((data_dir / split / "content").glob("*.json.gz")):
+    if task != "ovon":
+        digest.update(f"task\0{task}\n".encode())
+    for episodes in sorted((episode_root / split / "content").glob("*.json.gz")):
         scene_id = episodes.name[: -len(".json.gz")]
-        digest.update(f"{scene_id}\0{_file_digest(content_path(data_dir, split, scene_id))}\n".encode())
+        digest.update(f"{scene_id}\0{_file_digest(content_path(episode_root, split, scene_id))}\n".encode())
         home = data_dir / "homes" / f"{scene_id}.json"
         if home.is_file():
             digest.update(f"home\0{_file_digest(home)}\n".encode())
@@ -86,7 +96,13 @@ def checkpoint_digest(agent: str, checkpoint: str | None) -> str | None:
 
 
 def run_identity(
-    cfg: Config, agent: str, split: str, data_dir: Path, checkpoint: str | None, digests: dict[Any, str] | None = None
+    cfg: Config,
+    agent: str,
+    split: str,
+    data_dir: Path,
+    checkpoint: str | None,
+    digests: dict[Any, str] | None = None,
+    task: str = "ovon",
 ) -> dict[str, Any]:
     """The header identity (`results.IDENTITY_FIELDS`) of one agent on one split; `digests`
     caches the checkpoint and benchmark digests across the plans of one reproduction."""
@@ -94,9 +110,9 @@ def run_identity(
     ckpt_key = ("checkpoint", reads_encoder_only(agent), str(Path(checkpoint).resolve()) if checkpoint else None)
     if ckpt_key not in cache:
         cache[ckpt_key] = checkpoint_digest(agent, checkpoint)
-    bench_key = ("benchmark", str(Path(data_dir).resolve()), split)
+    bench_key = ("benchmark", str(Path(data_dir).resolve()), split, task)
     if bench_key not in cache:
-        cache[bench_key] = benchmark_digest(data_dir, split)
+        cache[bench_key] = benchmark_digest(data_dir, split, task)
     return {
         "agent": agent,
         "split": split,

@@ -15,6 +15,13 @@ environment only through `NavigationEnv`, so `policy` never imports the simulato
 is the environment's (privileged, as the paper's GreedyGeodesicFollower on the navmesh), the
 choice of target never is.
 
+Lifelong episodes (GOAT-Bench, SG3D): an episode may hold several sub-tasks. STOP ends the
+running one; when the environment says the episode goes on (the `Observed` after STOP is not
+`episode_over`), the loop carries on with the same map, object bank, visited list and agent
+state (its visual memory), and the next view gives the agent the new instruction
+(`Observed.goal`, `Observed.subtask`). `protocol.max_decisions` counts per sub-task (spent, the loop ends,
+as it always has; 12 look-around steps a decision spend the step budget first).
+
 Rescue (paper: "re-triggers exploration from the agent's current position"): the visited
 list is cleared so retired frontiers become candidates again and the agent looks around once
 more; a second rescue in a row with nothing new ends the episode with STOP.
@@ -65,6 +72,8 @@ class NavigationEnv(Protocol):
     @property
     def episode_over(self) -> bool: ...
     @property
+    def subtask_index(self) -> int: ...
+    @property
     def steps(self) -> int: ...
     @property
     def stop_called(self) -> bool: ...
@@ -93,6 +102,8 @@ class AgentView:
     frontiers: list[Frontier]
     objects: list[SceneObject]
     recent_frames: list[Frame]  # the frames of this decision's look-around
+    subtask: int = 0  # which sub-task of a multi-goal episode is running
+    goal_image: np.ndarray | None = None  # an image goal's view (H x W x 3 uint8), when the sub-task has one
 
 
 class DecisionAgent(Protocol):
@@ -240,6 +251,8 @@ class Observed:
     episode_over: bool
     frame: Frame | None = None
     goal: str | None = None  # the goal as the task gives it (`objectgoal`); None: the episode's category
+    subtask: int = 0  # the running sub-task of a multi-goal episode
+    goal_image: np.ndarray | None = None  # the image goal's view (`instance_imagegoal`), if any
 
 
 @dataclass
@@ -297,7 +310,18 @@ def decision_loop(
             agent.observe(event.frame)
         return event
 
-    while not last.episode_over and counters["decisions"] < protocol.max_decisions:
+    subtask_decisions = 0
+    current_subtask = first.subtask
+
+    def next_subtask() -> bool:
+        """After a STOP: whether the episode goes on with another sub-task (same map and bank)."""
+        nonlocal subtask_decisions, consecutive_rescues, current_subtask
+        subtask_decisions = 0
+        consecutive_rescues = 0
+        current_subtask = last.subtask
+        return not last.episode_over
+
+    while not last.episode_over and subtask_decisions < protocol.max_decisions:
         recent: list[Frame] = []
         for _ in range(protocol.look_around_turns):
             if last.episode_over:
@@ -307,6 +331,8 @@ def decision_loop(
                 recent.append(last.frame)
         if last.episode_over:
             break
+        if last.subtask != current_subtask:  # the step budget ended a sub-task without a STOP
+            next_subtask()
         position, yaw = base_pose_of(last.camera_to_world, camera_height)
         frontiers = state.frontiers(position)
         view = AgentView(
@@ -320,11 +346,14 @@ def decision_loop(
             frontiers=frontiers,
             objects=state.bank.objects(),
             recent_frames=recent,
+            subtask=last.subtask,
+            goal_image=last.goal_image,
         )
         started = clock()
         decision = agent.decide(view)
         timing = clock() - started
         counters["decisions"] += 1
+        subtask_decisions += 1
         counters["parse_failures"] += int(not decision.parse_ok)
         trace.targets.append(decision)
         if decision.rescue:
@@ -332,6 +361,8 @@ def decision_loop(
             consecutive_rescues += 1
             if consecutive_rescues >= 2 and not state.visited:
                 last = take((yield Act(STOP, render=False)))
+                if next_subtask():
+                    continue
                 break
             state.visited.clear()
             continue
@@ -343,9 +374,14 @@ def decision_loop(
             last = take(event)
             event = yield drive
         reached = event.reached
+        if last.subtask != current_subtask:  # the budget ended the sub-task on the way: no STOP for it
+            next_subtask()
+            continue
         if decision.stop_at_target:
             if not last.episode_over:
                 last = take((yield Act(STOP, render=False)))
+            if next_subtask():
+                continue
             break
         if reached or decision.kind == FRONTIER:
             state.tracker.mark_visited(np.asarray(decision.target, dtype=np.float64))
@@ -363,14 +399,19 @@ class ProtocolViolation(ValueError):
 def observed(obs: Observations, env: NavigationEnv) -> Observed:
     """The event of one environment step (the frame when the step rendered one)."""
     frame = frame_from_observations(obs, env.hfov) if "depth" in obs else None
-    return Observed(np.asarray(obs["pose"]), env.steps, env.episode_over, frame, obs.get("objectgoal"))
+    return Observed(
+        np.asarray(obs["pose"]), env.steps, env.episode_over, frame, obs.get("objectgoal"),
+        int(obs.get("subtask", 0)), obs.get("instance_imagegoal"),
+    )  # fmt: skip
 
 
 def follow(env: NavigationEnv, drive: Drive) -> Generator[Observed, None, bool]:
     """Execute a `Drive` with the environment's shortest-path follower: the simulator's waypoint
-    controller. Yields the event of every step; returns whether the target was reached."""
+    controller. Yields the event of every step; returns whether the target was reached. A drive
+    ends, unreached, when the step budget ends the sub-task it was chosen for."""
+    subtask = env.subtask_index
     for _ in range(drive.max_steps):
-        if env.episode_over:
+        if env.episode_over or env.subtask_index != subtask:
             return False
         action = env.privileged_follower_action(drive.decision.target, drive.radius)
         if action == STOP:

@@ -66,3 +66,18 @@ class DatasetConfig:
     min_geodesic: float = 5.0  # starts out of sight of the goal, typically rooms away
     max_geodesic: float = 30.0
     view_point_radius: float = 1.0
+
+
+@dataclass
+class MultiGoalConfig:
+    """GOAT-Bench- and SG3D-style episodes on the benchmark's homes (`sim/multigoal.py`)."""
+
+    goat_episodes_per_home: int = 3  # 12 evaluation homes per split: 36 episodes per split
+    goat_tasks: tuple[int, int] = (5, 10)  # sub-tasks per episode, inclusive (GOAT-Bench's 5-10)
+    sg3d_episodes_per_home: int = 9  # 12 val homes: 108 episodes
+    sg3d_steps: tuple[int, int] = (3, 5)  # steps per activity, inclusive
+    image_goals_per_instance: int = 2
+    image_dimensions: tuple[int, int] = (320, 180)  # height, width of a stored image goal's camera
+    min_frame_coverage: float = 0.01  # an image goal's instance covers at least this share of the frame
+    min_object_coverage: float = 0.25  # and the view shows at least this share of the instance
+    near: float = 1.5  # metres, box to box: "next to" in a description

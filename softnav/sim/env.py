@@ -12,6 +12,7 @@ use them; an agent's choice of target never does.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -24,12 +25,13 @@ from softnav.geometry import EpisodeFrame, Intrinsics, MapGrid, camera_to_world,
 from softnav.sim.config import SimConfig
 from softnav.sim.hm3d import SceneFileError, load_scan_mesh, resolve_scene
 from softnav.sim.homes import HomeSpec
+from softnav.sim.image_goals import camera_matrix, goal_intrinsics
 from softnav.sim.mesh import build_mesh
-from softnav.sim.metrics import NavigationMetrics
+from softnav.sim.metrics import SubTaskMetrics
 from softnav.sim.navigation import GreedyFollowerError, NavGrid, ShortestPathFollower
 from softnav.sim.renderers import FrameRenderer, make_renderer
 from softnav.sim.scene_mesh import SceneMesh
-from softnav.sim.task import OBJECT_GOAL, Task
+from softnav.sim.task import OBJECT_GOAL, SubGoal, Task
 from softnav.types import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EpisodeSpec
 
 Observations = dict[str, Any]
@@ -168,7 +170,12 @@ class NavEnv:
         self._steps = 0
         self._stopped = False
         self._collisions = 0
-        self._metrics: NavigationMetrics | None = None
+        self._metrics: SubTaskMetrics | None = None
+        self._subgoals: list[SubGoal] = []
+        self._subtask_steps = 0
+        self._stops = 0
+        self._done = False
+        self._goal_image: np.ndarray | None = None
         self._goal_points = np.zeros((0, 3))
         self._frame: EpisodeFrame | None = None
         self._follower: tuple[tuple[int, float], ShortestPathFollower] | None = None
@@ -187,12 +194,29 @@ class NavEnv:
         self._collisions = 0
         self._frame = EpisodeFrame(tuple(self._position), self._yaw)  # type: ignore[arg-type]
         self._follower = None  # a plan committed in the previous episode never carries over
-        self._goal_points = self.task.goal_points(episode)
+        self._subgoals = self.task.subgoals(episode)
         nav = self.scene.nav
-        goal_points = self._goal_points
-        self._metrics = self.task.metrics(lambda p: nav.geodesic_distance(p, goal_points), self.sim.success_distance)
-        self._metrics.reset(self._position)
+        self._metrics = SubTaskMetrics(
+            [self._subtask_metrics(nav, goal.points) for goal in self._subgoals],
+            [goal.goal_type for goal in self._subgoals],
+        )
+        self._stops = 0
+        self._done = False
+        self._begin_subtask()
         return self._observe(observe)
+
+    def _subtask_metrics(self, nav: NavGrid, points: np.ndarray) -> Any:
+        return self.task.metrics(lambda p: nav.geodesic_distance(p, points), self.sim.success_distance)
+
+    def _begin_subtask(self) -> None:
+        """The next sub-task starts where the agent is: its goal, its metrics, its own step budget."""
+        assert self._metrics is not None
+        goal = self._subgoals[self._metrics.index]
+        self._goal_points = goal.points
+        self._subtask_steps = 0
+        self._stopped = False
+        self._goal_image = None
+        self._metrics.start(self._position)
 
     def step(self, action: int, observe: bool = True) -> Observations:
         if self.episode is None:
@@ -202,8 +226,10 @@ class NavEnv:
         if action not in range(len(ACTION_NAMES)):
             raise ValueError(f"action {action!r} is not one of {dict(enumerate(ACTION_NAMES))}")
         self._steps += 1
+        self._subtask_steps += 1
         if action == STOP:
             self._stopped = True
+            self._stops += 1
         elif action == MOVE_FORWARD:
             assert self.scene is not None
             self._position, collided = self.scene.nav.try_forward(self._position, self._yaw, self.sim.forward_step)
@@ -218,11 +244,24 @@ class NavEnv:
             self._tilt = max(-self._max_tilt, self._tilt - self._tilt_step)
         assert self._metrics is not None
         self._metrics.update(self._position, called_stop=action == STOP)
+        if self.task.episode_over(self._stopped, self._subtask_steps, self.sim.max_steps):
+            self._metrics.finish(self._subtask_steps)  # STOP or the budget ends the sub-task
+            if self._metrics.done:
+                self._done = True
+            else:
+                self._begin_subtask()
         return self._observe(observe)
 
     @property
     def episode_over(self) -> bool:
-        return self.task.episode_over(self._stopped, self._steps, self.sim.max_steps)
+        """Every sub-task is over (an object-goal episode has one)."""
+        return self._done
+
+    @property
+    def subtask_index(self) -> int:
+        """The running sub-task (the last one once the episode is over)."""
+        assert self._metrics is not None, "subtask_index before reset()"
+        return min(self._metrics.index, len(self._subgoals) - 1)
 
     @property
     def steps(self) -> int:
@@ -234,6 +273,7 @@ class NavEnv:
 
     @property
     def stop_called(self) -> bool:
+        """Whether the agent called STOP in the running (or, once over, the last) sub-task."""
         return self._stopped
 
     @property
@@ -241,8 +281,24 @@ class NavEnv:
         return self._collisions
 
     def get_metrics(self) -> dict[str, float]:
+        """The episode's metrics: an object-goal episode's own; a multi-goal episode's mean over its
+        sub-tasks (success: the share that succeeded), with each sub-task's in `subtask_metrics()`."""
         assert self._metrics is not None, "get_metrics() before reset()"
-        values = self._metrics.compute()
+        if len(self._subgoals) > 1:
+            from softnav.sim.metrics import episode_scores
+
+            records = self._metrics.records or [
+                dict(goal_type="", steps=0, **dataclasses.asdict(self._metrics.current()))
+            ]
+            scores = episode_scores(records)
+            return {
+                "distance_to_goal": float(records[-1]["distance_to_goal"]),
+                "success": scores["partial_success"],
+                "spl": scores["spl"],
+                "soft_spl": scores["soft_spl"],
+                "path_length": float(sum(float(r["path_length"]) for r in records)),
+            }
+        values = self._metrics.current()
         return {
             "distance_to_goal": values.distance_to_goal,
             "success": values.success,
@@ -250,6 +306,11 @@ class NavEnv:
             "soft_spl": values.soft_spl,
             "path_length": values.path_length,
         }
+
+    def subtask_metrics(self) -> list[dict[str, Any]]:
+        """Each finished sub-task's metrics (`sim.metrics.SubTaskMetrics.records`)."""
+        assert self._metrics is not None, "subtask_metrics() before reset()"
+        return [dict(r) for r in self._metrics.records]
 
     def render(self, rgb: bool = True, depth: bool = True, semantic: bool = True) -> Observations:
         """Render the current view without stepping (the look-around of a decision uses steps)."""
@@ -332,10 +393,25 @@ class NavEnv:
             # Habitat's 2-d EpisodicGPSSensor returns [-z, x] of the start frame: [forward, right].
             "gps": np.array([xy[1], xy[0]], dtype=np.float32),
             "compass": np.array([wrap_angle(self._yaw - self._frame.yaw)], dtype=np.float32),
-            "objectgoal": self.task.goal_observation(self.episode),
+            "objectgoal": self._subgoals[self.subtask_index].instruction,
+            "subtask": self.subtask_index,
             "step": self._steps,
             "pose": camera_to_world(self._position, self._yaw, self._tilt, self.sim.camera_height),
         }
+        goal = self._subgoals[self.subtask_index]
+        if goal.image is not None:
+            obs["instance_imagegoal"] = self._image_goal(goal)
         if render:
             obs.update(self._render(True, True, True))
         return obs
+
+    def _image_goal(self, goal: SubGoal) -> np.ndarray:
+        """The image goal's view, rendered once per sub-task from its stored camera at this
+        environment's sensor size (GOAT's image-goal sensor renders it from the same parameters)."""
+        if self._goal_image is None:
+            assert self.scene is not None and goal.image is not None
+            pose = camera_matrix(goal.image.position, goal.image.rotation)
+            intrinsics = goal_intrinsics(goal.image, self.sim.width, self.sim.height)
+            frame = self.scene.renderer.render(pose, intrinsics, rgb=True, depth=False, semantic=False)
+            self._goal_image = frame["rgb"]
+        return self._goal_image

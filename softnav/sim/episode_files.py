@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from softnav.errors import SoftNavError
-from softnav.types import EpisodeSpec, GoalInstance
+from softnav.types import GOAL_TYPES, EpisodeSpec, GoalInstance, ImageGoal, SubTask
 
 
 class EpisodeFileError(SoftNavError, ValueError):
@@ -235,5 +235,157 @@ def read_split(root: Path, split: str) -> list[EpisodeSpec]:
                     f" {first_file[episode.episode_id].name}; an episode is identified by its scene and its id"
                 )
             first_file[episode.episode_id] = path
+            episodes.append(episode)
+    return episodes
+
+
+# -- multi-goal episodes: GOAT-Bench's layout, and SG3D's navigation form as MTU3D runs it ---------
+
+TASK_EPISODE_KEYS = ("episode_id", "scene_id", "start_position", "start_rotation", "tasks")
+
+
+def write_task_episodes(path: Path, episodes: list[dict[str, Any]], goals: dict[str, list[dict[str, Any]]]) -> None:
+    """Write one scene's multi-goal episodes and `goals` (GOAT's key), atomically and byte-deterministically."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = json.dumps({"episodes": episodes, "goals": goals}, sort_keys=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as handle:
+        handle.write(payload.encode("utf-8"))
+    tmp.replace(path)
+
+
+class _TaskReader(_Reader):
+    """One GOAT or SG3D scene file. As GOAT-Bench's loader: a task's goals are found by category
+    (the key ``<scene>_<category>``, else the entry whose instances are of that category); an object
+    goal counts every instance of the category and of its children's categories, a description or
+    image goal the one instance its `object_id` names. A task's fourth element is an image index
+    (GOAT) or a step sentence (SG3D)."""
+
+    def category_key(self, scene_id: str, category: str, where: str) -> str:
+        key = goals_key(scene_id, category)
+        if key in self.goals_by_category:
+            return key
+        for other, entries in self.goals_by_category.items():  # GOAT's loader matches by category
+            first = entries[0] if isinstance(entries, list) and entries else None
+            if isinstance(first, dict) and first.get("object_category") == category:
+                return other
+        raise self.fail(where, f"category '{category}' has no goals: key '{key}' is absent from goals")
+
+    def image_goal(self, raw: Any, where: str) -> ImageGoal:
+        keys = ("position", "rotation", "hfov", "image_dimensions", "frame_coverage", "object_coverage")
+        self.require(raw, keys, where, "the image goal")
+        dims = self.vector(raw["image_dimensions"], 2, where, "image_dimensions")
+        return ImageGoal(
+            position=self.vector(raw["position"], 3, where, "image goal position"),  # type: ignore[arg-type]
+            rotation=self.vector(raw["rotation"], 4, where, "image goal rotation"),  # type: ignore[arg-type]
+            hfov=self.vector([raw["hfov"]], 1, where, "hfov")[0],
+            image_dimensions=(int(dims[0]), int(dims[1])),
+            frame_coverage=self.vector([raw["frame_coverage"]], 1, where, "frame_coverage")[0],
+            object_coverage=self.vector([raw["object_coverage"]], 1, where, "object_coverage")[0],
+        )
+
+    def subtask(self, scene_id: str, task: Any, where: str) -> SubTask:
+        if not isinstance(task, list) or len(task) not in (3, 4):
+            raise self.fail(where, f"{task!r}: expected [category, goal_type, object_id(, image index or sentence)]")
+        category, goal_type, object_id = task[0], task[1], task[2]
+        if not isinstance(category, str) or not category:
+            raise self.fail(where, f"category {category!r}: expected a non-empty string")
+        if goal_type not in GOAL_TYPES:
+            raise self.fail(where, f"goal type {goal_type!r}: expected one of {', '.join(GOAL_TYPES)}")
+        key = self.category_key(scene_id, category, where)
+        goals = list(self.goals(key, where))
+        entries = self.goals_by_category[key]
+        if goal_type == "object":
+            for child in entries[0].get("children_object_categories") or []:
+                child_key = goals_key(scene_id, child)
+                if child_key in self.goals_by_category:
+                    goals += self.goals(child_key, where)
+            return SubTask("object", category, None, category, goals)
+        matches = [g for g, entry in enumerate(entries) if entry.get("object_id") == object_id]
+        if len(matches) != 1:
+            raise self.fail(where, f"object_id {object_id!r}: {len(matches)} instances of '{key}' carry it, expected 1")
+        entry, instance = entries[matches[0]], goals[matches[0]]
+        extra = task[3] if len(task) == 4 else None
+        image = None
+        if goal_type == "image":
+            images = entry.get("image_goals") or []
+            if isinstance(extra, bool) or not isinstance(extra, int) or not 0 <= extra < len(images):
+                raise self.fail(where, f"image index {extra!r}: '{object_id}' has {len(images)} image goals")
+            image = self.image_goal(images[extra], f"{where}, image goal {extra}")
+            text = category
+        elif isinstance(extra, str) and extra:
+            text = extra  # an SG3D step sentence
+        else:
+            text = entry.get("lang_desc")
+            if not isinstance(text, str) or not text:
+                raise self.fail(where, f"description goal '{object_id}' has no lang_desc")
+        return SubTask(goal_type, category, str(object_id), text, [instance], image)
+
+    def task_episode(self, index: int, episode: Any, split: str) -> EpisodeSpec:
+        where = f"episode {index}"
+        self.require(episode, TASK_EPISODE_KEYS, where, "the episode")
+        raw_id = episode["episode_id"]
+        if isinstance(raw_id, bool) or not isinstance(raw_id, (str, int)) or raw_id == "":
+            raise self.fail(where, f"episode_id is {raw_id!r}, expected a non-empty string or an integer")
+        where = f"episode {index} (episode_id {str(raw_id)!r})"
+        scene_id = episode["scene_id"]
+        if not isinstance(scene_id, str) or not scene_id:
+            raise self.fail(where, f"scene_id is {scene_id!r}, expected a non-empty string")
+        tasks = episode["tasks"]
+        if not isinstance(tasks, list) or not tasks:
+            raise self.fail(where, "tasks is empty: a multi-goal episode has at least one sub-task")
+        subtasks = tuple(self.subtask(scene_id, task, f"{where}, task {t}") for t, task in enumerate(tasks))
+        rotation = self.vector(episode["start_rotation"], 4, where, "start_rotation")
+        if abs(rotation[0]) > 1e-6 or abs(rotation[2]) > 1e-6:
+            raise self.fail(where, f"start_rotation {list(rotation)} is not a rotation about +y ([0, s, 0, c])")
+        info = episode.get("info") or {}
+        geodesic = float("nan")
+        if isinstance(info, dict) and "geodesic_distance" in info:
+            geodesic = self.vector([info["geodesic_distance"]], 1, where, "info.geodesic_distance")[0]
+        return EpisodeSpec(
+            episode_id=pooled_episode_id(scene_id, str(raw_id)),
+            scene_id=scene_id,
+            split=split,
+            start_position=self.vector(episode["start_position"], 3, where, "start_position"),  # type: ignore[arg-type]
+            start_rotation=rotation,  # type: ignore[arg-type]
+            object_category=subtasks[0].category,
+            geodesic_distance=geodesic,
+            goals=subtasks[0].goals,
+            subtasks=subtasks,
+        )
+
+
+def read_task_scene_episodes(path: Path, split: str) -> list[EpisodeSpec]:
+    """One GOAT or SG3D scene file's episodes (`goals`, or `goals_by_category` as MTU3D renames it)."""
+    path = Path(path)
+    try:
+        with gzip.open(path, "rt", encoding="utf-8") as handle:
+            data = json.load(handle)
+    except FileNotFoundError:
+        raise EpisodeFileError(f"{path}: no such episode file") from None
+    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise EpisodeFileError(f"{path}: not a gzip-compressed JSON file ({err})") from None
+    if not isinstance(data, dict) or "episodes" not in data or not ({"goals", "goals_by_category"} & set(data)):
+        raise EpisodeFileError(f"{path}: expected an object with 'episodes' and 'goals'")
+    goals = data.get("goals", data.get("goals_by_category"))
+    if not isinstance(goals, dict) or not isinstance(data["episodes"], list):
+        raise EpisodeFileError(f"{path}: 'episodes' must be a list and 'goals' an object")
+    reader = _TaskReader(path, {"goals_by_category": goals})
+    return [reader.task_episode(index, episode, split) for index, episode in enumerate(data["episodes"])]
+
+
+def read_task_split(root: Path, split: str) -> list[EpisodeSpec]:
+    """Every multi-goal episode of a split, in a stable order (by scene file name, then file order)."""
+    content = Path(root) / split / "content"
+    files = sorted(content.glob("*.json.gz"))
+    if not files:
+        raise EpisodeFileError(f"{content}: no episode files (*.json.gz) for split '{split}'")
+    seen: set[str] = set()
+    episodes = []
+    for path in files:
+        for episode in read_task_scene_episodes(path, split):
+            if episode.episode_id in seen:
+                raise EpisodeFileError(f"{path}: episode '{episode.episode_id}' of split '{split}' appears twice")
+            seen.add(episode.episode_id)
             episodes.append(episode)
     return episodes

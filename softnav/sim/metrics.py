@@ -9,6 +9,7 @@ never reach the agent.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -79,3 +80,68 @@ def episode_metrics(
         path_length=path_length,
         start_distance=start_distance,
     )
+
+
+class SubTaskMetrics:
+    """habitat-lab's metrics over the sub-tasks of one episode, as GOAT-Bench scores them: each
+    sub-task's distance, success, SPL and SoftSPL restart where it begins (L = its goal's geodesic
+    from there, P = the moves made in it) and end when it ends (STOP, or its step budget).
+
+    `start(position)` begins the next sub-task, `update` records a move, `finish(steps)` closes the
+    current one into `records` (one dict per sub-task, with its `goal_type` and `steps`)."""
+
+    def __init__(self, metrics: list[NavigationMetrics], goal_types: list[str]) -> None:
+        if len(metrics) != len(goal_types) or not metrics:
+            raise ValueError("SubTaskMetrics needs one NavigationMetrics and one goal type per sub-task")
+        self._metrics = metrics
+        self._types = goal_types
+        self.records: list[dict[str, float | str | int]] = []
+        self._running = False
+
+    @property
+    def index(self) -> int:
+        """The running (or next) sub-task."""
+        return len(self.records)
+
+    @property
+    def done(self) -> bool:
+        return len(self.records) == len(self._metrics)
+
+    def start(self, position: np.ndarray) -> None:
+        if self.done or self._running:
+            raise RuntimeError("SubTaskMetrics.start() with every sub-task done or one still running")
+        self._metrics[self.index].reset(position)
+        self._running = True
+
+    def update(self, position: np.ndarray, called_stop: bool = False) -> None:
+        if not self._running:
+            raise RuntimeError("SubTaskMetrics.update() with no sub-task running")
+        self._metrics[self.index].update(position, called_stop)
+
+    def current(self) -> EpisodeMetrics:
+        return self._metrics[min(self.index, len(self._metrics) - 1)].compute()
+
+    def finish(self, steps: int) -> dict[str, float | str | int]:
+        if not self._running:
+            raise RuntimeError("SubTaskMetrics.finish() with no sub-task running")
+        values = self._metrics[self.index].compute()
+        record: dict[str, float | str | int] = {"goal_type": self._types[self.index], "steps": int(steps)}
+        record.update(dataclasses.asdict(values))
+        self.records.append(record)
+        self._running = False
+        return record
+
+
+def episode_scores(subtasks: list[dict]) -> dict[str, float]:
+    """One multi-goal episode's scores from its sub-task records: `task_success` (GOAT's task
+    success, SG3D's t-SR: every sub-task succeeded), `partial_success` (the share that did) and
+    the mean sub-task SPL and SoftSPL."""
+    if not subtasks:
+        raise ValueError("an episode's scores need at least one sub-task record")
+    success = [float(s["success"]) for s in subtasks]
+    return {
+        "task_success": float(all(v > 0.5 for v in success)),
+        "partial_success": float(np.mean(success)),
+        "spl": float(np.mean([float(s["spl"]) for s in subtasks])),
+        "soft_spl": float(np.mean([float(s["soft_spl"]) for s in subtasks])),
+    }

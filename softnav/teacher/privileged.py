@@ -37,12 +37,22 @@ class GroundTruthRecogniser:
         self.margin = margin
         self._goal_ids: set[int] = set()
         self._goal_centres = np.zeros((0, 3))
+        self._episode: EpisodeSpec | None = None
+        self._subtask = -1
 
     def reset(self, episode: EpisodeSpec) -> None:
-        self._goal_ids = {goal.object_id for goal in episode.goals}
-        self._goal_centres = np.asarray([goal.position for goal in episode.goals], dtype=np.float64).reshape(-1, 3)
+        self._episode = episode
+        self._set_goals(episode.goals)
+        self._subtask = 0
+
+    def _set_goals(self, goals: list) -> None:
+        self._goal_ids = {goal.object_id for goal in goals}
+        self._goal_centres = np.asarray([goal.position for goal in goals], dtype=np.float64).reshape(-1, 3)
 
     def find_goal(self, view: AgentView) -> SceneObject | None:
+        if self._episode is not None and self._episode.subtasks and view.subtask != self._subtask:
+            self._subtask = view.subtask  # a multi-goal episode: the running sub-task's instances
+            self._set_goals(self._episode.subtasks[view.subtask].goals)
         if not self.by_position:
             return nearest_object(view, [obj for obj in view.objects if obj.instance_key in self._goal_ids])
         return nearest_object(view, [obj for obj in view.objects if self._holds_goal(obj)])
@@ -61,11 +71,16 @@ class OracleAgent:
         self.env = env
         self.goal_radius = goal_radius
         self._target: np.ndarray | None = None
+        self._subtask = 0
 
     def reset(self, episode: EpisodeSpec) -> None:
         self._target = None
+        self._subtask = 0
 
     def act(self, observations: Observations) -> int:
+        if observations.get("subtask", 0) != self._subtask:  # a new sub-task: a new nearest view point
+            self._subtask = observations.get("subtask", 0)
+            self._target = None
         if self._target is None:
             position = np.asarray(observations["pose"])[:3, 3]
             points = self.env.privileged_goal_points

@@ -1,0 +1,142 @@
+"""Lifelong episodes in the one agent loop: STOP ends a sub-task, not the episode; the map, object
+bank and agent carry over; the instruction changes; the step budget is per sub-task; result lines
+carry each sub-task's metrics and resume like every other results file."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from softnav.config import load_config
+from softnav.evaluate.agents import build_agent
+from softnav.evaluate.evaluation import evaluate, plan_eval
+from softnav.evaluate.multigoal_tables import multigoal_rows
+from softnav.policy.protocol import AgentView, run_decision_agent, run_step_agent
+from softnav.sim.env import make_env
+from softnav.sim.multigoal import ensure_task_benchmark
+from softnav.sim.task import GOAT, SG3D
+from tests.conftest import MICRO_OVERRIDES
+
+TASK_OVERRIDES = ["multigoal.goat_episodes_per_home=2", "multigoal.sg3d_episodes_per_home=2"]
+
+
+@pytest.fixture(scope="module")
+def tasks(micro_benchmark):
+    _, data_dir = micro_benchmark
+    cfg = load_config("micro", MICRO_OVERRIDES + TASK_OVERRIDES, seed=0)
+    for task in ("goat", "sg3d"):
+        ensure_task_benchmark(data_dir, cfg, task, progress=False)
+    return cfg, data_dir
+
+
+@pytest.mark.parametrize(("task", "split"), [(GOAT, "val_seen"), (SG3D, "val")])
+def test_oracle_succeeds_at_every_subtask_and_spl_restarts(tasks, task, split):
+    cfg, data_dir = tasks
+    env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=task)
+    oracle = build_agent("oracle", env, cfg, seed=0).agent
+    for episode in task.episodes(data_dir, split)[:2]:
+        _, trace = run_step_agent(env, oracle, episode)
+        records = env.subtask_metrics()
+        assert len(records) == len(episode.subtasks) and env.episode_over
+        assert all(r["success"] == 1.0 for r in records)
+        # each sub-task's L is its own goal's geodesic from where the previous one stopped
+        positions = [np.asarray(episode.start_position)] + [p for p in trace.positions]
+        ends = np.cumsum([r["steps"] for r in records])
+        starts = [positions[0]] + [positions[e] for e in ends[:-1]]
+        for record, start, goal in zip(records, starts, task.subgoals(episode), strict=True):
+            floor = np.array([start[0], 0.0, start[2]])
+            assert record["start_distance"] == pytest.approx(env.privileged_geodesic(floor, goal.points), abs=1e-6)
+            assert 0.0 < record["spl"] <= 1.0
+        assert sum(r["path_length"] for r in records) == pytest.approx(env.get_metrics()["path_length"])
+        assert env.get_metrics()["success"] == 1.0
+
+
+def test_step_budget_is_per_subtask(tasks):
+    cfg, data_dir = tasks
+    sim = dataclasses.replace(cfg.sim, renderer="embree", max_steps=7)
+    env = make_env(sim, data_dir, task=GOAT)
+    agent = build_agent("random", env, cfg, seed=0).agent
+    episode = GOAT.episodes(data_dir, "val_seen")[0]
+    run_step_agent(env, agent, episode)
+    records = env.subtask_metrics()
+    assert len(records) == len(episode.subtasks)  # every sub-task ran, each ended by STOP or its 7 steps
+    assert all(1 <= r["steps"] <= 7 for r in records) and env.steps == sum(r["steps"] for r in records)
+
+
+class RecordingAgent:
+    """Nearest-frontier with ground-truth recognition, recording what every decision saw."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.name = "recording"
+        self.views: list[tuple[int, str, int, bool]] = []
+        self.resets = 0
+
+    def reset(self, episode) -> None:
+        self.resets += 1
+        self.inner.reset(episode)
+
+    def observe(self, frame) -> None:
+        self.inner.observe(frame)
+
+    def decide(self, view: AgentView):
+        self.views.append((view.subtask, view.instruction, len(view.objects), view.goal_image is not None))
+        return self.inner.decide(view)
+
+
+def test_the_map_and_object_bank_carry_over_and_the_instruction_changes(tasks):
+    cfg, data_dir = tasks
+    env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=SG3D)
+    agent = RecordingAgent(build_agent("nearest-frontier", env, cfg, seed=0).agent)
+    episode = SG3D.episodes(data_dir, "val")[0]
+    run_decision_agent(env, agent, episode, cfg.protocol, cfg.mapping, cfg.sim.camera_height, cfg.perception)
+    assert agent.resets == 1  # one episode, however many sub-tasks
+    subtasks = [v[0] for v in agent.views]
+    assert subtasks == sorted(subtasks) and len(set(subtasks)) >= 2
+    goals = SG3D.subgoals(episode)
+    for index, instruction, _, _ in agent.views:
+        assert instruction == goals[index].instruction  # the accumulated step sentences
+    assert goals[1].instruction.startswith(goals[0].instruction)
+    # the bank never starts again: the first view of a later sub-task sees at least what the last
+    # view of the earlier one saw
+    banks = [v[2] for v in agent.views]
+    assert banks == sorted(banks)
+    assert len(env.subtask_metrics()) == len(episode.subtasks)
+
+
+def test_image_subtasks_give_the_goal_image(tasks):
+    cfg, data_dir = tasks
+    env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=GOAT)
+    for episode in GOAT.episodes(data_dir, "val_seen"):
+        for index, goal in enumerate(GOAT.subgoals(episode)):
+            if goal.image is None:
+                continue
+            obs = env.reset(episode, observe=False)
+            while obs["subtask"] < index:
+                obs = env.step(0, observe=False)  # STOP: on to the next sub-task
+            image = obs["instance_imagegoal"]
+            assert image.shape == (cfg.sim.height, cfg.sim.width, 3) and image.dtype == np.uint8
+            assert obs["objectgoal"] == goal.category
+            return
+    pytest.skip("no image sub-task in these episodes")
+
+
+def test_eval_lines_carry_subtasks_and_resume(tasks, tmp_path):
+    cfg, data_dir = tasks
+    out = tmp_path / "oracle-goat.jsonl"
+    cfg = load_config("micro", MICRO_OVERRIDES + TASK_OVERRIDES + ["sim.renderer=embree"], seed=0)
+    sets = MICRO_OVERRIDES + TASK_OVERRIDES + ["sim.renderer=embree"]
+    plan = plan_eval(cfg, "micro", sets, data_dir, "val_seen", "oracle", 2, out, 1, task="goat")
+    _, lines = evaluate(plan, progress=False)
+    assert len(lines) == 2 and all(line["extra"]["task"] == "goat" for line in lines)
+    (row,) = multigoal_rows(lines)
+    assert row.sr == 1.0 and row.task_sr == 1.0
+    before = out.read_bytes()
+    report, again = evaluate(plan_eval(cfg, "micro", sets, data_dir, "val_seen", "oracle", 2, out, 1, task="goat"))
+    assert report.ran == 0 and out.read_bytes() == before and again == lines
+    # the OVON run of the same split is another benchmark: its file refuses these lines
+    other = plan_eval(cfg, "micro", sets, data_dir, "val_seen", "oracle", 1, out, 1)
+    with pytest.raises(Exception, match="benchmark"):
+        evaluate(other, progress=False)
