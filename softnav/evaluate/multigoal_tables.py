@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from softnav.evaluate.stats import Comparison, paired_bootstrap
-from softnav.evaluate.tables import _pct, _render, _split_rank, agent_label
+from softnav.evaluate.tables import agent_label, percent, render_table, split_rank
 from softnav.types import GOAL_TYPES
 
 
@@ -85,7 +85,7 @@ def multigoal_rows(records: Iterable[Mapping[str, Any]]) -> list[MultiGoalRow]:
                 by_type=by_type,
             )
         )
-    return sorted(rows, key=lambda row: (row.task, row.agent, _split_rank(row.split)))
+    return sorted(rows, key=lambda row: (row.task, row.agent, split_rank(row.split)))
 
 
 def multigoal_table(records: Iterable[Mapping[str, Any]], fmt: str = "markdown") -> str:
@@ -101,19 +101,20 @@ def multigoal_table(records: Iterable[Mapping[str, Any]], fmt: str = "markdown")
         headers += [f"{t} SR / SPL" for t in GOAL_TYPES]
         body = []
         for r in goat:
-            cells = [r.agent, r.split, str(r.episodes), str(r.subtasks), _pct(r.sr), _pct(r.spl), _pct(r.task_sr)]
-            cells.append(_pct(r.partial))
+            cells = [r.agent, r.split, str(r.episodes), str(r.subtasks)]
+            cells += [percent(r.sr), percent(r.spl), percent(r.task_sr), percent(r.partial)]
             for t in GOAL_TYPES:
                 n, sr, spl = r.by_type.get(t, (0, None, None))
-                cells.append(f"{_pct(sr)} / {_pct(spl)} ({n})" if n else "—")
+                cells.append(f"{percent(sr)} / {percent(spl)} ({n})" if n else "—")
             body.append(cells)
-        out.append(_render(headers, body, fmt, right=[False, False] + [True] * (len(headers) - 2)))
+        out.append(render_table(headers, body, fmt, right=[False, False] + [True] * (len(headers) - 2)))
     if sg3d:
         headers = ["Agent", "Split", "Episodes", "Steps", "s-SR", "t-SR", "SPL"]
         body = [
-            [r.agent, r.split, str(r.episodes), str(r.subtasks), _pct(r.sr), _pct(r.task_sr), _pct(r.spl)] for r in sg3d
+            [r.agent, r.split, str(r.episodes), str(r.subtasks), percent(r.sr), percent(r.task_sr), percent(r.spl)]
+            for r in sg3d
         ]
-        out.append(_render(headers, body, fmt, right=[False, False] + [True] * 5))
+        out.append(render_table(headers, body, fmt, right=[False, False] + [True] * 5))
     return "\n\n".join(out)
 
 

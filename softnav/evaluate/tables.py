@@ -38,7 +38,7 @@ class SummaryRow:
     soft_spl: float | None
 
 
-def _split_rank(split: str) -> tuple[int, str]:
+def split_rank(split: str) -> tuple[int, str]:
     return (SPLIT_ORDER.index(split), "") if split in SPLIT_ORDER else (len(SPLIT_ORDER), split)
 
 
@@ -105,7 +105,7 @@ def summarize(records: Iterable[Mapping[str, Any]], by: Sequence[str] = _GROUP_K
                 soft_spl=_mean_if_known(members, "soft_spl"),
             )
         )
-    return sorted(rows, key=lambda row: (row.agent, _split_rank(row.split)))
+    return sorted(rows, key=lambda row: (row.agent, split_rank(row.split)))
 
 
 def _mean_if_known(members: Sequence[Mapping[str, Any]], name: str) -> float | None:
@@ -114,7 +114,7 @@ def _mean_if_known(members: Sequence[Mapping[str, Any]], name: str) -> float | N
     return None if any(v is None for v in values) else float(np.mean([float(v) for v in values]))
 
 
-def _render(headers: Sequence[str], rows: Sequence[Sequence[str]], fmt: str, right: Sequence[bool]) -> str:
+def render_table(headers: Sequence[str], rows: Sequence[Sequence[str]], fmt: str, right: Sequence[bool]) -> str:
     """A Markdown pipe table or a space-aligned terminal table."""
     if fmt not in _FORMATS:
         raise ValueError(f"fmt must be one of {_FORMATS}, got {fmt!r}")
@@ -134,7 +134,7 @@ def _render(headers: Sequence[str], rows: Sequence[Sequence[str]], fmt: str, rig
 UNKNOWN = "—"  # a metric some line of the group did not record
 
 
-def _pct(value: float | None) -> str:
+def percent(value: float | None) -> str:
     return UNKNOWN if value is None else f"{100.0 * value:.1f}"
 
 
@@ -154,9 +154,9 @@ def summary_table(
         rows = summarize(items, by=by)  # type: ignore[arg-type]
     if not rows:
         raise ValueError("summary_table needs at least one result line")
-    body = [[r.agent, r.split, str(r.episodes), _pct(r.sr), _pct(r.spl), _pct(r.soft_spl)] for r in rows]
+    body = [[r.agent, r.split, str(r.episodes), percent(r.sr), percent(r.spl), percent(r.soft_spl)] for r in rows]
     headers = ["Agent", "Split", "Episodes", "SR", "SPL", "SoftSPL"]
-    return _render(headers, body, fmt, right=[False, False, True, True, True, True])
+    return render_table(headers, body, fmt, right=[False, False, True, True, True, True])
 
 
 def format_p_value(p: float) -> str:
@@ -200,7 +200,7 @@ def comparison_table(comparison: Comparison, fmt: str = "markdown") -> str:
                 format_p_value(m.p_value),
             ]
         )
-    table = _render(headers, body, fmt, right=[False, True, True, True, True, True])
+    table = render_table(headers, body, fmt, right=[False, True, True, True, True, True])
     footer = (
         f"n = {comparison.n} paired episodes; successes: both {comparison.shared_successes},"
         f" only {comparison.label_a} {comparison.only_a}, only {comparison.label_b} {comparison.only_b},"
