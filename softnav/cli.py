@@ -318,7 +318,8 @@ def table(
     files: Annotated[list[Path], typer.Argument(help="Results files (JSON lines).")],
     markdown: Annotated[bool, typer.Option("--markdown", help="Markdown instead of plain text.")] = False,
 ) -> None:
-    """SR / SPL / SoftSPL per agent and split, recomputed from result lines."""
+    """SR / SPL / SoftSPL per agent and split, recomputed from result lines (multi-goal lines: the
+    GOAT and SG3D tables)."""
     from softnav.evaluate.results import ResultsFileError, read_results
     from softnav.evaluate.tables import summarize, summary_table
 
@@ -329,11 +330,17 @@ def table(
             if not records:
                 _fail(f"{path}: holds no result lines; expected a results file with at least one episode")
             lines.extend(records)
-        rows = summarize(lines)
+        multigoal = [r for r in lines if (r.get("extra") or {}).get("task") in ("goat", "sg3d")]
+        rows = summarize([r for r in lines if r not in multigoal])
+        if multigoal:
+            from softnav.evaluate.multigoal_tables import multigoal_table
+
+            typer.echo(multigoal_table(multigoal, fmt="markdown" if markdown else "text"))
     except (ResultsFileError, FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
-    typer.echo(summary_table(rows, fmt="markdown" if markdown else "text"))
+    if rows:
+        typer.echo(summary_table(rows, fmt="markdown" if markdown else "text"))
 
 
 @app.command()
@@ -381,13 +388,19 @@ def reproduce(
     seed: Seed = 0,
     sets: Sets = None,
     data_dir: DataDir = None,
+    skip_tasks: Annotated[
+        bool, typer.Option("--skip-tasks", help="Leave out the multi-goal transfer (GOAT, SG3D).")
+    ] = False,
 ) -> None:
-    """The paper's experiments end to end: benchmark, encoder, base LM, SFT, variants, evaluation, report."""
+    """The paper's experiments end to end: benchmark, encoder, base LM, SFT, variants, evaluation, the
+    multi-goal transfer (GOAT, SG3D), report."""
     from softnav.pipeline.reproduce import Reproduction
 
     _positive("--episodes", episodes)
     _positive("--workers", workers)
     sets = _backend_sets(sets, backend, ray_address)
+    if skip_tasks:
+        sets = [*sets, "reproduce.tasks=[]"]
     cfg = _config(preset, sets, seed)
     _check_backend(cfg)
     rep = Reproduction(

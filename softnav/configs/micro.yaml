@@ -24,6 +24,7 @@ visual:
   memory_frames: 4
 reproduce:
   sft_samples: 40
+  tasks: []  # the multi-goal transfer stays out of the demo (`softnav reproduce --preset tiny` runs it)
   # a micro encoder (12 teacher episodes) is too weak for its 3d-policy to succeed often (4 of 36
   # train episodes when measured), so the demo distils the privileged teacher instead
   sft_teacher: privileged

@@ -31,4 +31,8 @@ class ReproduceConfig:
     """`softnav reproduce`: how much SFT data to distil (the paper: ~1,200 samples)."""
 
     sft_samples: int = 1200
+    # the multi-goal transfer (GOAT, SG3D): tasks run after the OVON evaluation, and episodes per split
+    tasks: tuple[str, ...] = ("goat", "sg3d")
+    goat_episodes: int = 30
+    sg3d_episodes: int = 100
     sft_teacher: str = "3d-policy"  # whose successful decisions are distilled: "3d-policy" (the paper) | "privileged"

@@ -19,7 +19,8 @@ from softnav.sim.episode_files import content_path
 
 # Settings that cannot change an episode's line: how many episodes and processes, what the
 # reproduction distils, the preset's name (its values are in the digest), the seed (its own field),
-# where the episodes run (a process pool and Ray write the same lines).
+# where the episodes run (a process pool and Ray write the same lines), how multi-goal episodes are
+# generated (the benchmark digest covers the episode files they make).
 NOT_OUTCOME = (
     "preset",
     "seed",
@@ -29,6 +30,7 @@ NOT_OUTCOME = (
     "eval.geodesic_tolerance",
     "eval.backend",
     "eval.ray_address",
+    "multigoal",
 )
 _CHUNK = 1 << 20
 

@@ -29,5 +29,7 @@ class ReproductionSetup:
     def checkpoint(self, agent: str) -> Path:
         return self.out / "checkpoints" / agent
 
-    def results_file(self, agent: str, split: str) -> Path:
-        return self.out / "results" / agent / f"{split}.jsonl"
+    def results_file(self, agent: str, split: str, task: str = "ovon") -> Path:
+        """OVON's `results/<agent>/<split>.jsonl`; a multi-goal task's `results/<agent>/<task>-<split>.jsonl`."""
+        name = split if task == "ovon" else f"{task}-{split}"
+        return self.out / "results" / agent / f"{name}.jsonl"

@@ -72,6 +72,43 @@ def _significance(rep: ReproductionSetup, a: str, b: str) -> list[str]:
     return out
 
 
+def _multigoal_section(rep: ReproductionSetup) -> list[str]:
+    """The transfer's tables (GOAT, SG3D) and SoftNav against each baseline, paired by episode."""
+    from softnav.evaluate.multigoal_tables import compare_multigoal, multigoal_table
+    from softnav.sim.task import task_named
+
+    tasks = tuple(rep.cfg.reproduce.tasks)
+    runs = {
+        (task, agent, split): read_results(path)
+        for task in tasks
+        for agent in ("softnav", "3d-policy", "nearest-frontier")
+        for split in task_named(task).eval_splits
+        if (path := rep.results_file(agent, split, task)).exists()
+    }
+    if not runs:
+        return []
+    out = [
+        "## Multi-goal transfer: GOAT and SG3D, zero-shot (rates in %)",
+        "",
+        "SoftNav is the policy trained on OVON alone; the scene encoder is the OVON-trained one"
+        " (docs/deviations.md §14). GOAT: SR and SPL over every sub-task, task SR, partial success,"
+        " and SR / SPL per goal type (sub-tasks); SG3D: s-SR, t-SR and SPL per step.",
+        "",
+        multigoal_table([line for lines in runs.values() for line in lines]),
+        "",
+        "| Task | Split | B vs A | ΔSR (partial) | p | ΔSPL | p | Δtask SR | p | n |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for (task, agent, split), lines in runs.items():
+        soft = runs.get((task, "softnav", split))
+        if agent == "softnav" or not soft or {r["episode_id"] for r in soft} != {r["episode_id"] for r in lines}:
+            continue
+        m = compare_multigoal(lines, soft, seed=rep.cfg.seed, label_a=agent, label_b="softnav").to_json()
+        cells = [f"{m[k]['delta']:+.3f} | {format_p_value(m[k]['p_value'])}" for k in ("sr", "spl", "task_success")]
+        out.append(f"| {task} | {split} | softnav vs {agent} | " + " | ".join(cells) + f" | {m['n']} |")
+    return out
+
+
 def _decision_table(rep: ReproductionSetup) -> list[str]:
 
     out = [
@@ -249,6 +286,8 @@ def write_report(rep: ReproductionSetup) -> Path:
         "Rich-Text (A) vs SoftNav (B):",
         "",
         *_significance(rep, "rich-text", "softnav"),
+        "",
+        *_multigoal_section(rep),
         "",
         "## Token selection (val_seen)",
         "",

@@ -8,7 +8,10 @@ Stages (each skipped when its output is complete, so a killed run resumes where 
 4. sft_samples   the 3d-policy teacher's decisions in its successful train episodes
 5. variants      SoftNav, Text-Hint + LoRA, Rich-Text, SoftNav + selector (K = 32, 96)
 6. eval          every agent on the three validation splits, through one pool of workers
-7. report        tables and figures, recomputed from the per-episode result lines
+7. tasks         the transfer: GOAT's and SG3D's episodes on the same homes, and SoftNav (trained on
+                 OVON alone, zero-shot), the 3d-policy and nearest-frontier on GOAT's three
+                 validation splits and SG3D's val (`reproduce.tasks`; `--skip-tasks` leaves it out)
+8. report        tables and figures, recomputed from the per-episode result lines
 
 Output layout::
 
@@ -17,6 +20,7 @@ Output layout::
     OUT/sft_samples/             SFT samples
     OUT/checkpoints/<agent>/     what `softnav eval --checkpoint` reads: encoder/, base_lm/, policy/
     OUT/results/<agent>/<split>.jsonl
+    OUT/results/<agent>/<task>-<split>.jsonl   the multi-goal transfer
     OUT/stages.json              seconds per stage (what takes the time)
     OUT/README.md, OUT/*.png     the report
 """
@@ -42,6 +46,7 @@ from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
 from softnav.sim.task import OBJECT_GOAL
 
 SPLITS = OBJECT_GOAL.eval_splits
+TASK_AGENTS = ("softnav", "3d-policy", "nearest-frontier")  # the transfer's rows: SoftNav zero-shot and its baselines
 TRAJECTORY_FIGURES = 3  # SoftNav episodes on val_unseen drawn on the top-down map
 
 
@@ -96,6 +101,8 @@ class Reproduction(ReproductionSetup):
         for v in trained_variants():
             self._stage(f"train:{v.name}", lambda v=v: self.train_variant(v))
         self._stage("eval", self.evaluate)
+        if self.cfg.reproduce.tasks:
+            self._stage("tasks", self.multigoal)
         self._stage("report", lambda: str(write_report(self)))
         return self.out
 
@@ -163,7 +170,7 @@ class Reproduction(ReproductionSetup):
         result = train_sft(self.out / "sft_samples", root / "policy", sft)
         return {"steps": result.steps, "last_loss": result.last_loss, "val": result.val}
 
-    def plan(self, agent: str, split: str) -> PlannedEval:
+    def plan(self, agent: str, split: str, task: str = "ovon") -> PlannedEval:
         """One agent on one split, as the report names it; SoftNav's val_unseen run draws trajectories."""
         family = variant(agent).family
         overrides = list(self.overrides)
@@ -180,13 +187,32 @@ class Reproduction(ReproductionSetup):
         from softnav.config import load_config
 
         cfg = load_config(self.preset, overrides, seed=self.cfg.seed)
-        drawn = agent == "softnav" and split == "val_unseen"
+        drawn = agent == "softnav" and split == "val_unseen" and task == "ovon"
+        episodes = {"ovon": self.episodes, "goat": cfg.reproduce.goat_episodes, "sg3d": cfg.reproduce.sg3d_episodes}
         return plan_eval(
-            cfg, self.preset, overrides, self.data_dir, split, agent, self.episodes,
-            self.results_file(agent, split), self.workers, checkpoint=checkpoint,
+            cfg, self.preset, overrides, self.data_dir, split, agent, episodes[task],
+            self.results_file(agent, split, task), self.workers, checkpoint=checkpoint,
             figures_dir=self.out / "trajectories" if drawn else None, n_figures=TRAJECTORY_FIGURES if drawn else 0,
-            digests=self._digests,
+            digests=self._digests, task=task,
         )  # fmt: skip
+
+    def multigoal(self) -> dict[str, Any]:
+        """The transfer: each task's episodes on the benchmark's homes, then its rows in one pool."""
+        from softnav.sim.multigoal import ensure_task_benchmark
+        from softnav.sim.task import task_named
+
+        plans = []
+        for task in self.cfg.reproduce.tasks:
+            ensure_task_benchmark(self.data_dir, self.cfg, task, progress=self.progress)
+            plans += [self.plan(a, s, task) for a in TASK_AGENTS for s in task_named(task).eval_splits]
+        reports = evaluate_jobs(plans, self.progress)
+        return {
+            f"{plan.job.task}:{plan.job.agent}:{plan.job.split}": {
+                "episodes": len(planned_lines(plan)),
+                "episode_seconds_now": round(report.episode_seconds, 1),
+            }
+            for plan, report in zip(plans, reports, strict=True)
+        }
 
     def evaluate(self) -> dict[str, Any]:
         """Every agent on every split in one pool, so workers start and load the shared parts once."""
