@@ -75,7 +75,7 @@ def sub(goal_type: str, success: float, spl: float) -> dict:
 
 
 def line(episode: str, task: str, subtasks: list[dict], agent: str = "a", split: str = "val") -> dict:
-    success = float(np.mean([s["success"] for s in subtasks]))
+    success = float(all(s["success"] for s in subtasks))  # a line's success: every sub-task
     return {
         "episode_id": episode, "scene_id": "s", "split": split, "object_category": "x", "agent": agent, "seed": 0,
         "success": success, "spl": float(np.mean([s["spl"] for s in subtasks])), "soft_spl": 0.0,

@@ -140,14 +140,15 @@ def _run(job: EvalJob, episode_id: str) -> dict[str, Any]:
 
 def add_subtasks(record: Any, env: NavigationEnv, episode: EpisodeSpec, task: str) -> None:
     """A multi-goal line: its task, each sub-task's metrics (goal type, category, success, SPL,
-    SoftSPL, distances, steps) and the episode's task and partial success (`sim.metrics`). The
-    line's `success`, `spl` and `soft_spl` are the means over its sub-tasks, its
-    `geodesic_distance` the first sub-task's from the start."""
+    SoftSPL, distances, steps) and the share that succeeded (`partial_success`). The line's
+    `success` is the task success (every sub-task; result lines hold 0 or 1), its `spl` and
+    `soft_spl` the means over its sub-tasks, its `geodesic_distance` the first sub-task's from the
+    start."""
     subtasks = env.subtask_metrics()  # type: ignore[attr-defined]
     for sub, spec in zip(subtasks, episode.subtasks, strict=True):
         sub["category"] = spec.category
     scores = episode_scores(subtasks)
-    record.extra.update(task=task, subtasks=subtasks, task_success=scores["task_success"])
+    record.extra.update(task=task, subtasks=subtasks, partial_success=scores["partial_success"])
     record.geodesic_distance = float(subtasks[0]["start_distance"])
 
 

@@ -11,7 +11,7 @@ those records:
   succeeded) and SPL per step.
 
 `compare_multigoal` is the paired bootstrap of two runs by episode on partial success (s-SR per
-episode), the episode's mean sub-task SPL and task success.
+episode), the episode's mean sub-task SPL and task success (a line's own `success`).
 """
 
 from __future__ import annotations

@@ -281,8 +281,9 @@ class NavEnv:
         return self._collisions
 
     def get_metrics(self) -> dict[str, float]:
-        """The episode's metrics: an object-goal episode's own; a multi-goal episode's mean over its
-        sub-tasks (success: the share that succeeded), with each sub-task's in `subtask_metrics()`."""
+        """The episode's metrics: an object-goal episode's own; a multi-goal episode's success is its
+        task success (every sub-task succeeded), its SPL and SoftSPL the means over its sub-tasks,
+        and each sub-task's own are in `subtask_metrics()`."""
         assert self._metrics is not None, "get_metrics() before reset()"
         if len(self._subgoals) > 1:
             from softnav.sim.metrics import episode_scores
@@ -293,7 +294,7 @@ class NavEnv:
             scores = episode_scores(records)
             return {
                 "distance_to_goal": float(records[-1]["distance_to_goal"]),
-                "success": scores["partial_success"],
+                "success": scores["task_success"],
                 "spl": scores["spl"],
                 "soft_spl": scores["soft_spl"],
                 "path_length": float(sum(float(r["path_length"]) for r in records)),
