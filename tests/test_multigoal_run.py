@@ -140,3 +140,21 @@ def test_eval_lines_carry_subtasks_and_resume(tasks, tmp_path):
     other = plan_eval(cfg, "micro", sets, data_dir, "val_seen", "oracle", 1, out, 1)
     with pytest.raises(Exception, match="benchmark"):
         evaluate(other, progress=False)
+
+
+@pytest.mark.slow
+def test_oracle_reaches_at_least_98_percent_and_random_at_most_5(tasks):
+    """The metric's sanity bounds on every evaluation episode of the fixture (both tasks)."""
+    cfg, data_dir = tasks
+    for task, splits in ((GOAT, ("val_seen", "val_seen_synonyms", "val_unseen")), (SG3D, ("val",))):
+        env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=task)
+        for name in ("oracle", "random"):
+            agent = build_agent(name, env, cfg, seed=0).agent
+            outcomes = []
+            for split in splits:
+                for episode in task.episodes(data_dir, split):
+                    run_step_agent(env, agent, episode)
+                    outcomes += [r["success"] for r in env.subtask_metrics()]
+            assert len(outcomes) >= 10
+            rate = float(np.mean(outcomes))
+            assert rate >= 0.98 if name == "oracle" else rate <= 0.05, (task.name, name, rate, len(outcomes))
