@@ -364,7 +364,7 @@ class NavEnv:
         """Refuse episodes that do not fit their homes (`sim.episode_checks`); the homes built stay cached."""
         from softnav.sim.episode_checks import check_episodes
 
-        check_episodes(episodes, self.scenes.homes_dir.parent, self.scenes, tolerance)
+        check_episodes(episodes, self.task.root(self.scenes.homes_dir.parent), self.scenes, tolerance)
 
     def keep_scenes(self, n: int) -> None:
         """Keep at least `n` homes built (a worker that runs a whole split keeps every home of it)."""

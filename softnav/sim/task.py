@@ -68,6 +68,7 @@ class Task(Protocol):
     splits: tuple[Split, ...]
 
     def split(self, name: str) -> Split: ...
+    def root(self, data_dir: Path) -> Path: ...
     def episodes(self, data_dir: Path, split: str) -> list[EpisodeSpec]: ...
     def episode_frames(self, data_dir: Path, split: str) -> dict[str, EpisodeFrame]: ...
     def goal_observation(self, episode: EpisodeSpec) -> str: ...
@@ -107,6 +108,10 @@ class ObjectGoalTask:
         if name not in self._by_name:
             raise ValueError(f"unknown split '{name}': expected one of {', '.join(self._by_name)}")
         return self._by_name[name]
+
+    def root(self, data_dir: Path) -> Path:
+        """Where the task's episode files live under a benchmark directory."""
+        return Path(data_dir)
 
     def episodes(self, data_dir: Path, split: str) -> list[EpisodeSpec]:
         self.split(split)
