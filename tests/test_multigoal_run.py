@@ -158,3 +158,16 @@ def test_oracle_reaches_at_least_98_percent_and_random_at_most_5(tasks):
             assert len(outcomes) >= 10
             rate = float(np.mean(outcomes))
             assert rate >= 0.98 if name == "oracle" else rate <= 0.05, (task.name, name, rate, len(outcomes))
+
+
+def test_privileged_agents_follow_the_running_subtask(tasks):
+    """The teacher and the ground-truth recogniser know the running sub-task's instances: the
+    teacher's lifelong episode succeeds at every sub-task it reaches in time."""
+    cfg, data_dir = tasks
+    env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=SG3D)
+    teacher = build_agent("teacher", env, cfg, seed=0).agent
+    episode = SG3D.episodes(data_dir, "val")[0]
+    run_decision_agent(env, teacher, episode, cfg.protocol, cfg.mapping, cfg.sim.camera_height, cfg.perception)
+    records = env.subtask_metrics()
+    assert len(records) == len(episode.subtasks)
+    assert np.mean([r["success"] for r in records]) >= 0.5, records

@@ -23,6 +23,11 @@ from softnav.types import Decision, EpisodeSpec, Frame, SceneObject
 STRATEGIES = ("best", "closest", "mixed")
 
 
+def subtask_goals(episode: EpisodeSpec, subtask: int) -> list:
+    """The goal instances of the running sub-task (an object-goal episode's are its own)."""
+    return episode.subtasks[subtask].goals if episode.subtasks else episode.goals
+
+
 class GroundTruthRecogniser:
     """Privileged: recognises exactly the episode's goal instances.
 
@@ -50,9 +55,9 @@ class GroundTruthRecogniser:
         self._goal_centres = np.asarray([goal.position for goal in goals], dtype=np.float64).reshape(-1, 3)
 
     def find_goal(self, view: AgentView) -> SceneObject | None:
-        if self._episode is not None and self._episode.subtasks and view.subtask != self._subtask:
+        if self._episode is not None and view.subtask != self._subtask:
             self._subtask = view.subtask  # a multi-goal episode: the running sub-task's instances
-            self._set_goals(self._episode.subtasks[view.subtask].goals)
+            self._set_goals(subtask_goals(self._episode, view.subtask))
         if not self.by_position:
             return nearest_object(view, [obj for obj in view.objects if obj.instance_key in self._goal_ids])
         return nearest_object(view, [obj for obj in view.objects if self._holds_goal(obj)])
@@ -111,10 +116,12 @@ class TeacherAgent:
         self.seed = seed
         self.mix_best_probability = mix_best_probability
         self._goal_ids: set[int] = set()
+        self._episode: EpisodeSpec | None = None
         self._rng = np.random.default_rng(seed)
         self.last_labels: DecisionLabels | None = None
 
     def reset(self, episode: EpisodeSpec) -> None:
+        self._episode = episode
         self._goal_ids = {goal.object_id for goal in episode.goals}
         self._rng = np.random.default_rng([self.seed, stable_hash(episode.episode_id)])
         self.last_labels = None
@@ -123,6 +130,8 @@ class TeacherAgent:
         return None
 
     def labels(self, view: AgentView) -> DecisionLabels:
+        if self._episode is not None and self._episode.subtasks:  # the running sub-task's instances
+            self._goal_ids = {goal.object_id for goal in subtask_goals(self._episode, view.subtask)}
         geodesics = [self.env.privileged_geodesic(f.waypoint) for f in view.frontiers]
         goal_indices = [i for i, obj in enumerate(view.objects) if obj.instance_key in self._goal_ids]
         goal_object = -1
