@@ -526,14 +526,19 @@ def train_encoder_command(
     seed: Seed = 0,
     sets: Sets = None,
     data_dir: DataDir = None,
+    task: TaskName = "ovon",
 ) -> None:
-    """Collect teacher decision lists on train homes (if missing), train the scene encoder, print accuracies."""
+    """Collect teacher decision lists on train homes (if missing), train the scene encoder, print
+    accuracies. With --task goat|sg3d, on that task's train episodes (task-specific weights)."""
     from softnav.pipeline.encoder import ZERO_SHOT_SPLITS, format_metrics, run_encoder_pipeline
+    from softnav.sim.task import task_named
 
+    _check_task(task)
     cfg = _config(preset, sets, seed)
+    splits = ZERO_SHOT_SPLITS if task == "ovon" else task_named(task).zero_shot_splits
     try:
         report = run_encoder_pipeline(
-            cfg, preset, sets or [], _data_dir(cfg, data_dir), out, ZERO_SHOT_SPLITS if zero_shot else ()
+            cfg, preset, sets or [], _data_dir(cfg, data_dir), out, splits if zero_shot else (), task=task
         )
     except (ValueError, FileNotFoundError) as err:
         _fail(str(err))

@@ -171,3 +171,22 @@ def test_privileged_agents_follow_the_running_subtask(tasks):
     records = env.subtask_metrics()
     assert len(records) == len(episode.subtasks)
     assert np.mean([r["success"] for r in records]) >= 0.5, records
+
+
+def test_decision_lists_of_a_task_carry_each_subtask_instruction(tasks, tmp_path):
+    """What task-specific encoder weights train on: the teacher's decisions on the task's train
+    episodes, each with the instruction and category of the sub-task it was made for."""
+    from softnav.teacher.collect import collect_decision_lists, is_collected
+    from softnav.teacher.decision_lists import load_decision_lists
+
+    cfg, data_dir = tasks
+    cfg = load_config("micro", MICRO_OVERRIDES + TASK_OVERRIDES + ["sim.renderer=embree"], seed=0)
+    sets = MICRO_OVERRIDES + TASK_OVERRIDES + ["sim.renderer=embree"]
+    out = tmp_path / "decisions"
+    collect_decision_lists(cfg, "micro", sets, data_dir, "train", out, 1, progress=False, task="sg3d")
+    assert is_collected(out, "train", data_dir, 1, task="sg3d")
+    records = load_decision_lists(out).records
+    episode = SG3D.episodes(data_dir, "train")[0]
+    goals = {g.instruction: g.category for g in SG3D.subgoals(episode)}
+    assert {r.instruction for r in records} <= set(goals) and len({r.instruction for r in records}) >= 2
+    assert all(r.category == goals[r.instruction] for r in records)

@@ -132,9 +132,13 @@ def run_encoder_pipeline(
     out_dir: Path,
     zero_shot_splits: tuple[str, ...] = (),
     progress: bool = True,
+    task: str = "ovon",
 ) -> PipelineReport:
-    """Collect → train → (zero-shot); returns what ran and the validation figures."""
+    """Collect → train → (zero-shot); returns what ran and the validation figures. With a
+    multi-goal `task`, the decisions are that task's (its train split, each sub-task's
+    instruction): the task-specific encoder weights the paper trains for GOAT and SG3D."""
     from softnav.sim.benchmark import ensure_benchmark
+    from softnav.sim.task import task_named
 
     tcfg = cfg.encoder_training
     for split in zero_shot_splits:
@@ -143,18 +147,23 @@ def run_encoder_pipeline(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ensure_benchmark(data_dir, cfg, progress=progress)
+    if task != "ovon":
+        from softnav.sim.multigoal import ensure_task_benchmark
+
+        ensure_task_benchmark(data_dir, cfg, task, progress=progress)
+    episode_task = task_named(task)
     state = _read_state(out_dir)
     report = PipelineReport(out_dir)
     decisions = out_dir / "decisions" / "train"
     encoder_dir = out_dir / ENCODER_SUBDIR
 
-    if is_collected(decisions, "train", data_dir, tcfg.collect_episodes):
+    if is_collected(decisions, "train", data_dir, tcfg.collect_episodes, task):
         report.skipped.append("collect")
     else:
         start = time.monotonic()
         collect_decision_lists(
             cfg, preset, overrides, data_dir, "train", decisions, tcfg.collect_episodes,
-            strategies=tuple(tcfg.collect_strategies), workers=tcfg.collect_workers, progress=progress,
+            strategies=tuple(tcfg.collect_strategies), workers=tcfg.collect_workers, progress=progress, task=task,
         )  # fmt: skip
         report.ran.append("collect")
         report.seconds["collect"] = time.monotonic() - start
@@ -170,7 +179,8 @@ def run_encoder_pipeline(
         start = time.monotonic()
         train_cfg = dataclasses.replace(tcfg, progress=progress and tcfg.progress)
         # lists collected before the episode frame was recorded get it from the train episodes
-        frames = OBJECT_GOAL.episode_frames(data_dir, "train") if cfg.scene_encoder.episode_position != "none" else None
+        positions = cfg.scene_encoder.episode_position != "none"
+        frames = episode_task.episode_frames(data_dir, "train") if positions else None
         report.val_metrics = train_encoder(
             decisions, encoder_dir, train_cfg, cfg.seed, cfg.scene_encoder, frames=frames
         )
@@ -186,7 +196,7 @@ def run_encoder_pipeline(
         stored = state.setdefault("zero_shot", {})
         for split in zero_shot_splits:
             split_dir = out_dir / "decisions" / split
-            if split in stored and is_collected(split_dir, split, data_dir, tcfg.zero_shot_episodes):
+            if split in stored and is_collected(split_dir, split, data_dir, tcfg.zero_shot_episodes, task):
                 report.skipped.append(f"zero-shot {split}")
                 report.zero_shot[split] = stored[split]
                 continue
@@ -194,11 +204,12 @@ def run_encoder_pipeline(
             collect_decision_lists(
                 cfg, preset, overrides, data_dir, split, split_dir, tcfg.zero_shot_episodes,
                 strategies=tuple(tcfg.collect_strategies), workers=tcfg.collect_workers, progress=progress,
+                task=task,
             )  # fmt: skip
             model = model or load_frozen_encoder(encoder_dir)
             records = load_decision_lists(split_dir).records
             if model.episode_positions:
-                records = with_episode_frames(records, OBJECT_GOAL.episode_frames(data_dir, split))
+                records = with_episode_frames(records, episode_task.episode_frames(data_dir, split))
             report.zero_shot[split] = zero_shot_metrics(model, records, train_vocab)
             report.ran.append(f"zero-shot {split}")
             report.seconds[f"zero-shot {split}"] = time.monotonic() - start

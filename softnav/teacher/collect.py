@@ -35,9 +35,9 @@ from softnav.encoders.config import FeatureConfig
 from softnav.policy.baselines import stable_hash
 from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
 from softnav.policy.scene_encoding import view_features
-from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import make_env
 from softnav.sim.renderers import choose_renderer
+from softnav.sim.task import task_named
 from softnav.teacher.decision_lists import MANIFEST, DecisionListWriter, DecisionRecord
 from softnav.teacher.privileged import STRATEGIES, TeacherAgent
 from softnav.types import Decision, EpisodeSpec, Frame
@@ -50,6 +50,7 @@ class CollectJob(WorkerJob):
 
     split: str = "train"
     render_threads: int | None = None
+    task: str = "ovon"  # sim.task.TASKS: a multi-goal task's decisions carry each sub-task's instruction
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,9 @@ class RecordingTeacher:
                 scene_id=self.episode.scene_id,
                 step=int(view.step),
                 instruction=view.instruction,
-                category=self.episode.object_category,
+                category=self.episode.subtasks[view.subtask].category
+                if self.episode.subtasks
+                else self.episode.object_category,
                 strategy=self.teacher.strategy,
                 features=view_features(view, self.features),
                 best_frontier=int(labels.best_frontier),
@@ -161,8 +164,8 @@ def _init(job: CollectJob) -> None:
     _STATE.clear()
     _STATE.update(
         cfg=cfg,
-        env=make_env(cfg.sim, job.data_dir, render_threads=job.render_threads),
-        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
+        env=make_env(cfg.sim, job.data_dir, render_threads=job.render_threads, task=task_named(job.task)),
+        episodes={e.episode_id: e for e in task_named(job.task).episodes(Path(job.data_dir), job.split)},
     )
 
 
@@ -239,17 +242,21 @@ def collect_decision_lists(
     workers: int = 1,
     episodes_per_shard: int = 1,
     progress: bool = True,
+    task: str = "ovon",
 ) -> CollectReport:
-    """Collect (or resume collecting) the teacher's decisions on `episodes` episodes of `split`."""
+    """Collect (or resume collecting) the teacher's decisions on `episodes` episodes of `split` of
+    `task` (a multi-goal episode's decisions carry the instruction of the sub-task they were for)."""
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"collect workers {workers!r}: expected an integer >= 1")
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
-    chosen = choose_episodes(load_episodes(Path(data_dir), split), episodes)
+    chosen = choose_episodes(task_named(task).episodes(Path(data_dir), split), episodes)
     items = [(e.episode_id, strategy_for(i, tuple(strategies))) for i, e in enumerate(chosen)]
     writer = DecisionListWriter(out_dir, cfg.scene_encoder.features, episodes_per_shard=episodes_per_shard)
     todo = [item for item in items if not writer.is_complete(item[0])]
     already = len(items) - len(todo)
-    job = CollectJob(preset=preset, overrides=tuple(overrides), seed=cfg.seed, data_dir=str(data_dir), split=split)
+    job = CollectJob(
+        preset=preset, overrides=tuple(overrides), seed=cfg.seed, data_dir=str(data_dir), split=split, task=task
+    )
     written = 0
     bar = tqdm(total=len(items), initial=already, desc=f"collect {split}", unit="ep", disable=not progress)
     try:
@@ -267,7 +274,7 @@ def collect_decision_lists(
     return CollectReport(Path(out_dir), len(items), already, len(todo), written)
 
 
-def is_collected(out_dir: Path, split: str, data_dir: Path, episodes: int | None) -> bool:
+def is_collected(out_dir: Path, split: str, data_dir: Path, episodes: int | None, task: str = "ovon") -> bool:
     """True when every chosen episode of `split` is listed complete in `out_dir`'s manifest."""
     path = Path(out_dir) / MANIFEST
     try:
@@ -275,4 +282,5 @@ def is_collected(out_dir: Path, split: str, data_dir: Path, episodes: int | None
         done = {e for shard in manifest["shards"] for e in shard["episodes"]}
     except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
         return False
-    return all(e.episode_id in done for e in choose_episodes(load_episodes(Path(data_dir), split), episodes))
+    chosen = choose_episodes(task_named(task).episodes(Path(data_dir), split), episodes)
+    return all(e.episode_id in done for e in chosen)
