@@ -66,7 +66,7 @@ def test_step_budget_is_per_subtask(tasks):
 
 
 class RecordingAgent:
-    """Nearest-frontier with ground-truth recognition, recording what every decision saw."""
+    """An agent, recording what every decision saw."""
 
     def __init__(self, inner) -> None:
         self.inner = inner
@@ -190,3 +190,25 @@ def test_decision_lists_of_a_task_carry_each_subtask_instruction(tasks, tmp_path
     goals = {g.instruction: g.category for g in SG3D.subgoals(episode)}
     assert {r.instruction for r in records} <= set(goals) and len({r.instruction for r in records}) >= 2
     assert all(r.category == goals[r.instruction] for r in records)
+
+
+def test_the_3d_policy_reads_each_subtask_instruction_through_its_text_encoder(tasks, tmp_path):
+    """A description (and SG3D's accumulated steps) reaches the scene encoder as its instruction."""
+    from test_encoders_synthetic import SMALL_FEATURES
+
+    from softnav.encoders.config import SceneEncoderConfig
+    from softnav.encoders.scene import SceneEncoder
+    from softnav.encoders.text import TextEncoder
+
+    cfg, data_dir = tasks
+    small = SceneEncoderConfig(embed_dim=32, num_layers=1, num_heads=2, point_hidden=16, crop_hidden=8,
+                               features=SMALL_FEATURES)  # fmt: skip
+    SceneEncoder(small, TextEncoder()).save_pretrained(tmp_path / "run" / "encoder")
+    env = make_env(dataclasses.replace(cfg.sim, renderer="embree", max_steps=60), data_dir, task=SG3D)
+    policy = RecordingAgent(build_agent("3d-policy", env, cfg, seed=0, checkpoint=str(tmp_path / "run")).agent)
+    episode = SG3D.episodes(data_dir, "val")[0]
+    run_decision_agent(env, policy, episode, cfg.protocol, cfg.mapping, cfg.sim.camera_height, cfg.perception)
+    assert len(env.subtask_metrics()) == len(episode.subtasks)
+    goals = [g.instruction for g in SG3D.subgoals(episode)]
+    seen = [instruction for _, instruction, _, _ in policy.views]  # what the encoder was asked
+    assert seen and set(seen) <= set(goals) and len(set(seen)) >= 2
