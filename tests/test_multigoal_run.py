@@ -212,3 +212,17 @@ def test_the_3d_policy_reads_each_subtask_instruction_through_its_text_encoder(t
     goals = [g.instruction for g in SG3D.subgoals(episode)]
     seen = [instruction for _, instruction, _, _ in policy.views]  # what the encoder was asked
     assert seen and set(seen) <= set(goals) and len(set(seen)) >= 2
+
+
+def test_an_agent_that_gives_up_fails_the_subtasks_it_never_finished(tasks):
+    cfg, data_dir = tasks
+    env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=SG3D)
+    agent = build_agent("nearest-frontier", env, cfg, seed=0).agent
+    episode = SG3D.episodes(data_dir, "val")[0]
+    protocol = dataclasses.replace(cfg.protocol, max_decisions=1)  # one decision, then the loop ends
+    run_decision_agent(env, agent, episode, protocol, cfg.mapping, cfg.sim.camera_height, cfg.perception)
+    assert not env.episode_over
+    records = env.subtask_metrics()
+    assert len(records) == len(episode.subtasks) and all(r["success"] == 0.0 for r in records[1:])
+    assert records[-1]["steps"] == 0 and records[-1]["start_distance"] > 0
+    assert env.get_metrics()["success"] == 0.0

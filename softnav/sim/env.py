@@ -173,7 +173,6 @@ class NavEnv:
         self._metrics: SubTaskMetrics | None = None
         self._subgoals: list[SubGoal] = []
         self._subtask_steps = 0
-        self._stops = 0
         self._done = False
         self._goal_image: np.ndarray | None = None
         self._goal_points = np.zeros((0, 3))
@@ -200,7 +199,6 @@ class NavEnv:
             [self._subtask_metrics(nav, goal.points) for goal in self._subgoals],
             [goal.goal_type for goal in self._subgoals],
         )
-        self._stops = 0
         self._done = False
         self._begin_subtask()
         return self._observe(observe)
@@ -229,7 +227,6 @@ class NavEnv:
         self._subtask_steps += 1
         if action == STOP:
             self._stopped = True
-            self._stops += 1
         elif action == MOVE_FORWARD:
             assert self.scene is not None
             self._position, collided = self.scene.nav.try_forward(self._position, self._yaw, self.sim.forward_step)
@@ -288,9 +285,7 @@ class NavEnv:
         if len(self._subgoals) > 1:
             from softnav.sim.metrics import episode_scores
 
-            records = self._metrics.records or [
-                dict(goal_type="", steps=0, **dataclasses.asdict(self._metrics.current()))
-            ]
+            records = self.subtask_metrics()
             scores = episode_scores(records)
             return {
                 "distance_to_goal": float(records[-1]["distance_to_goal"]),
@@ -309,9 +304,22 @@ class NavEnv:
         }
 
     def subtask_metrics(self) -> list[dict[str, Any]]:
-        """Each finished sub-task's metrics (`sim.metrics.SubTaskMetrics.records`)."""
-        assert self._metrics is not None, "subtask_metrics() before reset()"
-        return [dict(r) for r in self._metrics.records]
+        """Every sub-task's metrics (`sim.metrics.SubTaskMetrics.records`). Before the episode is
+        over (an agent that gave up), the running sub-task counts as it stands and those never begun
+        as failed from where the agent is (no path, no success)."""
+        assert self._metrics is not None and self.scene is not None, "subtask_metrics() before reset()"
+        records = [dict(r) for r in self._metrics.records]
+        if self._done:
+            return records
+        running = dataclasses.asdict(self._metrics.current())
+        records.append({"goal_type": self._subgoals[len(records)].goal_type, "steps": self._subtask_steps, **running})
+        for goal in self._subgoals[len(records) :]:
+            distance = float(self.scene.nav.geodesic_distance(self._position, goal.points))
+            records.append({
+                "goal_type": goal.goal_type, "steps": 0, "distance_to_goal": distance, "success": 0.0, "spl": 0.0,
+                "soft_spl": 0.0, "path_length": 0.0, "start_distance": distance,
+            })  # fmt: skip
+        return records
 
     def render(self, rgb: bool = True, depth: bool = True, semantic: bool = True) -> Observations:
         """Render the current view without stepping (the look-around of a decision uses steps)."""
