@@ -133,7 +133,7 @@ def ensure_task_benchmark(data_dir: Path, cfg: Config, task: str, progress: bool
         rng = np.random.default_rng(_seed(cfg.seed, task, scene_id))
         goals, instances = scene_goals(scene, goal_categories(home_split), cfg, rng, images=task == "goat")
         if task == "goat":
-            episodes = goat_episodes(scene, goals, instances, cfg, rng)
+            episodes = goat_episodes(scene, instances, cfg, rng)
         else:
             episodes = sg3d_episodes(scene, instances, cfg, rng)
         write_task_episodes(out, episodes, goals)
@@ -192,7 +192,9 @@ def scene_goals(
     return goals, instances
 
 
-def _start(scene: LoadedScene, first: np.ndarray, others: list[np.ndarray], cfg: Config, rng: np.random.Generator):
+def _start(
+    scene: LoadedScene, first: np.ndarray, others: list[np.ndarray], cfg: Config, rng: np.random.Generator
+) -> tuple[np.ndarray, float] | None:
     """A start whose geodesic to `first` lies in the dataset's range and from which every other
     sub-task's view points are reachable; None if the home has none."""
     nav = scene.nav
@@ -209,7 +211,9 @@ def _start(scene: LoadedScene, first: np.ndarray, others: list[np.ndarray], cfg:
     return None
 
 
-def _episode_record(scene_id: str, name: str, index: int, start: np.ndarray, geodesic: float, tasks: list, rng) -> dict:
+def _episode_record(
+    scene_id: str, name: str, index: int, start: np.ndarray, geodesic: float, tasks: list, rng: np.random.Generator
+) -> dict[str, Any]:
     yaw = float(rng.uniform(-math.pi, math.pi))
     return {
         "episode_id": f"{scene_id}-{name}-{index:03d}",
@@ -224,7 +228,7 @@ def _episode_record(scene_id: str, name: str, index: int, start: np.ndarray, geo
 
 
 def goat_episodes(
-    scene: LoadedScene, goals: dict[str, list[dict[str, Any]]], instances: dict[int, _Instance], cfg: Config, rng
+    scene: LoadedScene, instances: dict[int, _Instance], cfg: Config, rng: np.random.Generator
 ) -> list[dict[str, Any]]:
     """GOAT episodes of one home: each sub-task's goal type drawn uniformly from those the home
     can pose (an object goal needs a category, a description goal a described instance, an image
@@ -273,7 +277,9 @@ def goat_episodes(
     return episodes
 
 
-def sg3d_episodes(scene: LoadedScene, instances: dict[int, _Instance], cfg: Config, rng) -> list[dict[str, Any]]:
+def sg3d_episodes(
+    scene: LoadedScene, instances: dict[int, _Instance], cfg: Config, rng: np.random.Generator
+) -> list[dict[str, Any]]:
     """SG3D activities of one home: a few described instances visited in turn, one step sentence each."""
     scene_id = scene.spec.scene_id  # type: ignore[union-attr]
     described = sorted(i for i, inst in instances.items() if inst.description is not None)
