@@ -354,13 +354,20 @@ def compare(
         str | None, typer.Option("--split", help="Compare only this split of files that pool several.")
     ] = None,
 ) -> None:
-    """Paired bootstrap of B - A on SR and SPL, paired by episode_id (and split)."""
-    from softnav.evaluate.results import ResultsFileError
+    """Paired bootstrap of B - A on SR and SPL, paired by episode_id (and split); multi-goal runs on
+    partial success (s-SR), mean sub-task SPL and task success (t-SR), by episode."""
+    from softnav.evaluate.multigoal_tables import MULTIGOAL_METRICS, episode_record, is_multigoal
+    from softnav.evaluate.results import ResultsFileError, read_results
     from softnav.evaluate.stats import PairingError, compare_files
     from softnav.evaluate.tables import comparison_table
 
     try:
-        comparison = compare_files(a, b, split=split, resamples=resamples, seed=seed)
+        if is_multigoal(read_results(a)):  # by episode: s-SR (partial success), mean SPL, task success
+            comparison = compare_files(
+                a, b, split=split, resamples=resamples, seed=seed, metrics=MULTIGOAL_METRICS, prepare=episode_record
+            )
+        else:
+            comparison = compare_files(a, b, split=split, resamples=resamples, seed=seed)
     except (PairingError, ResultsFileError, FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return

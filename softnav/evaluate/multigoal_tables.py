@@ -118,7 +118,7 @@ def multigoal_table(records: Iterable[Mapping[str, Any]], fmt: str = "markdown")
     return "\n\n".join(out)
 
 
-def _episode_record(record: Mapping[str, Any]) -> dict[str, Any]:
+def episode_record(record: Mapping[str, Any]) -> dict[str, Any]:
     """A line with its episode-level multi-goal scores as fields the bootstrap reads."""
     subs = _subtasks(record)
     success = [float(s["success"]) for s in subs]
@@ -128,6 +128,14 @@ def _episode_record(record: Mapping[str, Any]) -> dict[str, Any]:
         "spl": float(np.mean([float(s["spl"]) for s in subs])),
         "task_success": float(all(v > 0.5 for v in success)),
     }
+
+
+MULTIGOAL_METRICS = ("sr", "spl", "task_success")  # "sr": partial success (s-SR) per episode
+
+
+def is_multigoal(records: Sequence[Mapping[str, Any]]) -> bool:
+    """Whether result lines are a multi-goal run's (they carry their sub-tasks)."""
+    return bool(records) and all((r.get("extra") or {}).get("task") in ("goat", "sg3d") for r in records)
 
 
 def compare_multigoal(
@@ -140,6 +148,6 @@ def compare_multigoal(
 ) -> Comparison:
     """Paired bootstrap of B - A by episode on partial success ("sr"), SPL and task success."""
     return paired_bootstrap(
-        [_episode_record(r) for r in a], [_episode_record(r) for r in b],
-        metrics=("sr", "spl", "task_success"), resamples=resamples, seed=seed, label_a=label_a, label_b=label_b,
+        [episode_record(r) for r in a], [episode_record(r) for r in b],
+        metrics=MULTIGOAL_METRICS, resamples=resamples, seed=seed, label_a=label_a, label_b=label_b,
     )  # fmt: skip

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -284,8 +284,10 @@ def compare_files(
     confidence: float = 0.95,
     label_a: str | None = None,
     label_b: str | None = None,
+    prepare: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None,
 ) -> Comparison:
-    """`paired_bootstrap` of two results files (optionally one split); labels default to the paths.
+    """`paired_bootstrap` of two results files (optionally one split); labels default to the paths;
+    `prepare` maps each line first (a multi-goal line to its episode scores).
 
     Files whose headers name different benchmarks are refused: their episodes differ even where
     their ids agree."""
@@ -300,6 +302,8 @@ def compare_files(
             )
     a = select(file_a.records, split=split)
     b = select(file_b.records, split=split)
+    if prepare is not None:
+        a, b = [prepare(r) for r in a], [prepare(r) for r in b]
     return paired_bootstrap(
         a,
         b,

@@ -18,7 +18,7 @@ from softnav.sim.task import OBJECT_GOAL
 
 # Splits in the task's order; any other split follows, alphabetically.
 SPLIT_ORDER = OBJECT_GOAL.split_names
-RATE_METRICS = frozenset({"sr", "success", "spl", "soft_spl"})
+RATE_METRICS = frozenset({"sr", "success", "spl", "soft_spl", "task_success"})
 _GROUP_KEYS = ("agent", "split")
 _FORMATS = ("markdown", "text")
 # recognition an agent has by default is not named in its row: the frontier baselines' ground
