@@ -7,7 +7,7 @@ import sys
 
 from conftest import MICRO_OVERRIDES
 
-TASK_SETS = [*MICRO_OVERRIDES, "multigoal.sg3d_episodes_per_home=2", "multigoal.goat_episodes_per_home=1"]
+TASK_SETS = [*MICRO_OVERRIDES, "multigoal.goat_episodes_per_home=1", "multigoal.sg3d_episodes_per_home=2"]
 
 
 def softnav(*args: str) -> subprocess.CompletedProcess:

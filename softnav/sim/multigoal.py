@@ -80,10 +80,18 @@ def _identity(cfg: Config, task: str) -> dict[str, Any]:
         "generator_version": GENERATOR_VERSION,
         "task": task,
         "seed": cfg.seed,
-        "multigoal": to_dict(cfg.multigoal),
+        "multigoal": _task_settings(cfg.multigoal, task),
         "dataset": {k: getattr(cfg.dataset, k) for k in ("min_geodesic", "max_geodesic", "view_point_radius")},
         "sim": {k: getattr(sim, k) for k in ("camera_height", "hfov_deg", "max_tilt_deg")},
     }
+
+
+_OTHER_TASK = {"goat": ("sg3d_",), "sg3d": ("goat_", "image_", "min_frame", "min_object")}
+
+
+def _task_settings(mg: MultiGoalConfig, task: str) -> dict[str, Any]:
+    """The settings a task's episodes depend on (another task's never invalidate them)."""
+    return {k: v for k, v in to_dict(mg).items() if not k.startswith(_OTHER_TASK[task])}
 
 
 def _seed(seed: int, task: str, scene_id: str) -> int:
