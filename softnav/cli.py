@@ -549,7 +549,8 @@ def train_decisions_command(
 @train_app.command("sft")
 def train_sft_command(
     agent: Annotated[
-        str, typer.Option("--agent", help="softnav, text-hint-lora, rich-text, softnav-select-32 or softnav-select-96.")
+        str,
+        typer.Option("--agent", help="softnav, text-hint-lora, softnav-select-32/96 or rich-text-lora."),
     ],
     samples: Annotated[Path, typer.Option("--samples", help="SFT samples (a reproduction's sft_samples/).")],
     encoder: Annotated[Path, typer.Option("--encoder", help="The frozen scene encoder (train encoder --out).")],
@@ -599,6 +600,146 @@ def train_sft_command(
         for key, value in result.val.items():
             typer.echo(f"  {key:26s} {value if value is None or isinstance(value, int) else f'{value:.4f}'}")
     typer.echo(f"checkpoint {out}; evaluate with `softnav eval --agent {agent} --checkpoint {out}`")
+
+
+@train_app.command("base-lm")
+def train_base_lm_command(
+    out: OutDir,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Pretrain the tiny preset's base LM on a corpus of the train homes (the reproduction's base_lm stage)."""
+    from softnav.sim.benchmark import ensure_benchmark, load_home, scene_ids
+    from softnav.train.base_lm import train_base_lm
+
+    cfg = _config(preset, sets, seed)
+    if cfg.lm.preset != "tiny":
+        _fail(f"--preset {preset}: its LM is pretrained (lm.path); only the tiny LM is base-trained here")
+    data = ensure_benchmark(_data_dir(cfg, data_dir), cfg)
+    homes = [load_home(data, scene) for scene in scene_ids(cfg, "train")]
+    result = train_base_lm(homes, out, cfg.base_lm_config(), cfg.seed)
+    typer.echo(
+        f"{cfg.base_lm.steps} steps in {result.seconds:.0f} s; held-out corpus loss {result.eval_loss_before:.3f}"
+        f" -> {result.eval_loss_after:.3f}; written to {out}"
+    )
+
+
+@train_app.command("sft-samples")
+def train_sft_samples_command(
+    encoder: Annotated[Path, typer.Option("--encoder", help="The frozen scene encoder (train encoder --out).")],
+    out: OutDir,
+    samples: Annotated[
+        int | None, typer.Option("--samples", help="Stop at this many samples (default: reproduce.sft_samples).")
+    ] = None,
+    episodes: Annotated[
+        int | None,
+        typer.Option("--episodes", help="Only this many train episodes, spread over every home (default: all)."),
+    ] = None,
+    workers: Annotated[int, typer.Option("--workers", help="Processes.")] = 1,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Collect SFT samples: the teacher's decisions in its successful train episodes (resumable; a larger
+    --episodes or --samples extends a collection)."""
+    from softnav.policy.agents import resolve_encoder_dir
+    from softnav.sim.benchmark import ensure_benchmark
+    from softnav.teacher.collect_sft import collect_sft_samples
+
+    _positive("--samples", samples)
+    _positive("--episodes", episodes)
+    _positive("--workers", workers)
+    cfg = _config(preset, sets, seed)
+    try:
+        encoder_dir = resolve_encoder_dir(encoder, "--encoder")
+    except FileNotFoundError as err:
+        _fail(str(err))
+        return
+    data = ensure_benchmark(_data_dir(cfg, data_dir), cfg)
+    try:
+        report = collect_sft_samples(
+            cfg, preset, sets or [], data, encoder_dir, out, target_samples=samples or cfg.reproduce.sft_samples,
+            workers=workers, episodes=episodes,
+        )  # fmt: skip
+    except ValueError as err:
+        _fail(str(err))
+        return
+    typer.echo(
+        f"{report.samples} samples in {out} ({report.episodes_run} episodes run now,"
+        f" {report.successful_episodes} successful)"
+    )
+
+
+@train_app.command("study")
+def train_study_command(
+    agent: Annotated[str, typer.Option("--agent", help="A trained variant: softnav, text-hint-lora, ...")],
+    samples: Annotated[Path, typer.Option("--samples", help="The SFT sample pool (train sft-samples --out).")],
+    train_samples: Annotated[int, typer.Option("--train-samples", help="How many pool samples to train on.")],
+    encoder: Annotated[Path, typer.Option("--encoder", help="The frozen scene encoder (train encoder --out).")],
+    out: OutDir,
+    base_lm: Annotated[
+        Path | None, typer.Option("--base-lm", help="The tiny preset's base LM (train base-lm --out).")
+    ] = None,
+    held_out_from: Annotated[
+        Path | None,
+        typer.Option("--held-out-from", help="Score on this sample set's held-out homes (default: --samples)."),
+    ] = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+) -> None:
+    """One point of the learning study: SFT on N pool samples, scored on held-out train homes under
+    free decoding and under the grammar (resumable after a kill; a finished point is not rerun)."""
+    from softnav.pipeline.learning_study import DECODINGS, point_config, run_point
+    from softnav.policy.agents import resolve_encoder_dir
+
+    cfg = _config(preset, sets, seed)
+    if cfg.lm.preset == "tiny" and base_lm is None:
+        _fail("the tiny LM needs --base-lm DIR (train base-lm --out)")
+    for name, path in (("--samples", samples), ("--base-lm", base_lm), ("--held-out-from", held_out_from)):
+        if path is not None and not path.is_dir():
+            _fail(f"{name} {path}: not a directory")
+    try:
+        encoder_dir = resolve_encoder_dir(encoder, "--encoder")
+        sft = point_config(cfg, agent, base_lm)
+        record = run_point(sft, agent, samples, encoder_dir, base_lm, out, train_samples,
+                           held_out_dir=held_out_from, overrides=sets or [])  # fmt: skip
+    except (ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(
+        f"{record['agent']}: {record['n_train']} samples, {record['steps']} steps; {record['n_held_out']} held-out"
+        f" decisions in {len(record['held_out_homes'])} train homes"
+    )
+    for decoding in DECODINGS:
+        r = record[decoding]
+        typer.echo(
+            f"  {decoding:8s} parse {r['parse_rate']:.3f}  target = teacher's {r['nearest_entity_is_target']}"
+            f"  median error {r['coordinate_error_median']}"
+        )
+
+
+@app.command("study-table")
+def study_table_command(
+    points: Annotated[list[Path], typer.Argument(help="Finished `softnav train study --out` directories.")],
+    figure: Annotated[
+        Path | None, typer.Option("--figure", help="Also draw the data-scaling figure (PNG) of these points.")
+    ] = None,
+) -> None:
+    """The learning study's table (markdown) of finished points, and optionally its data-scaling figure."""
+    from softnav.pipeline.learning_study import load_points, plot_scaling, study_table
+
+    try:
+        loaded = load_points(points)
+    except FileNotFoundError as err:
+        _fail(str(err))
+        return
+    typer.echo("\n".join(study_table(loaded)))
+    if figure is not None:
+        typer.echo(f"figure written to {plot_scaling(loaded, figure)}")
 
 
 def _token(cfg: Config, token_file: Path | None) -> str:

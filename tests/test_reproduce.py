@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from softnav.cli import app
 from softnav.config import load_config
 from softnav.evaluate.checkpoints import build_softnav_agent
-from softnav.evaluate.variants import reproduced_agents, trained_variants
+from softnav.evaluate.variants import reproduced_agents, reproduced_trained
 from softnav.pipeline.reproduce import SPLITS, Reproduction
 
 EVAL_AGENTS = reproduced_agents()
@@ -46,7 +46,7 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     rep.run()
     stages = json.loads((rep.out / "stages.json").read_text())
     expected = {"benchmark", "encoder", "base_lm", "sft_samples", "eval", "report"}
-    expected |= {f"train:{v.name}" for v in trained_variants()}
+    expected |= {f"train:{v.name}" for v in reproduced_trained()}
     assert expected <= set(stages) and all(stage["complete"] for stage in stages.values())
     assert set(stages["eval"]["detail"]) == {f"{agent}:{split}" for agent in EVAL_AGENTS for split in SPLITS}
     for agent in EVAL_AGENTS:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from _train_helpers import one_thread, write_random_checkpoint
 from typer.testing import CliRunner
 
@@ -65,10 +66,41 @@ def test_zero_shot_loads_the_base_lm_without_lora(checkpoint) -> None:
     assert decision.parse_ok
 
 
+@pytest.mark.parametrize("agent", ["text-hint", "rich-text"])
+def test_zero_shot_rows_load_no_trained_weights(checkpoint, tmp_path: Path, agent: str) -> None:
+    """The paper's Text-Hint and Rich-Text are the base LM zero-shot: even from a checkpoint whose
+    policy/ holds trained (non-zero) LoRA and projector weights, they run the base LM as saved."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    from softnav.policy.policy import load_base_lm
+
+    src, cfg = checkpoint
+    root = tmp_path / "ckpt"
+    shutil.copytree(src, root, symlinks=True)
+    adapter = root / "policy" / "final" / "lora" / "adapter_model.safetensors"
+    trained = {k: v + 0.5 for k, v in load_file(str(adapter)).items()}  # LoRA B starts at zero; now it is not
+    save_file(trained, str(adapter))
+    loaded = SoftNavPolicy.from_checkpoint(root, cfg)  # the trained path does read them
+    lora = {n: p for n, p in loaded.lm.named_parameters() if "lora_B" in n}
+    assert lora and all(float(p.abs().min()) > 0 for p in lora.values())
+
+    agent_policy = build_agent(agent, None, cfg, 0, str(root)).agent.policy
+    assert agent_policy.trained_interface is None and agent_policy.projector is None and agent_policy.selector is None
+    assert not any("lora_" in name for name, _ in agent_policy.lm.named_parameters())
+    base, _ = load_base_lm(cfg.lm, str(root / "base_lm"))
+    expected = base.state_dict()
+    got = agent_policy.lm.state_dict()
+    assert set(got) == set(expected)
+    for name, tensor in expected.items():
+        assert torch.equal(got[name].float(), tensor.float()), name
+
+
 def test_registry_builds_variants_and_refuses_mismatches(checkpoint, tmp_path: Path) -> None:
     root, cfg = checkpoint
     softnav_agents = tuple(v.name for v in VARIANTS if v.family == SOFTNAV)
-    assert len(softnav_agents) == 6 and all(v.interface for v in VARIANTS if v.family == SOFTNAV)
+    assert len(softnav_agents) == 7 and all(v.interface for v in VARIANTS if v.family == SOFTNAV)
     built = build_agent("softnav", None, cfg, 0, str(root))
     assert isinstance(built.agent, SoftNavAgent) and not built.steps_itself and built.agent.name == "softnav"
     with pytest.raises(AgentError, match="token selector"):

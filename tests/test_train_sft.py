@@ -198,3 +198,15 @@ def test_held_out_decisions_follow_the_agents_decoding(base_lm, samples, tmp_pat
     result = train_sft(samples, tmp_path, tiny_sft_config(base_lm, max_steps=1, val_constrained=True))
     assert result.val["n"] > 0 and result.val["parse_rate"] == 1.0
     assert result.val["coordinate_error_mean"] is not None
+
+
+def test_held_out_is_scored_both_ways_and_may_be_given(base_lm, samples, tmp_path):
+    """eval.json holds the held-out scores under free decoding and under the grammar; explicit
+    held-out samples replace the split, and may not share a home with the training samples."""
+    train, held = samples[:8], samples[8:]
+    result = train_sft(train, tmp_path / "a", tiny_sft_config(base_lm, max_steps=1), held_out=held)
+    saved = json.loads((result.final_dir / "eval.json").read_text())
+    assert saved["n_train"] == 8 and saved["val"] == saved["val_by_decoding"]["free"] == result.val
+    assert saved["val_by_decoding"]["grammar"]["parse_rate"] == 1.0 and saved["val_by_decoding"]["grammar"]["n"] == 4
+    with pytest.raises(ValueError, match="share homes"):
+        train_sft(samples, tmp_path / "b", tiny_sft_config(base_lm, max_steps=1), held_out=held)

@@ -7,7 +7,15 @@ import pytest
 from typer.testing import CliRunner
 
 from softnav.cli import app
-from softnav.evaluate.variants import AGENTS, SOFTNAV, VARIANTS, reproduced_agents, trained_variants, variant
+from softnav.evaluate.variants import (
+    AGENTS,
+    SOFTNAV,
+    VARIANTS,
+    reproduced_agents,
+    reproduced_trained,
+    trained_variants,
+    variant,
+)
 from softnav.sim.task import OBJECT_GOAL
 
 
@@ -22,11 +30,16 @@ def test_softnav_agents_lists_every_variant_once_with_what_it_needs():
 
 def test_trained_and_reproduced_variants_are_read_from_the_list():
     trained = trained_variants()
-    assert [v.name for v in trained] == ["softnav", "text-hint-lora", "rich-text", "softnav-select-32",
-                                         "softnav-select-96"]  # fmt: skip
+    assert [v.name for v in trained] == ["softnav", "text-hint-lora", "softnav-select-32", "softnav-select-96",
+                                         "rich-text-lora"]  # fmt: skip
     assert all(v.family == SOFTNAV and v.interface for v in trained)
     assert {v.selector_k for v in trained} == {None, 32, 96}
-    assert set(reproduced_agents()) >= {v.name for v in trained} | {"text-hint", "3d-policy"}
+    # the paper's text rows are the base LM zero-shot; the trained Rich-Text is an extra row, not reproduced
+    assert not variant("text-hint").trained and not variant("rich-text").trained
+    assert [v.name for v in reproduced_trained()] == ["softnav", "text-hint-lora", "softnav-select-32",
+                                                      "softnav-select-96"]  # fmt: skip
+    assert set(reproduced_agents()) >= {v.name for v in reproduced_trained()} | {"text-hint", "rich-text", "3d-policy"}
+    assert "rich-text-lora" not in reproduced_agents()
     with pytest.raises(KeyError, match="unknown agent 'nope'"):
         variant("nope")
 

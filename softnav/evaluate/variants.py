@@ -49,13 +49,13 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("text-hint", SOFTNAV, "Text-Hint", interface="text-hint", reproduced=True),
     Variant("softnav", SOFTNAV, "Soft tokens (SoftNav)", interface="soft", trained=True, reproduced=True),
     Variant("text-hint-lora", SOFTNAV, "Text-Hint + LoRA", interface="text-hint", trained=True, reproduced=True),
-    # trained with LoRA like Text-Hint + LoRA (docs/deviations.md)
-    Variant("rich-text", SOFTNAV, "Rich-Text (dist.+dir.+conf.)", interface="rich-text", trained=True,
-            reproduced=True),
+    Variant("rich-text", SOFTNAV, "Rich-Text (dist.+dir.+conf.)", interface="rich-text", reproduced=True),
     Variant("softnav-select-32", SOFTNAV, "SoftNav, top-32 tokens", interface="soft", trained=True, selector_k=32,
             reproduced=True),
     Variant("softnav-select-96", SOFTNAV, "SoftNav, top-96 tokens", interface="soft", trained=True, selector_k=96,
             reproduced=True),
+    # not the paper's row (it runs Rich-Text zero-shot): Rich-Text trained with LoRA like Text-Hint + LoRA
+    Variant("rich-text-lora", SOFTNAV, "Rich-Text + LoRA (not in the paper)", interface="rich-text", trained=True),
 )  # fmt: skip
 BY_NAME: dict[str, Variant] = {v.name: v for v in VARIANTS}
 AGENTS: tuple[str, ...] = tuple(BY_NAME)
@@ -70,8 +70,13 @@ def variant(name: str) -> Variant:
 
 
 def trained_variants() -> tuple[Variant, ...]:
-    """The SoftNav variants SFT trains, in the order the reproduction trains them."""
+    """The SoftNav variants SFT can train (`softnav train sft --agent`), in the list's order."""
     return tuple(v for v in VARIANTS if v.trained)
+
+
+def reproduced_trained() -> tuple[Variant, ...]:
+    """The trained variants the reproduction trains, in the order it trains them."""
+    return tuple(v for v in trained_variants() if v.reproduced)
 
 
 def reproduced_agents() -> tuple[str, ...]:

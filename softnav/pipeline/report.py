@@ -20,7 +20,7 @@ import numpy as np
 from softnav.evaluate.results import read_results
 from softnav.evaluate.stats import paired_bootstrap
 from softnav.evaluate.tables import format_p_value, summarize
-from softnav.evaluate.variants import BY_NAME, trained_variants
+from softnav.evaluate.variants import BY_NAME, reproduced_trained
 from softnav.pipeline.layout import ReproductionSetup
 from softnav.sim.task import OBJECT_GOAL
 
@@ -78,7 +78,7 @@ def _decision_table(rep: ReproductionSetup) -> list[str]:
         "| Variant | held-out samples | parse rate | nearest entity = teacher's | coord. error mean (m) | median (m) |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for agent in (v.name for v in trained_variants()):
+    for agent in (v.name for v in reproduced_trained()):
         path = rep.checkpoint(agent) / "policy" / "final" / "eval.json"
         if not path.exists():
             continue

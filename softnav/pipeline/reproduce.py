@@ -6,7 +6,7 @@ Stages (each skipped when its output is complete, so a killed run resumes where 
 2. encoder       decision lists from the privileged teacher on train homes; the scene encoder
 3. base_lm       the tiny preset's base LM on a corpus of train homes (paper preset: skipped)
 4. sft_samples   the 3d-policy teacher's decisions in its successful train episodes
-5. variants      SoftNav, Text-Hint + LoRA, Rich-Text, SoftNav + selector (K = 32, 96)
+5. variants      SoftNav, Text-Hint + LoRA, SoftNav + selector (K = 32, 96); Text-Hint and Rich-Text are zero-shot
 6. eval          every agent on the three validation splits, through one pool of workers
 7. report        tables and figures, recomputed from the per-episode result lines
 
@@ -34,7 +34,7 @@ from typing import Any
 
 from softnav._configbase import ConfigError
 from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval, planned_lines
-from softnav.evaluate.variants import ENCODER, FRONTIER, Variant, reproduced_agents, trained_variants, variant
+from softnav.evaluate.variants import ENCODER, FRONTIER, Variant, reproduced_agents, reproduced_trained, variant
 from softnav.persistence import write_durable
 from softnav.pipeline.layout import ReproductionSetup
 from softnav.pipeline.report import write_report
@@ -93,7 +93,7 @@ class Reproduction(ReproductionSetup):
         self._stage("encoder", self.encoder)
         self._stage("base_lm", self.base_lm)
         self._stage("sft_samples", self.sft)
-        for v in trained_variants():
+        for v in reproduced_trained():
             self._stage(f"train:{v.name}", lambda v=v: self.train_variant(v))
         self._stage("eval", self.evaluate)
         self._stage("report", lambda: str(write_report(self)))

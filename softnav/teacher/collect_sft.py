@@ -165,15 +165,19 @@ class SFTCollectReport:
 
 def collect_sft_samples(
     cfg: Config, preset: str, overrides: list[str], data_dir: Path, encoder_dir: Path, out_dir: Path,
-    target_samples: int, workers: int = 1, progress: bool = True,
+    target_samples: int, workers: int = 1, progress: bool = True, episodes: int | None = None,
 ) -> SFTCollectReport:  # fmt: skip
-    """Collect (or resume) until `out_dir` holds at least `target_samples` samples or train runs out."""
+    """Collect (or resume) until `out_dir` holds at least `target_samples` samples or train runs out.
+
+    `episodes` limits the run to that many train episodes spread over every home (`choose_episodes`),
+    so that a collection that stops early still covers every home; a later call with more extends it.
+    """
     if target_samples <= 0:
         raise ValueError(f"target_samples {target_samples}: expected a positive number")
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     writer = SFTSampleWriter(out_dir)
     have = samples_on_disk(Path(out_dir))
-    chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), "train"), None)]
+    chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), "train"), episodes)]
     todo = [eid for eid in chosen if not writer.is_complete(eid)]
     job = SFTCollectJob(preset=preset, overrides=tuple(overrides), seed=cfg.seed, data_dir=str(data_dir),
                         encoder_dir=str(encoder_dir), workers=workers)  # fmt: skip

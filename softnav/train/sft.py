@@ -17,7 +17,8 @@ checkpoint or none; on resume the newest whole one is used and stray ``.tmp`` on
 
 At the end the held-out scenes are scored (teacher-forced loss and token accuracy; greedy
 decoding's coordinate error, parse rate, and how often the entity nearest the answer is the
-teacher's) and the policy is written to ``final/``.
+teacher's), once under free decoding and once under the coordinate grammar, and the policy is
+written to ``final/``.
 """
 
 from __future__ import annotations
@@ -333,6 +334,21 @@ def evaluate_policy(
     }
 
 
+FREE, GRAMMAR = "free", "grammar"  # the two ways held-out answers are decoded
+
+
+def score_both_decodings(
+    module: SoftNavPolicy, samples: Sequence[SFTSample], batch_size: int
+) -> dict[str, dict[str, float | None]]:
+    """Held-out scores under free greedy decoding and under the coordinate grammar: the first says
+    whether the LM writes the answer format itself, the second what the agent gets with
+    `decision.constrained`."""
+    return {
+        FREE: evaluate_policy(module, samples, batch_size, constrained=False),
+        GRAMMAR: evaluate_policy(module, samples, batch_size, constrained=True),
+    }
+
+
 # --------------------------------------------------------------------------- training
 
 
@@ -464,17 +480,27 @@ def train_sft(
     resume: bool = True,
     on_step: Callable[[int], None] | None = None,
     evaluate: bool = True,
+    held_out: Sequence[SFTSample] | None = None,
 ) -> SFTResult:
     """Train the policy on SFT samples (a directory or a list) into `out_dir` (see the module docstring).
 
     `resume` continues from the newest checkpoint in `out_dir`; `on_step(step)` is called after each
     optimizer step (and its checkpoint, if one was due); `evaluate=False` skips the held-out scoring.
+    `held_out` gives the held-out samples instead of `sft.val_fraction`'s split (then every sample of
+    `samples` trains): the learning study scores runs of different sizes on the same homes.
     """
     cfg.validate()
     t0 = time.perf_counter()
     out = Path(out_dir)
     all_samples = load_sft_samples(samples) if isinstance(samples, (str, Path)) else list(samples)
-    train, val = split_by_scene(all_samples, cfg.val_fraction, cfg.seed)
+    if held_out is None:
+        train, val = split_by_scene(all_samples, cfg.val_fraction, cfg.seed)
+    else:
+        val = list(held_out)
+        shared = {s.scene_id for s in val} & {s.scene_id for s in all_samples}
+        if shared:
+            raise ValueError(f"held-out samples share homes with the training samples: {sorted(shared)[:4]}")
+        train = all_samples
     if not train:
         raise ValueError("no training samples: the sample set is empty (or every scene went to validation)")
     digest = data_digest(train)
@@ -556,18 +582,16 @@ def train_sft(
     log.close()
 
     unwrapped = accelerator.unwrap_model(model)
-    metrics = (
-        evaluate_policy(unwrapped, val, cfg.val_batch_size, constrained=cfg.val_constrained)
-        if evaluate and main
-        else {"n": len(val)}
-    )
+    by_decoding = score_both_decodings(unwrapped, val, cfg.val_batch_size) if evaluate and main else {}
+    metrics = by_decoding.get(GRAMMAR if cfg.val_constrained else FREE, {"n": len(val)})
     final = out / "final"
     if main:
         tmp = out / "final.tmp"
         if tmp.exists():
             shutil.rmtree(tmp)
         unwrapped.save_pretrained(tmp)
-        write_json(tmp / EVAL_NAME, {"step": position.step, "val": metrics, "n_train": len(train)})
+        write_json(tmp / EVAL_NAME, {"step": position.step, "val": metrics, "val_by_decoding": by_decoding,
+                                     "n_train": len(train)})  # fmt: skip
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)

@@ -1,0 +1,216 @@
+"""The learning study: how well a SoftNav variant learns, at one SFT recipe and one data size,
+scored on held-out TRAIN homes (never a validation split).
+
+A point is one SFT run: a trained variant (`softnav`, `text-hint-lora`, ...), a number of training
+samples, and the recipe (config overrides). Every point of a sample pool is scored on the same
+held-out decisions: the pool's split by scene at `sft.val_fraction` (`train.holdout`, the rule the
+SFT trainer itself uses), so points of different sizes and recipes compare. A point's training
+samples are the first N of a seeded permutation of the other homes' samples, so a smaller point's
+samples are part of a larger one's (the data-scaling curve adds data, it does not redraw it).
+
+The held-out decisions are scored as the trainer scores them (`train.sft.score_both_decodings`):
+parse rate, the share whose nearest entity is the teacher's target (the snapped target), and the
+coordinate error, under free greedy decoding and under the coordinate grammar. Training resumes
+from its checkpoints after a kill (`train_sft`); a finished point writes `study.json` and a rerun
+returns it without training.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from softnav._configbase import to_dict
+from softnav.config import Config
+from softnav.evaluate.variants import trained_variants
+from softnav.persistence import write_json
+from softnav.teacher.sft_samples import SFTSample, load_sft_samples
+from softnav.train.config import SFTConfig
+from softnav.train.holdout import split_by_scene
+
+RESULT_NAME = "study.json"
+DECODINGS = ("free", "grammar")
+RECIPE_KEYS = ("epochs", "max_steps", "projector_lr", "lora_lr", "warmup_steps", "batch_size", "grad_accum")
+
+
+def study_split(pool: Sequence[SFTSample], val_fraction: float, seed: int) -> tuple[list[SFTSample], list[SFTSample]]:
+    """(train pool, held-out decisions): whole homes held out, the same for every point of the pool."""
+    train, held_out = split_by_scene(pool, val_fraction, seed)
+    if not held_out:
+        raise ValueError(f"sft.val_fraction {val_fraction}: holds out no home; the study needs held-out homes")
+    return train, held_out
+
+
+def training_subset(train: Sequence[SFTSample], n: int, seed: int) -> list[SFTSample]:
+    """The first `n` samples of a seeded permutation: nested across sizes, spread over homes."""
+    if n < 1 or n > len(train):
+        raise ValueError(f"--train-samples {n}: expected 1 to {len(train)} (the pool's samples outside held-out homes)")
+    order = np.random.default_rng([seed, 7]).permutation(len(train))
+    return [train[i] for i in sorted(order[:n])]
+
+
+def point_config(cfg: Config, agent: str, base_lm_dir: Path | None) -> SFTConfig:
+    """The SFT recipe of one trained variant under `cfg` (as `softnav train sft` builds it)."""
+    variants = {v.name: v for v in trained_variants()}
+    if agent not in variants:
+        raise ValueError(f"--agent {agent!r}: expected one of {', '.join(variants)} (the others are not trained)")
+    v = variants[agent]
+    assert v.interface is not None
+    base = str(base_lm_dir.resolve()) if base_lm_dir is not None else cfg.lm.path
+    return cfg.sft_config(v.interface, selector_k=v.selector_k, base_lm_dir=base)
+
+
+def run_point(
+    sft: SFTConfig,
+    agent: str,
+    samples_dir: Path,
+    encoder_dir: Path | None,
+    base_lm_dir: Path | None,
+    out: Path,
+    n_train: int,
+    held_out_dir: Path | None = None,
+    overrides: Sequence[str] = (),
+    on_step: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Train one point into `out` (a checkpoint `softnav eval --checkpoint` reads) and score it.
+
+    The held-out homes are those of `held_out_dir`'s split (default: the pool's own), and the
+    held-out decisions are its samples in them: a larger pool collected later (more episodes in the
+    same homes) keeps the held-out decisions of the first, and trains on the rest of its homes."""
+    from softnav.policy.policy import link_parts
+    from softnav.train.sft import train_sft
+
+    done = out / RESULT_NAME
+    if done.is_file():
+        return json.loads(done.read_text())
+    pool = load_sft_samples(samples_dir)
+    reference = pool if held_out_dir is None else load_sft_samples(held_out_dir)
+    _, held_out = study_split(reference, sft.val_fraction, sft.seed)
+    held_homes = {s.scene_id for s in held_out}
+    train_pool = [s for s in pool if s.scene_id not in held_homes]
+    train = training_subset(train_pool, n_train, sft.seed)
+    root = out
+    if encoder_dir is not None:  # a checkpoint for `softnav eval` (tests train the policy alone)
+        root = link_parts(out, encoder_dir.resolve(), base_lm_dir.resolve() if base_lm_dir else None)
+
+    stamps: list[tuple[int, float]] = []
+
+    def step_done(step: int) -> None:
+        stamps.append((step, time.perf_counter()))
+        if on_step is not None:
+            on_step(step)
+
+    result = train_sft(train, root / "policy", sft, on_step=step_done, held_out=held_out)
+    evaluation = json.loads((result.final_dir / "eval.json").read_text())
+    per_step = sft.batch_size * sft.grad_accum
+    rate = None
+    if len(stamps) >= 2:  # this session's steps after its first (which also paid for warm-up)
+        (s0, t0), (s1, t1) = stamps[0], stamps[-1]
+        rate = (s1 - s0) * per_step / max(t1 - t0, 1e-9)
+    record = {
+        "agent": agent,
+        "interface": sft.prompt.interface,
+        "n_train": len(train),
+        "train_homes": len({s.scene_id for s in train}),
+        "n_held_out": len(held_out),
+        "held_out_homes": sorted({s.scene_id for s in held_out}),
+        "pool_samples": len(pool),
+        "pool": str(samples_dir),
+        "held_out_from": str(held_out_dir or samples_dir),
+        "overrides": list(overrides),
+        "recipe": {k: to_dict(sft)[k] for k in RECIPE_KEYS},
+        "base_lm": sft.base_lm,
+        "steps": result.steps,
+        "epochs_run": result.steps * per_step / len(train),
+        "last_loss": result.last_loss,
+        "samples_per_second": rate,
+        "seconds_this_session": result.seconds,
+        **{decoding: evaluation["val_by_decoding"][decoding] for decoding in DECODINGS},
+    }
+    write_json(done, record)
+    return record
+
+
+# --------------------------------------------------------------------------- table and figure
+
+
+def _pct(value: float | None) -> str:
+    return "–" if value is None else f"{100 * value:.1f}"
+
+
+def _m(value: float | None) -> str:
+    return "–" if value is None or not math.isfinite(value) else f"{value:.2f}"
+
+
+def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
+    """Markdown rows: one per point (its name, recipe, and the held-out scores both ways)."""
+    out = [
+        "| point | agent | train samples | steps | epochs | proj. lr | LoRA lr | parse free | parse grammar"
+        " | target = teacher's, free | grammar | median error free (m) | grammar (m) | token acc. | samples/s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, r in points:
+        f, g, rec = r["free"], r["grammar"], r["recipe"]
+        rate = r.get("samples_per_second")
+        out.append(
+            f"| {name} | {r['agent']} | {r['n_train']} | {r['steps']} | {r['epochs_run']:.1f} |"
+            f" {rec['projector_lr']:g} | {rec['lora_lr']:g} | {_pct(f['parse_rate'])} | {_pct(g['parse_rate'])} |"
+            f" {_pct(f['nearest_entity_is_target'])} | {_pct(g['nearest_entity_is_target'])} |"
+            f" {_m(f['coordinate_error_median'])} | {_m(g['coordinate_error_median'])} |"
+            f" {100 * f['token_accuracy']:.1f} | {'–' if rate is None else f'{rate:.1f}'} |"
+        )
+    return out
+
+
+def plot_scaling(points: Sequence[tuple[str, dict[str, Any]]], path: Path) -> Path:
+    """The data-scaling figure: held-out scores against training samples, one line per agent."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (
+        ("parse_rate", "parse rate", True),
+        ("nearest_entity_is_target", "snapped target = teacher's", True),
+        ("coordinate_error_median", "median coordinate error (m)", False),
+    )
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    agents = sorted({r["agent"] for _, r in points})
+    for ax, (key, title, share) in zip(axes, panels, strict=True):
+        for agent in agents:
+            rows = sorted((r["n_train"], r) for _, r in points if r["agent"] == agent)
+            xs = [n for n, _ in rows]
+            for decoding, style in (("free", "-o"), ("grammar", "--s")):
+                ys = [r[decoding][key] for _, r in rows]
+                ys = [np.nan if y is None else (100 * y if share else y) for y in ys]
+                ax.plot(xs, ys, style, label=f"{agent}, {decoding}")
+        ax.set_xscale("log")
+        ax.set_xticks(sorted({r["n_train"] for _, r in points}))
+        ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.set_xlabel("SFT training samples")
+        ax.set_title(title + (" (%)" if share else ""))
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Held-out train-home decisions against SFT data", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def load_points(paths: Sequence[Path]) -> list[tuple[str, dict[str, Any]]]:
+    """(name, record) for each point directory (or its study.json); the name is the directory's."""
+    out = []
+    for p in paths:
+        file = p if p.name == RESULT_NAME else p / RESULT_NAME
+        if not file.is_file():
+            raise FileNotFoundError(f"{p}: no {RESULT_NAME}; expected a finished `softnav train study --out` directory")
+        out.append((file.parent.name, json.loads(file.read_text())))
+    return out

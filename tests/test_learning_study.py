@@ -1,0 +1,108 @@
+"""The learning study: fixed held-out train homes, nested training sets, both decodings scored,
+a point that resumes after a kill, and its table and figure."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from _train_helpers import make_base_lm, make_samples, one_thread, tiny_sft_config
+from safetensors.torch import load_file
+
+from softnav.pipeline.learning_study import (
+    load_points,
+    plot_scaling,
+    run_point,
+    study_split,
+    study_table,
+    training_subset,
+)
+from softnav.teacher.sft_samples import SFTSampleWriter
+
+HERE = Path(__file__).parent
+_threads = pytest.fixture(scope="module", autouse=True)(one_thread)
+
+
+def _write_pool(directory: Path, samples) -> Path:
+    writer = SFTSampleWriter(directory)
+    episodes: dict[str, list] = {}
+    for s in samples:
+        episodes.setdefault(s.episode_id, []).append(s)
+    for episode_id, rows in episodes.items():
+        for s in rows:
+            writer.add(s)
+        writer.end_episode(episode_id)
+    writer.close()
+    return directory
+
+
+@pytest.fixture(scope="module")
+def base_lm(tmp_path_factory):
+    return make_base_lm(tmp_path_factory.mktemp("base") / "lm")
+
+
+@pytest.fixture(scope="module")
+def pool(tmp_path_factory):
+    # 5 homes of 4 samples: val_fraction 0.3 holds out 2 homes (8 samples) and trains on 12
+    return _write_pool(tmp_path_factory.mktemp("pool") / "sft", make_samples(n_scenes=5, per_scene=4))
+
+
+def test_held_out_homes_stay_put_and_training_sets_are_nested() -> None:
+    small, large = make_samples(n_scenes=5, per_scene=2), make_samples(n_scenes=5, per_scene=6)
+    (_, held_small), (train_large, held_large) = study_split(small, 0.3, 0), study_split(large, 0.3, 0)
+    assert {s.scene_id for s in held_small} == {s.scene_id for s in held_large} and len(held_small) == 4
+    assert not {s.scene_id for s in train_large} & {s.scene_id for s in held_large}
+    keys = [{(s.episode_id, s.step) for s in training_subset(train_large, n, 0)} for n in (3, 9, 18)]
+    assert keys[0] < keys[1] < keys[2] and len(keys[2]) == 18
+    with pytest.raises(ValueError, match="--train-samples 19: expected 1 to 18"):
+        training_subset(train_large, 19, 0)
+    with pytest.raises(ValueError, match="holds out no home"):
+        study_split(small, 0.0, 0)
+
+
+def _tensors(point: Path) -> dict[str, torch.Tensor]:
+    final = point / "policy" / "final"
+    out = {}
+    for name in ("lora/adapter_model.safetensors", "projector/projector.safetensors"):
+        out.update({f"{name}:{k}": v for k, v in load_file(str(final / name)).items()})
+    return out
+
+
+def test_a_point_scores_both_decodings_and_resumes_after_a_kill(base_lm, pool, tmp_path) -> None:
+    straight = run_point(tiny_sft_config(base_lm, epochs=3), "softnav", pool, None, None, tmp_path / "straight", 8)
+    assert straight["n_train"] == 8 and straight["n_held_out"] == 8 and len(straight["held_out_homes"]) == 2
+    assert straight["steps"] == 6 and straight["grammar"]["parse_rate"] == 1.0  # the grammar always parses
+    assert set(straight["free"]) == set(straight["grammar"]) and straight["free"]["n"] == 8
+
+    killed = tmp_path / "killed"
+    proc = subprocess.run(
+        [sys.executable, str(HERE / "study_kill_script.py"), str(base_lm), str(pool), str(killed), "3"],
+        capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    assert not (killed / "study.json").exists() and (killed / "policy" / "checkpoints" / "step-000002").is_dir()
+    resumed = run_point(tiny_sft_config(base_lm, epochs=3), "softnav", pool, None, None, killed, 8)
+    a, b = _tensors(tmp_path / "straight"), _tensors(killed)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    for decoding in ("free", "grammar"):
+        assert resumed[decoding] == straight[decoding]
+
+    # a finished point is read back, not trained again (even with another recipe asked for)
+    done = killed / "study.json"
+    stamp = done.stat().st_mtime_ns
+    again = run_point(tiny_sft_config(base_lm, epochs=9), "softnav", pool, None, None, killed, 8)
+    assert again == json.loads(done.read_text()) and done.stat().st_mtime_ns == stamp
+
+
+def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> None:
+    for n in (4, 12):
+        run_point(tiny_sft_config(base_lm, max_steps=1), "softnav", pool, None, None, tmp_path / f"n{n}", n)
+    points = load_points([tmp_path / "n4", tmp_path / "n12" / "study.json"])
+    rows = study_table(points)
+    assert len(rows) == 4 and rows[2].startswith("| n4 | softnav | 4 | 1 |") and "| n12 | softnav | 12 |" in rows[3]
+    figure = plot_scaling(points, tmp_path / "fig" / "scaling.png")
+    assert figure.stat().st_size > 10_000
+    with pytest.raises(FileNotFoundError, match=r"no study\.json"):
+        load_points([tmp_path])
