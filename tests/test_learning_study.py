@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from _train_helpers import make_base_lm, make_samples, one_thread, tiny_sft_config
@@ -19,7 +20,7 @@ from softnav.pipeline.learning_study import (
     study_table,
     training_subset,
 )
-from softnav.teacher.sft_samples import SFTSampleWriter
+from softnav.teacher.sft_samples import SFTSampleWriter, target_label
 
 HERE = Path(__file__).parent
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
@@ -106,3 +107,45 @@ def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> N
     assert figure.stat().st_size > 10_000
     with pytest.raises(FileNotFoundError, match=r"no study\.json"):
         load_points([tmp_path])
+
+
+def test_alignment_examples_show_one_entity_and_answer_its_coordinate() -> None:
+    from softnav.train.alignment import alignment_samples
+
+    samples = make_samples(n_scenes=2, per_scene=3)
+    examples = alignment_samples(samples, 10, seed=0)
+    assert len(examples) == 10 and len({(e.episode_id, e.step, e.extra["aligned_entity"]) for e in examples}) == 10
+    for e in examples:
+        source = next(s for s in samples if (s.episode_id, s.step) == (e.episode_id, e.step))
+        j = e.extra["aligned_entity"]
+        assert len(e.scene.kinds) == 1 and e.target_index == 0 and e.visual is None
+        np.testing.assert_array_equal(np.asarray(e.scene.embeddings)[0], np.asarray(source.scene.embeddings)[j])
+        assert e.target_label == target_label(source.frame, source.scene.positions[j])
+        e.validate()
+
+
+def test_sft_starts_from_the_aligned_weights(base_lm, pool, tmp_path) -> None:
+    """With `align_samples`, stage 1 trains into OUT/align/ and SFT starts from its weights (and the
+    two stages resume separately); without, SFT starts from the fresh projector."""
+    from softnav.teacher.sft_samples import load_sft_samples
+    from softnav.train.alignment import train_with_alignment
+    from softnav.train.sft import build_policy, load_weights
+
+    samples = load_sft_samples(pool)[:8]
+    cfg = tiny_sft_config(base_lm, max_steps=1, align_samples=12)
+    result, aligned = train_with_alignment(samples, tmp_path / "a", cfg, evaluate=False)
+    assert aligned is not None and aligned.steps == 3 and result.steps == 1  # 12 examples / 4 per step
+    fresh, _ = build_policy(cfg, samples)
+    before = {k: v.clone() for k, v in fresh.projector.state_dict().items()}
+    load_weights(fresh, tmp_path / "a" / "align" / "final")
+    stage1 = load_file(str(tmp_path / "a" / "align" / "final" / "projector" / "projector.safetensors"))
+    assert all(torch.equal(fresh.projector.state_dict()[k], stage1[k]) for k in stage1)
+    assert any(not torch.equal(before[k], stage1[k]) for k in stage1)  # stage 1 moved the projector
+    plain, none = train_with_alignment(samples, tmp_path / "b", tiny_sft_config(base_lm, max_steps=1), evaluate=False)
+    assert none is None and not (tmp_path / "b" / "align").exists()
+    a, b = _tensors_of(result.final_dir), _tensors_of(plain.final_dir)
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+def _tensors_of(final: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(final / "projector" / "projector.safetensors"))

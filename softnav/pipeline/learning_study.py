@@ -36,7 +36,16 @@ from softnav.train.holdout import split_by_scene
 
 RESULT_NAME = "study.json"
 DECODINGS = ("free", "grammar")
-RECIPE_KEYS = ("epochs", "max_steps", "projector_lr", "lora_lr", "warmup_steps", "batch_size", "grad_accum")
+RECIPE_KEYS = (
+    "epochs",
+    "max_steps",
+    "projector_lr",
+    "lora_lr",
+    "warmup_steps",
+    "batch_size",
+    "grad_accum",
+    "align_samples",
+)
 
 
 def study_split(pool: Sequence[SFTSample], val_fraction: float, seed: int) -> tuple[list[SFTSample], list[SFTSample]]:
@@ -84,7 +93,7 @@ def run_point(
     held-out decisions are its samples in them: a larger pool collected later (more episodes in the
     same homes) keeps the held-out decisions of the first, and trains on the rest of its homes."""
     from softnav.policy.policy import link_parts
-    from softnav.train.sft import train_sft
+    from softnav.train.alignment import train_with_alignment
 
     done = out / RESULT_NAME
     if done.is_file():
@@ -106,7 +115,7 @@ def run_point(
         if on_step is not None:
             on_step(step)
 
-    result = train_sft(train, root / "policy", sft, on_step=step_done, held_out=held_out)
+    result, aligned = train_with_alignment(train, root / "policy", sft, on_step=step_done, held_out=held_out)
     evaluation = json.loads((result.final_dir / "eval.json").read_text())
     per_step = sft.batch_size * sft.grad_accum
     rate = None
@@ -131,6 +140,8 @@ def run_point(
         "last_loss": result.last_loss,
         "samples_per_second": rate,
         "seconds_this_session": result.seconds,
+        "align_steps": None if aligned is None else aligned.steps,
+        "align_seconds_this_session": None if aligned is None else aligned.seconds,
         **{decoding: evaluation["val_by_decoding"][decoding] for decoding in DECODINGS},
     }
     write_json(done, record)

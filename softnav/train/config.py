@@ -42,6 +42,10 @@ class SFTConfig:
     tensorboard: bool = True  # also log to TensorBoard when it is installed
     mixed_precision: str = "no"  # accelerate's: "no" | "bf16" | "fp16"
     seed: int = 0
+    # projector alignment before SFT (LLaVA stage 1, `train.alignment`): this many single-entity
+    # examples from the training decisions; 0 = none (the paper's recipe)
+    align_samples: int = 0
+    init_from: str = ""  # a policy directory whose projector and LoRA weights SFT starts from
     lm: LMConfig = field(default_factory=LMConfig)  # tiny: only preset and dtype are read, the rest comes from base_lm
     lora: LoRAConfig = field(default_factory=LoRAConfig)
     projector: ProjectorConfig = field(default_factory=default_projector)
@@ -54,7 +58,7 @@ class SFTConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"sft.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("max_steps", "warmup_steps", "save_every", "weight_decay", "grad_clip"):
+        for name in ("max_steps", "warmup_steps", "save_every", "weight_decay", "grad_clip", "align_samples"):
             if getattr(self, name) < 0:
                 raise ValueError(f"sft.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("projector_lr", "lora_lr", "selector_lr"):

@@ -245,6 +245,21 @@ def _compatible(saved: SFTConfig, cfg: SFTConfig, where: Path) -> None:
         raise ValueError(f"{where} was written with a different config (keys {differ}); resume with the same config")
 
 
+def load_weights(module: SoftNavPolicy, directory: Path) -> None:
+    """The LoRA adapter and projector of a policy or checkpoint directory, into `module`."""
+    path = directory / "lora" / "adapter_model.safetensors"
+    if not path.is_file():
+        raise FileNotFoundError(f"{directory}: no lora/adapter_model.safetensors; expected a policy directory")
+    result = set_peft_model_state_dict(module.lm, load_file(str(path)))
+    if getattr(result, "unexpected_keys", None):
+        raise ValueError(f"{directory / 'lora'}: unexpected LoRA keys {result.unexpected_keys[:4]}")
+    missing_lora = [k for k in getattr(result, "missing_keys", []) if "lora_" in k]
+    if missing_lora:
+        raise ValueError(f"{directory / 'lora'}: LoRA weights missing for {missing_lora[:4]}")
+    if module.projector is not None:
+        module.projector.load_state_dict(load_file(str(directory / "projector" / "projector.safetensors")))
+
+
 def load_checkpoint(
     directory: Path,
     module: SoftNavPolicy,
@@ -260,15 +275,7 @@ def load_checkpoint(
         raise ValueError(
             f"{directory} was trained on different samples (digest {state['data_digest']}); resume needs the same"
         )
-    adapter = load_file(str(directory / "lora" / "adapter_model.safetensors"))
-    result = set_peft_model_state_dict(module.lm, adapter)
-    if getattr(result, "unexpected_keys", None):
-        raise ValueError(f"{directory / 'lora'}: unexpected LoRA keys {result.unexpected_keys[:4]}")
-    missing_lora = [k for k in getattr(result, "missing_keys", []) if "lora_" in k]
-    if missing_lora:
-        raise ValueError(f"{directory / 'lora'}: LoRA weights missing for {missing_lora[:4]}")
-    if module.projector is not None:
-        module.projector.load_state_dict(load_file(str(directory / "projector" / "projector.safetensors")))
+    load_weights(module, directory)
     if module.selector is not None:
         module.selector.load_state_dict(load_file(str(directory / "selector" / SELECTOR_WEIGHTS)))
     _load_optimizer(optimizer, directory)
@@ -510,6 +517,8 @@ def train_sft(
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
     module, _ = build_policy(cfg, all_samples)
+    if cfg.init_from:
+        load_weights(module, Path(cfg.init_from))
     module = module.to(accelerator.device)
     module.train()
 

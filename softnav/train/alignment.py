@@ -1,0 +1,77 @@
+"""Projector alignment before SFT (LLaVA's stage 1), an option of the tiny preset: teach the LM to
+read a soft token's episode-frame coordinate before it learns which entity to choose.
+
+SFT alone gives one coordinate label per decision (1,200 in the paper's recipe), and the LM must
+learn from those both to choose the teacher's entity and to write that entity's coordinate out of
+an embedding. Alignment turns every entity of the same training decisions into its own example: a
+prompt that shows that one token alone (no visual memory), whose answer is its coordinate, the
+format SFT answers in. About 30 entities per decision give some 30 times more read-out examples
+from the same homes, with no new data. It trains the same parts (projector and LoRA) with the
+same trainer; SFT then starts from its weights (`SFTConfig.init_from`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from softnav.teacher.sft_samples import SFTSample
+from softnav.train.config import SFTConfig
+from softnav.types import SceneTokens
+
+ALIGN_DIR = "align"  # under the SFT output directory
+
+
+def one_entity(sample: SFTSample, index: int) -> SFTSample:
+    """The sample's prompt with only entity `index` in the scene and its coordinate as the answer."""
+    scene = sample.scene
+    row = slice(index, index + 1)
+    tokens = SceneTokens(
+        embeddings=np.asarray(scene.embeddings)[row],
+        kinds=np.asarray(scene.kinds)[row],
+        positions=np.asarray(scene.positions)[row],
+        entity_ids=np.asarray(scene.entity_ids)[row],
+        scores=None if scene.scores is None else np.asarray(scene.scores)[row],
+    )
+    return dataclasses.replace(
+        sample, scene=tokens, target_position=np.asarray(scene.positions[index], dtype=np.float64),
+        target_kind=int(scene.kinds[index]), target_index=0, visual=None, target_label="",
+        extra={**sample.extra, "aligned_entity": int(index)},
+    )  # fmt: skip
+
+
+def alignment_samples(samples: Sequence[SFTSample], n: int, seed: int) -> list[SFTSample]:
+    """`n` single-entity examples drawn without replacement from every entity of `samples` (with
+    replacement only when they hold fewer than `n` entities)."""
+    pairs = [(i, j) for i, s in enumerate(samples) for j in range(len(s.scene.kinds))]
+    if not pairs:
+        raise ValueError("no entities to align on: every sample's scene is empty")
+    rng = np.random.default_rng([seed, 11])
+    picks = rng.choice(len(pairs), size=n, replace=n > len(pairs))
+    return [one_entity(samples[pairs[k][0]], pairs[k][1]) for k in picks]
+
+
+def alignment_config(cfg: SFTConfig) -> SFTConfig:
+    """Stage 1's recipe: one pass over `align_samples` examples at the SFT learning rates."""
+    return dataclasses.replace(cfg, epochs=1, max_steps=0, align_samples=0, init_from="")
+
+
+def train_with_alignment(
+    samples: Sequence[SFTSample], out_dir: str | Path, cfg: SFTConfig, **kwargs
+) -> tuple[object, object | None]:
+    """Alignment into OUT/align/ (when `cfg.align_samples` > 0), then SFT into OUT initialised from
+    it; each stage resumes from its own checkpoints. Returns (SFT result, alignment result or None)."""
+    from softnav.train.sft import train_sft
+
+    out = Path(out_dir)
+    aligned = None
+    if cfg.align_samples > 0:
+        examples = alignment_samples(samples, cfg.align_samples, cfg.seed)
+        stage1 = alignment_config(cfg)
+        aligned = train_sft(examples, out / ALIGN_DIR, stage1, held_out=[], evaluate=False,
+                            resume=kwargs.get("resume", True))  # fmt: skip
+        cfg = dataclasses.replace(cfg, init_from=str((out / ALIGN_DIR / "final").resolve()))
+    return train_sft(samples, out, cfg, **kwargs), aligned
