@@ -566,7 +566,7 @@ def train_sft_command(
     from softnav.evaluate.variants import trained_variants
     from softnav.policy.agents import resolve_encoder_dir
     from softnav.policy.policy import link_parts
-    from softnav.train.sft import train_sft
+    from softnav.train.alignment import train_with_alignment
 
     variants = {v.name: v for v in trained_variants()}
     if agent not in variants:
@@ -588,7 +588,7 @@ def train_sft_command(
     sft = cfg.sft_config(chosen.interface, selector_k=chosen.selector_k, base_lm_dir=base_dir)
     root = link_parts(out, encoder_dir.resolve(), base_lm.resolve() if base_lm else None)
     try:
-        result = train_sft(samples, root / "policy", sft)
+        result, _ = train_with_alignment(samples, root / "policy", sft)
     except (ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return

@@ -152,7 +152,7 @@ class Reproduction(ReproductionSetup):
     def train_variant(self, v: Variant) -> dict[str, Any]:
         import torch
 
-        from softnav.train.sft import train_sft
+        from softnav.train.alignment import train_with_alignment
 
         torch.set_num_threads(min(2, os.cpu_count() or 1))
         assert v.interface is not None
@@ -160,7 +160,7 @@ class Reproduction(ReproductionSetup):
         base = str(self.out / "base_lm") if self.cfg.lm.preset == "tiny" else self.cfg.lm.path
         sft = self.cfg.sft_config(v.interface, selector_k=v.selector_k, base_lm_dir=base)
         sft.progress = self.progress
-        result = train_sft(self.out / "sft_samples", root / "policy", sft)
+        result, _ = train_with_alignment(self.out / "sft_samples", root / "policy", sft)
         return {"steps": result.steps, "last_loss": result.last_loss, "val": result.val}
 
     def plan(self, agent: str, split: str) -> PlannedEval:

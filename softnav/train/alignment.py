@@ -15,12 +15,17 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from softnav.teacher.sft_samples import SFTSample
+from softnav.teacher.sft_samples import SFTSample, load_sft_samples
 from softnav.train.config import SFTConfig
+from softnav.train.holdout import split_by_scene
 from softnav.types import SceneTokens
+
+if TYPE_CHECKING:
+    from softnav.train.sft import SFTResult
 
 ALIGN_DIR = "align"  # under the SFT output directory
 
@@ -60,18 +65,28 @@ def alignment_config(cfg: SFTConfig) -> SFTConfig:
 
 
 def train_with_alignment(
-    samples: Sequence[SFTSample], out_dir: str | Path, cfg: SFTConfig, **kwargs
-) -> tuple[object, object | None]:
+    samples: str | Path | Sequence[SFTSample],
+    out_dir: str | Path,
+    cfg: SFTConfig,
+    held_out: Sequence[SFTSample] | None = None,
+    **kwargs: Any,
+) -> tuple[SFTResult, SFTResult | None]:
     """Alignment into OUT/align/ (when `cfg.align_samples` > 0), then SFT into OUT initialised from
-    it; each stage resumes from its own checkpoints. Returns (SFT result, alignment result or None)."""
+    it; each stage resumes from its own checkpoints. Without `held_out` the samples are split by
+    scene as `train_sft` splits them, and alignment sees only the training homes.
+    Returns (SFT result, alignment result or None)."""
     from softnav.train.sft import train_sft
 
+    if cfg.align_samples <= 0:
+        return train_sft(samples, out_dir, cfg, held_out=held_out, **kwargs), None
     out = Path(out_dir)
-    aligned = None
-    if cfg.align_samples > 0:
-        examples = alignment_samples(samples, cfg.align_samples, cfg.seed)
-        stage1 = alignment_config(cfg)
-        aligned = train_sft(examples, out / ALIGN_DIR, stage1, held_out=[], evaluate=False,
-                            resume=kwargs.get("resume", True))  # fmt: skip
-        cfg = dataclasses.replace(cfg, init_from=str((out / ALIGN_DIR / "final").resolve()))
-    return train_sft(samples, out, cfg, **kwargs), aligned
+    all_samples = load_sft_samples(samples) if isinstance(samples, (str, Path)) else list(samples)
+    if held_out is None:
+        train, held_out = split_by_scene(all_samples, cfg.val_fraction, cfg.seed)
+    else:
+        train = all_samples
+    examples = alignment_samples(train, cfg.align_samples, cfg.seed)
+    aligned = train_sft(examples, out / ALIGN_DIR, alignment_config(cfg), held_out=[], evaluate=False,
+                        resume=kwargs.get("resume", True))  # fmt: skip
+    cfg = dataclasses.replace(cfg, init_from=str((out / ALIGN_DIR / "final").resolve()))
+    return train_sft(train, out, cfg, held_out=held_out, **kwargs), aligned
