@@ -72,9 +72,12 @@ class Config:
     def sft_config(self, interface: str, selector_k: int | None = None, base_lm_dir: str = "") -> SFTConfig:
         """The SFT recipe for one variant, with the policy's parts from the top-level sections."""
         selector = dataclasses.replace(self.selector, enabled=selector_k is not None, k=selector_k or self.selector.k)
+        # projector alignment (sft.align_samples) is for the soft variants: the text ones have no projector
+        align = self.sft.align_samples if interface == "soft" else 0
         return dataclasses.replace(
-            self.sft, base_lm=base_lm_dir or self.sft.base_lm, seed=self.seed, lm=self.lm, lora=self.lora,
-            projector=self.projector, prompt=dataclasses.replace(self.prompt, interface=interface), selector=selector,
+            self.sft, align_samples=align, base_lm=base_lm_dir or self.sft.base_lm, seed=self.seed, lm=self.lm,
+            lora=self.lora, projector=self.projector, prompt=dataclasses.replace(self.prompt, interface=interface),
+            selector=selector,
             val_constrained=self.decision.constrained, mixed_precision=mixed_precision(self.compute_dtype()),
         )  # fmt: skip
 
@@ -168,6 +171,8 @@ ADDED_LATER: dict[str, Any] = {
     "sim.scan_step_height": 0.1,
     "scene_encoder.episode_position": "none",
     "encoder_training.loss_position": 1.0,
+    "sft.align_samples": 0,  # projector alignment before SFT; none before it existed
+    "sft.init_from": "",
 }
 
 
