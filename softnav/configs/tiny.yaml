@@ -35,3 +35,11 @@ lm:
 # coordinate grammar the LM still chooses the numbers; the paper's 3B VLM needs no grammar.
 decision:
   constrained: true
+# SFT at 10x the paper's learning rates with a short warmup: the projector and LoRA start from
+# random and zero on a 3M-parameter LM. Chosen on held-out train homes (docs/results-learning-study.md,
+# docs/deviations.md §14); the paper preset keeps the paper's recipe. Written as decimals: YAML
+# reads 1e-3 as a string.
+sft:
+  projector_lr: 0.001
+  lora_lr: 0.0002
+  warmup_steps: 20

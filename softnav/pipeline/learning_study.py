@@ -204,6 +204,8 @@ def plot_scaling(points: Sequence[tuple[str, dict[str, Any]]], path: Path) -> Pa
         ax.set_xscale("log")
         ax.set_xticks(sorted({r["n_train"] for _, r in points}))
         ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
+        ax.get_xaxis().set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_ylim(0, 105 if key == "parse_rate" else None)  # from zero: small differences look small
         ax.set_xlabel("SFT training samples")
         ax.set_title(title + (" (%)" if share else ""))
         ax.grid(alpha=0.3)
