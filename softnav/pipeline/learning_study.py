@@ -219,11 +219,12 @@ def plot_scaling(points: Sequence[tuple[str, dict[str, Any]]], path: Path) -> Pa
 
 
 def load_points(paths: Sequence[Path]) -> list[tuple[str, dict[str, Any]]]:
-    """(name, record) for each point directory (or its study.json); the name is the directory's."""
+    """(name, record) for each point directory (named for it) or point file (a directory's study.json,
+    or a copy named NAME.json as the results folder keeps them)."""
     out = []
     for p in paths:
-        file = p if p.name == RESULT_NAME else p / RESULT_NAME
+        file = p if p.suffix == ".json" else p / RESULT_NAME
         if not file.is_file():
             raise FileNotFoundError(f"{p}: no {RESULT_NAME}; expected a finished `softnav train study --out` directory")
-        out.append((file.parent.name, json.loads(file.read_text())))
+        out.append((file.parent.name if file.name == RESULT_NAME else file.stem, json.loads(file.read_text())))
     return out
