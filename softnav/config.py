@@ -128,6 +128,7 @@ class Config:
             )
         if self.sft.mixed_precision != SFTConfig().mixed_precision:
             raise ConfigError(f"{where}: set runtime.precision at the top level, not sft.mixed_precision")
+        self.sim.check_scan_frame(where)
         if self.sim.renderer not in RENDERERS:
             raise ConfigError(f"{where}: sim.renderer = {self.sim.renderer!r}; expected one of {', '.join(RENDERERS)}")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
@@ -166,6 +167,8 @@ ADDED_LATER: dict[str, Any] = {
     "sim.scenes_dir": "",  # the scan settings change nothing for generated homes
     "sim.scan_floor_tolerance": 0.1,
     "sim.scan_step_height": 0.1,
+    "sim.scan_up": [],
+    "sim.scan_front": [],
     "scene_encoder.episode_position": "none",
     "encoder_training.loss_position": 1.0,
 }

@@ -1,6 +1,9 @@
 """The one place for frame conversions (docs/architecture.md §3).
 
-World frame: Habitat's, y up, an agent at yaw 0 looks along -z. Map frame: a 2D grid over
+World frame: Habitat's, y up, an agent at yaw 0 looks along -z. A scene file (a scanned home's
+glb) may hold its vertices in another frame, its "stage frame", described as Habitat-Sim's scene
+dataset configs describe it by the file's up and front directions (HM3D: z up, y front);
+`stage_to_world` is the rotation into the world frame. Map frame: a 2D grid over
 world x (columns) and z (rows). Episode frame: origin at the episode start, +y forward along
 the start heading, +x to the right, in metres; the LM reads and writes it as ``"0.5, 3.2"``.
 Nothing else in the project does index arithmetic on coordinates.
@@ -48,6 +51,34 @@ def camera_to_world(position: np.ndarray, yaw: float, tilt: float, camera_height
     out[:3, :3] = rot_yaw @ rot_tilt
     out[:3, 3] = np.asarray(position, dtype=np.float64) + np.array([0.0, camera_height, 0.0])
     return out
+
+
+WORLD_UP = (0.0, 1.0, 0.0)  # Habitat-Sim's ESP_UP
+WORLD_FRONT = (0.0, 0.0, -1.0)  # Habitat-Sim's ESP_FRONT
+
+
+def _stage_basis(up: tuple[float, ...], front: tuple[float, ...], where: str) -> np.ndarray:
+    """Columns (right, up, front) of a frame given by its up and front directions."""
+    u, f = np.asarray(up, dtype=np.float64), np.asarray(front, dtype=np.float64)
+    if u.shape != (3,) or f.shape != (3,) or not (np.all(np.isfinite(u)) and np.all(np.isfinite(f))):
+        raise ValueError(f"{where}: up {list(up)} and front {list(front)} must be 3 finite numbers each")
+    nu, nf = np.linalg.norm(u), np.linalg.norm(f)
+    if nu < 1e-9 or nf < 1e-9:
+        raise ValueError(f"{where}: up {list(up)} and front {list(front)} must be non-zero")
+    u, f = u / nu, f / nf
+    if abs(float(u @ f)) > 1e-6:
+        raise ValueError(f"{where}: up {list(up)} and front {list(front)} must be perpendicular")
+    return np.stack([np.cross(f, u), u, f], axis=1)
+
+
+def stage_to_world(up: tuple[float, ...], front: tuple[float, ...], where: str = "stage frame") -> np.ndarray:
+    """3x3 rotation taking a scene file's vertices into the world frame: its `up` to world up and
+    its `front` to world front, as Habitat-Sim places a stage (CoordinateFrame::rotationFrameToWorld).
+
+    Built from exact basis products, so axis-aligned frames (HM3D's) map coordinates exactly.
+    """
+    world = np.stack([np.cross(WORLD_FRONT, WORLD_UP), WORLD_UP, WORLD_FRONT], axis=1)
+    return world @ _stage_basis(up, front, where).T
 
 
 @dataclass(frozen=True)

@@ -97,3 +97,22 @@ def test_config_command_prints_the_resolved_configuration():
     assert data["sim"]["width"] == 90 and data["sim"]["height"] == 640 and data["lm"]["preset"] == "qwen2_5_vl_3b"
     bad = CliRunner().invoke(app, ["config", "--preset", "paper", "--set", "projector.in_dim=3"])
     assert bad.exit_code == 2 and "projector.in_dim = 3" in bad.output and "Traceback" not in bad.output
+
+
+def test_the_scan_frame_override_is_typed_checked_and_leaves_digests_alone_when_unset():
+    cfg = load_config("micro", ["sim.scan_up=[0, 0, 1]", "sim.scan_front=[0, 1, 0]"])
+    assert (cfg.sim.scan_up, cfg.sim.scan_front) == ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0))
+    plain = to_dict(load_config("micro").sim)
+    for key in [k.split(".", 1)[1] for k in ADDED_LATER if k.startswith("sim.")]:
+        del plain[key]  # the section before the scan settings existed
+    old = hashlib.sha256(json.dumps({"sim": plain}, sort_keys=True).encode()).hexdigest()[:16]
+    assert load_config("micro").digest("sim") == old and cfg.digest("sim") != old
+    for overrides, message in [
+        (["sim.scan_up=[0, 0, 1]"], "set both sim.scan_up and sim.scan_front"),
+        (["sim.scan_up=[0, 0, 1]", "sim.scan_front=[0, 1, 1]"], "must be perpendicular"),
+        (["sim.scan_up=[0, 0]", "sim.scan_front=[0, 1, 0]"], "must be 3 finite numbers"),
+        (["sim.scan_up=[0, 0, 0]", "sim.scan_front=[0, 1, 0]"], "must be non-zero"),
+        (["sim.scan_up=z", "sim.scan_front=[0, 1, 0]"], r"sim\.scan_up: expected a list"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            load_config("micro", overrides)

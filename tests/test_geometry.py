@@ -88,3 +88,24 @@ def test_formatter_rejects_non_finite_and_out_of_range():
         format_coordinate(float("nan"), 0.0)
     with pytest.raises(ValueError, match="range"):
         format_coordinate(1000.0, 0.0)
+
+
+def test_stage_to_world_turns_hm3d_s_z_up_files_upright_as_habitat_does():
+    from softnav.geometry import stage_to_world
+
+    hm3d = stage_to_world((0, 0, 1), (0, 1, 0))
+    # the HM3D paper's own tools read a glb with trimesh as (x, -z, y) of Habitat's (x, y, z)
+    habitat = np.array([[1.0, 2.0, 3.0], [-0.5, 0.1, 7.0]])
+    file_xyz = np.stack([habitat[:, 0], -habitat[:, 2], habitat[:, 1]], axis=1)
+    np.testing.assert_array_equal(file_xyz @ hm3d.T, habitat)
+    np.testing.assert_array_equal(stage_to_world((0, 1, 0), (0, 0, -1)), np.eye(3))
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        up = rng.normal(size=3)
+        front = np.cross(up, rng.normal(size=3))
+        r = stage_to_world(tuple(up), tuple(front))
+        assert np.allclose(r @ r.T, np.eye(3)) and np.linalg.det(r) == pytest.approx(1.0)
+        assert np.allclose(r @ (up / np.linalg.norm(up)), [0, 1, 0])
+        assert np.allclose(r @ (front / np.linalg.norm(front)), [0, 0, -1])
+    with pytest.raises(ValueError, match="perpendicular"):
+        stage_to_world((0, 0, 1), (0, 1, 1))

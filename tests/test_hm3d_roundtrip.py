@@ -1,6 +1,7 @@
-"""HM3D and HM3D-OVON paths without HM3D: the project's homes exported in HM3D's layout and their
-episodes in OVON's released form, read back through the scan loader and the OVON loader, give the
-same scenes and the same per-episode results as the embedded path."""
+"""HM3D and HM3D-OVON paths without HM3D: the project's homes exported in HM3D's layout (z up, with
+HM3D's scene dataset config) and their episodes in OVON's released form, read back through the scan
+loader and the OVON loader, give the same scenes and the same per-episode results as the embedded
+path."""
 
 from __future__ import annotations
 
@@ -17,8 +18,9 @@ from softnav.evaluate.evaluation import evaluate, plan_eval
 from softnav.evaluate.results import read_results
 from softnav.sim.benchmark import ensure_benchmark, load_episodes
 from softnav.sim.env import SceneStore
-from softnav.sim.hm3d import SceneFileError, read_semantic_txt, resolve_scene
-from softnav.sim.hm3d_export import export_split
+from softnav.sim.hm3d import SceneFileError, read_semantic_txt, resolve_scene, stage_frame
+from softnav.sim.hm3d_export import DATASET_CONFIG, dataset_config, export_scene, export_split
+from softnav.sim.homes import HomeSpec
 
 OVERRIDES = [
     "dataset.homes={train: 0, val_seen: 2, val_seen_synonyms: 0, val_unseen: 0}",
@@ -205,3 +207,93 @@ def test_an_imported_mtu3d_run_and_an_eval_of_its_episodes_compare(exported, tmp
                                    "val_seen", "--json", "--resamples", "200"])  # fmt: skip
     assert compared.exit_code == 0, compared.output
     assert json.loads(compared.stdout)["n"] == 2 and json.loads(compared.stdout)["sr"]["mean_a"] == 1.0
+
+
+def test_the_export_is_in_hm3d_s_z_up_frame_and_its_dataset_config_declares_it(exported):
+    """HM3D's glbs hold z-up vertices, and hm3d_annotated_basis.scene_dataset_config.json says
+    `"up": [0, 0, 1], "front": [0, 1, 0]`; the export writes both so, and the loader turns it upright."""
+    import trimesh
+
+    _, data_dir, released, _ = exported
+    config = json.loads((released / "scene_datasets" / "hm3d" / DATASET_CONFIG).read_text())
+    attributes = config["stages"]["default_attributes"]
+    assert (attributes["up"], attributes["front"]) == ([0.0, 0.0, 1.0], [0.0, 1.0, 0.0])
+    folder = next((released / "scene_datasets" / "hm3d" / "val").iterdir())
+    name = folder.name.split("-", 1)[1]
+    raw = trimesh.load(str(folder / f"{name}.glb"), force="mesh", process=False).vertices
+    home = SceneStore(data_dir / "homes", load_config("micro").sim).get(
+        next(iter(load_episodes(data_dir, "val_seen"))).scene_id
+    )
+    embedded = home.mesh.vertices
+    assert raw[:, 2].max() == pytest.approx(embedded[:, 1].max())  # the file's height is its z
+    assert raw[:, 1].min() == pytest.approx(-embedded[:, 2].max())  # world -z (front) is the file's +y
+
+
+def _one_home(data_dir, folder, up, front, config: bool):
+    """One embedded home exported by hand into `folder` in the frame up/front, with or without its
+    dataset config; returns (scenes_dir, scene_id, the embedded home's id)."""
+    embedded_id = sorted(p.stem for p in (data_dir / "homes").glob("*.json"))[0]
+    name = embedded_id.replace("-", "")
+    export_scene(HomeSpec.from_json((data_dir / "homes" / f"{embedded_id}.json").read_text()),
+                 folder / "hm3d" / "val" / f"00000-{name}", name, up, front)  # fmt: skip
+    if config:
+        (folder / "hm3d" / DATASET_CONFIG).write_text(json.dumps(dataset_config("val", up, front)))
+    return folder, f"hm3d/val/00000-{name}/{name}.basis.glb", embedded_id
+
+
+def test_a_y_up_dataset_loads_by_its_config_or_by_the_sim_override(exported, tmp_path):
+    cfg, data_dir, _, _ = exported
+    y_up, y_front = (0.0, 1.0, 0.0), (0.0, 0.0, -1.0)
+    scenes, scene_id, embedded_id = _one_home(data_dir, tmp_path / "with", y_up, y_front, config=True)
+    home = SceneStore(data_dir / "homes", cfg.sim).get(embedded_id).mesh
+    reference = home.vertices[home.faces]
+
+    def loaded(scenes_dir, **sim):
+        sim = dataclasses.replace(cfg.sim, scenes_dir=str(scenes_dir), **sim)
+        mesh = SceneStore(data_dir / "homes", sim).get(scene_id).mesh
+        return mesh.vertices[mesh.faces]
+
+    np.testing.assert_array_equal(loaded(scenes), reference)  # the config's frame
+    (scenes / "hm3d" / DATASET_CONFIG).unlink()  # no config: Habitat-Sim's .glb default (z up) is wrong here
+    assert not np.allclose(loaded(scenes), reference)
+    np.testing.assert_array_equal(loaded(scenes, scan_up=y_up, scan_front=y_front), reference)
+    # and the override wins over a config
+    (scenes / "hm3d" / DATASET_CONFIG).write_text(json.dumps(dataset_config("val", (0, 0, 1), (0, 1, 0))))
+    np.testing.assert_array_equal(loaded(scenes, scan_up=y_up, scan_front=y_front), reference)
+
+
+def test_a_scene_dataset_config_that_does_not_declare_one_clear_frame_is_refused(tmp_path):
+    scene = tmp_path / "hm3d" / "val" / "00000-x" / "x.basis.glb"
+    scene.parent.mkdir(parents=True)
+    config = tmp_path / "hm3d" / "a.scene_dataset_config.json"
+    assert stage_frame(tmp_path, scene).source == "Habitat-Sim's default for a .glb stage"
+    config.write_text(json.dumps({"stages": {"default_attributes": {"up": [0, 0, 1], "front": [0, 1, 1]}}}))
+    with pytest.raises(
+        SceneFileError, match=r"a\.scene_dataset_config\.json: stages\.default_attributes: .*perpendicular"
+    ):
+        stage_frame(tmp_path, scene)
+    config.write_text(json.dumps({"stages": {"default_attributes": {"up": [0, 0, 1]}}}))
+    with pytest.raises(SceneFileError, match="only one of 'up' and 'front'"):
+        stage_frame(tmp_path, scene)
+    config.write_text(json.dumps({"stages": {"default_attributes": {"up": "z", "front": [0, 1, 0]}}}))
+    with pytest.raises(SceneFileError, match=r"default_attributes\.up: expected 3 numbers"):
+        stage_frame(tmp_path, scene)
+    config.write_text(json.dumps({"stages": {"default_attributes": {"origin": [0, 1, 0]}}}))
+    with pytest.raises(SceneFileError, match=r"origin: \[0\.0, 1\.0, 0\.0\]; only \[0, 0, 0\]"):
+        stage_frame(tmp_path, scene)
+    config.write_text(json.dumps({"stages": {"default_attributes": {"up": [0, 0, 1], "front": [0, 1, 0]}}}))
+    (tmp_path / "hm3d" / "b.scene_dataset_config.json").write_text(
+        json.dumps(dataset_config("val", (0, 1, 0), (0, 0, -1)))
+    )
+    with pytest.raises(
+        SceneFileError, match=r"b\.scene_dataset_config\.json declares .* but .*a\.scene_dataset_config"
+    ):
+        stage_frame(tmp_path, scene)
+    # the nearest folder's configs are the ones read: a split's own config hides the dataset's
+    split_frame = {"up": [0, 1, 0], "front": [0, 0, -1], "semantic_up": [0, 0, 1], "semantic_front": [0, 1, 0]}
+    (tmp_path / "hm3d" / "val" / "c.scene_dataset_config.json").write_text(
+        json.dumps({"stages": {"default_attributes": split_frame}})
+    )
+    frame = stage_frame(tmp_path, scene)
+    assert (frame.up, frame.semantic_up) == ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    assert frame.source.endswith("c.scene_dataset_config.json")

@@ -202,7 +202,8 @@ def plan_eval(
             raise ConfigError(f"{len(unknown)} episode(s) are not in split '{split}' of {data_dir}: {unknown[:5]}")
         wanted = set(episode_ids)
         chosen = [e for e in chosen if e.episode_id in wanted]
-    check_scenes([e.scene_id for e in chosen if is_scan_scene(e.scene_id)], cfg.sim.scenes_dir)
+    scans = [e.scene_id for e in chosen if is_scan_scene(e.scene_id)]
+    check_scenes(scans, cfg.sim.scenes_dir, cfg.sim.scan_up, cfg.sim.scan_front)
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     _check_planned(chosen, data_dir, cfg, workers)
     ids = [e.episode_id for e in chosen]

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from softnav._configbase import ConfigError
+from softnav.geometry import stage_to_world
+
 RENDERERS = ("auto", "gl", "embree")  # values of SimConfig.renderer
 
 
@@ -34,6 +37,25 @@ class SimConfig:
     scenes_dir: str = ""
     scan_floor_tolerance: float = 0.1
     scan_step_height: float = 0.1
+    # the scans' stage frame (their files' up and front directions, as Habitat-Sim's stage `up` and
+    # `front`); empty: read from the scene dataset config under `scenes_dir` (sim/hm3d.py), else
+    # Habitat-Sim's default for a .glb stage (z up, y front: HM3D's and MP3D's frame)
+    scan_up: tuple[float, ...] = ()
+    scan_front: tuple[float, ...] = ()
+
+    def check_scan_frame(self, where: str = "sim") -> None:
+        """Both of scan_up and scan_front or neither, each 3 numbers, non-zero, perpendicular."""
+        if not self.scan_up and not self.scan_front:
+            return
+        if not self.scan_up or not self.scan_front:
+            raise ConfigError(
+                f"{where}: set both sim.scan_up and sim.scan_front (got {list(self.scan_up)} and"
+                f" {list(self.scan_front)}), e.g. sim.scan_up=[0,0,1] sim.scan_front=[0,1,0]"
+            )
+        try:
+            stage_to_world(self.scan_up, self.scan_front, f"{where}: sim.scan_up / sim.scan_front")
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
 
 
 @dataclass

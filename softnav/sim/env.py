@@ -22,7 +22,7 @@ import numpy as np
 
 from softnav.geometry import EpisodeFrame, Intrinsics, MapGrid, camera_to_world, wrap_angle
 from softnav.sim.config import SimConfig
-from softnav.sim.hm3d import SceneFileError, load_scan_mesh, resolve_scene
+from softnav.sim.hm3d import SceneFileError, ScenePaths, load_scan_mesh, resolve_scene
 from softnav.sim.homes import HomeSpec
 from softnav.sim.mesh import build_mesh
 from softnav.sim.metrics import NavigationMetrics
@@ -86,7 +86,7 @@ class SceneStore:
                     f"scene '{scene_id}' is a scene file: pass --scenes-dir DIR (or sim.scenes_dir) naming the"
                     " directory its path is relative to"
                 )
-            return resolve_scene(Path(self.sim.scenes_dir), scene_id).render
+            return self._resolve(scene_id).render
         return self.homes_dir / f"{scene_id}.json"
 
     def get(self, scene_id: str, floor_y: float = 0.0) -> LoadedScene:
@@ -111,6 +111,9 @@ class SceneStore:
             self._cache.popitem(last=False)
         return scene
 
+    def _resolve(self, scene_id: str) -> ScenePaths:
+        return resolve_scene(Path(self.sim.scenes_dir), scene_id, self.sim.scan_up, self.sim.scan_front)
+
     def _build_scan(self, scene_id: str, floor_y: float) -> LoadedScene:
         if not self.sim.scenes_dir:
             raise FileNotFoundError(
@@ -121,7 +124,7 @@ class SceneStore:
         if same is not None:
             mesh, categories = same.mesh, same.instance_categories
         else:
-            mesh, categories = load_scan_mesh(resolve_scene(Path(self.sim.scenes_dir), scene_id))
+            mesh, categories = load_scan_mesh(self._resolve(scene_id))
         nav = NavGrid.from_mesh(
             mesh, cell=self.sim.nav_cell, agent_radius=self.sim.agent_radius, agent_height=self.sim.agent_height,
             floor_y=floor_y, floor_tolerance=self.sim.scan_floor_tolerance, step_height=self.sim.scan_step_height,

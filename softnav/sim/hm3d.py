@@ -12,8 +12,16 @@ Structure keeps instance id 0, as in the generated homes, so the object bank see
 
 The Habitat release compresses its textures with Basis Universal (KTX2), which trimesh cannot
 decode; such a file is refused with a message that says to put the plain-glb release beside it.
-The glb's frame (y up, as glTF defines it) is taken as Habitat's world frame, in which the
-episodes' positions are given.
+
+The episodes' positions are in Habitat's world frame (y up), but a scan's glb holds its vertices
+in the scan's own frame, which Habitat-Sim rotates into the world by the stage `up` and `front`
+of the scene dataset config: HM3D's ``hm3d_annotated_basis.scene_dataset_config.json`` declares
+``"up": [0, 0, 1], "front": [0, 1, 0]`` (z up, as Matterport captures), which is also
+Habitat-Sim's default for any ``.glb`` stage ("assumes MP3D glb with gravity = -Z",
+``StageAttributesManager::setDefaultAssetNameBasedAttributes``). So the loader reads the frame
+from the ``*.scene_dataset_config.json`` files nearest the scene under the scenes directory
+(`stage_frame`), takes Habitat-Sim's default where there are none, lets `sim.scan_up` /
+`sim.scan_front` override both, and rotates both meshes with `geometry.stage_to_world`.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from softnav.errors import SoftNavError
+from softnav.geometry import stage_to_world
 from softnav.sim.scene_mesh import CEILING, FLOOR, OBJECT, WALL, SceneMesh
 
 HEADER = "HM3D Semantic Annotations"
@@ -35,6 +44,11 @@ DEFAULT_SCENE_PATH_PREFIX = "data/scene_datasets/"  # habitat-lab strips it befo
 # annotated categories that are the building, not objects: their faces take this kind and instance 0
 STRUCTURE = {"floor": FLOOR, "ceiling": CEILING, "wall": WALL}
 _UP = 0.9  # |normal_y| above which an unannotated face counts as floor (facing up) or ceiling (down)
+DATASET_CONFIG_SUFFIX = ".scene_dataset_config.json"
+# Habitat-Sim's frame for a .glb stage that no config orients (StageAttributesManager.cpp:
+# "assumes MP3D glb with gravity = -Z"): z up, y front; HM3D's released configs declare the same
+HABITAT_GLB_UP = (0.0, 0.0, 1.0)
+HABITAT_GLB_FRONT = (0.0, 1.0, 0.0)
 
 
 class SceneFileError(SoftNavError, ValueError):
@@ -51,10 +65,116 @@ class SemanticTable:
 
 
 @dataclass(frozen=True)
+class StageFrame:
+    """A scan's up and front directions in its files (the semantic mesh may differ, as Habitat's
+    `semantic_up` / `semantic_front` allow), and where they were read (for messages)."""
+
+    up: tuple[float, ...]
+    front: tuple[float, ...]
+    semantic_up: tuple[float, ...]
+    semantic_front: tuple[float, ...]
+    source: str
+
+    @property
+    def axes(self) -> tuple[tuple[float, ...], ...]:
+        return (self.up, self.front, self.semantic_up, self.semantic_front)
+
+    def render_to_world(self) -> np.ndarray:
+        return stage_to_world(self.up, self.front, self.source)
+
+    def semantic_to_world(self) -> np.ndarray:
+        return stage_to_world(self.semantic_up, self.semantic_front, self.source)
+
+
+HABITAT_DEFAULT_FRAME = StageFrame(
+    HABITAT_GLB_UP, HABITAT_GLB_FRONT, HABITAT_GLB_UP, HABITAT_GLB_FRONT, "Habitat-Sim's default for a .glb stage"
+)
+
+
+@dataclass(frozen=True)
 class ScenePaths:
     render: Path
     semantic_glb: Path
     semantic_txt: Path
+    frame: StageFrame = HABITAT_DEFAULT_FRAME
+
+
+def _vector(attributes: dict[str, Any], key: str, default: tuple[float, ...], where: str) -> tuple[float, ...]:
+    value = attributes.get(key, default)
+    if (
+        not isinstance(value, (list, tuple))
+        or len(value) != 3
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+    ):
+        raise SceneFileError(f"{where}.{key}: expected 3 numbers, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def read_dataset_frame(path: Path) -> StageFrame:
+    """The stage frame a Habitat scene dataset config declares for its stages
+    (``stages.default_attributes``: `up`, `front`, `semantic_up`, `semantic_front`, `origin`);
+    keys it leaves out take Habitat-Sim's .glb default, the semantic ones the render mesh's."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise SceneFileError(f"{path}: not a readable scene dataset config ({err})") from None
+    stages = data.get("stages", {}) if isinstance(data, dict) else None
+    attributes = stages.get("default_attributes", {}) if isinstance(stages, dict) else None
+    if not isinstance(attributes, dict):
+        raise SceneFileError(f"{path}: expected a JSON object with stages.default_attributes a mapping")
+    where = f"{path}: stages.default_attributes"
+    if ("up" in attributes) != ("front" in attributes):
+        raise SceneFileError(f"{where}: declares only one of 'up' and 'front'; expected both or neither")
+    up = _vector(attributes, "up", HABITAT_GLB_UP, where)
+    front = _vector(attributes, "front", HABITAT_GLB_FRONT, where)
+    if ("semantic_up" in attributes) != ("semantic_front" in attributes):
+        raise SceneFileError(f"{where}: declares only one of 'semantic_up' and 'semantic_front'")
+    frame = StageFrame(
+        up, front, _vector(attributes, "semantic_up", up, where), _vector(attributes, "semantic_front", front, where),
+        str(path),
+    )  # fmt: skip
+    origin = _vector(attributes, "origin", (0.0, 0.0, 0.0), where)
+    if any(origin):
+        raise SceneFileError(f"{where}.origin: {list(origin)}; only [0, 0, 0] (HM3D's) is supported")
+    for matrix in (frame.render_to_world, frame.semantic_to_world):
+        try:
+            matrix()
+        except ValueError as err:
+            raise SceneFileError(f"{where}: {err}") from None
+    return frame
+
+
+def dataset_configs(scenes_dir: Path, scene_file: Path) -> list[Path]:
+    """The scene dataset configs nearest a scene: those in the first folder that has any, from the
+    scene's own folder up to `scenes_dir` (HM3D: ``<scenes-dir>/hm3d/*.scene_dataset_config.json``)."""
+    root, folder = Path(scenes_dir).resolve(), Path(scene_file).resolve().parent
+    while True:
+        found = sorted(folder.glob(f"*{DATASET_CONFIG_SUFFIX}"))
+        if found or folder == root or root not in folder.parents:
+            return found
+        folder = folder.parent
+
+
+def stage_frame(
+    scenes_dir: Path, scene_file: Path, up: tuple[float, ...] = (), front: tuple[float, ...] = ()
+) -> StageFrame:
+    """The frame a scan's files are in: `up`/`front` when given (sim.scan_up / sim.scan_front),
+    else what its scene dataset configs declare (they must agree), else Habitat-Sim's default."""
+    if up or front:
+        return StageFrame(tuple(up), tuple(front), tuple(up), tuple(front), "sim.scan_up / sim.scan_front")
+    configs = dataset_configs(scenes_dir, scene_file)
+    if not configs:
+        return HABITAT_DEFAULT_FRAME
+    frames = [read_dataset_frame(path) for path in configs]
+    for other in frames[1:]:
+        if other.axes != frames[0].axes:
+            raise SceneFileError(
+                f"{other.source} declares the stage frame up {list(other.up)} front {list(other.front)} but"
+                f" {frames[0].source} declares up {list(frames[0].up)} front {list(frames[0].front)}; keep one, or"
+                " set sim.scan_up and sim.scan_front"
+            )
+    return frames[0]
 
 
 def read_semantic_txt(path: Path) -> SemanticTable:
@@ -88,9 +208,12 @@ def read_semantic_txt(path: Path) -> SemanticTable:
     return SemanticTable(categories, color_to_id)
 
 
-def resolve_scene(scenes_dir: Path, scene_id: str) -> ScenePaths:
+def resolve_scene(
+    scenes_dir: Path, scene_id: str, up: tuple[float, ...] = (), front: tuple[float, ...] = ()
+) -> ScenePaths:
     """The files of the scene an episode's `scene_id` names under `scenes_dir`, preferring the
-    plain-glb release (``name.glb``) to the Basis one it names (``name.basis.glb``)."""
+    plain-glb release (``name.glb``) to the Basis one it names (``name.basis.glb``), and the
+    frame they are in (`stage_frame`)."""
     relative = scene_id.removeprefix(DEFAULT_SCENE_PATH_PREFIX)
     named = Path(scenes_dir) / relative
     name = named.name.split(".")[0]
@@ -102,23 +225,26 @@ def resolve_scene(scenes_dir: Path, scene_id: str) -> ScenePaths:
             f"scene '{scene_id}': neither {plain} nor {named} exists; expected HM3D's layout under the scenes"
             " directory (<scenes-dir>/hm3d/<split>/<NNNNN-name>/<name>.glb)"
         )
-    paths = ScenePaths(render, folder / f"{name}.semantic.glb", folder / f"{name}.semantic.txt")
-    for path in (paths.semantic_glb, paths.semantic_txt):
+    semantic_glb, semantic_txt = folder / f"{name}.semantic.glb", folder / f"{name}.semantic.txt"
+    for path in (semantic_glb, semantic_txt):
         if not path.is_file():
             raise SceneFileError(f"scene '{scene_id}': {path} is missing (the HM3D-Semantics annotation)")
-    return paths
+    return ScenePaths(render, semantic_glb, semantic_txt, stage_frame(Path(scenes_dir), named, up, front))
 
 
-def check_scenes(scene_ids: list[str], scenes_dir: str) -> None:
+def check_scenes(
+    scene_ids: list[str], scenes_dir: str, up: tuple[float, ...] = (), front: tuple[float, ...] = ()
+) -> None:
     """Before any episode runs: every scanned scene the episodes name exists under `scenes_dir`
-    with its annotation, in a form trimesh can decode (a one-line error otherwise)."""
+    with its annotation, in a form trimesh can decode, in a frame its configs declare clearly (a
+    one-line error otherwise)."""
     if scene_ids and not scenes_dir:
         raise SceneFileError(
             f"scene '{scene_ids[0]}' is a scene file: pass --scenes-dir DIR (or sim.scenes_dir) naming the"
             " directory its path is relative to"
         )
     for scene_id in sorted(set(scene_ids)):
-        _check_decodable(resolve_scene(Path(scenes_dir), scene_id).render)
+        _check_decodable(resolve_scene(Path(scenes_dir), scene_id, up, front).render)
 
 
 def glb_json(path: Path) -> dict[str, Any]:
@@ -201,8 +327,9 @@ def _face_colors(mesh: Any, exact: bool) -> np.ndarray:
     return np.tile(color, (len(faces), 1))
 
 
-def load_triangles(path: Path, exact_colors: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(F, 3, 3) float32 world triangles of every mesh node of a glb, and (F, 3) uint8 face colours."""
+def load_triangles(path: Path, exact_colors: bool, to_world: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(F, 3, 3) float32 triangles of every mesh node of a glb, rotated by `to_world` (3x3: the
+    file's stage frame into the world frame), and (F, 3) uint8 face colours."""
     import trimesh
 
     path = Path(path)
@@ -219,6 +346,8 @@ def load_triangles(path: Path, exact_colors: bool) -> tuple[np.ndarray, np.ndarr
             continue
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
         vertices = vertices @ transform[:3, :3].T + transform[:3, 3]
+        if to_world is not None:
+            vertices = vertices @ to_world.T
         triangles.append(vertices[np.asarray(mesh.faces)].astype(np.float32))
         colors.append(_face_colors(mesh, exact_colors))
     if not triangles:
@@ -240,8 +369,10 @@ def _instances_of(render: np.ndarray, semantic: np.ndarray, semantic_ids: np.nda
 def load_scan_mesh(paths: ScenePaths) -> tuple[SceneMesh, dict[int, str]]:
     """The scene as a SceneMesh, and the category of every object instance it contains."""
     table = read_semantic_txt(paths.semantic_txt)
-    render, albedo = load_triangles(paths.render, exact_colors=False)
-    semantic, instance_colors = load_triangles(paths.semantic_glb, exact_colors=True)
+    render, albedo = load_triangles(paths.render, exact_colors=False, to_world=paths.frame.render_to_world())
+    semantic, instance_colors = load_triangles(
+        paths.semantic_glb, exact_colors=True, to_world=paths.frame.semantic_to_world()
+    )
     packed = (instance_colors[:, 0].astype(np.int64) << 16) | (instance_colors[:, 1].astype(np.int64) << 8)
     packed |= instance_colors[:, 2].astype(np.int64)
     colors, inverse = np.unique(packed, return_inverse=True)

@@ -3,7 +3,9 @@ without the licensed data.
 
 A home becomes an HM3D scene directory (``hm3d/<split>/<NNNNN-name>/``) with ``name.glb`` (its
 colours in a texture that the loader must sample), ``name.semantic.glb`` (one colour per instance,
-also a texture) and ``name.semantic.txt``; its episodes become an OVON scene file with goal keys by
+also a texture) and ``name.semantic.txt``, its vertices rotated into a stage frame (by default
+HM3D's: z up, y front) that ``hm3d/hm3d_annotated_basis.scene_dataset_config.json`` declares as
+HM3D's does; its episodes become an OVON scene file with goal keys by
 scene file name, string object ids, ids numbered from 0, view points with rotations and ious and
 the generator's other fields. Read back through `episode_files` and `hm3d`, they must give the
 same episodes, frames and navigability as the embedded path.
@@ -18,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from softnav.geometry import stage_to_world
 from softnav.sim.episode_files import content_path, parse_object_id, write_scene_episodes
-from softnav.sim.hm3d import HEADER
+from softnav.sim.hm3d import HABITAT_GLB_FRONT, HABITAT_GLB_UP, HEADER
 from softnav.sim.homes import HomeSpec
 from softnav.sim.mesh import build_mesh
 from softnav.sim.scene_mesh import CEILING, FLOOR, WALL
@@ -61,10 +64,38 @@ def _textured_glb(triangles: np.ndarray, face_colors: np.ndarray) -> bytes:
     return trimesh.Scene(mesh).export(file_type="glb")
 
 
-def export_scene(spec: HomeSpec, folder: Path, name: str) -> None:
-    """Write one home as HM3D's ``name.glb``, ``name.semantic.glb`` and ``name.semantic.txt``."""
+DATASET_CONFIG = "hm3d_annotated_basis.scene_dataset_config.json"
+
+
+def dataset_config(hm3d_split: str, up: tuple[float, ...], front: tuple[float, ...]) -> dict[str, Any]:
+    """A scene dataset config in the form of HM3D's annotated one, declaring the stage frame."""
+    return {
+        "stages": {
+            "paths": {".glb": [f"{hm3d_split}/*/*.basis.glb"]},
+            "default_attributes": {
+                "shader_type": "flat", "up": list(up), "front": list(front), "origin": [0, 0, 0],
+                "semantic_descriptor_filename": "%%CONFIG_NAME_AS_ASSET_FILENAME%%.semantic.txt",
+                "semantic_asset": "%%CONFIG_NAME_AS_ASSET_FILENAME%%.semantic.glb", "has_semantic_textures": True,
+            },
+        },
+        "objects": {},
+        "light_setups": {},
+        "scene_instances": {
+            "default_attributes": {"default_lighting": "no_lights"},
+            "paths": {".json": [f"{hm3d_split}/*/*.basis.scene_instance.json"]},
+        },
+    }  # fmt: skip
+
+
+def export_scene(
+    spec: HomeSpec, folder: Path, name: str, up: tuple[float, ...] = HABITAT_GLB_UP,
+    front: tuple[float, ...] = HABITAT_GLB_FRONT,
+) -> None:  # fmt: skip
+    """Write one home as HM3D's ``name.glb``, ``name.semantic.glb`` and ``name.semantic.txt``, its
+    vertices in the stage frame `up`/`front` (the inverse of the loader's rotation)."""
     mesh = build_mesh(spec)
-    triangles = mesh.vertices[mesh.faces]
+    to_stage = stage_to_world(up, front, "export frame").T
+    triangles = (mesh.vertices[mesh.faces] @ to_stage.T).astype(np.float32)
     top = max([obj.instance_id for obj in spec.objects], default=0)
     structure_ids = {kind: top + 1 + i for i, kind in enumerate(_STRUCTURE_NAMES)}
     instance = mesh.face_instance.astype(np.int64).copy()
@@ -99,10 +130,14 @@ def _released_goal(goal: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def export_split(data_dir: Path, split: str, out: Path, hm3d_split: str = "val") -> dict[str, str]:
+def export_split(
+    data_dir: Path, split: str, out: Path, hm3d_split: str = "val", up: tuple[float, ...] = HABITAT_GLB_UP,
+    front: tuple[float, ...] = HABITAT_GLB_FRONT,
+) -> dict[str, str]:  # fmt: skip
     """Export every home of a benchmark split and its episodes; returns embedded id -> exported id.
 
-    Scenes go to ``out/scene_datasets/hm3d/<hm3d_split>/``, episodes to
+    Scenes go to ``out/scene_datasets/hm3d/<hm3d_split>/`` in the stage frame `up`/`front`, which
+    ``out/scene_datasets/hm3d/hm3d_annotated_basis.scene_dataset_config.json`` declares; episodes to
     ``out/episodes/<split>/content/<name>.json.gz`` with ``<split>/<split>.json.gz`` beside them.
     """
     data_dir, out = Path(data_dir), Path(out)
@@ -120,6 +155,8 @@ def export_split(data_dir: Path, split: str, out: Path, hm3d_split: str = "val")
             HomeSpec.from_json((data_dir / "homes" / f"{embedded_id}.json").read_text()),
             out / "scene_datasets" / folder,
             name,
+            up,
+            front,
         )
         scene_id = f"{folder}/{name}.basis.glb"
         goals = {
@@ -150,4 +187,6 @@ def export_split(data_dir: Path, split: str, out: Path, hm3d_split: str = "val")
             category_to_task_category_id={}, category_to_scene_annotation_category_id={},
         )  # fmt: skip
     write_scene_episodes(out / "episodes" / split / f"{split}.json.gz", [], {})
+    config = json.dumps(dataset_config(hm3d_split, up, front), indent=2) + "\n"
+    (out / "scene_datasets" / "hm3d" / DATASET_CONFIG).write_text(config, encoding="utf-8")
     return renamed
