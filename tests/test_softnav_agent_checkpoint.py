@@ -93,3 +93,54 @@ def test_info_prints_parameter_counts() -> None:
     assert 80e6 < counts["visual_backbone"] < 90e6  # DINOv3 ViT-B/16
     tiny = CliRunner().invoke(app, ["info", "--preset", "tiny"])
     assert tiny.exit_code == 0 and "projector" in tiny.output and "total" in tiny.output
+
+
+def _relative_recipe_copy(checkpoint, tmp_path: Path) -> Path:
+    """The checkpoint copied under tmp_path/run/ckpt with its recipe's base LM written relative to
+    tmp_path/run (as a recipe trained there with a relative path held it before paths were stored absolute)."""
+    import shutil
+
+    root, _ = checkpoint
+    copy = tmp_path / "run" / "ckpt"
+    shutil.copytree(root, copy)
+    recipe_path = copy / "policy" / "final" / "policy_config.json"
+    recipe = json.loads(recipe_path.read_text())
+    recipe["base_lm"] = "ckpt/shared_base_lm"
+    recipe_path.write_text(json.dumps(recipe))
+    (copy / "base_lm").rename(copy / "shared_base_lm")
+    return copy
+
+
+def test_a_checkpoint_with_a_relative_base_lm_loads_and_evaluates_from_another_directory(
+    checkpoint, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from softnav.evaluate.agents import check_agent
+
+    _, cfg = checkpoint
+    copy = _relative_recipe_copy(checkpoint, tmp_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    check_agent("softnav", str(copy), cfg)
+    loaded = SoftNavPolicy.from_checkpoint(copy, cfg)
+    assert loaded.recipe["base_lm"] == str(copy / "shared_base_lm")
+    decision = SoftNavAgent(loaded, cfg, "soft").decide(_view(cfg))
+    reference = SoftNavAgent(SoftNavPolicy.from_checkpoint(checkpoint[0], cfg), cfg, "soft").decide(_view(cfg))
+    assert decision.raw_output == reference.raw_output
+    # moved away: the checkpoint's own base_lm/ link is used
+    (copy / "shared_base_lm").rename(copy / "base_lm")
+    assert SoftNavPolicy.from_checkpoint(copy, cfg).recipe["base_lm"] == str(copy / "base_lm")
+
+
+def test_a_checkpoint_whose_base_lm_is_gone_is_refused_in_one_line_from_the_command_line(
+    checkpoint, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    copy = _relative_recipe_copy(checkpoint, tmp_path)
+    (copy / "shared_base_lm").rename(tmp_path / "gone")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ComponentError, match=r"policy_config\.json: its base LM 'ckpt/shared_base_lm' is not found"):
+        SoftNavPolicy.from_checkpoint(copy, checkpoint[1])
+    result = CliRunner().invoke(app, ["eval", "--agent", "softnav", "--checkpoint", str(copy), "--preset", "micro",
+                                      "--episodes", "1", "--out", str(tmp_path / "r.jsonl")])  # fmt: skip
+    assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
+    assert "its base LM 'ckpt/shared_base_lm' is not found" in result.output and "base_lm/" in result.output

@@ -198,3 +198,22 @@ def test_held_out_decisions_follow_the_agents_decoding(base_lm, samples, tmp_pat
     result = train_sft(samples, tmp_path, tiny_sft_config(base_lm, max_steps=1, val_constrained=True))
     assert result.val["n"] > 0 and result.val["parse_rate"] == 1.0
     assert result.val["coordinate_error_mean"] is not None
+
+
+def test_the_recipe_stores_the_base_lm_absolute_and_old_relative_checkpoints_still_resume(
+    base_lm, samples, tmp_path, monkeypatch
+):
+    """Trained with a relative base-LM path, the policy loads from any working directory."""
+    monkeypatch.chdir(base_lm.parent)
+    cut = train_sft(samples, tmp_path / "run", tiny_sft_config(Path(base_lm.name), epochs=3, max_steps=2),
+                    evaluate=False)  # fmt: skip
+    checkpoints = sorted(p for p in (tmp_path / "run").rglob("policy_config.json"))
+    assert checkpoints and all(json.loads(p.read_text())["base_lm"] == str(base_lm) for p in checkpoints)
+    # a checkpoint written before paths were stored absolute held the relative one: it still resumes
+    for path in checkpoints:
+        recipe = json.loads(path.read_text())
+        path.write_text(json.dumps({**recipe, "base_lm": base_lm.name}))
+    resumed = train_sft(samples, tmp_path / "run", tiny_sft_config(Path(base_lm.name), epochs=3), evaluate=False)
+    assert resumed.steps == 6 and cut.steps == 2
+    monkeypatch.chdir(tmp_path)
+    assert SoftNavPolicy.from_pretrained(resumed.final_dir).recipe["base_lm"] == str(base_lm)

@@ -80,6 +80,11 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
                 f"--checkpoint {checkpoint}: no policy/ directory; agent '{name}' is trained"
                 f" (`softnav train sft --agent {name} --out DIR`)"
             )
+        from softnav.policy.policy import policy_base_lm, policy_directory
+
+        policy_dir = policy_directory(root)
+        if variant(name).trained and policy_dir is not None:
+            policy_base_lm(policy_dir)  # its base LM is found from here, or a one-line error names it
     if uses_encoder and checkpoint is not None:
         from softnav.policy.agents import resolve_encoder_dir
 

@@ -329,8 +329,8 @@ class SoftNavPolicy(nn.Module):
     def from_pretrained(cls, directory: str | Path, base_lm: str | Path | None = None) -> SoftNavPolicy:
         """A trained policy (a final or checkpoint directory), frozen, without perception parts.
 
-        The base LM comes from the recipe's `base_lm` (the path given at training time) unless
-        `base_lm` names another copy of it (e.g. after moving the run).
+        The base LM comes from the recipe's `base_lm` (found by `resolve_base_lm`, from any working
+        directory) unless `base_lm` names another copy of it (e.g. after moving the run).
         """
         path = Path(directory)
         recipe = cls.read_recipe(path)
@@ -341,6 +341,9 @@ class SoftNavPolicy(nn.Module):
         if base_lm is not None:
             config = dataclasses.replace(config, base_lm=str(base_lm))
             recipe = {**recipe, "base_lm": str(base_lm)}
+        elif needs_base_lm(config.lm):
+            config = dataclasses.replace(config, base_lm=resolve_base_lm(config.base_lm, path))
+            recipe = {**recipe, "base_lm": config.base_lm}
         lm, _ = load_base_lm(config.lm, config.base_lm)
         tokenizer = load_tokenizer(path / "tokenizer")
         peft_lm = PeftModel.from_pretrained(lm, str(path / "lora"), is_trainable=False)
@@ -418,6 +421,53 @@ def policy_directory(checkpoint_dir: str | Path) -> Path | None:
     return None
 
 
+def needs_base_lm(lm: LMConfig) -> bool:
+    """Whether `load_base_lm` reads the recipe's `base_lm` (the paper LM reads `lm.path` when set)."""
+    return lm.preset == "tiny" or not lm.path
+
+
+def resolve_base_lm(base_lm: str, policy_dir: str | Path) -> str:
+    """The directory of a trained policy's base LM, whatever the working directory.
+
+    The trainer writes it absolute; a recipe written before that holds it relative to the directory
+    training ran in, so a relative path is looked for under each folder above the policy (nearest
+    first), then under the working directory. Where none holds it (the run was moved), the
+    checkpoint's own ``base_lm/`` (the link `link_parts` makes) is used. Otherwise a one-line
+    ComponentError names the recipe, the path and every place looked in.
+    """
+    policy_dir = Path(policy_dir).absolute()
+    named = Path(base_lm)
+    if not base_lm:
+        places: list[Path] = []
+    elif named.is_absolute():
+        places = [named]
+    else:
+        places = [folder / named for folder in policy_dir.parents] + [Path.cwd() / named]
+    own = [parent / "base_lm" for parent in policy_dir.parents if (parent / "policy").is_dir()][:1]
+    for place in [*places, *own]:
+        if (place / "config.json").is_file():
+            return str(place)
+    if not base_lm:
+        where = "the recipe names none"
+    elif named.is_absolute():
+        where = f"no config.json in {named}"
+    else:
+        where = (
+            f"no config.json in {named} under any folder above the policy or under the working directory {Path.cwd()}"
+        )
+    also = f", nor in {own[0]}" if own else ""
+    raise ComponentError(
+        f"{policy_dir / POLICY_CONFIG}: its base LM {base_lm!r} is not found ({where}{also}); put the base LM"
+        " back there, or link it as the checkpoint's base_lm/"
+    )
+
+
+def policy_base_lm(policy_dir: Path) -> str:
+    """The base LM a trained policy directory loads (`resolve_base_lm` where the recipe's LM reads it)."""
+    recipe = PolicyConfig.of(SoftNavPolicy.read_recipe(policy_dir))
+    return resolve_base_lm(recipe.base_lm, policy_dir) if needs_base_lm(recipe.lm) else recipe.base_lm
+
+
 def link_parts(root: Path, encoder_dir: Path, base_lm_dir: Path | None) -> Path:
     """Make `root` a checkpoint directory whose encoder/ and base_lm/ point (relative links) at
     the shared frozen parts, so that five variants do not hold five copies; returns `root`."""
@@ -435,7 +485,7 @@ def _zero_shot_lm(checkpoint: Path, cfg: Any, policy_dir: Path | None) -> tuple[
         return load_base_lm(cfg.lm, str(checkpoint / "base_lm"))
     if policy_dir is not None:
         recipe = PolicyConfig.of(SoftNavPolicy.read_recipe(policy_dir))
-        return load_base_lm(recipe.lm, recipe.base_lm)
+        return load_base_lm(recipe.lm, policy_base_lm(policy_dir))
     if cfg.lm.preset == "qwen2_5_vl_3b" and cfg.lm.path:
         return load_base_lm(cfg.lm, cfg.lm.path)
     raise ComponentError(

@@ -234,8 +234,17 @@ def save_checkpoint(
     return final
 
 
+def with_absolute_base_lm(cfg: SFTConfig) -> SFTConfig:
+    """`cfg` with its base-LM directory made absolute (a relative one is relative to the working
+    directory, as `load_base_lm` reads it), so the recipe a policy stores does not depend on it."""
+    if not cfg.base_lm or Path(cfg.base_lm).is_absolute():
+        return cfg
+    return dataclasses.replace(cfg, base_lm=str(Path(cfg.base_lm).absolute()))
+
+
 def _compatible(saved: SFTConfig, cfg: SFTConfig, where: Path) -> None:
-    a, b = to_dict(saved), to_dict(cfg)
+    # a checkpoint written before base-LM paths were stored absolute holds it relative to the working directory
+    a, b = to_dict(with_absolute_base_lm(saved)), to_dict(cfg)
     for key in RESUMABLE_KEYS:
         a.pop(key, None)
         b.pop(key, None)
@@ -471,6 +480,7 @@ def train_sft(
     optimizer step (and its checkpoint, if one was due); `evaluate=False` skips the held-out scoring.
     """
     cfg.validate()
+    cfg = with_absolute_base_lm(cfg)  # the recipe then finds its base LM from any working directory
     t0 = time.perf_counter()
     out = Path(out_dir)
     all_samples = load_sft_samples(samples) if isinstance(samples, (str, Path)) else list(samples)
