@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from softnav._configbase import ConfigError
-from softnav.geometry import stage_to_world
 
 RENDERERS = ("auto", "gl", "embree")  # values of SimConfig.renderer
 
@@ -44,7 +44,7 @@ class SimConfig:
     scan_front: tuple[float, ...] = ()
 
     def check_scan_frame(self, where: str = "sim") -> None:
-        """Both of scan_up and scan_front or neither, each 3 numbers, non-zero, perpendicular."""
+        """Both of scan_up and scan_front or neither, a frame `frame_problem` accepts."""
         if not self.scan_up and not self.scan_front:
             return
         if not self.scan_up or not self.scan_front:
@@ -52,10 +52,23 @@ class SimConfig:
                 f"{where}: set both sim.scan_up and sim.scan_front (got {list(self.scan_up)} and"
                 f" {list(self.scan_front)}), e.g. sim.scan_up=[0,0,1] sim.scan_front=[0,1,0]"
             )
-        try:
-            stage_to_world(self.scan_up, self.scan_front, f"{where}: sim.scan_up / sim.scan_front")
-        except ValueError as err:
-            raise ConfigError(str(err)) from None
+        problem = frame_problem(self.scan_up, self.scan_front)
+        if problem:
+            raise ConfigError(f"{where}: sim.scan_up / sim.scan_front: {problem}")
+
+
+def frame_problem(up: tuple[float, ...], front: tuple[float, ...]) -> str:
+    """Why `up` and `front` do not describe a stage frame (3 finite numbers each, non-zero,
+    perpendicular), or "" when they do: the one check of a frame read from settings or a file."""
+    vectors = (tuple(up), tuple(front))
+    if any(len(v) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v) for v in vectors):
+        return f"up {list(up)} and front {list(front)} must be 3 finite numbers each"
+    norms = [math.sqrt(sum(x * x for x in v)) for v in vectors]
+    if min(norms) < 1e-9:
+        return f"up {list(up)} and front {list(front)} must be non-zero"
+    if abs(sum(a * b for a, b in zip(*vectors, strict=True))) / (norms[0] * norms[1]) > 1e-6:
+        return f"up {list(up)} and front {list(front)} must be perpendicular"
+    return ""
 
 
 @dataclass

@@ -37,6 +37,7 @@ import numpy as np
 
 from softnav.errors import SoftNavError
 from softnav.geometry import stage_to_world
+from softnav.sim.config import frame_problem
 from softnav.sim.scene_mesh import CEILING, FLOOR, OBJECT, WALL, SceneMesh
 
 HEADER = "HM3D Semantic Annotations"
@@ -137,11 +138,9 @@ def read_dataset_frame(path: Path) -> StageFrame:
     origin = _vector(attributes, "origin", (0.0, 0.0, 0.0), where)
     if any(origin):
         raise SceneFileError(f"{where}.origin: {list(origin)}; only [0, 0, 0] (HM3D's) is supported")
-    for matrix in (frame.render_to_world, frame.semantic_to_world):
-        try:
-            matrix()
-        except ValueError as err:
-            raise SceneFileError(f"{where}: {err}") from None
+    for problem in (frame_problem(up, front), frame_problem(frame.semantic_up, frame.semantic_front)):
+        if problem:
+            raise SceneFileError(f"{where}: {problem}")
     return frame
 
 
