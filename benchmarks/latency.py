@@ -10,8 +10,9 @@ constrained (a well-formed coordinate, then the delimiter), so the answer length
     python benchmarks/latency.py --preset paper --device cuda    # paper sizes, bf16 LM, on a GPU
 
 The default precision is the preset's `runtime.precision` (auto: bf16 where the device has it).
-With `--compare` (default) the old path (fp32, a forward for every token) runs on the same
-weights and inputs, interleaved decision by decision, and `speedup` gives old / new per part.
+With `--compare` (default) the old path (fp32, a forward for every token, the LM's own forward for
+each decoding step) runs on the same weights and inputs, interleaved decision by decision, and
+`speedup` gives old / new per part; `--old-path KEY=VALUE` sets the old path to compare against.
 
 Reported (seconds, median over `--decisions` timed decisions after `--warmup`): visual per frame,
 scene encoder, selector, prompt building, projector (inside the agent, and alone over the same
@@ -123,8 +124,9 @@ def projector_alone(agent: SoftNavAgent, n_tokens: int, width: int, repeats: int
     return _median(times[10:])
 
 
-# The decision as it ran before `runtime.precision` and forced-token skipping (same weights, same inputs).
-OLD_PATH = ["runtime.precision=fp32", "decision.skip_forced_tokens=false"]
+# The decision as it ran before `runtime.precision`, forced-token skipping and lean decoding steps
+# (same weights, same inputs); `--old-path` compares against another old path instead.
+OLD_PATH = ["runtime.precision=fp32", "decision.skip_forced_tokens=false", "decision.lean_decode=false"]
 
 
 def _summary(timings: list[DecisionTiming], frames: int) -> dict[str, Any]:
@@ -149,7 +151,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     overrides = [f"decision.constrained={str(args.constrained).lower()}", *args.set]
     if args.selector_k:
         overrides += ["selector.enabled=true", f"selector.k={args.selector_k}"]
-    paths = {"new": overrides} | ({"old": [*overrides, *OLD_PATH]} if args.compare else {})
+    old_path = args.old_path or OLD_PATH
+    paths = {"new": overrides} | ({"old": [*overrides, *old_path]} if args.compare else {})
     agents: dict[str, SoftNavAgent] = {}
     build_s = 0.0
     for name, path_overrides in paths.items():
@@ -198,7 +201,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     }
     if "old" in agents:
         old = _summary(timings["old"], len(frames))
-        result["old_path"] = {"overrides": OLD_PATH, **old}
+        result["old_path"] = {"overrides": old_path, **old}
         result["old_answer"], result["new_answer"] = answers["old"], answers["new"]
         result["speedup"] = {
             key.removesuffix("_s"): round(old[key] / result[key], 2) if result[key] else None
@@ -225,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--compare", action=argparse.BooleanOptionalAction, default=True,
         help=f"also time the old path ({' '.join(OLD_PATH)}) in the same run, interleaved",
+    )  # fmt: skip
+    parser.add_argument(
+        "--old-path", action="append", default=[], metavar="KEY=VALUE",
+        help="the old path's overrides instead of the default ones (e.g. decision.lean_decode=false alone)",
     )  # fmt: skip
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)

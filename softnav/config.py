@@ -167,6 +167,7 @@ ADDED_LATER: dict[str, Any] = {
     "sim.scenes_dir": "",  # the scan settings change nothing for generated homes
     "sim.scan_floor_tolerance": 0.1,
     "sim.scan_step_height": 0.1,
+    "decision.lean_decode": True,  # the same tokens either way
     "sim.scan_up": [],
     "sim.scan_front": [],
     "scene_encoder.episode_position": "none",

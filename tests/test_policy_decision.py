@@ -292,3 +292,50 @@ def test_unparseable_answer_falls_back_to_the_nearest_frontier():
     assert decide_from_text("??", [], [obj(3, 0.0, -0.5)], AGENT, FRAME, cfg).rescue
     parsed = decide_from_text("0.0, -1.0", frontiers, [], AGENT, FRAME, cfg)
     assert parsed.parse_ok and parsed.entity_id == 2
+
+
+def test_the_lean_decoding_step_gives_the_lm_s_own_logits_bit_for_bit_and_the_same_tokens(tokenizer):
+    """The tiny Qwen2 with a trained-like LoRA (non-zero B), a left-padded batch: the lean steps
+    write the tokens of the LM's own forward, with one LM call (the prefill) instead of one a step."""
+    import copy
+
+    from softnav.policy.config import LoRAConfig
+    from softnav.policy.lm import apply_lora, lean_decode_step, lean_decode_supported, output_cache, positions_from_mask
+
+    ids = special_ids(tokenizer, CFG)
+    for seed in range(4):
+        base = build_tiny_lm(LMConfig(hidden_size=32, intermediate_size=64, num_layers=2, seed=seed), len(tokenizer))
+        lm = apply_lora(base, LoRAConfig(r=4, alpha=8, dropout=0.1))
+        torch.manual_seed(seed)
+        for name, param in lm.named_parameters():
+            if "lora_B" in name:
+                param.data.normal_(0, 0.3)
+        lm = lm.eval()
+        assert lean_decode_supported(lm)
+        embeds = torch.randn(3, 7, 32) * 2.0
+        mask = torch.tensor([[0, 0, 1, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1, 1], [0, 0, 0, 0, 1, 1, 1]])
+        with torch.no_grad():
+            out = lm_forward(lm, embeds, mask, positions_from_mask(mask), use_cache=True, last_logits_only=True)
+            cache = output_cache(out)
+            step_ids = torch.tensor([[5, 6], [ids.pad, 7], [8, 9]])
+            step_mask = torch.cat([mask, torch.tensor([[1, 1], [0, 1], [1, 1]])], dim=1)
+            positions = torch.tensor([[5, 6], [7, 7], [3, 4]])
+            embed = lm.get_input_embeddings()
+            own = lm_forward(lm, embed(step_ids), step_mask, positions, cache=copy.deepcopy(cache), use_cache=True,
+                             last_logits_only=True).logits  # fmt: skip
+            lean = lean_decode_step(lm, embed(step_ids), step_mask, positions, copy.deepcopy(cache))
+        assert torch.equal(own, lean), seed
+        for constrained in (False, True):
+            runs = {}
+            for use_lean in (False, True):
+                calls: list[int] = []
+                hook = lm.register_forward_pre_hook(lambda *_, calls=calls: calls.append(1))
+                runs[use_lean] = generate_from_embeds(
+                    lm, embeds, mask, tokenizer=tokenizer, delimiter_id=ids.delimiter, pad_id=ids.pad,
+                    max_new_tokens=15, constrained=constrained, lean=use_lean,
+                )  # fmt: skip
+                hook.remove()
+                assert (len(calls) == 1) == use_lean
+            assert runs[True].token_ids == runs[False].token_ids, (seed, constrained)
+    lm.train()
+    assert not lean_decode_supported(lm)  # dropout would run: the LM's own forward then

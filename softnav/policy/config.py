@@ -75,6 +75,7 @@ class DecisionConfig:
     max_new_tokens: int = 16
     constrained: bool = False  # logits mask: only a well-formed coordinate, then the delimiter
     skip_forced_tokens: bool = True  # constrained: no forward for a token the grammar forces (same tokens)
+    lean_decode: bool = True  # decoding steps without transformers' per-call plumbing (same logits, bit for bit)
     ratio: float = 2.0  # frontier guardrail r: ineligible if > r x the nearest frontier's distance
     ratio_floor: float = 0.5  # metres: the guardrail's reference distance is at least this
     snap_to_objects: bool = True  # detected objects are candidates (choosing one = drive there and STOP)

@@ -34,7 +34,7 @@ from transformers import PreTrainedTokenizerBase
 
 from softnav.geometry import CoordinateParseError, EpisodeFrame, parse_coordinate
 from softnav.policy.config import DecisionConfig
-from softnav.policy.lm import lm_forward, output_cache, positions_from_mask
+from softnav.policy.lm import lean_decode_step, lean_decode_supported, lm_forward, output_cache, positions_from_mask
 from softnav.policy.protocol import rescue_decision
 from softnav.types import FRONTIER, OBJECT, Decision, Frontier, SceneObject
 
@@ -167,6 +167,7 @@ def generate_from_embeds(
     constrained: bool = False,
     skip_forced: bool = True,
     prefill_dtype: torch.dtype | None = None,
+    lean: bool = True,
 ) -> Generation:
     """Greedy decoding with a KV cache from a left-padded batch of embeddings.
 
@@ -180,6 +181,9 @@ def generate_from_embeds(
 
     `prefill_dtype` (e.g. bf16): the prefill runs under autocast in it when it differs from the
     LM's weights; the decoding steps run in the weights' dtype (see `softnav_agent` for why).
+
+    `lean` (where `lm.lean_decode_supported`): the decoding steps run `lm.lean_decode_step`, the
+    LM's own operations without the per-call framework around them; the same logits, bit for bit.
     """
     if inputs_embeds.ndim != 3 or attention_mask.shape != inputs_embeds.shape[:2]:
         raise ValueError(
@@ -208,6 +212,8 @@ def generate_from_embeds(
     with torch.autocast(device.type, dtype=prefill_dtype or weights, enabled=autocast):
         out = lm_forward(lm, inputs_embeds, mask, positions, use_cache=True, last_logits_only=True)
     cache = output_cache(out)
+    logits_out = out.logits
+    lean = lean and lean_decode_supported(lm)
     finished = [False] * batch
     tokens: list[list[int]] = [[] for _ in range(batch)]
 
@@ -218,7 +224,7 @@ def generate_from_embeds(
         finished[row] = token == delimiter_id or len(tokens[row]) >= max_new_tokens
 
     while True:
-        logits = out.logits[:, -1, :].float()
+        logits = logits_out[:, -1, :].float()
         if constrained:
             if vocab is None:
                 vocab = constrained_vocabulary(tokenizer, delimiter_id, logits.shape[-1])
@@ -254,8 +260,11 @@ def generate_from_embeds(
         step_positions = next_position[:, None] + (step_mask.cumsum(-1) - 1).clamp(min=0)
         next_position = next_position + step_mask.sum(-1)
         mask = torch.cat([mask, step_mask], dim=1)
-        out = lm_forward(lm, embed(ids), mask, step_positions, cache=cache, use_cache=True, last_logits_only=True)
-        cache = output_cache(out)
+        if lean:
+            logits_out = lean_decode_step(lm, embed(ids), mask, step_positions, cache)
+        else:
+            out = lm_forward(lm, embed(ids), mask, step_positions, cache=cache, use_cache=True, last_logits_only=True)
+            cache, logits_out = output_cache(out), out.logits
     texts = []
     for ids_row in tokens:
         body = ids_row[: ids_row.index(delimiter_id)] if delimiter_id in ids_row else ids_row

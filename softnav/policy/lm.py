@@ -342,3 +342,93 @@ def lm_forward(
     if last_logits_only and "logits_to_keep" in _forward_parameters(type(_unwrap(model))):
         kwargs["logits_to_keep"] = 1
     return model(**kwargs)
+
+
+def lean_decode_supported(model: nn.Module) -> bool:
+    """Whether `lean_decode_step` can run this LM: a plain Qwen2 causal LM (the tiny preset's),
+    in eval mode, every layer full attention. Others (the paper's Qwen2.5-VL) take `lm_forward`."""
+    from transformers.models.qwen2.modeling_qwen2 import Qwen2ForCausalLM
+
+    root = _unwrap(model)
+    return (
+        type(root) is Qwen2ForCausalLM
+        and not root.training
+        and all(kind == "full_attention" for kind in root.config.layer_types)
+    )
+
+
+def lean_decode_step(
+    model: nn.Module, inputs_embeds: torch.Tensor, attention_mask: torch.Tensor, position_ids: torch.Tensor, cache: Any
+) -> torch.Tensor:
+    """The last position's logits of one cached decoding step, with `cache` updated in place.
+
+    The same modules and the same operations, in the same order, as the LM's own forward with
+    `logits_to_keep=1` (so the same numbers, bit for bit), without the per-call plumbing of
+    transformers and PEFT around them (argument merging, output capture, kwarg deprecation
+    wrappers, output objects), which is most of a step's cost for a small LM.
+    Only for a model that `lean_decode_supported` accepts.
+    """
+    from transformers.masking_utils import create_causal_mask
+    from transformers.modeling_utils import ALL_ATTENTION_FUNCTIONS
+    from transformers.models.qwen2.modeling_qwen2 import apply_rotary_pos_emb, eager_attention_forward
+
+    root = _unwrap(model)
+    body = root.model
+    linear = _linear
+    mask = create_causal_mask(
+        config=body.config, inputs_embeds=inputs_embeds, attention_mask=attention_mask, cache=cache,
+        position_ids=position_ids,
+    )  # fmt: skip
+    hidden = inputs_embeds
+    cos, sin = body.rotary_emb(hidden, position_ids)
+    attend = ALL_ATTENTION_FUNCTIONS.get_interface(body.config._attn_implementation, eager_attention_forward)
+    kwargs = {"position_ids": position_ids, "use_cache": True}
+    for layer in body.layers[: body.config.num_hidden_layers]:
+        attn = layer.self_attn
+        residual = hidden
+        x = layer.input_layernorm(hidden)
+        shape = (*x.shape[:-1], -1, attn.head_dim)
+        query = linear(attn.q_proj, x).view(shape).transpose(1, 2)
+        key = linear(attn.k_proj, x).view(shape).transpose(1, 2)
+        value = linear(attn.v_proj, x).view(shape).transpose(1, 2)
+        query, key = apply_rotary_pos_emb(query, key, cos, sin)
+        key, value = cache.update(key, value, attn.layer_idx, kwargs=kwargs)
+        out, _ = attend(
+            attn, query, key, value, mask, dropout=0.0, scaling=attn.scaling, sliding_window=attn.sliding_window,
+            **kwargs,
+        )  # fmt: skip
+        hidden = residual + linear(attn.o_proj, out.reshape(*x.shape[:-1], -1).contiguous())
+        residual = hidden
+        x, mlp = layer.post_attention_layernorm(hidden), layer.mlp
+        hidden = residual + linear(mlp.down_proj, mlp.act_fn(linear(mlp.gate_proj, x)) * linear(mlp.up_proj, x))
+    hidden = body.norm(hidden)
+    return linear(root.lm_head, hidden[:, -1:, :])
+
+
+def _linear(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """`module(x)` for an `nn.Linear` or a PEFT LoRA linear, by the same operations as their forward
+    (base, then each active adapter's ``B(A(x)) * scaling`` added), without the module call; any
+    case those forwards treat specially (merged, disabled, dropout active, a LoRA variant, a dtype
+    cast) is left to the module itself."""
+    if type(module) is nn.Linear:
+        return torch.nn.functional.linear(x, module.weight, module.bias)
+    from peft.tuners.lora.layer import Linear as LoraLinear
+
+    base = getattr(module, "base_layer", None)
+    if (
+        type(module) is not LoraLinear
+        or type(base) is not nn.Linear
+        or module.training
+        or module.disable_adapters
+        or module.merged
+        or module.lora_variant
+    ):
+        return module(x)
+    adapters = [name for name in module.active_adapters if name in module.lora_A]
+    if any(module.lora_A[name].weight.dtype != x.dtype for name in adapters):
+        return module(x)
+    result = torch.nn.functional.linear(x, base.weight, base.bias)
+    for name in adapters:
+        down = torch.nn.functional.linear(x, module.lora_A[name].weight)
+        result = result + torch.nn.functional.linear(down, module.lora_B[name].weight) * module.scaling[name]
+    return result

@@ -277,7 +277,7 @@ class SoftNavPolicy(nn.Module):
         **options: Any,
     ) -> Generation:
         """Greedy answers (constrained: under the coordinate grammar) from a left-padded batch;
-        `options` go on to `generate_from_embeds` (`skip_forced`, `prefill_dtype`)."""
+        `options` go on to `generate_from_embeds` (`skip_forced`, `prefill_dtype`, `lean`)."""
         return generate_from_embeds(
             self.lm, embeds, attention_mask, tokenizer=self.tokenizer, delimiter_id=self.ids.delimiter,
             pad_id=self.ids.pad, max_new_tokens=max_new_tokens, constrained=constrained, **options,

@@ -271,6 +271,7 @@ class SoftNavAgent:
                 max_new_tokens=self.decision_cfg.max_new_tokens,
                 constrained=self.decision_cfg.constrained,
                 skip_forced=self.decision_cfg.skip_forced_tokens,
+                lean=self.decision_cfg.lean_decode,
                 prefill_dtype=self.dtype,
             )
             end = self._clock.now()
