@@ -20,7 +20,7 @@ import numpy as np
 from softnav.evaluate.results import read_results
 from softnav.evaluate.stats import paired_bootstrap
 from softnav.evaluate.tables import format_p_value, summarize
-from softnav.evaluate.variants import BY_NAME, trained_variants
+from softnav.evaluate.variants import BY_NAME, reproduced_trained
 from softnav.pipeline.layout import ReproductionSetup
 from softnav.sim.task import OBJECT_GOAL
 
@@ -91,7 +91,7 @@ def _multigoal_section(rep: ReproductionSetup) -> list[str]:
         "## Multi-goal transfer: GOAT and SG3D, zero-shot (rates in %)",
         "",
         "SoftNav is the policy trained on OVON alone; the scene encoder is the OVON-trained one"
-        " (docs/deviations.md §14). GOAT: SR and SPL over every sub-task, task SR, partial success,"
+        " (docs/deviations.md §15). GOAT: SR and SPL over every sub-task, task SR, partial success,"
         " and SR / SPL per goal type (sub-tasks); SG3D: s-SR, t-SR and SPL per step.",
         "",
         multigoal_table([line for lines in runs.values() for line in lines]),
@@ -115,7 +115,7 @@ def _decision_table(rep: ReproductionSetup) -> list[str]:
         "| Variant | held-out samples | parse rate | nearest entity = teacher's | coord. error mean (m) | median (m) |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for agent in (v.name for v in trained_variants()):
+    for agent in (v.name for v in reproduced_trained()):
         path = rep.checkpoint(agent) / "policy" / "final" / "eval.json"
         if not path.exists():
             continue

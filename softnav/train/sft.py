@@ -17,7 +17,8 @@ checkpoint or none; on resume the newest whole one is used and stray ``.tmp`` on
 
 At the end the held-out scenes are scored (teacher-forced loss and token accuracy; greedy
 decoding's coordinate error, parse rate, and how often the entity nearest the answer is the
-teacher's) and the policy is written to ``final/``.
+teacher's), once under free decoding and once under the coordinate grammar, and the policy is
+written to ``final/``.
 """
 
 from __future__ import annotations
@@ -234,14 +235,38 @@ def save_checkpoint(
     return final
 
 
+def with_absolute_base_lm(cfg: SFTConfig) -> SFTConfig:
+    """`cfg` with its base-LM directory made absolute (a relative one is relative to the working
+    directory, as `load_base_lm` reads it), so the recipe a policy stores does not depend on it."""
+    if not cfg.base_lm or Path(cfg.base_lm).is_absolute():
+        return cfg
+    return dataclasses.replace(cfg, base_lm=str(Path(cfg.base_lm).absolute()))
+
+
 def _compatible(saved: SFTConfig, cfg: SFTConfig, where: Path) -> None:
-    a, b = to_dict(saved), to_dict(cfg)
+    # a checkpoint written before base-LM paths were stored absolute holds it relative to the working directory
+    a, b = to_dict(with_absolute_base_lm(saved)), to_dict(cfg)
     for key in RESUMABLE_KEYS:
         a.pop(key, None)
         b.pop(key, None)
     differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     if differ:
         raise ValueError(f"{where} was written with a different config (keys {differ}); resume with the same config")
+
+
+def load_weights(module: SoftNavPolicy, directory: Path) -> None:
+    """The LoRA adapter and projector of a policy or checkpoint directory, into `module`."""
+    path = directory / "lora" / "adapter_model.safetensors"
+    if not path.is_file():
+        raise FileNotFoundError(f"{directory}: no lora/adapter_model.safetensors; expected a policy directory")
+    result = set_peft_model_state_dict(module.lm, load_file(str(path)))
+    if getattr(result, "unexpected_keys", None):
+        raise ValueError(f"{directory / 'lora'}: unexpected LoRA keys {result.unexpected_keys[:4]}")
+    missing_lora = [k for k in getattr(result, "missing_keys", []) if "lora_" in k]
+    if missing_lora:
+        raise ValueError(f"{directory / 'lora'}: LoRA weights missing for {missing_lora[:4]}")
+    if module.projector is not None:
+        module.projector.load_state_dict(load_file(str(directory / "projector" / "projector.safetensors")))
 
 
 def load_checkpoint(
@@ -259,15 +284,7 @@ def load_checkpoint(
         raise ValueError(
             f"{directory} was trained on different samples (digest {state['data_digest']}); resume needs the same"
         )
-    adapter = load_file(str(directory / "lora" / "adapter_model.safetensors"))
-    result = set_peft_model_state_dict(module.lm, adapter)
-    if getattr(result, "unexpected_keys", None):
-        raise ValueError(f"{directory / 'lora'}: unexpected LoRA keys {result.unexpected_keys[:4]}")
-    missing_lora = [k for k in getattr(result, "missing_keys", []) if "lora_" in k]
-    if missing_lora:
-        raise ValueError(f"{directory / 'lora'}: LoRA weights missing for {missing_lora[:4]}")
-    if module.projector is not None:
-        module.projector.load_state_dict(load_file(str(directory / "projector" / "projector.safetensors")))
+    load_weights(module, directory)
     if module.selector is not None:
         module.selector.load_state_dict(load_file(str(directory / "selector" / SELECTOR_WEIGHTS)))
     _load_optimizer(optimizer, directory)
@@ -330,6 +347,21 @@ def evaluate_policy(
         "coordinate_error_mean": float(np.mean(errors)) if errors else nan,
         "coordinate_error_median": float(np.median(errors)) if errors else nan,
         "nearest_entity_is_target": matched / with_target if with_target else nan,
+    }
+
+
+FREE, GRAMMAR = "free", "grammar"  # the two ways held-out answers are decoded
+
+
+def score_both_decodings(
+    module: SoftNavPolicy, samples: Sequence[SFTSample], batch_size: int
+) -> dict[str, dict[str, float | None]]:
+    """Held-out scores under free greedy decoding and under the coordinate grammar: the first says
+    whether the LM writes the answer format itself, the second what the agent gets with
+    `decision.constrained`."""
+    return {
+        FREE: evaluate_policy(module, samples, batch_size, constrained=False),
+        GRAMMAR: evaluate_policy(module, samples, batch_size, constrained=True),
     }
 
 
@@ -464,17 +496,28 @@ def train_sft(
     resume: bool = True,
     on_step: Callable[[int], None] | None = None,
     evaluate: bool = True,
+    held_out: Sequence[SFTSample] | None = None,
 ) -> SFTResult:
     """Train the policy on SFT samples (a directory or a list) into `out_dir` (see the module docstring).
 
     `resume` continues from the newest checkpoint in `out_dir`; `on_step(step)` is called after each
     optimizer step (and its checkpoint, if one was due); `evaluate=False` skips the held-out scoring.
+    `held_out` gives the held-out samples instead of `sft.val_fraction`'s split (then every sample of
+    `samples` trains): the learning study scores runs of different sizes on the same homes.
     """
     cfg.validate()
+    cfg = with_absolute_base_lm(cfg)  # the recipe then finds its base LM from any working directory
     t0 = time.perf_counter()
     out = Path(out_dir)
     all_samples = load_sft_samples(samples) if isinstance(samples, (str, Path)) else list(samples)
-    train, val = split_by_scene(all_samples, cfg.val_fraction, cfg.seed)
+    if held_out is None:
+        train, val = split_by_scene(all_samples, cfg.val_fraction, cfg.seed)
+    else:
+        val = list(held_out)
+        shared = {s.scene_id for s in val} & {s.scene_id for s in all_samples}
+        if shared:
+            raise ValueError(f"held-out samples share homes with the training samples: {sorted(shared)[:4]}")
+        train = all_samples
     if not train:
         raise ValueError("no training samples: the sample set is empty (or every scene went to validation)")
     digest = data_digest(train)
@@ -484,6 +527,8 @@ def train_sft(
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
     module, _ = build_policy(cfg, all_samples)
+    if cfg.init_from:
+        load_weights(module, Path(cfg.init_from))
     module = module.to(accelerator.device)
     module.train()
 
@@ -556,18 +601,16 @@ def train_sft(
     log.close()
 
     unwrapped = accelerator.unwrap_model(model)
-    metrics = (
-        evaluate_policy(unwrapped, val, cfg.val_batch_size, constrained=cfg.val_constrained)
-        if evaluate and main
-        else {"n": len(val)}
-    )
+    by_decoding = score_both_decodings(unwrapped, val, cfg.val_batch_size) if evaluate and main else {}
+    metrics = by_decoding.get(GRAMMAR if cfg.val_constrained else FREE, {"n": len(val)})
     final = out / "final"
     if main:
         tmp = out / "final.tmp"
         if tmp.exists():
             shutil.rmtree(tmp)
         unwrapped.save_pretrained(tmp)
-        write_json(tmp / EVAL_NAME, {"step": position.step, "val": metrics, "n_train": len(train)})
+        write_json(tmp / EVAL_NAME, {"step": position.step, "val": metrics, "val_by_decoding": by_decoding,
+                                     "n_train": len(train)})  # fmt: skip
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
