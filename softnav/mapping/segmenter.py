@@ -21,6 +21,7 @@ never read: recognising what an instance is stays the scene encoder's job.
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -94,42 +95,35 @@ class GeometricSegmenter:
         colour = rgb[s // 2 :: s, s // 2 :: s].astype(np.float64)
         chroma = colour[..., :2] / np.maximum(colour.sum(axis=-1, keepdims=True), 1.0)
         cos_normal = np.cos(np.radians(cfg.plane_normal_deg))
-        pairs = []  # per direction: (a, b, surface joined, plane joined)
-        for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
-                     ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):  # fmt: skip
+        pairs = []  # per direction (right, down): (a, b, surface joined, plane joined)
+        for a, b in _NEIGHBOURS:
             near = np.minimum(d[a], d[b])
-            surface = (
-                keep[a]
-                & keep[b]
-                & (np.abs(d[a] - d[b]) < cfg.depth_jump * near)
-                & (np.abs(chroma[a] - chroma[b]).max(axis=-1) < cfg.chroma_jump)
-            )
-            plane = surface & (np.nan_to_num((normals[a] * normals[b]).sum(axis=-1)) > cos_normal)
+            surface = keep[a] & keep[b] & (np.abs(d[a] - d[b]) < cfg.depth_jump * near)
+            surface &= _max_abs_diff(chroma[a], chroma[b]) < cfg.chroma_jump
+            na, nb = normals[a], normals[b]
+            turn = na[..., 0] * nb[..., 0] + na[..., 1] * nb[..., 1] + na[..., 2] * nb[..., 2]
+            plane = surface & (np.nan_to_num(turn) > cos_normal)
             pairs.append((a, b, surface, plane))
 
         # Walls: planes (surfaces split where the normal turns) that are vertical and wide, tall or
         # fill much of the view; they are removed before objects are grown.
-        planes = _components((h, w), keep, [(a, b, plane) for a, b, _, plane in pairs])
-        structure = ~keep
-        flat_world, flat_normals = world.reshape(-1, 3), normals.reshape(-1, 3)
-        for pixels in _regions_of(planes, cfg.min_region_pixels):
-            if self._is_wall(flat_world[pixels], flat_normals[pixels], floor_y, len(pixels) / planes.size):
-                structure.reshape(-1)[pixels] = True
+        planes = _components(keep, pairs[0][3], pairs[1][3])
+        sizes = np.bincount(planes.reshape(-1))
+        structure = ~keep | self._walls(planes, sizes, world, normals)[planes]
         # Pixels on no plane (their normals straddle an edge) next to a wall, floor or ceiling
         # belong to it: otherwise they grow into thin strips along every silhouette.
-        sizes = np.bincount(planes.reshape(-1))
         planeless = keep & (sizes[planes] < cfg.min_region_pixels)
+        below_structure = floor | ceiling
         for _ in range(cfg.seam_pixels):
             grown = structure.copy()
             for a, b, surface, _ in pairs:
                 grown[a] |= surface & structure[b] & planeless[a]
                 grown[b] |= surface & structure[a] & planeless[b]
-            grown[1:] |= ~keep[:-1] & planeless[1:] & (floor[:-1] | ceiling[:-1])
-            grown[:-1] |= ~keep[1:] & planeless[:-1] & (floor[1:] | ceiling[1:])
+            grown[1:] |= ~keep[:-1] & planeless[1:] & below_structure[:-1]
+            grown[:-1] |= ~keep[1:] & planeless[:-1] & below_structure[1:]
             structure = grown
-        objects = _components(
-            (h, w), ~structure, [(a, b, sur & ~structure[a] & ~structure[b]) for a, b, sur, _ in pairs]
-        )
+        free = ~structure
+        objects = _components(free, pairs[0][2], pairs[1][2])
         objects = _merge_adjacent(objects, world, chroma, cfg.merge_gap, cfg.chroma_jump)
         # a region with no interior (pixels whose 4 neighbours are all of it) is a seam along a
         # silhouette, not an object
@@ -142,29 +136,67 @@ class GeometricSegmenter:
             & (centre == objects[1:-1, :-2])
             & (centre == objects[1:-1, 2:])
         )
-        inner = np.bincount(objects[interior], minlength=int(objects.max()) + 1)
-        labels = np.zeros((h, w), np.int32)
-        flat_labels, flat_objects = labels.reshape(-1), objects.reshape(-1)
-        next_label = 1
-        for pixels in _regions_of(objects, cfg.min_region_pixels):
-            if inner[flat_objects[pixels[0]]] < cfg.min_region_pixels // 2:
-                continue
-            flat_labels[pixels] = next_label
-            next_label += 1
-        return labels, world
+        n = int(objects.max()) + 1
+        flat = objects.reshape(-1)
+        inner = np.bincount(objects[interior], minlength=n)
+        counts = np.bincount(flat, minlength=n)
+        chosen = (counts >= cfg.min_region_pixels) & (inner >= cfg.min_region_pixels // 2)
+        chosen[0] = False
+        # labels 1..K in order of each region's first pixel (row-major)
+        first = np.full(n, flat.size, np.int64)
+        np.minimum.at(first, flat, np.arange(flat.size))
+        ids = np.flatnonzero(chosen)
+        relabel = np.zeros(n, np.int32)
+        relabel[ids[np.argsort(first[ids], kind="stable")]] = np.arange(1, len(ids) + 1, dtype=np.int32)
+        return relabel[objects], world
 
-    def _is_wall(self, points: np.ndarray, normals: np.ndarray, floor_y: float, share: float) -> bool:
-        """A vertical plane that is wide, or tall, or fills much of the view, is structure."""
+    def _walls(self, planes: np.ndarray, sizes: np.ndarray, world: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """(K,) bool: which planes are structure. A plane of at least `min_region_pixels` is a wall
+        when its normals are horizontal and it is wide along the floor, or tall, or fills much of
+        the view; all planes at once (per-plane statistics from one sort of their pixels)."""
         cfg = self.cfg
-        good = np.isfinite(normals).all(axis=1)
-        if good.sum() < 3 or np.median(np.abs(normals[good, 1])) > cfg.wall_max_normal_y:
-            return False
-        xz = points[:, [0, 2]] - points[:, [0, 2]].mean(axis=0)
-        _, _, vt = np.linalg.svd(xz, full_matrices=False)
-        along = xz @ vt[0]
-        width = float(np.percentile(along, 98) - np.percentile(along, 2))
-        span = float(np.percentile(points[:, 1], 98) - np.percentile(points[:, 1], 2))
-        return width >= cfg.wall_min_width or span >= cfg.wall_min_height or share >= cfg.wall_min_share
+        n = len(sizes)
+        candidate = sizes >= cfg.min_region_pixels
+        candidate[0] = False
+        flat = planes.reshape(-1)
+        mask = candidate[flat]
+        wall = np.zeros(n, bool)
+        if not mask.any():
+            return wall
+        label = flat[mask]
+        points = world.reshape(-1, 3)[mask]
+        norms = normals.reshape(-1, 3)[mask]
+        count = np.bincount(label, minlength=n)
+
+        good = np.isfinite(norms).all(axis=1)
+        n_good = np.bincount(label[good], minlength=n)
+        upright = _grouped_median(label[good], np.abs(norms[good, 1]), n)
+        vertical = (n_good >= 3) & (upright <= cfg.wall_max_normal_y)
+
+        share = count / planes.size
+        wall = vertical & (share >= cfg.wall_min_share)
+        # the extent tests, for the vertical planes that do not fill the view
+        measure = vertical & ~wall
+        if measure.any():
+            keep = measure[label]
+            label, points = label[keep], points[keep]
+            safe = np.maximum(count, 1)
+            xz = points[:, [0, 2]]
+            mean = np.stack([np.bincount(label, weights=xz[:, k], minlength=n) for k in range(2)], axis=1)
+            xz = xz - (mean / safe[:, None])[label]
+            scatter = np.zeros((n, 2, 2))
+            for i, j in ((0, 0), (0, 1), (1, 1)):
+                scatter[:, i, j] = np.bincount(label, weights=xz[:, i] * xz[:, j], minlength=n)
+            scatter[:, 1, 0] = scatter[:, 0, 1]
+            _, vectors = np.linalg.eigh(scatter)
+            principal = vectors[:, :, 1]  # the largest eigenvalue's: the plane's direction along the floor
+            along = xz[:, 0] * principal[label, 0] + xz[:, 1] * principal[label, 1]
+            lo, hi = _grouped_percentiles(label, along, n, (2, 98))
+            width = hi - lo
+            lo, hi = _grouped_percentiles(label, points[:, 1], n, (2, 98))
+            span = hi - lo
+            wall |= measure & ((width >= cfg.wall_min_width) | (span >= cfg.wall_min_height))
+        return wall
 
     def _fuse(self, points: np.ndarray) -> int:
         """The persistent key of a region's world points (an old instance it overlaps, or a new one)."""
@@ -199,16 +231,70 @@ class GeometricSegmenter:
         return out
 
 
-def _components(shape: tuple[int, int], keep: np.ndarray, joins: list) -> np.ndarray:
-    """(h, w) component ids (>= 1) of the pixels in `keep` over the joined neighbour pairs; 0 outside."""
-    h, w = shape
-    index = np.arange(h * w).reshape(h, w)
-    r = np.concatenate([index[a][j] for a, _, j in joins])
-    c = np.concatenate([index[b][j] for _, b, j in joins])
-    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(h * w, h * w))
-    _, component = connected_components(graph, directed=False)
-    out = component.reshape(h, w) + 1
-    out[~keep] = 0
+_NEIGHBOURS = (
+    ((slice(None), slice(0, -1)), (slice(None), slice(1, None))),  # each pixel and the one to its right
+    ((slice(0, -1), slice(None)), (slice(1, None), slice(None))),  # ... and the one below it
+)
+
+
+def _max_abs_diff(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """max over the last axis (of length 2) of |x - y|, without a slow reduction over a short axis."""
+    diff = np.abs(x - y)
+    return np.maximum(diff[..., 0], diff[..., 1])
+
+
+def _components(keep: np.ndarray, join_right: np.ndarray, join_down: np.ndarray) -> np.ndarray:
+    """(h, w) component ids (>= 1) of the pixels in `keep` over the joined 4-neighbour pairs; 0 outside.
+
+    Labelled by `scipy.ndimage.label` on a grid of twice the resolution whose even cells are the
+    pixels and whose cells between two pixels are their join, so that its 4-connectivity follows
+    exactly the joined pairs. Ids are in order of each component's first pixel.
+    """
+    h, w = keep.shape
+    grid = np.zeros((2 * h - 1, 2 * w - 1), bool)
+    grid[::2, ::2] = keep
+    grid[::2, 1::2] = join_right & keep[:, :-1] & keep[:, 1:]
+    grid[1::2, ::2] = join_down & keep[:-1] & keep[1:]
+    labels, _ = ndimage.label(grid)
+    return labels[::2, ::2]
+
+
+def _grouped_sorted(label: np.ndarray, values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`values` sorted within each group, each group's start in that order, and its size."""
+    order = np.lexsort((values, label))
+    count = np.bincount(label, minlength=n)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    return values[order], start, count
+
+
+def _grouped_percentiles(label: np.ndarray, values: np.ndarray, n: int, qs: tuple[float, ...]) -> list[np.ndarray]:
+    """(n,) the q-th percentile of each group's values for each q, as `np.percentile` (linear)
+    computes it; NaN for an empty group. One sort for all of them."""
+    ordered, start, count = _grouped_sorted(label, values, n)
+    some = count > 0
+    out = []
+    for q in qs:
+        virtual = (q / 100) * (count[some] - 1)
+        below = np.floor(virtual)
+        gamma = virtual - below
+        lo = start[some] + below.astype(np.int64)
+        hi = start[some] + np.minimum(below.astype(np.int64) + 1, count[some] - 1)
+        a, b = ordered[lo], ordered[hi]
+        diff = b - a
+        value = np.full(n, np.nan)
+        value[some] = np.where(gamma >= 0.5, b - diff * (1 - gamma), a + diff * gamma)  # numpy's _lerp
+        out.append(value)
+    return out
+
+
+def _grouped_median(label: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """(n,) each group's median (the mean of the middle two for an even size); NaN for an empty group."""
+    ordered, start, count = _grouped_sorted(label, values, n)
+    out = np.full(n, np.nan)
+    some = count > 0
+    lo = start[some] + (count[some] - 1) // 2
+    hi = start[some] + count[some] // 2
+    out[some] = (ordered[lo] + ordered[hi]) / 2
     return out
 
 
@@ -228,31 +314,20 @@ def _merge_adjacent(
     mean = np.stack([np.bincount(flat, weights=chroma[..., k].reshape(-1), minlength=n) for k in range(2)], axis=1)
     mean /= np.maximum(counts, 1.0)[:, None]
     r, c = [], []
-    for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
-                 ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):  # fmt: skip
+    for a, b in _NEIGHBOURS:
         la, lb = components[a], components[b]
         touch = (la > 0) & (lb > 0) & (la != lb)
-        touch &= np.linalg.norm(world[a] - world[b], axis=-1) < gap
+        step = world[a] - world[b]
+        touch &= np.sqrt(step[..., 0] ** 2 + step[..., 1] ** 2 + step[..., 2] ** 2) < gap
         r.append(la[touch])
         c.append(lb[touch])
     ra, ca = np.concatenate(r), np.concatenate(c)
-    same = np.abs(mean[ra] - mean[ca]).max(axis=1) < chroma_jump
+    same = _max_abs_diff(mean[ra], mean[ca]) < chroma_jump
     graph = coo_matrix((np.ones(int(same.sum()), np.int8), (ra[same], ca[same])), shape=(n, n))
     _, merged = connected_components(graph, directed=False)
     merged = merged + 1
     merged[0] = 0
     return merged[components]
-
-
-def _regions_of(components: np.ndarray, min_pixels: int) -> list[np.ndarray]:
-    """Flat pixel indices (ascending) of each component with at least `min_pixels`, in order of first pixel."""
-    flat = components.reshape(-1)
-    order = np.argsort(flat, kind="stable")
-    ids, starts, counts = np.unique(flat[order], return_index=True, return_counts=True)
-    chosen = [
-        (int(order[lo]), lo, n) for i, lo, n in zip(ids, starts, counts, strict=True) if i > 0 and n >= min_pixels
-    ]
-    return [order[lo : lo + n] for _, lo, n in sorted(chosen)]
 
 
 def _normals(world: np.ndarray, valid: np.ndarray) -> np.ndarray:
