@@ -93,7 +93,7 @@ class GeometricSegmenter:
         keep = valid & ~floor & ~ceiling
 
         colour = rgb[s // 2 :: s, s // 2 :: s].astype(np.float64)
-        chroma = colour[..., :2] / np.maximum(colour.sum(axis=-1, keepdims=True), 1.0)
+        chroma = colour[..., :2] / np.maximum(colour[..., 0] + colour[..., 1] + colour[..., 2], 1.0)[..., None]
         cos_normal = np.cos(np.radians(cfg.plane_normal_deg))
         pairs = []  # per direction (right, down): (a, b, surface joined, plane joined)
         for a, b in _NEIGHBOURS:
@@ -164,14 +164,12 @@ class GeometricSegmenter:
         if not mask.any():
             return wall
         label = flat[mask]
-        points = world.reshape(-1, 3)[mask]
-        norms = normals.reshape(-1, 3)[mask]
         count = np.bincount(label, minlength=n)
-
-        good = np.isfinite(norms).all(axis=1)
-        n_good = np.bincount(label[good], minlength=n)
-        upright = _grouped_median(label[good], np.abs(norms[good, 1]), n)
-        vertical = (n_good >= 3) & (upright <= cfg.wall_max_normal_y)
+        flat_normals = normals.reshape(-1, 3)
+        good = np.isfinite(flat_normals[:, 0]) & np.isfinite(flat_normals[:, 1]) & np.isfinite(flat_normals[:, 2])
+        good = good[mask]
+        vertical = _median_at_most(label[good], np.abs(flat_normals[mask, 1][good]), n, cfg.wall_max_normal_y)
+        vertical &= np.bincount(label[good], minlength=n) >= 3
 
         share = count / planes.size
         wall = vertical & (share >= cfg.wall_min_share)
@@ -179,7 +177,7 @@ class GeometricSegmenter:
         measure = vertical & ~wall
         if measure.any():
             keep = measure[label]
-            label, points = label[keep], points[keep]
+            label, points = label[keep], world.reshape(-1, 3)[mask][keep]
             safe = np.maximum(count, 1)
             xz = points[:, [0, 2]]
             mean = np.stack([np.bincount(label, weights=xz[:, k], minlength=n) for k in range(2)], axis=1)
@@ -261,7 +259,9 @@ def _components(keep: np.ndarray, join_right: np.ndarray, join_down: np.ndarray)
 
 def _grouped_sorted(label: np.ndarray, values: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`values` sorted within each group, each group's start in that order, and its size."""
-    order = np.lexsort((values, label))
+    by_value = np.argsort(values)
+    small = np.uint16 if n <= np.iinfo(np.uint16).max else np.int64  # a radix sort for small ids
+    order = by_value[np.argsort(label[by_value].astype(small), kind="stable")]
     count = np.bincount(label, minlength=n)
     start = np.concatenate([[0], np.cumsum(count)[:-1]])
     return values[order], start, count
@@ -287,14 +287,20 @@ def _grouped_percentiles(label: np.ndarray, values: np.ndarray, n: int, qs: tupl
     return out
 
 
-def _grouped_median(label: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """(n,) each group's median (the mean of the middle two for an even size); NaN for an empty group."""
-    ordered, start, count = _grouped_sorted(label, values, n)
-    out = np.full(n, np.nan)
-    some = count > 0
-    lo = start[some] + (count[some] - 1) // 2
-    hi = start[some] + count[some] // 2
-    out[some] = (ordered[lo] + ordered[hi]) / 2
+def _median_at_most(label: np.ndarray, values: np.ndarray, n: int, limit: float) -> np.ndarray:
+    """(n,) bool: whether each group's median (as `np.median`: the mean of the middle two for an
+    even size) is at most `limit`, by counting rather than sorting; False for an empty group."""
+    size = np.bincount(label, minlength=n)
+    below = values <= limit
+    at_most = np.bincount(label[below], minlength=n)
+    out = 2 * at_most > size  # odd: the middle value is at most; even: both middle values are
+    tie = (size % 2 == 0) & (2 * at_most == size) & (size > 0)  # the middle two straddle the limit
+    if tie.any():
+        lower = np.full(n, -np.inf)  # the largest value at most the limit, and the smallest above
+        upper = np.full(n, np.inf)
+        np.maximum.at(lower, label[below], values[below])
+        np.minimum.at(upper, label[~below], values[~below])
+        out[tie] = (lower[tie] + upper[tie]) / 2 <= limit
     return out
 
 
@@ -316,11 +322,11 @@ def _merge_adjacent(
     r, c = [], []
     for a, b in _NEIGHBOURS:
         la, lb = components[a], components[b]
-        touch = (la > 0) & (lb > 0) & (la != lb)
-        step = world[a] - world[b]
-        touch &= np.sqrt(step[..., 0] ** 2 + step[..., 1] ** 2 + step[..., 2] ** 2) < gap
-        r.append(la[touch])
-        c.append(lb[touch])
+        touch = np.nonzero((la > 0) & (lb > 0) & (la != lb))  # few pixels: measure only these
+        step = world[a][touch] - world[b][touch]
+        near = np.sqrt(step[:, 0] ** 2 + step[:, 1] ** 2 + step[:, 2] ** 2) < gap
+        r.append(la[touch][near])
+        c.append(lb[touch][near])
     ra, ca = np.concatenate(r), np.concatenate(c)
     same = _max_abs_diff(mean[ra], mean[ca]) < chroma_jump
     graph = coo_matrix((np.ones(int(same.sum()), np.int8), (ra[same], ca[same])), shape=(n, n))
@@ -335,12 +341,30 @@ def _normals(world: np.ndarray, valid: np.ndarray) -> np.ndarray:
 
     Their sign is arbitrary: only |n_y| and the angle between neighbours' normals are used.
     """
-    n = np.cross(np.gradient(world, axis=1), np.gradient(world, axis=0))
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    x, y, z = (_gradients(world[..., k]) for k in range(3))  # each (d/dcolumn, d/drow)
+    # the cross product of the column and row gradients, as np.cross computes it
+    n = np.stack([y[0] * z[1] - z[0] * y[1], z[0] * x[1] - x[0] * z[1], x[0] * y[1] - y[0] * x[1]], -1)
+    norm = np.sqrt(n[..., 0] ** 2 + n[..., 1] ** 2 + n[..., 2] ** 2)[..., None]
     with np.errstate(invalid="ignore", divide="ignore"):
         n = n / norm
     n[~valid] = np.nan
     return n
+
+
+def _gradients(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """np.gradient of a 2D array along columns and rows (central inside, one-sided at the edges)."""
+    out = []
+    for axis in (1, 0):
+        g = np.empty_like(f)
+        inner, lo, hi = [slice(None)] * 2, [slice(None)] * 2, [slice(None)] * 2
+        inner[axis], lo[axis], hi[axis] = slice(1, -1), slice(None, -2), slice(2, None)
+        g[tuple(inner)] = (f[tuple(hi)] - f[tuple(lo)]) / 2.0
+        first, second, last, before = [slice(None)] * 2, [slice(None)] * 2, [slice(None)] * 2, [slice(None)] * 2
+        first[axis], second[axis], last[axis], before[axis] = 0, 1, -1, -2
+        g[tuple(first)] = f[tuple(second)] - f[tuple(first)]
+        g[tuple(last)] = f[tuple(last)] - f[tuple(before)]
+        out.append(g)
+    return out[0], out[1]
 
 
 def check_perception(cfg: PerceptionConfig) -> None:
