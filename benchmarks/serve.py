@@ -80,7 +80,7 @@ def server(args: argparse.Namespace, token: str, port: int, log: Path) -> Iterat
 
 
 def run_robots(
-    url: str, token: str, cfg: Any, data_dir: Path, shares: list[list[Any]], out: Path, together: bool
+    url: str, token: str, cfg: Any, data_dir: Path, split: str, shares: list[list[Any]], out: Path, together: bool
 ) -> tuple[list[list[dict]], list[float], float, int]:
     """Every robot's episodes (at once, or one robot after another); lines, latencies, seconds, requests."""
     lines: list[list[dict]] = [[] for _ in shares]
@@ -92,7 +92,8 @@ def run_robots(
         try:
             env = make_env(cfg.sim, data_dir, render_threads=1)
             client = ServeClient(url, token)
-            lines[i] = run_sim_client(client, env, shares[i], out / f"robot{i}.jsonl", cfg.seed, False, latencies[i])
+            robot_out = out / f"robot{i}.jsonl"
+            lines[i] = run_sim_client(client, env, shares[i], robot_out, cfg, split, data_dir, False, latencies[i])
             requests[i] = client.requests
         except BaseException as err:  # reported after the join
             errors.append(err)
@@ -134,9 +135,11 @@ def main() -> None:
     token = secrets.token_hex(16)
     with tempfile.TemporaryDirectory() as tmp, server(args, token, free_port(), Path(tmp) / "serve.log") as url:
         solo, solo_lat, solo_s, solo_req = run_robots(
-            url, token, cfg, Path(data_dir), shares, Path(tmp) / "solo", False
+            url, token, cfg, Path(data_dir), args.split, shares, Path(tmp) / "solo", False
         )
-        many, lat, seconds, requests = run_robots(url, token, cfg, Path(data_dir), shares, Path(tmp) / "many", True)
+        many, lat, seconds, requests = run_robots(
+            url, token, cfg, Path(data_dir), args.split, shares, Path(tmp) / "many", True
+        )
     decisions = sum(line["decisions"] for robot_lines in many for line in robot_lines)
     result = {
         "benchmark": "serve",

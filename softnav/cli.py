@@ -690,7 +690,10 @@ def client_sim(
         ensure_benchmark(root, cfg)
         chosen = select_episodes(load_episodes(root, split), episodes or cfg.eval.episodes_per_split)
         env = make_env(cfg.sim, root)
-        lines = run_sim_client(ServeClient(url, token), env, chosen, out, cfg.seed, instance_ids, record_dir=record)
+        about = {"preset": preset, "overrides": list(sets or []), "server": url}  # as eval's header, and where
+        lines = run_sim_client(
+            ServeClient(url, token), env, chosen, out, cfg, split, root, instance_ids, record_dir=record, about=about
+        )
     except (ServeClientError, ValueError, FileNotFoundError, OSError) as err:
         _fail(str(err))
         return

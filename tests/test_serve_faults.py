@@ -12,11 +12,19 @@ import pytest
 from _serve_helpers import GEOMETRIC, TOKEN, config, serving, small_encoder_checkpoint
 from starlette.testclient import TestClient
 
+from softnav.evaluate.identity import benchmark_digest, checkpoint_digest, config_digest
 from softnav.policy.protocol import observed
 from softnav.serve.app import create_app
-from softnav.serve.client import ServeClient, ServeClientError, intrinsics_of, run_episode
-from softnav.serve.schema import FrameHeader, encode_frame
-from softnav.serve.sessions import build_manager
+from softnav.serve.client import (
+    ServeClient,
+    ServeClientError,
+    ServerRunError,
+    client_identity,
+    intrinsics_of,
+    run_episode,
+)
+from softnav.serve.schema import FrameHeader, ServerRun, encode_frame
+from softnav.serve.sessions import build_manager, served_settings
 from softnav.sim.benchmark import load_episodes
 from softnav.sim.env import NavEnv, SceneStore
 
@@ -107,6 +115,37 @@ def test_missing_or_wrong_token_is_401_and_never_logged(server, setup, caplog) -
     logged = "\n".join(r.getMessage() for r in caplog.records)
     assert sid in logged
     assert TOKEN not in logged and wrong not in logged
+
+
+def test_the_run_endpoint_needs_the_token_and_says_what_the_server_decides_with(server, setup) -> None:
+    _, http = server
+    cfg, checkpoint, *_ = setup
+    assert_error(http.get("/v1/run", headers={"authorization": ""}), 401, "authorization")
+    run = ServerRun.model_validate(http.get("/v1/run").json())
+    assert run.agent == "3d-policy" and run.seed == cfg.seed
+    assert run.checkpoint == checkpoint_digest("3d-policy", checkpoint) and run.checkpoint is not None
+    assert run.settings == served_settings(cfg) and run.settings["perception.segmenter"] == "geometric"
+    assert not any(name.startswith("serve.") for name in run.settings)  # this server's limits are not the client's
+
+
+def test_a_client_with_other_settings_or_another_seed_than_the_server_is_refused(setup, micro_benchmark) -> None:
+    cfg, *_ = setup
+    _, data_dir = micro_benchmark
+    run = ServerRun(agent="3d-policy", seed=cfg.seed, checkpoint="0" * 16, settings=served_settings(cfg))
+    identity = client_identity(run, cfg, "val_seen", data_dir)
+    assert identity == {
+        "agent": "3d-policy", "split": "val_seen", "seed": cfg.seed, "checkpoint": "0" * 16,
+        "benchmark": benchmark_digest(data_dir, "val_seen"), "config": config_digest(cfg),
+    }  # fmt: skip
+    other = dataclasses.replace(cfg, perception=dataclasses.replace(cfg.perception, segmenter="ground-truth"))
+    with pytest.raises(
+        ServerRunError, match=r"^the server .*perception.segmenter is 'geometric' there but 'ground-truth'"
+    ):
+        client_identity(run, other, "val_seen", data_dir)
+    with pytest.raises(ServerRunError, match="seed"):
+        client_identity(run, dataclasses.replace(cfg, seed=cfg.seed + 1), "val_seen", data_dir)
+    address = dataclasses.replace(cfg, serve=dataclasses.replace(cfg.serve, port=1, max_sessions=1))
+    assert client_identity(run, address, "val_seen", data_dir)["agent"] == "3d-policy"  # a server's limits: no matter
 
 
 def test_the_access_log_of_a_real_server_holds_no_token(setup, caplog) -> None:

@@ -3,6 +3,7 @@ identical result lines; a recording made by the simulator replays to the same co
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,7 @@ from conftest import MICRO_OVERRIDES
 from starlette.testclient import TestClient
 
 from softnav.evaluate.evaluation import evaluate, plan_eval, select_episodes
+from softnav.evaluate.results import RunMismatchError, read_header
 from softnav.serve.app import create_app
 from softnav.serve.client import ServeClient, run_sim_client
 from softnav.serve.realsense import replay
@@ -42,7 +44,7 @@ def client_lines(
     )
     env = NavEnv(cfg.sim, SceneStore(data_dir / "homes", cfg.sim))
     episodes = select_episodes(load_episodes(data_dir, "val_seen"), n)
-    return run_sim_client(client, env, episodes, out, cfg.seed, send_ids=ids, record_dir=record)
+    return run_sim_client(client, env, episodes, out, cfg, "val_seen", data_dir, send_ids=ids, record_dir=record)
 
 
 def test_client_sim_over_http_equals_eval_for_the_3d_policy(micro_benchmark, checkpoint, tmp_path) -> None:
@@ -52,6 +54,8 @@ def test_client_sim_over_http_equals_eval_for_the_3d_policy(micro_benchmark, che
     with serving(create_app(manager, TOKEN)) as url:
         got = client_lines(url, GEOMETRIC, data_dir, 2, tmp_path / "client.jsonl", ids=False)
     assert got == expected
+    # a full results file: the header `softnav eval` writes for the same run
+    assert read_header(tmp_path / "client.jsonl")["run"] == read_header(tmp_path / "eval.jsonl")["run"]
     assert all(line["extra"]["segmenter"] == "geometric" for line in got)
     assert any(line["decisions"] > 1 for line in got)  # the episodes exercise drives, not only a stop
 
@@ -63,7 +67,22 @@ def test_client_sim_with_instance_ids_equals_eval_for_nearest_frontier(micro_ben
     cfg = config(overrides)
     with TestClient(create_app(build_manager(cfg, "nearest-frontier", checkpoint, unthrottled(cfg)), TOKEN)) as http:
         got = client_lines(http, overrides, data_dir, 1, tmp_path / "client.jsonl", ids=True)
-    assert got == expected
+        assert got == expected
+        # eval's file and the client's are one run's: the client resumes eval's file, running nothing
+        before = (tmp_path / "eval.jsonl").read_bytes()
+        assert client_lines(http, overrides, data_dir, 1, tmp_path / "eval.jsonl", ids=True) == expected
+        assert (tmp_path / "eval.jsonl").read_bytes() == before
+        # ... and refuses a file of another run, or one without a header, as eval does
+        header, *lines = (tmp_path / "client.jsonl").read_text().splitlines(keepends=True)
+        other = json.loads(header)
+        other["run"]["checkpoint"] = "0" * 16
+        (tmp_path / "other.jsonl").write_text(json.dumps(other) + "\n" + "".join(lines))
+        with pytest.raises(RunMismatchError, match=r"holds another run .*checkpoint is '0000000000000000' there"):
+            client_lines(http, overrides, data_dir, 1, tmp_path / "other.jsonl", ids=True)
+        (tmp_path / "legacy.jsonl").write_text("".join(lines))
+        with pytest.raises(RunMismatchError, match="no run header"):
+            client_lines(http, overrides, data_dir, 1, tmp_path / "legacy.jsonl", ids=True)
+        assert (tmp_path / "legacy.jsonl").read_text() == "".join(lines)
 
 
 def test_a_recording_of_the_simulator_replays_to_the_same_commands(micro_benchmark, checkpoint, tmp_path) -> None:

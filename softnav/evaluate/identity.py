@@ -8,11 +8,13 @@ not of paths or times, so the same run from another directory or machine matches
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 from pathlib import Path
 from typing import Any
 
+from softnav._configbase import to_dict
 from softnav.config import Config
 from softnav.evaluate.agents import reads_encoder_only
 from softnav.sim.episode_files import content_path
@@ -21,8 +23,14 @@ from softnav.sim.episode_files import content_path
 # reproduction distils, the preset's name (its values are in the digest), the seed (its own field),
 # where the episodes run (a process pool and Ray write the same lines).
 NOT_OUTCOME = (
-    "preset", "seed", "reproduce", "eval.workers", "eval.episodes_per_split", "eval.geodesic_tolerance",
-    "eval.backend", "eval.ray_address",
+    "preset",
+    "seed",
+    "reproduce",
+    "eval.workers",
+    "eval.episodes_per_split",
+    "eval.geodesic_tolerance",
+    "eval.backend",
+    "eval.ray_address",
 )
 _CHUNK = 1 << 20
 
@@ -69,6 +77,21 @@ def benchmark_digest(data_dir: str | os.PathLike[str], split: str) -> str:
 def config_digest(cfg: Config) -> str:
     """The resolved config's digest, leaving out what cannot change a line (NOT_OUTCOME)."""
     return cfg.digest(leave_out=NOT_OUTCOME)
+
+
+def outcome_settings(cfg: Config, leave_out: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The resolved settings that can change a line (not NOT_OUTCOME, nor `leave_out`), flat as
+    section.key: what two processes that share one run (a server and its client) must agree on."""
+    flat: dict[str, Any] = {}
+    for section in dataclasses.fields(cfg):
+        values = to_dict(getattr(cfg, section.name))
+        if not isinstance(values, dict):
+            flat[section.name] = values
+            continue
+        for key, value in values.items():
+            flat[f"{section.name}.{key}"] = value
+    dropped = (*NOT_OUTCOME, *leave_out)
+    return {name: value for name, value in flat.items() if name not in dropped and name.split(".", 1)[0] not in dropped}
 
 
 def checkpoint_digest(agent: str, checkpoint: str | None) -> str | None:

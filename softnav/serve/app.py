@@ -1,6 +1,7 @@
 """The FastAPI application of `softnav serve` (schema version 1, under `/v1`).
 
     GET    /v1/health                       no token; status, schema version, agent, sessions
+    GET    /v1/run                          `ServerRun`: agent, seed, checkpoint digest, settings
     POST   /v1/sessions                     JSON `OpenSession` -> `Opened`
     POST   /v1/sessions/{id}/frames         binary frame (`schema.encode_frame`) -> `Reply`
     POST   /v1/sessions/{id}/arrival        JSON `ArrivalReport` -> `Reply`
@@ -113,6 +114,11 @@ def create_app(manager: SessionManager, token: str) -> FastAPI:
         return Health(
             status="ok", schema_version=SCHEMA_VERSION, agent=manager.agent_name, sessions=len(manager.sessions)
         ).model_dump()
+
+    @app.get("/v1/run")
+    async def run(request: Request) -> dict[str, Any]:
+        authorise(request)
+        return manager.run.model_dump()
 
     @app.post("/v1/sessions")
     async def open_session(request: Request) -> dict[str, Any]:

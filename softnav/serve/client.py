@@ -17,9 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from softnav.config import Config
+from softnav.errors import SoftNavError
 from softnav.policy.protocol import Drive, Observed, follow, observed, result_record
 from softnav.serve.recording import RecordedFrame, Recorder
-from softnav.serve.schema import Command, FrameHeader, Intrinsics, Opened, Reply, encode_frame
+from softnav.serve.schema import Command, FrameHeader, Intrinsics, Opened, Reply, ServerRun, encode_frame
 from softnav.types import FRONTIER, OBJECT, STOP, TURN_LEFT, Decision, EpisodeSpec
 
 
@@ -29,6 +31,11 @@ class ServeClientError(RuntimeError):
     def __init__(self, status: int, field: str | None, message: str) -> None:
         super().__init__(f"server answered {status}: {message}")
         self.status, self.field = status, field
+
+
+class ServerRunError(SoftNavError, ValueError):
+    """The server decides with other settings or another seed than this client runs its episodes
+    with, so their lines would be no one run's."""
 
 
 class ServeClient:
@@ -62,6 +69,10 @@ class ServeClient:
 
     def health(self) -> dict[str, Any]:
         return self._check(self.http.get("/v1/health"))
+
+    def run(self) -> ServerRun:
+        """What the server decides with: agent, seed, checkpoint digest and settings."""
+        return ServerRun.model_validate(self._check(self.http.get("/v1/run")))
 
     def open(self, instruction: str, intrinsics: Intrinsics, episode_id: str | None = None) -> Opened:
         body = {"instruction": instruction, "intrinsics": intrinsics.model_dump(), "episode_id": episode_id}
@@ -171,25 +182,59 @@ def run_episode(
             client.close(sid)
 
 
-def run_sim_client(
-    client: ServeClient, env: Any, episodes: list[EpisodeSpec], out: Path, seed: int, send_ids: bool,
-    latencies: list[float] | None = None, record_dir: Path | None = None,
-) -> list[dict[str, Any]]:  # fmt: skip
-    """`softnav client sim`: the episodes through the server, one result line each (resumable:
-    episodes already in `out` are skipped); `record_dir` keeps a recording of each episode."""
-    from softnav.evaluate.results import append_result, completed_ids, read_results
+def client_identity(run: ServerRun, cfg: Config, split: str, data_dir: Path) -> dict[str, Any]:
+    """The run identity of `softnav client sim` against a server: the header `softnav eval` would
+    write for the same agent, checkpoint, config, split and seed. A `ServerRunError` naming the
+    first settings that differ when the server decides with other settings or another seed."""
+    from softnav.evaluate.identity import benchmark_digest, config_digest
+    from softnav.serve.sessions import served_settings
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    done = completed_ids(out) if out.exists() else set()
-    for episode in episodes:
-        if episode.episode_id in done:
-            continue
-        record = record_dir / episode.episode_id if record_dir is not None else None
-        opened, counters = run_episode(client, env, episode, send_ids, latencies, record)
-        record = result_record(
-            episode, opened.agent, seed, env.get_metrics(), counters, steps=env.steps, stop_called=env.stop_called
+    if run.seed != cfg.seed:
+        raise ServerRunError(
+            f"the server decides with seed {run.seed}, this client runs seed {cfg.seed}; pass --seed {run.seed}"
         )
-        record.extra.update(opened.extra)
-        append_result(out, record.to_json_dict())
+    mine = served_settings(cfg)
+    differ = sorted(name for name in set(mine) | set(run.settings) if mine.get(name) != run.settings.get(name))
+    if differ:
+        shown = "; ".join(f"{k} is {run.settings.get(k)!r} there but {mine.get(k)!r} here" for k in differ[:3])
+        more = f" (and {len(differ) - 3} more)" if len(differ) > 3 else ""
+        raise ServerRunError(
+            f"the server decides with other settings than this client: {shown}{more}; give the client the server's"
+            " --preset and --set"
+        )
+    return {
+        "agent": run.agent,
+        "split": split,
+        "seed": cfg.seed,
+        "checkpoint": run.checkpoint,
+        "benchmark": benchmark_digest(data_dir, split),
+        "config": config_digest(cfg),
+    }
+
+
+def run_sim_client(
+    client: ServeClient, env: Any, episodes: list[EpisodeSpec], out: Path, cfg: Config, split: str, data_dir: Path,
+    send_ids: bool, latencies: list[float] | None = None, record_dir: Path | None = None,
+    about: dict[str, Any] | None = None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """`softnav client sim`: the episodes of `split` through the server, one result line each,
+    into a results file with the header `softnav eval` writes for the same run (resumable:
+    episodes already in `out` are skipped; a file of another run, or without a header, is
+    refused). `record_dir` keeps a recording of each episode; `about` goes into the header."""
+    from softnav.evaluate.results import ResultsWriter, read_results
+
+    identity = client_identity(client.run(), cfg, split, data_dir)
+    with ResultsWriter.open(out, identity, about) as writer:
+        for episode in episodes:
+            if episode.episode_id in writer.done_ids:
+                continue
+            record = record_dir / episode.episode_id if record_dir is not None else None
+            opened, counters = run_episode(client, env, episode, send_ids, latencies, record)
+            line = result_record(
+                episode, opened.agent, cfg.seed, env.get_metrics(), counters, steps=env.steps,
+                stop_called=env.stop_called,
+            )  # fmt: skip
+            line.extra.update(opened.extra)
+            writer.append(line.to_json_dict())
     wanted = {e.episode_id for e in episodes}
     return [r for r in read_results(out) if r["episode_id"] in wanted]

@@ -94,6 +94,17 @@ class Opened(_Model):
     extra: dict[str, object]  # what evaluation writes into every result line's `extra`
 
 
+class ServerRun(_Model):
+    """What the server's sessions decide with: its part of a results header's run identity
+    (`softnav.evaluate.identity`), so that `softnav client sim` writes the header `softnav eval`
+    would and a resumed file cannot take lines of another server."""
+
+    agent: str
+    seed: int
+    checkpoint: str | None  # digest of what the agent reads of its checkpoint (None: it reads none)
+    settings: dict[str, object]  # the resolved settings that can change a line, as section.key
+
+
 class Health(_Model):
     status: Literal["ok"]
     schema_version: int

@@ -11,6 +11,7 @@ decisions then come out exactly as in `softnav eval`.
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import math
 import secrets
@@ -23,10 +24,11 @@ from typing import Any
 import numpy as np
 
 from softnav.config import Config
+from softnav.evaluate import identity
 from softnav.mapping.occupancy import validate_camera_to_world
 from softnav.policy.protocol import Act, Arrival, Drive, MapState, Observed, ProtocolViolation, decision_loop
 from softnav.serve.config import ServeConfig
-from softnav.serve.schema import Command, FrameHeader, Intrinsics, OpenSession, WireError
+from softnav.serve.schema import Command, FrameHeader, Intrinsics, OpenSession, ServerRun, WireError
 from softnav.types import FRONTIER, STOP, TURN_LEFT, EpisodeSpec, Frame
 
 log = logging.getLogger("softnav.serve")
@@ -127,11 +129,18 @@ class Session:
 class SessionManager:
     """Sessions of one server: limits, idle expiry, and the one compute lock."""
 
-    def __init__(self, cfg: Config, agent_name: str, agent: Any, extra: dict[str, Any], limits: ServeConfig) -> None:
+    def __init__(
+        self, cfg: Config, agent_name: str, agent: Any, extra: dict[str, Any], limits: ServeConfig,
+        checkpoint_digest: str | None = None,  # of what the agent reads (identity.checkpoint_digest)
+    ) -> None:  # fmt: skip
         self.cfg = cfg
         self.agent_name = agent_name
         self.agent = agent
         self.extra = extra
+        # the server's part of a results header's run identity (GET /v1/run)
+        self.run = ServerRun(
+            agent=agent_name, seed=cfg.seed, checkpoint=checkpoint_digest, settings=served_settings(cfg)
+        )
         self.limits = limits
         self.sessions: dict[str, Session] = {}
         self._table = threading.Lock()
@@ -344,4 +353,12 @@ def build_manager(cfg: Config, agent_name: str, checkpoint: str | None, limits: 
     extra = dict(built.extra)
     if cfg.perception.segmenter != "ground-truth":  # as `softnav eval` writes it
         extra["segmenter"] = cfg.perception.segmenter
-    return SessionManager(cfg, agent_name, built.agent, extra, limits)
+    digest = identity.checkpoint_digest(agent_name, checkpoint)
+    return SessionManager(cfg, agent_name, built.agent, extra, limits, digest)
+
+
+def served_settings(cfg: Config) -> dict[str, Any]:
+    """The settings a server and its client must share for their lines to be one run's: those
+    that can change a line, less the serve section (a server's address and limits change none),
+    as JSON gives them (a tuple is a list)."""
+    return json.loads(json.dumps(identity.outcome_settings(cfg, leave_out=("serve",))))
