@@ -102,7 +102,7 @@ class GeometricSegmenter:
             surface &= _max_abs_diff(chroma[a], chroma[b]) < cfg.chroma_jump
             na, nb = normals[a], normals[b]
             turn = na[..., 0] * nb[..., 0] + na[..., 1] * nb[..., 1] + na[..., 2] * nb[..., 2]
-            plane = surface & (np.nan_to_num(turn) > cos_normal)
+            plane = surface & (turn > cos_normal)  # False where a normal is undefined (NaN)
             pairs.append((a, b, surface, plane))
 
         # Walls: planes (surfaces split where the normal turns) that are vertical and wide, tall or
@@ -163,12 +163,12 @@ class GeometricSegmenter:
         wall = np.zeros(n, bool)
         if not mask.any():
             return wall
-        label = flat[mask]
+        index = np.flatnonzero(mask)
+        label = flat[index]
         count = np.bincount(label, minlength=n)
-        flat_normals = normals.reshape(-1, 3)
-        good = np.isfinite(flat_normals[:, 0]) & np.isfinite(flat_normals[:, 1]) & np.isfinite(flat_normals[:, 2])
-        good = good[mask]
-        vertical = _median_at_most(label[good], np.abs(flat_normals[mask, 1][good]), n, cfg.wall_max_normal_y)
+        nx, ny, nz = (normals[..., k].reshape(-1)[index] for k in range(3))
+        good = np.isfinite(nx) & np.isfinite(ny) & np.isfinite(nz)
+        vertical = _median_at_most(label[good], np.abs(ny[good]), n, cfg.wall_max_normal_y)
         vertical &= np.bincount(label[good], minlength=n) >= 3
 
         share = count / planes.size
@@ -177,18 +177,17 @@ class GeometricSegmenter:
         measure = vertical & ~wall
         if measure.any():
             keep = measure[label]
-            label, points = label[keep], world.reshape(-1, 3)[mask][keep]
+            label, points = label[keep], world.reshape(-1, 3)[index[keep]]
             safe = np.maximum(count, 1)
-            xz = points[:, [0, 2]]
-            mean = np.stack([np.bincount(label, weights=xz[:, k], minlength=n) for k in range(2)], axis=1)
-            xz = xz - (mean / safe[:, None])[label]
-            scatter = np.zeros((n, 2, 2))
-            for i, j in ((0, 0), (0, 1), (1, 1)):
-                scatter[:, i, j] = np.bincount(label, weights=xz[:, i] * xz[:, j], minlength=n)
-            scatter[:, 1, 0] = scatter[:, 0, 1]
+            x = points[:, 0] - (np.bincount(label, weights=points[:, 0], minlength=n) / safe)[label]
+            z = points[:, 2] - (np.bincount(label, weights=points[:, 2], minlength=n) / safe)[label]
+            scatter = np.empty((n, 2, 2))
+            scatter[:, 0, 0] = np.bincount(label, weights=x * x, minlength=n)
+            scatter[:, 0, 1] = scatter[:, 1, 0] = np.bincount(label, weights=x * z, minlength=n)
+            scatter[:, 1, 1] = np.bincount(label, weights=z * z, minlength=n)
             _, vectors = np.linalg.eigh(scatter)
             principal = vectors[:, :, 1]  # the largest eigenvalue's: the plane's direction along the floor
-            along = xz[:, 0] * principal[label, 0] + xz[:, 1] * principal[label, 1]
+            along = x * principal[label, 0] + z * principal[label, 1]
             lo, hi = _grouped_percentiles(label, along, n, (2, 98))
             width = hi - lo
             lo, hi = _grouped_percentiles(label, points[:, 1], n, (2, 98))
