@@ -96,3 +96,46 @@ def test_bad_settings_name_the_setting() -> None:
         check_perception(dataclasses.replace(CFG, fusion_overlap=0.0))
     with pytest.raises(ValueError, match=r"perception\.stride"):
         GeometricSegmenter(dataclasses.replace(CFG, stride=0))
+
+
+def test_labelling_on_the_doubled_grid_joins_exactly_the_joined_pairs() -> None:
+    """`_components` against a graph search over the same joins, on random masks and joins."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from softnav.mapping.segmenter import _components
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        h, w = rng.integers(2, 30, size=2)
+        keep = rng.random((h, w)) < 0.8
+        right, down = rng.random((h, w - 1)) < 0.6, rng.random((h - 1, w)) < 0.6
+        got = _components(keep, right, down)
+        index = np.arange(h * w).reshape(h, w)
+        join_r, join_d = right & keep[:, :-1] & keep[:, 1:], down & keep[:-1] & keep[1:]
+        rows = np.concatenate([index[:, :-1][join_r], index[:-1][join_d]])
+        cols = np.concatenate([index[:, 1:][join_r], index[1:][join_d]])
+        graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(h * w, h * w))
+        _, want = connected_components(graph, directed=False)
+        want = want.reshape(h, w)
+        assert ((got > 0) == keep).all()
+        for label in np.unique(got[keep]):  # one component each way: the same partition of keep
+            assert len(np.unique(want[got == label])) == 1
+        assert len(np.unique(got[keep])) == len(np.unique(want[keep]))
+
+
+def test_grouped_statistics_are_numpys() -> None:
+    """The wall test's per-plane percentiles and median are np.percentile's and np.median's, to the bit."""
+    from softnav.mapping.segmenter import _grouped_percentiles, _median_at_most
+
+    rng = np.random.default_rng(1)
+    label = rng.integers(0, 12, size=500)
+    values = np.round(rng.normal(0.2, 0.1, size=500), 2)  # rounded: ties, and values at the limit
+    lo, hi = _grouped_percentiles(label, values, 12, (2, 98))
+    for group in range(12):
+        mine = values[label == group]
+        assert lo[group] == np.percentile(mine, 2) and hi[group] == np.percentile(mine, 98)
+        for limit in (0.1, 0.2, 0.25):
+            assert _median_at_most(label, values, 12, limit)[group] == (np.median(mine) <= limit)
+    even = np.array([0.1, 0.3, 0.15, 0.25])  # middle two straddle 0.2: the median is their mean
+    assert _median_at_most(np.zeros(4, np.int64), even, 1, 0.2)[0] == (np.median(even) <= 0.2)
