@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import threading
 import time
 from collections.abc import Iterator
@@ -50,6 +51,12 @@ def serving(app: object, access_log: bool = False) -> Iterator[str]:
     import uvicorn
 
     options = {"log_config": None, "access_log": True} if access_log else {"log_level": "warning"}
+    if access_log:  # an earlier quiet server configured uvicorn's loggers for the whole process: undo it
+        for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
+            logger = logging.getLogger(name)
+            logger.handlers.clear()
+            logger.setLevel(logging.NOTSET)
+            logger.propagate = True
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0, lifespan="on", **options))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()

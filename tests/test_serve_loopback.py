@@ -114,3 +114,4 @@ def test_client_sim_equals_eval_for_softnav(micro_benchmark, tmp_path) -> None:
     with TestClient(create_app(build_manager(cfg, "softnav", root, unthrottled(cfg)), TOKEN)) as http:
         got = client_lines(http, overrides, data_dir, 1, tmp_path / "client.jsonl", ids=False)
     assert got == expected and got[0]["agent"] == "softnav"
+    assert read_header(tmp_path / "client.jsonl")["run"] == read_header(tmp_path / "eval.jsonl")["run"]
