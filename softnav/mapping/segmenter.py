@@ -153,7 +153,7 @@ class GeometricSegmenter:
     def _walls(self, planes: np.ndarray, sizes: np.ndarray, world: np.ndarray, normals: np.ndarray) -> np.ndarray:
         """(K,) bool: which planes are structure. A plane of at least `min_region_pixels` is a wall
         when its normals are horizontal and it is wide along the floor, or tall, or fills much of
-        the view; all planes at once (per-plane statistics from one sort of their pixels)."""
+        the view; all planes at once (the median test by counting, percentiles from one sort)."""
         cfg = self.cfg
         n = len(sizes)
         candidate = sizes >= cfg.min_region_pixels
