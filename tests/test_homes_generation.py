@@ -13,7 +13,7 @@ from scipy import ndimage
 
 from softnav.sim.config import HomeConfig
 from softnav.sim.homes import AGENT_HEIGHT, HomeSpec, door_zones, generate_home
-from softnav.sim.vocabulary import ON, SPLITS, goal_categories
+from softnav.sim.vocabulary import ON, SPLITS, evaluation_only_categories, goal_categories
 
 CFG = HomeConfig()
 
@@ -188,8 +188,10 @@ def test_split_vocabulary_rules(homes: list[HomeSpec]) -> None:
     seen = set(goal_categories("val_seen"))
     for h in homes:
         cats = set(h.categories())
-        if h.split in ("train", "val_seen"):
+        if h.split == "val_seen":
             assert cats <= seen
+        elif h.split == "train":
+            assert cats <= set(goal_categories("train")) and not cats & set(evaluation_only_categories())
         else:
             goals = set(goal_categories(h.split))
             assert cats <= goals | seen

@@ -14,7 +14,8 @@ from softnav.sim.mesh import FAMILY_BUILDERS
 
 def test_goal_categories_per_split() -> None:
     assert len(vocabulary.goal_categories("val_seen")) == 42
-    assert vocabulary.goal_categories("train") == vocabulary.goal_categories("val_seen")
+    train = vocabulary.goal_categories("train")
+    assert train[:42] == vocabulary.goal_categories("val_seen") and len(train) >= 42 + 250
     assert len(vocabulary.goal_categories("val_seen_synonyms")) == 38
     assert len(vocabulary.goal_categories("val_unseen")) == 33
     assert "armchair" in vocabulary.goal_categories("val_seen_synonyms")
@@ -30,7 +31,8 @@ def test_unknown_split_names_valid_ones() -> None:
 
 def test_priors_cover_every_name_and_put_things_where_they_belong() -> None:
     priors = vocabulary.category_priors()
-    assert set(priors) == set(vocabulary.all_categories()) and len(priors) == 113
+    names = set(vocabulary.all_categories()) | set(vocabulary.train_only_categories())
+    assert set(priors) == names and len(priors) == 113 + len(vocabulary.train_only_categories())
     for p in priors.values():
         assert p.rooms and set(p.rooms) <= set(vocabulary.ROOM_TYPES) and min(p.rooms.values()) > 0
         assert p.placement in vocabulary.PLACEMENTS
@@ -56,7 +58,7 @@ def test_every_on_top_category_has_a_support_in_its_split(split: str) -> None:
 
 
 def test_appearance_json_matches_vocabulary_and_mesh() -> None:
-    for n in vocabulary.all_categories():
+    for n in vocabulary.category_priors():
         look = appearance.category_look(n)
         assert look.family in FAMILY_BUILDERS
         assert all(0 <= c <= 255 for c in look.color)
@@ -87,7 +89,7 @@ def test_similar_names_look_similar_overall() -> None:
 def test_every_category_is_visible_at_four_metres() -> None:
     """Largest side spans >= 30 px at 4 m in the 42 deg hfov, 360 px wide camera."""
     px_per_m = 360 / (2 * 4.0 * math.tan(math.radians(21)))
-    for n in vocabulary.all_categories():
+    for n in vocabulary.category_priors():
         assert max(appearance.category_look(n).size) * px_per_m >= 30, n
 
 

@@ -6,9 +6,10 @@ Layout of a data directory::
     homes/<scene_id>.json              HomeSpec of every home (the mesh is rebuilt from it)
     <split>/content/<scene_id>.json.gz OVON-layout episodes and goals of each home
 
-Homes and episodes depend only on the `homes` and `dataset` sections, the embodiment and the
-seed, so presets that differ only in sensor resolution share a benchmark. Generation writes
-one home at a time and skips homes whose files exist, so a killed run resumes.
+Homes and episodes depend only on the `homes` and `dataset` sections, the embodiment, the
+vocabulary (its tables and looks, by digest) and the seed, so presets that differ only in sensor
+resolution share a benchmark. Generation writes one home at a time and skips homes whose files
+exist, so a killed run resumes.
 """
 
 from __future__ import annotations
@@ -30,13 +31,15 @@ from softnav.sim.episode_files import content_path, write_scene_episodes
 from softnav.sim.episodes import scene_episodes
 from softnav.sim.homes import HomeSpec, generate_home
 from softnav.sim.task import OBJECT_GOAL
-from softnav.sim.vocabulary import SPLITS, goal_categories
+from softnav.sim.vocabulary import SPLITS, goal_categories, vocabulary_digest
 from softnav.types import EpisodeSpec
 
 if TYPE_CHECKING:
     from softnav.config import Config
 
-GENERATOR_VERSION = 3  # 2: dense view points (no cap); 3: homes of more than 10 rooms, mounted objects within reach
+# 2: dense view points (no cap); 3: homes of more than 10 rooms, mounted objects within reach;
+# 4: train homes hold the training-only names (the identity also carries the vocabulary's digest)
+GENERATOR_VERSION = 4
 EMBODIMENT_KEYS = ("camera_height", "agent_height", "agent_radius", "nav_cell")
 
 
@@ -52,6 +55,7 @@ def _identity(cfg: Config) -> dict:
         "homes": to_dict(cfg.homes),
         "dataset": to_dict(cfg.dataset),
         "embodiment": {key: getattr(sim, key) for key in EMBODIMENT_KEYS},
+        "vocabulary": vocabulary_digest(),  # new names or looks: a new benchmark, never mixed with the old
     }
 
 

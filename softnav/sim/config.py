@@ -53,6 +53,7 @@ class HomeConfig:
     door_clearance: float = 0.8  # depth kept empty in front of each door opening, each side
     goal_boost: float = 3.0  # evaluation homes: weight of goal-list categories vs distractors
     min_goal_categories: int = 4  # evaluation homes hold at least this many goal categories
+    train_seen_boost: float = 3.0  # train homes: weight of the val_seen names vs the training-only ones
 
 
 @dataclass

@@ -7,9 +7,10 @@ from `appearance.py`. Placement
 keeps what navigation needs: objects never overlap, never stand in front of a door, and every
 room keeps a `clear_path`-wide corridor linking its doors and passing near each object.
 
-Which names may appear follows the split (docs/architecture.md §6): train/val_seen homes hold val_seen
-names only; val_seen_synonyms and val_unseen homes hold their goal list plus val_seen
-distractors. Everything is drawn from one RNG seeded by (scene_id, split, seed), and floats
+Which names may appear follows the split (docs/architecture.md §6): val_seen homes hold val_seen
+names only; train homes hold them (weighted by `train_seen_boost`) and the training-only names,
+never an evaluation-only name; val_seen_synonyms and val_unseen homes hold their goal list plus
+val_seen distractors. Everything is drawn from one RNG seeded by (scene_id, split, seed), and floats
 are rounded to millimetres as they are made, so a spec survives its JSON round trip exactly.
 """
 
@@ -691,6 +692,8 @@ def _furnish(
     goals = set(goal_categories(split))
     allowed = home_categories(split)
     boost = config.goal_boost if distractor_categories(split) else 1.0
+    # train homes: the val_seen names weigh more, as OVON's seen categories are HM3D's common ones
+    common = set(goal_categories("val_seen")) if split == "train" else set()
     home = (
         min(r.rect[0] for r in rooms),
         min(r.rect[1] for r in rooms),
@@ -701,7 +704,14 @@ def _furnish(
     for room in rooms:
         state = _Room(room, doors, rooms, home, config)
         names = [n for n in allowed if category_prior(n).rooms.get(room.type, 0.0) > 0]
-        weights = np.array([category_prior(n).rooms[room.type] * (boost if n in goals else 1.0) for n in names])
+        weights = np.array(
+            [
+                category_prior(n).rooms[room.type]
+                * (boost if n in goals else 1.0)
+                * (config.train_seen_boost if n in common else 1.0)
+                for n in names
+            ]
+        )
         lo, hi = config.objects_per_room
         target = int(rng.integers(lo, hi + 1))
         if room.type == "hallway":

@@ -1,13 +1,18 @@
-"""The embedded benchmark's vocabulary: OVON's evaluation category names and where each lives.
+"""The embedded benchmark's vocabulary: OVON's evaluation category names, the training-only names,
+and where each lives.
 
-Goals come from OVON's own evaluation lists (`data/ovon_eval_categories.json`, docs/architecture.md §6).
-The room priors below are curated by hand as one readable table, because a home is only a
-useful test of object search if things sit where a person would look for them: the stove in
-the kitchen, the toilet in the bathroom, the lamp on a table.
+Evaluation goals come from OVON's own evaluation lists (`data/ovon_eval_categories.json`,
+docs/architecture.md §6). Training homes hold the val_seen names and some three hundred further
+household names (`data/train_categories.txt`), as OVON's training episodes span many more
+categories than its val_seen split; none of them is an evaluation-only name or a near-duplicate of
+one (`near_duplicate_reasons`). The room priors are curated by hand as readable tables, because a
+home is only a useful test of object search if things sit where a person would look for them: the
+stove in the kitchen, the toilet in the bathroom, the lamp on a table.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from functools import cache
@@ -23,6 +28,25 @@ PLACEMENTS = (WALL, FREE, MOUNTED, FLAT, ON)
 
 # Support tags: what the top of a support furniture can carry.
 SUPPORT_TAGS = ("surface", "table", "desk", "seat", "bed")
+
+# The near-duplicate rule for training-only names. A name may not furnish a train home when, against
+# any evaluation-only name (val_seen_synonyms or val_unseen): its all-MiniLM-L6-v2 cosine (the text
+# encoder's own space) is at least NEAR_DUPLICATE_COSINE; one name's words (plurals folded) contain
+# the other's ("floor lamp" and "lamp", "chest" and "chest drawer"); or EVAL_SYNONYMS lists it, for
+# synonyms MiniLM places far apart (nightstand and bedside table: 0.68; rug and mat: 0.48). 0.70 is
+# below the cosine of every paraphrase checked (office chair ~ desk chair 0.90, cupboard ~ kitchen
+# cabinet 0.76, potted plant ~ plant 0.72) and near that of OVON's own seen/synonym pairs, which OVON
+# counts as distinct categories (chair ~ armchair 0.73).
+NEAR_DUPLICATE_COSINE = 0.70
+EVAL_SYNONYMS: dict[str, str] = {
+    "area rug": "rug", "banister": "handrail", "bed frame": "bedframe", "bedside table": "nightstand",
+    "bike": "bicycle", "bureau": "dresser", "coat hanger": "hanger", "coffee maker": "coffee machine",
+    "couch table": "coffee table", "doormat": "rug", "drape": "curtain", "drapes": "curtain",
+    "duvet": "bed sheet", "footstool": "ottoman", "fridge": "refrigerator", "hassock": "ottoman",
+    "houseplant": "plant", "mat": "rug", "night table": "nightstand", "photograph": "photo",
+    "pouf": "ottoman", "rug pad": "rug", "sculpture": "statue", "shades": "blinds", "staircase": "stair",
+    "stairs": "stair", "tumbler": "glass",
+}  # fmt: skip
 
 _ROOM_ALIASES = {
     "bed": "bedroom",
@@ -211,23 +235,46 @@ def _raw_splits() -> dict[str, list[str]]:
     return json.loads(text)["splits"]
 
 
-# The splits, from the data: `train` (homes holding the val_seen names) and OVON's evaluation lists,
+# The splits, from the data: `train` (homes holding the val_seen and training-only names) and OVON's evaluation lists,
 # in the file's order (a home's seed depends on its split's position here).
 SPLITS: tuple[str, ...] = ("train", *_raw_splits())
 
 
+def _rows(text: str) -> list[str]:
+    return [ln for ln in text.strip().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+
+
+@cache
+def _train_table() -> str:
+    return resources.files("softnav").joinpath("data/train_categories.txt").read_text(encoding="utf-8")
+
+
+@cache
+def train_only_categories() -> list[str]:
+    """The training-only names (`data/train_categories.txt`), in the file's order."""
+    return [_parse_row(row).name for row in _rows(_train_table())]
+
+
 @cache
 def category_priors() -> dict[str, CategoryPrior]:
-    """Every category's prior, by name; checks the table covers exactly OVON's 113 names."""
-    rows = [ln for ln in _TABLE.strip().splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    priors = {p.name: p for p in map(_parse_row, rows)}
+    """Every category's prior, by name; checks the tables cover exactly OVON's 113 names plus the
+    training-only names, each once."""
+    eval_rows, train_rows = _rows(_TABLE), _rows(_train_table())
+    eval_priors = {p.name: p for p in map(_parse_row, eval_rows)}
     names = set(all_categories())
-    if set(priors) != names or len(priors) != len(rows):
+    if set(eval_priors) != names or len(eval_priors) != len(eval_rows):
         raise RuntimeError(
-            f"vocabulary table disagrees with ovon_eval_categories.json: missing {sorted(names - set(priors))},"
-            f" extra {sorted(set(priors) - names)}, rows {len(rows)}"
+            f"vocabulary table disagrees with ovon_eval_categories.json: missing {sorted(names - set(eval_priors))},"
+            f" extra {sorted(set(eval_priors) - names)}, rows {len(eval_rows)}"
         )
-    return priors
+    train_priors = {p.name: p for p in map(_parse_row, train_rows)}
+    clash = sorted(set(train_priors) & names)
+    if clash or len(train_priors) != len(train_rows):
+        raise RuntimeError(
+            f"softnav/data/train_categories.txt: evaluation names {clash} or repeated rows; each training-only"
+            " name must be new and listed once"
+        )
+    return {**eval_priors, **train_priors}
 
 
 def all_categories() -> list[str]:
@@ -236,18 +283,64 @@ def all_categories() -> list[str]:
     return [*raw["val_seen"], *raw["val_seen_synonyms"], *raw["val_unseen"]]
 
 
+def evaluation_only_categories() -> list[str]:
+    """Names that only evaluation homes may hold: val_seen_synonyms, then val_unseen."""
+    raw = _raw_splits()
+    return [*raw["val_seen_synonyms"], *raw["val_unseen"]]
+
+
+def _words(name: str) -> tuple[str, ...]:
+    """The name's words with a plural -s folded ("books" -> "book"), for the containment test."""
+    return tuple(w[:-1] if w.endswith("s") and len(w) > 3 else w for w in name.lower().split())
+
+
+def _contains(outer: tuple[str, ...], inner: tuple[str, ...]) -> bool:
+    return any(outer[i : i + len(inner)] == inner for i in range(len(outer) - len(inner) + 1))
+
+
+def near_duplicate_reasons(name: str, cosines: dict[str, float]) -> list[str]:
+    """Why `name` may not furnish a train home ([] when it may). `cosines` maps each
+    evaluation-only name to its MiniLM cosine with `name` (the caller embeds; `sim` has no torch)."""
+    reasons = []
+    if name in all_categories():
+        reasons.append("is an evaluation name")
+    words = _words(name)
+    for other in evaluation_only_categories():
+        if other not in cosines:
+            raise KeyError(f"near_duplicate_reasons({name!r}): no cosine for evaluation-only name {other!r}")
+        if cosines[other] >= NEAR_DUPLICATE_COSINE:
+            reasons.append(f"cosine {cosines[other]:.3f} with {other!r}")
+        if _contains(words, _words(other)) or _contains(_words(other), words):
+            reasons.append(f"shares the words of {other!r}")
+    if name in EVAL_SYNONYMS:
+        reasons.append(f"a synonym of {EVAL_SYNONYMS[name]!r}")
+    return reasons
+
+
+def vocabulary_digest() -> str:
+    """A digest of everything a home's contents follow from: both vocabulary tables, the
+    evaluation lists and the looks (`data/appearance.json`); part of the benchmark's identity."""
+    files = resources.files("softnav")
+    parts = [_TABLE, _train_table()] + [
+        files.joinpath(f"data/{name}").read_text(encoding="utf-8")
+        for name in ("ovon_eval_categories.json", "appearance.json")
+    ]
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
+
+
 def _check_split(split: str) -> None:
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLITS)}")
 
 
 def goal_categories(split: str) -> list[str]:
-    """The goal vocabulary of a split (docs/architecture.md §6); `train` shares the val_seen names."""
+    """The goal vocabulary of a split (docs/architecture.md §6); `train` holds the val_seen names and
+    the training-only names."""
     _check_split(split)
     raw = _raw_splits()
-    key = {"train": "val_seen", "val_seen": "val_seen", "val_seen_synonyms": "val_seen_synonyms"}.get(
-        split, "val_unseen"
-    )
+    if split == "train":
+        return [*raw["val_seen"], *train_only_categories()]
+    key = {"val_seen": "val_seen", "val_seen_synonyms": "val_seen_synonyms"}.get(split, "val_unseen")
     return list(raw[key])
 
 
@@ -266,5 +359,5 @@ def category_prior(name: str) -> CategoryPrior:
     """The prior of one category; a clear error for a name outside OVON's vocabulary."""
     priors = category_priors()
     if name not in priors:
-        raise KeyError(f"unknown category {name!r}; expected one of the {len(priors)} OVON evaluation names")
+        raise KeyError(f"unknown category {name!r}; expected one of the {len(priors)} vocabulary names")
     return priors[name]
