@@ -502,12 +502,25 @@ def train_encoder_command(
             f"on held-out train homes: precision {calibration['precision']:.3f}, "
             f"{calibration['precision_at_0']:.3f} at 0)"
         )
-    for split, metrics in report.zero_shot.items():
-        typer.echo(f"zero-shot on {split} (names absent from training: {int(metrics['novel_names'])}):")
-        for line in format_metrics(
-            metrics, ("novel_grounding_top1", "novel_open_vocab_top1", "novel_only_open_vocab_top1")
-        ):
+    zero_shot_keys = ("novel_grounding_top1", "novel_open_vocab_top1", "novel_only_open_vocab_top1")
+    held = {k.removeprefix("held_out_names_"): v for k, v in report.val_metrics.items() if k.startswith("held_out_")}
+    if held:
+        typer.echo(f"zero-shot on held-out train names ({int(held['novel_names'])} names, held-out train homes):")
+        for line in format_metrics(held, zero_shot_keys):
             typer.echo(f"  {line}")
+    for split, metrics in [("held-out train names", held), *report.zero_shot.items()]:
+        if not metrics:
+            continue
+        if split != "held-out train names":
+            typer.echo(f"zero-shot on {split} (names absent from training: {int(metrics['novel_names'])}):")
+            for line in format_metrics(metrics, zero_shot_keys):
+                typer.echo(f"  {line}")
+        if "novel_open_vocab_top1_calibrated" in metrics:
+            typer.echo(
+                f"  generalised top-1, calibrated stacking (seen-name bias {metrics['seen_name_bias']:g}): "
+                f"novel {metrics['novel_open_vocab_top1_calibrated']:.3f}, "
+                f"seen {metrics.get('seen_open_vocab_top1_calibrated', float('nan')):.3f}"
+            )
     typer.echo(f"encoder in {out / 'encoder'}; use it with `softnav eval --agent 3d-policy --checkpoint {out}`")
 
 

@@ -14,7 +14,15 @@ from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
 from softnav.encoders.scene import CALIBRATION_NAME, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.teacher.decision_lists import load_decision_lists
-from softnav.train.encoder import LOG_NAME, relabel, train_encoder
+from softnav.train.encoder import (
+    LOG_NAME,
+    SEEN_BIAS_CANDIDATES,
+    choose_seen_bias,
+    held_out_names,
+    relabel,
+    train_encoder,
+    without_names,
+)
 from softnav.train.holdout import split_by_scene
 
 SMALL = SceneEncoderConfig(embed_dim=64, num_layers=1, num_heads=4, point_hidden=32, crop_hidden=8)
@@ -217,3 +225,43 @@ def test_episode_position_encoder_runs_in_bf16() -> None:
     tokens, out = model.encode_features(record.features, record.instruction)
     assert out.positions is not None and out.positions.dtype == torch.float32
     assert np.allclose(tokens.embeddings.numpy(), reference.embeddings.numpy(), atol=0.1)
+
+
+def test_held_out_names_are_never_trained_on(tmp_path) -> None:
+    """With every non-val_seen name held out ("sofa", "plant" here), training sees neither, and the
+    held-out homes score them zero-shot; the seen-name bias chosen there is saved and read back."""
+    write_synthetic(tmp_path / "lists", n_scenes=6, decisions_per_scene=12, seed=2)
+    cfg = EncoderTrainConfig(epochs=2, batch_size=16, val_fraction=0.34, progress=False, held_out_names=1.0)
+    metrics = train_encoder(tmp_path / "lists", tmp_path / "out", cfg, seed=0, encoder_cfg=SMALL)
+    summary = json.loads((tmp_path / "out" / "train_summary.json").read_text())
+    assert summary["held_out_names"] == ["plant", "sofa"]
+    assert not set(summary["train_vocab"]) & {"plant", "sofa"}
+    assert metrics["held_out_names_novel_names"] == 2.0 and "held_out_names_novel_open_vocab_top1" in metrics
+    bias = summary["seen_name_bias"]["seen_name_bias"]
+    assert bias in SEEN_BIAS_CANDIDATES
+    assert SceneEncoder.from_pretrained(tmp_path / "out").seen_name_bias == bias
+
+
+def test_without_names_drops_goals_and_unlabels_objects(tmp_path) -> None:
+    write_synthetic(tmp_path, n_scenes=2, decisions_per_scene=8, seed=3)
+    records = load_decision_lists(tmp_path).records
+    kept = without_names(records, ["sofa"])
+    assert len(kept) == sum(r.category != "sofa" for r in records)
+    assert all("sofa" not in r.object_categories for r in kept)
+    assert [len(r.object_categories) for r in kept] == [
+        len(r.object_categories) for r in records if r.category != "sofa"
+    ]
+    assert held_out_names(["chair", "sofa", "plant", "bed"], 0.5, seed=0) in (["plant"], ["sofa"])  # never val_seen
+
+
+def test_seen_bias_known_answer() -> None:
+    """Two seen names always win by 2 over the right novel name: a bias above 2 fixes the novel
+    objects without costing the seen ones (their margin is 5); the smallest such candidate wins."""
+    seen = np.array([1.0, 1.0, 0.0])
+    logits = np.array([[5.0, 0.0, 0.0], [0.0, 5.0, 0.0], [3.0, 0.0, 1.0], [0.0, 3.0, 1.0]])
+    labels = np.array([0, 1, 2, 2])
+    out = choose_seen_bias(logits, labels, seen)
+    assert out["novel_top1_at_0"] == 0.0 and out["seen_top1"] == 1.0 and out["novel_top1"] == 1.0
+    assert out["seen_name_bias"] == 2.25
+    with pytest.raises(ValueError, match="both seen and novel"):
+        choose_seen_bias(logits[:2], labels[:2], seen)

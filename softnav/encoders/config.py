@@ -119,10 +119,16 @@ class EncoderTrainConfig:
     # relabelled encoder, F0.5's threshold missed most right stops (SR 45.0 against 62.5 at F1 on
     # 40 held-out train episodes; docs/deviations.md §6)
     decision_fbeta: float = 1.0  # per validation split, only to measure zero-shot grounding
+    # held-out train names: this share of the training-only names (never a val_seen name) is kept
+    # out of training altogether (their objects unlabelled, their goals' decisions dropped), so that
+    # zero-shot figures and the seen-name bias of calibrated stacking are measured and chosen on
+    # train homes and names, never on a validation split
+    held_out_names: float = 0.15
 
     def check(self, where: str = "encoder_training") -> None:
         """The checks of this section's values, for the config loader and for `train_encoder` called
         directly alike (a ConfigError naming `where`)."""
-        share = self.relabel_fraction
-        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
-            raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")
+        for key in ("relabel_fraction", "held_out_names"):
+            share = getattr(self, key)
+            if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
+                raise ConfigError(f"{where}: encoder_training.{key} = {share!r}; expected a share in [0, 1]")

@@ -230,6 +230,9 @@ class SceneEncoder(nn.Module):
         self.decision_threshold = 0.0
         # the category names the open-vocabulary head was trained against (set by training)
         self.vocabulary: list[str] = []
+        # calibrated stacking: taken off every training name's open-vocabulary logit when a name is
+        # ranked against them (chosen on held-out train names and homes; 0 = uncalibrated)
+        self.seen_name_bias = 0.0
         self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
 
     @property
@@ -321,7 +324,8 @@ class SceneEncoder(nn.Module):
     @torch.no_grad()
     def naming_probs(self, output: SceneOutput, name: str) -> torch.Tensor:
         """(B, No) probability that each object is a `name`, by the open-vocabulary head's softmax over
-        the training vocabulary plus `name`: a new name must win against every name it was trained on."""
+        the training vocabulary plus `name`: a new name must win against every name it was trained on,
+        whose logits carry the calibrated `seen_name_bias` less."""
         if not self.vocabulary:
             raise ValueError("this encoder has no training vocabulary (vocabulary.json): it cannot name objects")
         key = tuple(self.vocabulary)
@@ -333,7 +337,10 @@ class SceneEncoder(nn.Module):
             names.append(name)
             embeddings = torch.cat([embeddings, self.text_encoder.encode([name])])
         device = output.object_text.device
-        probs = torch.softmax(self.open_vocab_logits(output, embeddings.to(device)), dim=-1)
+        logits = self.open_vocab_logits(output, embeddings.to(device))
+        seen = torch.zeros(len(names), device=device, dtype=logits.dtype)
+        seen[: len(key)] = self.seen_name_bias
+        probs = torch.softmax(logits - seen, dim=-1)
         return probs[..., names.index(name)]
 
     def text_features(self, instructions: list[str]) -> TextFeatures:
@@ -381,7 +388,8 @@ class SceneEncoder(nn.Module):
         out.mkdir(parents=True, exist_ok=True)
         (out / CONFIG_NAME).write_text(json.dumps(to_dict(self.cfg), indent=2))
         save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(out / WEIGHTS_NAME))
-        (out / CALIBRATION_NAME).write_text(json.dumps({"decision_threshold": self.decision_threshold}, indent=2))
+        calibration = {"decision_threshold": self.decision_threshold, "seen_name_bias": self.seen_name_bias}
+        (out / CALIBRATION_NAME).write_text(json.dumps(calibration, indent=2))
         if self.vocabulary:
             (out / VOCABULARY_NAME).write_text(json.dumps(sorted(self.vocabulary), indent=0))
 
@@ -399,10 +407,12 @@ class SceneEncoder(nn.Module):
         if missing or unexpected:
             raise ValueError(f"scene encoder checkpoint {str(path)!r}: missing {missing}, unexpected {unexpected}")
         if (path / CALIBRATION_NAME).is_file():
-            threshold = json.loads((path / CALIBRATION_NAME).read_text()).get("decision_threshold")
-            if not isinstance(threshold, (int, float)) or not math.isfinite(threshold):
-                raise ValueError(f"{path / CALIBRATION_NAME}: decision_threshold {threshold!r} is not a finite number")
-            model.decision_threshold = float(threshold)
+            calibration = json.loads((path / CALIBRATION_NAME).read_text())
+            for key in ("decision_threshold", "seen_name_bias"):  # the bias is absent from older encoders
+                value = calibration.get(key, 0.0 if key == "seen_name_bias" else None)
+                if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                    raise ValueError(f"{path / CALIBRATION_NAME}: {key} {value!r} is not a finite number")
+                setattr(model, key, float(value))
         if (path / VOCABULARY_NAME).is_file():
             names = json.loads((path / VOCABULARY_NAME).read_text())
             if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):

@@ -29,8 +29,8 @@ from softnav.encoders.scene import WEIGHTS_NAME, SceneEncoder
 from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
 from softnav.sim.task import OBJECT_GOAL
 from softnav.teacher.collect import collect_decision_lists, is_collected
-from softnav.teacher.decision_lists import MANIFEST, DecisionRecord, load_decision_lists, with_episode_frames
-from softnav.train.encoder import SUMMARY_NAME, evaluate_encoder, train_encoder, vocabulary
+from softnav.teacher.decision_lists import MANIFEST, load_decision_lists, with_episode_frames
+from softnav.train.encoder import SUMMARY_NAME, train_encoder, zero_shot_metrics
 
 PIPELINE_NAME = "pipeline.json"
 ZERO_SHOT_SPLITS = OBJECT_GOAL.zero_shot_splits
@@ -80,48 +80,6 @@ def format_metrics(metrics: dict[str, float], keys: tuple[str, ...] = METRICS) -
             chance, n = metrics[f"{key}_chance"], int(metrics[f"{key}_n"])
             lines.append(f"{key:22s} {metrics[key]:.3f}  (chance {chance:.3f}, n={n})")
     return lines
-
-
-def zero_shot_metrics(model: SceneEncoder, records: list[DecisionRecord], train_vocab: list[str]) -> dict[str, float]:
-    """Grounding and open-vocabulary top-1 on names the encoder never trained on.
-
-    Candidates for open vocabulary are the training names plus every name of the split, so an
-    unseen "armchair" must beat "chair" (generalised zero-shot). `novel_*` figures count only
-    objects (open vocab) or decisions (grounding: the instruction itself) whose category is absent
-    from training. `novel_only_open_vocab_top1` is the classic zero-shot protocol: the same novel
-    objects, ranked among the novel names alone, which separates "knows what it looks like" from
-    the bias toward training names that generalised zero-shot also measures.
-    """
-    if not records:
-        raise ValueError("zero-shot grounding needs at least one decision record")
-    split_names = set(vocabulary(records))
-    known = set(train_vocab)
-    novel = split_names - known
-    vocab = sorted(known | split_names)
-    out = {f"all_{k}": v for k, v in evaluate_encoder(model, records, vocab).items()}
-    novel_goal = [r for r in records if r.category in novel]
-    if novel_goal:
-        scores = evaluate_encoder(model, novel_goal, vocab)
-        for key in ("grounding_top1", "decision_acc"):
-            for suffix in ("", "_chance", "_n"):
-                if key + suffix in scores:
-                    out[f"novel_{key}{suffix}"] = scores[key + suffix]
-    masked = [
-        dataclasses.replace(r, object_categories=[c if c in novel else "" for c in r.object_categories])
-        for r in records
-    ]
-    scores = evaluate_encoder(model, masked, vocab)
-    for suffix in ("", "_chance", "_n"):
-        if "open_vocab_top1" + suffix in scores:
-            out[f"novel_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
-    if novel:
-        scores = evaluate_encoder(model, masked, sorted(novel))
-        for suffix in ("", "_chance", "_n"):
-            if "open_vocab_top1" + suffix in scores:
-                out[f"novel_only_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
-    out["vocab_size"] = float(len(vocab))
-    out["novel_names"] = float(len(novel))
-    return out
 
 
 def run_encoder_pipeline(

@@ -18,6 +18,11 @@ With `relabel_fraction` > 0 a seeded share of each batch's decisions is replaced
 relabelling (`relabel`): the instruction becomes the name of another object in view, which is
 then the goal. Validation and calibration always see the real decisions.
 
+Held-out train names (`held_out_names`): a seeded share of the training-only names is removed from
+the training decisions (`without_names`). On the held-out homes these names are then as new to the
+encoder as an evaluation split's, which is where the zero-shot figures on train names and the
+seen-name bias of calibrated stacking (`choose_seen_bias`) come from.
+
 One JSON line per epoch goes to `out_dir/train_log.jsonl` (train losses; val accuracies and their
 chance levels). After the last epoch the decision head's threshold is calibrated on the same
 held-out homes (`calibrate_decision_threshold`, F-beta with `decision_fbeta`), and the encoder is
@@ -42,6 +47,7 @@ from softnav.encoders.features import collate
 from softnav.encoders.scene import SceneEncoder, SceneOutput
 from softnav.encoders.text import TextEncoder
 from softnav.geometry import EpisodeFrame
+from softnav.sim.vocabulary import goal_categories
 from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists, with_episode_frames
 from softnav.train.holdout import split_by_scene
 
@@ -53,6 +59,28 @@ def vocabulary(records: list[DecisionRecord]) -> list[str]:
     """Every name the records hold: the instructions' categories and the objects' labels, sorted."""
     names = {c for r in records for c in r.object_categories if c} | {r.category for r in records}
     return sorted(names)
+
+
+def held_out_names(names: list[str], share: float, seed: int) -> list[str]:
+    """A seeded `share` of `names` that are not val_seen names, sorted: the names training never sees.
+    val_seen names are never held out, so the val_seen split is still a split of seen names."""
+    protected = set(goal_categories("val_seen"))
+    pool = sorted(n for n in names if n not in protected)
+    order = np.random.default_rng([seed, 11]).permutation(len(pool))
+    return sorted(pool[i] for i in order[: round(share * len(pool))])
+
+
+def without_names(records: list[DecisionRecord], names: list[str]) -> list[DecisionRecord]:
+    """The records as if `names` did not exist: decisions with such a goal dropped, objects of such a
+    name left unlabelled (still objects, so never a goal)."""
+    drop = set(names)
+    if not drop:
+        return records
+    return [
+        dataclasses.replace(r, object_categories=[c if c not in drop else "" for c in r.object_categories])
+        for r in records
+        if r.category not in drop
+    ]
 
 
 def relabel(record: DecisionRecord, rng: np.random.Generator) -> DecisionRecord | None:
@@ -206,6 +234,118 @@ def evaluate_encoder(
 
 
 @torch.no_grad()
+def object_name_logits(
+    model: SceneEncoder, records: list[DecisionRecord], vocab: list[str], batch_size: int = 32
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n, V) open-vocabulary logits of every object of `records` whose label is in `vocab`, and the
+    (n,) index of that label."""
+    model.eval()
+    index = {name: i for i, name in enumerate(vocab)}
+    device = next(model.parameters()).device
+    names = model.text_encoder.encode(vocab).to(device)
+    rows, labels = [], []
+    for chunk, out in _batched_outputs(model, records, batch_size):
+        logits = model.open_vocab_logits(out, names).float().cpu()
+        for i, record in enumerate(chunk):
+            for j, name in enumerate(record.object_categories):
+                if name in index:
+                    rows.append(logits[i, j])
+                    labels.append(index[name])
+    if not rows:
+        return np.zeros((0, len(vocab))), np.zeros(0, dtype=np.int64)
+    return torch.stack(rows).numpy().astype(np.float64), np.array(labels, dtype=np.int64)
+
+
+def top1_hits(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray, bias: float) -> np.ndarray:
+    """Calibrated stacking: top-1 hits with `bias` taken off every seen name's logit."""
+    return (logits - bias * seen[None, :]).argmax(1) == labels
+
+
+SEEN_BIAS_CANDIDATES = tuple(round(0.25 * k, 2) for k in range(121))  # 0 to 30 (logits are scaled cosines)
+
+
+def choose_seen_bias(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray) -> dict[str, float]:
+    """The seen-name bias with the best harmonic mean of seen-object and novel-object top-1 (the
+    generalised zero-shot protocol's usual criterion; ties: the smallest bias). `seen` marks the
+    trained names among the logits' columns; both kinds of object must be present."""
+    seen = np.asarray(seen, dtype=np.float64)
+    is_seen = seen[labels] > 0
+    if is_seen.all() or not is_seen.any():
+        raise ValueError("choose_seen_bias needs objects of both seen and novel names")
+
+    def scores(bias: float) -> tuple[float, float, float]:
+        hits = top1_hits(logits, labels, seen, bias)
+        a, b = float(hits[is_seen].mean()), float(hits[~is_seen].mean())
+        return a, b, (2 * a * b / (a + b) if a + b > 0 else 0.0)
+
+    best = max(SEEN_BIAS_CANDIDATES, key=lambda g: (round(scores(g)[2], 12), -g))
+    a, b, h = scores(best)
+    a0, b0, h0 = scores(0.0)
+    return {
+        "seen_name_bias": float(best), "seen_top1": a, "novel_top1": b, "harmonic": h,
+        "seen_top1_at_0": a0, "novel_top1_at_0": b0, "harmonic_at_0": h0,
+        "n_seen": float(is_seen.sum()), "n_novel": float((~is_seen).sum()),
+    }  # fmt: skip
+
+
+def zero_shot_metrics(
+    model: SceneEncoder, records: list[DecisionRecord], train_vocab: list[str], seen_bias: float | None = None
+) -> dict[str, float]:
+    """Grounding and open-vocabulary top-1 on names the encoder never trained on.
+
+    Candidates for open vocabulary are the training names plus every name of the split, so an
+    unseen "armchair" must beat "chair" (generalised zero-shot). `novel_*` figures count only
+    objects (open vocab) or decisions (grounding: the instruction itself) whose category is absent
+    from training. `novel_only_open_vocab_top1` is the classic zero-shot protocol: the same novel
+    objects, ranked among the novel names alone, which separates "knows what it looks like" from
+    the bias toward training names that generalised zero-shot also measures. `*_calibrated` are the
+    generalised figures with calibrated stacking: `seen_bias` (default: the encoder's own) taken off
+    every training name's logit; `seen_open_vocab_top1*` score the objects of training names.
+    """
+    if not records:
+        raise ValueError("zero-shot grounding needs at least one decision record")
+    split_names = set(vocabulary(records))
+    known = set(train_vocab)
+    novel = split_names - known
+    vocab = sorted(known | split_names)
+    out = {f"all_{k}": v for k, v in evaluate_encoder(model, records, vocab).items()}
+    novel_goal = [r for r in records if r.category in novel]
+    if novel_goal:
+        scores = evaluate_encoder(model, novel_goal, vocab)
+        for key in ("grounding_top1", "decision_acc"):
+            for suffix in ("", "_chance", "_n"):
+                if key + suffix in scores:
+                    out[f"novel_{key}{suffix}"] = scores[key + suffix]
+    masked = [
+        dataclasses.replace(r, object_categories=[c if c in novel else "" for c in r.object_categories])
+        for r in records
+    ]
+    scores = evaluate_encoder(model, masked, vocab)
+    for suffix in ("", "_chance", "_n"):
+        if "open_vocab_top1" + suffix in scores:
+            out[f"novel_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
+    if novel:
+        scores = evaluate_encoder(model, masked, sorted(novel))
+        for suffix in ("", "_chance", "_n"):
+            if "open_vocab_top1" + suffix in scores:
+                out[f"novel_only_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
+    bias = model.seen_name_bias if seen_bias is None else float(seen_bias)
+    logits, labels = object_name_logits(model, records, vocab)
+    seen = np.array([name in known for name in vocab], dtype=np.float64)
+    is_seen = seen[labels] > 0 if len(labels) else np.zeros(0, dtype=bool)
+    for tag, value in (("", 0.0), ("_calibrated", bias)):
+        hits = top1_hits(logits, labels, seen, value) if len(labels) else np.zeros(0, dtype=bool)
+        for kind, mask in (("seen", is_seen), ("novel", ~is_seen)):
+            if mask.any():
+                out[f"{kind}_open_vocab_top1{tag}"] = float(hits[mask].mean())
+                out[f"{kind}_open_vocab_top1{tag}_n"] = float(mask.sum())
+    out["seen_name_bias"] = bias
+    out["vocab_size"] = float(len(vocab))
+    out["novel_names"] = float(len(novel))
+    return out
+
+
+@torch.no_grad()
 def decision_logits(model: SceneEncoder, records: list[DecisionRecord], batch_size: int = 32) -> np.ndarray:
     """The decision head's logit for every record (eval mode)."""
     model.eval()
@@ -283,6 +423,10 @@ def train_encoder(
     if enc_cfg.episode_position != "none":
         records = with_episode_frames(records, frames or {})
     train, val = split_by_scene(records, cfg.val_fraction, seed)
+    held_out = held_out_names(vocabulary(train), cfg.held_out_names, seed)
+    train = without_names(train, held_out)
+    if not train:
+        raise ValueError(f"decision list {decision_dir}: no training decision is left once names are held out")
     train_vocab = vocabulary(train)
     eval_vocab = sorted(set(train_vocab) | set(vocabulary(val)))
     out_path = Path(out_dir)
@@ -338,14 +482,25 @@ def train_encoder(
             fh.write(json.dumps(line) + "\n")
     bar.close()
     calibration: dict[str, float] = {}
+    stacking: dict[str, float] = {}
+    held_out_zero_shot: dict[str, float] = {}
     if val:
         calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
+        logits, labels = object_name_logits(model, val, eval_vocab)
+        seen = np.array([name in set(train_vocab) for name in eval_vocab], dtype=np.float64)
+        if len(labels) and 0 < (seen[labels] > 0).sum() < len(labels):
+            stacking = choose_seen_bias(logits, labels, seen)
+            model.seen_name_bias = stacking["seen_name_bias"]
+        if set(vocabulary(val)) - set(train_vocab):
+            held_out_zero_shot = zero_shot_metrics(model, val, train_vocab)
+            metrics = {**metrics, **{f"held_out_names_{k}": v for k, v in held_out_zero_shot.items()}}
     model.eval().cpu()
     model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
     model.save_pretrained(out_path)
     summary = {
         "seed": seed, "train_vocab": train_vocab, "eval_vocab": eval_vocab, "final_val": metrics,
-        "decision_calibration": calibration,
+        "decision_calibration": calibration, "held_out_names": held_out, "seen_name_bias": stacking,
+        "held_out_names_zero_shot": held_out_zero_shot,
         "train_scenes": sorted({r.scene_id for r in train}), "val_scenes": sorted({r.scene_id for r in val}),
     }  # fmt: skip
     (out_path / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))
