@@ -4,7 +4,12 @@
 one, say) on decision lists collected there, with the same function (`zero_shot_metrics`), so two
 encoders are compared on the same decisions. The lists are never trained on.
 
+With `--val-seen-candidates` the generalised protocol ranks a novel object against the 42 val_seen
+names and the split's names only (the candidate set of an encoder trained on val_seen names), so
+encoders trained on different vocabularies are scored against the same rivals.
+
 Run: python scripts/zero_shot.py RUN_DIR DATA_DIR DECISIONS_DIR [DECISIONS_DIR ...] [--json OUT]
+    [--val-seen-candidates]
 (RUN_DIR holds encoder/; each DECISIONS_DIR is named for its split, e.g. .../decisions/val_unseen)
 """
 
@@ -16,6 +21,7 @@ from pathlib import Path
 
 from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
 from softnav.sim.task import OBJECT_GOAL
+from softnav.sim.vocabulary import goal_categories
 from softnav.teacher.decision_lists import load_decision_lists, with_episode_frames
 from softnav.train.encoder import SUMMARY_NAME, zero_shot_metrics
 
@@ -26,9 +32,12 @@ def main() -> None:
     parser.add_argument("data_dir", type=Path)
     parser.add_argument("decisions", type=Path, nargs="+")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--val-seen-candidates", action="store_true")
     args = parser.parse_args()
     model = load_frozen_encoder(args.run_dir)
     train_vocab = json.loads((args.run_dir / ENCODER_SUBDIR / SUMMARY_NAME).read_text())["train_vocab"]
+    if args.val_seen_candidates:
+        train_vocab = [n for n in goal_categories("val_seen") if n in set(train_vocab)]
     report = {}
     for directory in args.decisions:
         split = directory.name

@@ -110,7 +110,10 @@ class EncoderTrainConfig:
     device: str = "cpu"
     progress: bool = True
     # decision-list collection by `softnav train encoder` (teacher episodes on train homes)
-    collect_episodes: int = 200  # spread over all train homes (5 each); minutes on 2 idle cores
+    # spread over all train homes; 479 is every train episode of the 40 tiny/paper homes. With the
+    # 350-name training vocabulary, 200 episodes left the decision head at precision 0.26 on held-out
+    # train homes, every episode 0.58 (docs/results-open-vocabulary.md); about 25 min on 2 cores
+    collect_episodes: int = 479
     collect_strategies: list[str] = field(default_factory=lambda: ["best", "closest", "mixed"])
     collect_workers: int = 2
     zero_shot_episodes: int = 48
