@@ -110,7 +110,10 @@ class EncoderTrainConfig:
     device: str = "cpu"
     progress: bool = True
     # decision-list collection by `softnav train encoder` (teacher episodes on train homes)
-    collect_episodes: int = 200  # spread over all train homes (5 each); minutes on 2 idle cores
+    # spread over all train homes; 479 is every train episode of the 40 tiny/paper homes. With the
+    # 350-name training vocabulary, 200 episodes left the decision head at precision 0.26 on held-out
+    # train homes, every episode 0.58 (docs/results-open-vocabulary.md); about 25 min on 2 cores
+    collect_episodes: int = 479
     collect_strategies: list[str] = field(default_factory=lambda: ["best", "closest", "mixed"])
     collect_workers: int = 2
     zero_shot_episodes: int = 48
@@ -119,10 +122,16 @@ class EncoderTrainConfig:
     # relabelled encoder, F0.5's threshold missed most right stops (SR 45.0 against 62.5 at F1 on
     # 40 held-out train episodes; docs/deviations.md §6)
     decision_fbeta: float = 1.0  # per validation split, only to measure zero-shot grounding
+    # held-out train names: this share of the training-only names (never a val_seen name) is kept
+    # out of training altogether (their objects unlabelled, their goals' decisions dropped), so that
+    # zero-shot figures and the seen-name bias of calibrated stacking are measured and chosen on
+    # train homes and names, never on a validation split
+    held_out_names: float = 0.15
 
     def check(self, where: str = "encoder_training") -> None:
         """The checks of this section's values, for the config loader and for `train_encoder` called
         directly alike (a ConfigError naming `where`)."""
-        share = self.relabel_fraction
-        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
-            raise ConfigError(f"{where}: encoder_training.relabel_fraction = {share!r}; expected a share in [0, 1]")
+        for key in ("relabel_fraction", "held_out_names"):
+            share = getattr(self, key)
+            if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
+                raise ConfigError(f"{where}: encoder_training.{key} = {share!r}; expected a share in [0, 1]")
