@@ -91,7 +91,7 @@ def _multigoal_section(rep: ReproductionSetup) -> list[str]:
         "## Multi-goal transfer: GOAT and SG3D, zero-shot (rates in %)",
         "",
         "SoftNav is the policy trained on OVON alone; the scene encoder is the OVON-trained one"
-        " (docs/deviations.md §15). GOAT: SR and SPL over every sub-task, task SR, partial success,"
+        " (docs/deviations.md §16). GOAT: SR and SPL over every sub-task, task SR, partial success,"
         " and SR / SPL per goal type (sub-tasks); SG3D: s-SR, t-SR and SPL per step.",
         "",
         multigoal_table([line for lines in runs.values() for line in lines]),
