@@ -55,8 +55,13 @@ _EYE3 = np.eye(3)
 
 
 def validate_request(
-    camera_to_world: np.ndarray, intrinsics: Intrinsics, rgb: bool, depth: bool, semantic: bool,
-    min_depth: float, max_depth: float,
+    camera_to_world: np.ndarray,
+    intrinsics: Intrinsics,
+    rgb: bool,
+    depth: bool,
+    semantic: bool,
+    min_depth: float,
+    max_depth: float,
 ) -> np.ndarray:
     """The checks every renderer's `render` makes of its arguments; returns the pose as float64."""
     if not isinstance(intrinsics, Intrinsics):
