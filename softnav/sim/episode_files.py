@@ -28,6 +28,7 @@ from __future__ import annotations
 import gzip
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -201,13 +202,7 @@ def read_scene_episodes(path: Path, split: str) -> list[EpisodeSpec]:
     """One scene file's episodes, resolved against its goals; any malformation is one line that
     names the file, the episode and the key."""
     path = Path(path)
-    try:
-        with gzip.open(path, "rt", encoding="utf-8") as handle:
-            data = json.load(handle)
-    except FileNotFoundError:
-        raise EpisodeFileError(f"{path}: no such episode file") from None
-    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise EpisodeFileError(f"{path}: not a gzip-compressed JSON file ({err})") from None
+    data = _load_episode_file(path)
     if not isinstance(data, dict):
         raise EpisodeFileError(f"{path}: the file holds {type(data).__name__}, expected an object")
     missing = [key for key in ("episodes", "goals_by_category") if key not in data]
@@ -221,14 +216,30 @@ def read_scene_episodes(path: Path, split: str) -> list[EpisodeSpec]:
 
 def read_split(root: Path, split: str) -> list[EpisodeSpec]:
     """Every episode of a split, in a stable order (by scene file name, then file order)."""
-    content = Path(root) / split / "content"
+    return _read_split_files(Path(root), split, read_scene_episodes)
+
+
+def _load_episode_file(path: Path) -> Any:
+    """The JSON of one gzip-compressed episode file; a missing or undecodable file is one line."""
+    try:
+        with gzip.open(path, "rt", encoding="utf-8") as handle:
+            return json.load(handle)
+    except FileNotFoundError:
+        raise EpisodeFileError(f"{path}: no such episode file") from None
+    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise EpisodeFileError(f"{path}: not a gzip-compressed JSON file ({err})") from None
+
+
+def _read_split_files(root: Path, split: str, read_file: Callable[[Path, str], list[EpisodeSpec]]) -> list[EpisodeSpec]:
+    """Every episode of a split's content files, read by `read_file`, with duplicate ids refused."""
+    content = root / split / "content"
     files = sorted(content.glob("*.json.gz"))
     if not files:
         raise EpisodeFileError(f"{content}: no episode files (*.json.gz) for split '{split}'")
     first_file: dict[str, Path] = {}
     episodes = []
     for path in files:
-        for episode in read_scene_episodes(path, split):
+        for episode in read_file(path, split):
             if episode.episode_id in first_file:
                 raise EpisodeFileError(
                     f"{path}: episode '{episode.episode_id}' of split '{split}' already appears in"
@@ -358,13 +369,7 @@ class _TaskReader(_Reader):
 def read_task_scene_episodes(path: Path, split: str) -> list[EpisodeSpec]:
     """One GOAT or SG3D scene file's episodes (`goals`, or `goals_by_category` as MTU3D renames it)."""
     path = Path(path)
-    try:
-        with gzip.open(path, "rt", encoding="utf-8") as handle:
-            data = json.load(handle)
-    except FileNotFoundError:
-        raise EpisodeFileError(f"{path}: no such episode file") from None
-    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise EpisodeFileError(f"{path}: not a gzip-compressed JSON file ({err})") from None
+    data = _load_episode_file(path)
     if not isinstance(data, dict) or "episodes" not in data or not ({"goals", "goals_by_category"} & set(data)):
         raise EpisodeFileError(f"{path}: expected an object with 'episodes' and 'goals'")
     goals = data.get("goals", data.get("goals_by_category"))
@@ -376,16 +381,4 @@ def read_task_scene_episodes(path: Path, split: str) -> list[EpisodeSpec]:
 
 def read_task_split(root: Path, split: str) -> list[EpisodeSpec]:
     """Every multi-goal episode of a split, in a stable order (by scene file name, then file order)."""
-    content = Path(root) / split / "content"
-    files = sorted(content.glob("*.json.gz"))
-    if not files:
-        raise EpisodeFileError(f"{content}: no episode files (*.json.gz) for split '{split}'")
-    seen: set[str] = set()
-    episodes = []
-    for path in files:
-        for episode in read_task_scene_episodes(path, split):
-            if episode.episode_id in seen:
-                raise EpisodeFileError(f"{path}: episode '{episode.episode_id}' of split '{split}' appears twice")
-            seen.add(episode.episode_id)
-            episodes.append(episode)
-    return episodes
+    return _read_split_files(Path(root), split, read_task_scene_episodes)
