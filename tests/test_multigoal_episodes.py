@@ -10,16 +10,14 @@ import json
 import numpy as np
 import pytest
 
-from softnav.config import load_config
 from softnav.sim.benchmark import load_home, scene_ids
 from softnav.sim.descriptions import describe_home, fits
 from softnav.sim.env import build_scene
 from softnav.sim.episode_files import EpisodeFileError, read_task_scene_episodes, read_task_split
 from softnav.sim.image_goals import camera_matrix, camera_quaternion, coverage, goal_intrinsics
-from softnav.sim.multigoal import HOME_SPLITS, ensure_task_benchmark
+from softnav.sim.multigoal import HOME_SPLITS
 from softnav.sim.task import GOAT, SG3D
 from softnav.sim.vocabulary import goal_categories
-from tests.conftest import MICRO_OVERRIDES
 
 
 def _raw(path):
@@ -27,20 +25,8 @@ def _raw(path):
         return json.load(handle)
 
 
-TASK_OVERRIDES = ["multigoal.goat_episodes_per_home=2", "multigoal.sg3d_episodes_per_home=2"]
-
-
-@pytest.fixture(scope="module")
-def tasks(micro_benchmark):
-    _, data_dir = micro_benchmark
-    cfg = load_config("micro", MICRO_OVERRIDES + TASK_OVERRIDES, seed=0)
-    for task in ("goat", "sg3d"):
-        ensure_task_benchmark(data_dir, cfg, task, progress=False)
-    return cfg, data_dir
-
-
-def test_files_hold_the_released_keys_and_load_back(tasks):
-    cfg, data_dir = tasks
+def test_files_hold_the_released_keys_and_load_back(micro_tasks):
+    cfg, data_dir = micro_tasks
     for task, splits in HOME_SPLITS.items():
         for split in splits:
             files = sorted((data_dir / task / split / "content").glob("*.json.gz"))
@@ -68,8 +54,8 @@ def test_files_hold_the_released_keys_and_load_back(tasks):
                 assert episode.goals is episode.subtasks[0].goals
 
 
-def test_split_rules_hold_for_every_goal(tasks):
-    cfg, data_dir = tasks
+def test_split_rules_hold_for_every_goal(micro_tasks):
+    cfg, data_dir = micro_tasks
     for task, splits in HOME_SPLITS.items():
         reader = GOAT if task == "goat" else SG3D
         for split, home_split in splits.items():
@@ -79,8 +65,8 @@ def test_split_rules_hold_for_every_goal(tasks):
                 assert {s.category for s in episode.subtasks} <= allowed
 
 
-def test_every_subtask_is_reachable_and_the_first_geodesic_is_stored(tasks):
-    cfg, data_dir = tasks
+def test_every_subtask_is_reachable_and_the_first_geodesic_is_stored(micro_tasks):
+    cfg, data_dir = micro_tasks
     scene = build_scene(load_home(data_dir, "seen-000"), dataclasses.replace(cfg.sim, renderer="embree"))
     for episode in GOAT.episodes(data_dir, "val_seen") + SG3D.episodes(data_dir, "val"):
         if episode.scene_id != "seen-000":
@@ -93,8 +79,8 @@ def test_every_subtask_is_reachable_and_the_first_geodesic_is_stored(tasks):
         assert cfg.dataset.min_geodesic - 0.02 <= distances[0] <= cfg.dataset.max_geodesic + 0.02
 
 
-def test_description_goals_name_exactly_one_instance_of_their_home(tasks):
-    _, data_dir = tasks
+def test_description_goals_name_exactly_one_instance_of_their_home(micro_tasks):
+    _, data_dir = micro_tasks
     checked = 0
     for split, task in (("val_seen", GOAT), ("train", GOAT), ("val", SG3D)):
         for episode in task.episodes(data_dir, split):
@@ -132,8 +118,8 @@ def test_an_ambiguous_description_is_never_given():
 MIN_FRAME_COVERAGE = 0.01
 
 
-def test_image_goals_show_their_instance(tasks):
-    cfg, data_dir = tasks
+def test_image_goals_show_their_instance(micro_tasks):
+    cfg, data_dir = micro_tasks
     scenes = {}
     seen = 0
     for split in HOME_SPLITS["goat"]:
@@ -166,8 +152,8 @@ def test_camera_rotation_agrees_with_the_agent_camera():
     assert np.allclose(matrix, camera_to_world(np.array([1.0, 1.0, 3.0]), 0.7, -0.3, 1.31))
 
 
-def test_reader_names_the_file_and_task_of_a_bad_entry(tmp_path, tasks):
-    _, data_dir = tasks
+def test_reader_names_the_file_and_task_of_a_bad_entry(tmp_path, micro_tasks):
+    _, data_dir = micro_tasks
     source = sorted((data_dir / "goat" / "val_seen" / "content").glob("*.json.gz"))[0]
     raw = _raw(source)
     raw["episodes"][0]["tasks"][0] = [raw["episodes"][0]["tasks"][0][0], "smell", None]

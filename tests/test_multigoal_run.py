@@ -15,25 +15,13 @@ from softnav.evaluate.evaluation import evaluate, plan_eval
 from softnav.evaluate.multigoal_tables import multigoal_rows
 from softnav.policy.protocol import AgentView, run_decision_agent, run_step_agent
 from softnav.sim.env import make_env
-from softnav.sim.multigoal import ensure_task_benchmark
 from softnav.sim.task import GOAT, SG3D
-from tests.conftest import MICRO_OVERRIDES
-
-TASK_OVERRIDES = ["multigoal.goat_episodes_per_home=2", "multigoal.sg3d_episodes_per_home=2"]
-
-
-@pytest.fixture(scope="module")
-def tasks(micro_benchmark):
-    _, data_dir = micro_benchmark
-    cfg = load_config("micro", MICRO_OVERRIDES + TASK_OVERRIDES, seed=0)
-    for task in ("goat", "sg3d"):
-        ensure_task_benchmark(data_dir, cfg, task, progress=False)
-    return cfg, data_dir
+from tests.conftest import MICRO_OVERRIDES, TASK_OVERRIDES
 
 
 @pytest.mark.parametrize(("task", "split"), [(GOAT, "val_seen"), (SG3D, "val")])
-def test_oracle_succeeds_at_every_subtask_and_spl_restarts(tasks, task, split):
-    cfg, data_dir = tasks
+def test_oracle_succeeds_at_every_subtask_and_spl_restarts(micro_tasks, task, split):
+    cfg, data_dir = micro_tasks
     env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=task)
     oracle = build_agent("oracle", env, cfg, seed=0).agent
     for episode in task.episodes(data_dir, split)[:2]:
@@ -53,8 +41,8 @@ def test_oracle_succeeds_at_every_subtask_and_spl_restarts(tasks, task, split):
         assert env.get_metrics()["success"] == 1.0
 
 
-def test_step_budget_is_per_subtask(tasks):
-    cfg, data_dir = tasks
+def test_step_budget_is_per_subtask(micro_tasks):
+    cfg, data_dir = micro_tasks
     sim = dataclasses.replace(cfg.sim, renderer="embree", max_steps=7)
     env = make_env(sim, data_dir, task=GOAT)
     agent = build_agent("random", env, cfg, seed=0).agent
@@ -86,8 +74,8 @@ class RecordingAgent:
         return self.inner.decide(view)
 
 
-def test_the_map_and_object_bank_carry_over_and_the_instruction_changes(tasks):
-    cfg, data_dir = tasks
+def test_the_map_and_object_bank_carry_over_and_the_instruction_changes(micro_tasks):
+    cfg, data_dir = micro_tasks
     env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=SG3D)
     agent = RecordingAgent(build_agent("nearest-frontier", env, cfg, seed=0).agent)
     episode = SG3D.episodes(data_dir, "val")[0]
@@ -106,8 +94,8 @@ def test_the_map_and_object_bank_carry_over_and_the_instruction_changes(tasks):
     assert len(env.subtask_metrics()) == len(episode.subtasks)
 
 
-def test_image_subtasks_give_the_goal_image(tasks):
-    cfg, data_dir = tasks
+def test_image_subtasks_give_the_goal_image(micro_tasks):
+    cfg, data_dir = micro_tasks
     env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=GOAT)
     for episode in GOAT.episodes(data_dir, "val_seen"):
         for index, goal in enumerate(GOAT.subgoals(episode)):
@@ -123,8 +111,8 @@ def test_image_subtasks_give_the_goal_image(tasks):
     pytest.skip("no image sub-task in these episodes")
 
 
-def test_eval_lines_carry_subtasks_and_resume(tasks, tmp_path):
-    cfg, data_dir = tasks
+def test_eval_lines_carry_subtasks_and_resume(micro_tasks, tmp_path):
+    cfg, data_dir = micro_tasks
     out = tmp_path / "oracle-goat.jsonl"
     cfg = load_config("micro", MICRO_OVERRIDES + TASK_OVERRIDES + ["sim.renderer=embree"], seed=0)
     sets = MICRO_OVERRIDES + TASK_OVERRIDES + ["sim.renderer=embree"]
@@ -143,9 +131,9 @@ def test_eval_lines_carry_subtasks_and_resume(tasks, tmp_path):
 
 
 @pytest.mark.slow
-def test_oracle_reaches_at_least_98_percent_and_random_at_most_5(tasks):
+def test_oracle_reaches_at_least_98_percent_and_random_at_most_5(micro_tasks):
     """The metric's sanity bounds on every evaluation episode of the fixture (both tasks)."""
-    cfg, data_dir = tasks
+    cfg, data_dir = micro_tasks
     for task, splits in ((GOAT, ("val_seen", "val_seen_synonyms", "val_unseen")), (SG3D, ("val",))):
         env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=task)
         for name in ("oracle", "random"):
@@ -160,10 +148,10 @@ def test_oracle_reaches_at_least_98_percent_and_random_at_most_5(tasks):
             assert rate >= 0.98 if name == "oracle" else rate <= 0.05, (task.name, name, rate, len(outcomes))
 
 
-def test_privileged_agents_follow_the_running_subtask(tasks):
+def test_privileged_agents_follow_the_running_subtask(micro_tasks):
     """The teacher and the ground-truth recogniser know the running sub-task's instances: the
     teacher's lifelong episode succeeds at every sub-task it reaches in time."""
-    cfg, data_dir = tasks
+    cfg, data_dir = micro_tasks
     env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=SG3D)
     teacher = build_agent("teacher", env, cfg, seed=0).agent
     episode = SG3D.episodes(data_dir, "val")[0]
@@ -173,13 +161,13 @@ def test_privileged_agents_follow_the_running_subtask(tasks):
     assert np.mean([r["success"] for r in records]) >= 0.5, records
 
 
-def test_decision_lists_of_a_task_carry_each_subtask_instruction(tasks, tmp_path):
+def test_decision_lists_of_a_task_carry_each_subtask_instruction(micro_tasks, tmp_path):
     """What task-specific encoder weights train on: the teacher's decisions on the task's train
     episodes, each with the instruction and category of the sub-task it was made for."""
     from softnav.teacher.collect import collect_decision_lists, is_collected
     from softnav.teacher.decision_lists import load_decision_lists
 
-    cfg, data_dir = tasks
+    cfg, data_dir = micro_tasks
     cfg = load_config("micro", MICRO_OVERRIDES + TASK_OVERRIDES + ["sim.renderer=embree"], seed=0)
     sets = MICRO_OVERRIDES + TASK_OVERRIDES + ["sim.renderer=embree"]
     out = tmp_path / "decisions"
@@ -192,7 +180,7 @@ def test_decision_lists_of_a_task_carry_each_subtask_instruction(tasks, tmp_path
     assert all(r.category == goals[r.instruction] for r in records)
 
 
-def test_the_3d_policy_reads_each_subtask_instruction_through_its_text_encoder(tasks, tmp_path):
+def test_the_3d_policy_reads_each_subtask_instruction_through_its_text_encoder(micro_tasks, tmp_path):
     """A description (and SG3D's accumulated steps) reaches the scene encoder as its instruction."""
     from test_encoders_synthetic import SMALL_FEATURES
 
@@ -200,7 +188,7 @@ def test_the_3d_policy_reads_each_subtask_instruction_through_its_text_encoder(t
     from softnav.encoders.scene import SceneEncoder
     from softnav.encoders.text import TextEncoder
 
-    cfg, data_dir = tasks
+    cfg, data_dir = micro_tasks
     small = SceneEncoderConfig(embed_dim=32, num_layers=1, num_heads=2, point_hidden=16, crop_hidden=8,
                                features=SMALL_FEATURES)  # fmt: skip
     SceneEncoder(small, TextEncoder()).save_pretrained(tmp_path / "run" / "encoder")
@@ -214,8 +202,8 @@ def test_the_3d_policy_reads_each_subtask_instruction_through_its_text_encoder(t
     assert seen and set(seen) <= set(goals) and len(set(seen)) >= 2
 
 
-def test_an_agent_that_gives_up_fails_the_subtasks_it_never_finished(tasks):
-    cfg, data_dir = tasks
+def test_an_agent_that_gives_up_fails_the_subtasks_it_never_finished(micro_tasks):
+    cfg, data_dir = micro_tasks
     env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=SG3D)
     agent = build_agent("nearest-frontier", env, cfg, seed=0).agent
     episode = SG3D.episodes(data_dir, "val")[0]
