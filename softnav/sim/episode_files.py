@@ -155,6 +155,23 @@ class _Reader:
         self._goals[key] = out
         return out
 
+    def start_rotation(self, episode: dict[str, Any], where: str) -> tuple[float, ...]:
+        """The start quaternion [x, y, z, w], which must turn about +y only (Habitat's agents do)."""
+        rotation = self.vector(episode["start_rotation"], 4, where, "start_rotation")
+        if abs(rotation[0]) > 1e-6 or abs(rotation[2]) > 1e-6:
+            raise self.fail(where, f"start_rotation {list(rotation)} is not a rotation about +y ([0, s, 0, c])")
+        return rotation
+
+    def child_goals(self, scene_id: str, children: list[str], where: str) -> list[GoalInstance]:
+        """The goals of a category's children in this scene, as OVON counts them: a child without
+        goals in the scene is skipped."""
+        goals: list[GoalInstance] = []
+        for child in children:
+            child_key = goals_key(scene_id, child)
+            if child_key in self.goals_by_category:
+                goals += self.goals(child_key, where)
+        return goals
+
     def episode(self, index: int, episode: Any, split: str) -> EpisodeSpec:
         where = f"episode {index}"
         raw_id = episode.get("episode_id") if isinstance(episode, dict) else None
@@ -169,9 +186,7 @@ class _Reader:
                 raise self.fail(where, f"{key} is {value!r}, expected a non-empty string")
         self.require(episode["info"], ("geodesic_distance",), where, "info")
         geodesic = self.vector([episode["info"]["geodesic_distance"]], 1, where, "info.geodesic_distance")[0]
-        rotation = self.vector(episode["start_rotation"], 4, where, "start_rotation")
-        if abs(rotation[0]) > 1e-6 or abs(rotation[2]) > 1e-6:
-            raise self.fail(where, f"start_rotation {list(rotation)} is not a rotation about +y ([0, s, 0, c])")
+        rotation = self.start_rotation(episode, where)
         key = goals_key(scene_id, category)
         if key not in self.goals_by_category:
             raise self.fail(
@@ -181,10 +196,7 @@ class _Reader:
         children = episode.get("children_object_categories") or []
         if not isinstance(children, list) or not all(isinstance(c, str) for c in children):
             raise self.fail(where, f"children_object_categories is {children!r}, expected a list of names")
-        for child in children:
-            child_key = goals_key(scene_id, child)
-            if child_key in self.goals_by_category:  # OVON skips a child without goals in the scene
-                goals += self.goals(child_key, where)
+        goals += self.child_goals(scene_id, children, where)
         return EpisodeSpec(
             episode_id=pooled_episode_id(scene_id, str(raw_id)),
             scene_id=scene_id,
@@ -307,10 +319,7 @@ class _TaskReader(_Reader):
         goals = list(self.goals(key, where))
         entries = self.goals_by_category[key]
         if goal_type == "object":
-            for child in entries[0].get("children_object_categories") or []:
-                child_key = goals_key(scene_id, child)
-                if child_key in self.goals_by_category:
-                    goals += self.goals(child_key, where)
+            goals += self.child_goals(scene_id, entries[0].get("children_object_categories") or [], where)
             return SubTask("object", category, None, category, goals)
         matches = [g for g, entry in enumerate(entries) if entry.get("object_id") == object_id]
         if len(matches) != 1:
@@ -346,9 +355,7 @@ class _TaskReader(_Reader):
         if not isinstance(tasks, list) or not tasks:
             raise self.fail(where, "tasks is empty: a multi-goal episode has at least one sub-task")
         subtasks = tuple(self.subtask(scene_id, task, f"{where}, task {t}") for t, task in enumerate(tasks))
-        rotation = self.vector(episode["start_rotation"], 4, where, "start_rotation")
-        if abs(rotation[0]) > 1e-6 or abs(rotation[2]) > 1e-6:
-            raise self.fail(where, f"start_rotation {list(rotation)} is not a rotation about +y ([0, s, 0, c])")
+        rotation = self.start_rotation(episode, where)
         info = episode.get("info") or {}
         geodesic = float("nan")
         if isinstance(info, dict) and "geodesic_distance" in info:
