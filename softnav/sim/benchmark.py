@@ -18,7 +18,7 @@ import dataclasses
 import hashlib
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -83,6 +83,27 @@ def is_released_dataset(data_dir: Path) -> bool:
     return any(any((data_dir / split / "content").glob("*.json.gz")) for split in SPLITS)
 
 
+def open_manifest(path: Path, identity: dict[str, Any], mismatch: str, error: type[Exception]) -> bool:
+    """Check a generated directory's manifest against the identity it must have and say whether
+    its generation completed; with no manifest yet, write one marked incomplete (the generator
+    then fills the directory and marks it complete). A manifest of another identity raises
+    `error(mismatch)`."""
+    if path.exists():
+        try:
+            stored = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise error(f"{path}: not valid JSON ({err}); expected the manifest `softnav generate` writes") from None
+        if not isinstance(stored, dict):
+            raise error(f"{path}: expected a JSON object, got {type(stored).__name__}")
+        if stored.get("identity") != identity:
+            raise error(mismatch)
+        if stored.get("complete"):
+            return True
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"identity": identity, "complete": False}, indent=2, sort_keys=True))
+    return False
+
+
 def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path:
     """Generate whatever part of the benchmark is missing; check the rest matches `cfg`. A
     released episode dataset (`is_released_dataset`) is used as it is."""
@@ -93,24 +114,12 @@ def ensure_benchmark(data_dir: Path, cfg: Config, progress: bool = True) -> Path
     identity = _identity(cfg)
     if data_dir.exists() and not data_dir.is_dir():
         raise BenchmarkMismatchError(f"--data-dir {data_dir}: is a file; expected a benchmark directory or a new path")
-    if manifest_path.exists():
-        try:
-            stored = json.loads(manifest_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise BenchmarkMismatchError(
-                f"{manifest_path}: not valid JSON ({err}); expected the manifest `softnav generate` writes"
-            ) from None
-        if not isinstance(stored, dict):
-            raise BenchmarkMismatchError(f"{manifest_path}: expected a JSON object, got {type(stored).__name__}")
-        if stored.get("identity") != identity:
-            raise BenchmarkMismatchError(
-                f"{data_dir} holds a benchmark made from another configuration (see {manifest_path});"
-                " pass another --data-dir or delete that directory"
-            )
-        if stored.get("complete"):
-            return data_dir
-    data_dir.mkdir(parents=True, exist_ok=True)
-    manifest_path.write_text(json.dumps({"identity": identity, "complete": False}, indent=2, sort_keys=True))
+    mismatch = (
+        f"{data_dir} holds a benchmark made from another configuration (see {manifest_path});"
+        " pass another --data-dir or delete that directory"
+    )
+    if open_manifest(manifest_path, identity, mismatch, BenchmarkMismatchError):
+        return data_dir
     caster = dataclasses.replace(cfg.sim, renderer="embree")  # generation casts rays only; it draws no frame
     jobs = [(split, index, scene_id) for split in SPLITS for index, scene_id in enumerate(scene_ids(cfg, split))]
     homes_dir = data_dir / "homes"

@@ -102,25 +102,17 @@ def _seed(seed: int, task: str, scene_id: str) -> int:
 def ensure_task_benchmark(data_dir: Path, cfg: Config, task: str, progress: bool = True) -> Path:
     """Generate whatever part of a task's episodes is missing, on the benchmark's homes (which must
     exist: `sim.benchmark.ensure_benchmark`); returns the task's directory."""
-    from softnav.sim.benchmark import load_home, scene_ids
+    from softnav.sim.benchmark import load_home, open_manifest, scene_ids
 
     root = task_root(data_dir, task)
     manifest = root / "MANIFEST.json"
     identity = _identity(cfg, task)
-    if manifest.exists():
-        try:
-            stored = json.loads(manifest.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise TaskBenchmarkError(f"{manifest}: not valid JSON ({err})") from None
-        if not isinstance(stored, dict) or stored.get("identity") != identity:
-            raise TaskBenchmarkError(
-                f"{root} holds {task} episodes made from another configuration (see {manifest}); pass another"
-                " --data-dir or move that directory aside"
-            )
-        if stored.get("complete"):
-            return root
-    root.mkdir(parents=True, exist_ok=True)
-    manifest.write_text(json.dumps({"identity": identity, "complete": False}, indent=2, sort_keys=True))
+    mismatch = (
+        f"{root} holds {task} episodes made from another configuration (see {manifest}); pass another"
+        " --data-dir or move that directory aside"
+    )
+    if open_manifest(manifest, identity, mismatch, TaskBenchmarkError):
+        return root
     caster = dataclasses.replace(cfg.sim, renderer="embree")  # coverage is measured on instance ids alone
     jobs = [
         (split, home_split, scene)
