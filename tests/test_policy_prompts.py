@@ -135,3 +135,10 @@ def test_bad_inputs_raise_clear_errors(tokenizer):
         build_inputs(tokenizer, PromptConfig(delimiter_token="<|nope|>"), scene, **kwargs)
     with pytest.raises(ValueError, match="category is empty"):
         instruction_for("  ", CFG)
+
+
+def test_instruction_for_a_description_or_a_sentence_reads_as_one_sentence():
+    assert instruction_for("toilet", CFG) == "Find the toilet."
+    assert instruction_for("the red basket next to the case", CFG) == "Find the red basket next to the case."
+    steps = "Find the green sink in the bathroom. Then go to the red bed."
+    assert instruction_for(f"  {steps} ", CFG) == steps

@@ -73,10 +73,18 @@ def special_ids(tokenizer: PreTrainedTokenizerBase, cfg: PromptConfig) -> Specia
 
 
 def instruction_for(category: str, cfg: PromptConfig) -> str:
-    """The navigation instruction for a goal category ("Find the toilet.")."""
-    if not category.strip():
+    """The navigation instruction for a goal ("Find the toilet."). A multi-goal task's goal may be a
+    description ("the red basket next to the case"), which fills the template without its article,
+    or already a sentence (SG3D's accumulated steps, ending in a full stop), which is the instruction
+    as it is: the prompt then reads as the task wrote it, not "Find the Find the ...."."""
+    text = category.strip()
+    if not text:
         raise ValueError("the goal category is empty; expected a name such as 'toilet'")
-    return cfg.instruction_template.format(category=category.strip())
+    if text.endswith((".", "!", "?")):
+        return text
+    if text.lower().startswith("the "):
+        text = text[4:].lstrip()
+    return cfg.instruction_template.format(category=text)
 
 
 def floor_distances(positions: np.ndarray, agent_position: np.ndarray) -> np.ndarray:
