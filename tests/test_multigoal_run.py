@@ -214,3 +214,15 @@ def test_an_agent_that_gives_up_fails_the_subtasks_it_never_finished(micro_tasks
     assert len(records) == len(episode.subtasks) and all(r["success"] == 0.0 for r in records[1:])
     assert records[-1]["steps"] == 0 and records[-1]["start_distance"] > 0
     assert env.get_metrics()["success"] == 0.0
+
+
+def test_a_task_encoder_collects_at_most_its_train_split(micro_tasks):
+    from softnav.pipeline.encoder import train_episode_count
+    from softnav.sim.task import task_named
+
+    _, data_dir = micro_tasks
+    for task in ("goat", "sg3d"):
+        available = len(task_named(task).episodes(data_dir, "train"))
+        assert train_episode_count(10**6, task, data_dir) == available
+        assert train_episode_count(1, task, data_dir) == 1
+    assert train_episode_count(10**6, "ovon", data_dir) == 10**6  # OVON keeps the one-line error

@@ -82,6 +82,17 @@ def format_metrics(metrics: dict[str, float], keys: tuple[str, ...] = METRICS) -
     return lines
 
 
+def train_episode_count(requested: int, task: str, data_dir: Path) -> int:
+    """How many train episodes to collect: `encoder_training.collect_episodes` counts OVON's train
+    episodes (every one at the tiny preset); a multi-goal task's train split holds fewer, longer
+    episodes, and its task-specific weights are trained on all of them."""
+    if task == "ovon":
+        return requested
+    from softnav.sim.task import task_named
+
+    return min(requested, len(task_named(task).episodes(Path(data_dir), "train")))
+
+
 def run_encoder_pipeline(
     cfg: Config,
     preset: str,
@@ -110,22 +121,23 @@ def run_encoder_pipeline(
 
         ensure_task_benchmark(data_dir, cfg, task, progress=progress)
     episode_task = task_named(task)
+    n_train = train_episode_count(tcfg.collect_episodes, task, data_dir)
     state = _read_state(out_dir)
     report = PipelineReport(out_dir)
     decisions = out_dir / "decisions" / "train"
     encoder_dir = out_dir / ENCODER_SUBDIR
 
-    if is_collected(decisions, "train", data_dir, tcfg.collect_episodes, task):
+    if is_collected(decisions, "train", data_dir, n_train, task):
         report.skipped.append("collect")
     else:
         start = time.monotonic()
         collect_decision_lists(
-            cfg, preset, overrides, data_dir, "train", decisions, tcfg.collect_episodes,
+            cfg, preset, overrides, data_dir, "train", decisions, n_train,
             strategies=tuple(tcfg.collect_strategies), workers=tcfg.collect_workers, progress=progress, task=task,
         )  # fmt: skip
         report.ran.append("collect")
         report.seconds["collect"] = time.monotonic() - start
-        state["collect"] = {"episodes": tcfg.collect_episodes, "seconds": report.seconds["collect"]}
+        state["collect"] = {"episodes": n_train, "seconds": report.seconds["collect"]}
         _write_state(out_dir, state)
 
     stamp = _train_stamp(cfg, decisions)
