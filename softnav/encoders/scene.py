@@ -62,6 +62,7 @@ CONFIG_NAME = "scene_encoder_config.json"
 WEIGHTS_NAME = "scene_encoder.safetensors"
 CALIBRATION_NAME = "decision_calibration.json"  # written by training; absent: threshold 0
 VOCABULARY_NAME = "vocabulary.json"  # the category names trained on; absent: no naming probabilities
+NOVEL_NAME_STOP_KEYS = ("novel_name_decision_threshold", "novel_name_grounding_threshold")
 _NEG = -1e4  # finite "minus infinity" for masked logits (keeps softmax and max NaN-free)
 
 
@@ -233,6 +234,9 @@ class SceneEncoder(nn.Module):
         # calibrated stacking: taken off every training name's open-vocabulary logit when a name is
         # ranked against them (chosen on held-out train names and homes; 0 = uncalibrated)
         self.seen_name_bias = 0.0
+        # the stop rule's (decision threshold, least grounding probability) for a goal name outside
+        # `vocabulary`, chosen on held-out train names (train.stop_calibration); None: the trained names' pair
+        self.novel_name_stop: tuple[float, float] | None = None
         self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
 
     @property
@@ -389,6 +393,8 @@ class SceneEncoder(nn.Module):
         (out / CONFIG_NAME).write_text(json.dumps(to_dict(self.cfg), indent=2))
         save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(out / WEIGHTS_NAME))
         calibration = {"decision_threshold": self.decision_threshold, "seen_name_bias": self.seen_name_bias}
+        if self.novel_name_stop is not None:
+            calibration |= dict(zip(NOVEL_NAME_STOP_KEYS, self.novel_name_stop, strict=True))
         (out / CALIBRATION_NAME).write_text(json.dumps(calibration, indent=2))
         if self.vocabulary:
             (out / VOCABULARY_NAME).write_text(json.dumps(sorted(self.vocabulary), indent=0))
@@ -413,9 +419,26 @@ class SceneEncoder(nn.Module):
                 if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                     raise ValueError(f"{path / CALIBRATION_NAME}: {key} {value!r} is not a finite number")
                 setattr(model, key, float(value))
+            model.novel_name_stop = _novel_name_stop(calibration, path / CALIBRATION_NAME)
         if (path / VOCABULARY_NAME).is_file():
             names = json.loads((path / VOCABULARY_NAME).read_text())
             if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
                 raise ValueError(f"{path / VOCABULARY_NAME}: expected a JSON list of category names")
             model.vocabulary = names
         return model.eval()
+
+
+def _novel_name_stop(calibration: dict, path: Path) -> tuple[float, float] | None:
+    """The calibration's stop-rule pair for names outside the training vocabulary (absent: None)."""
+    present = [key for key in NOVEL_NAME_STOP_KEYS if key in calibration]
+    if not present:
+        return None
+    values = [calibration.get(key) for key in NOVEL_NAME_STOP_KEYS]
+    if len(present) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        raise ValueError(f"{path}: expected both {' and '.join(NOVEL_NAME_STOP_KEYS)} as numbers, got {values}")
+    decision, grounding = (float(v) for v in values)
+    if not math.isfinite(decision) or not 0.0 <= grounding <= 1.0:
+        raise ValueError(
+            f"{path}: novel-name stop pair ({decision}, {grounding}): expected a finite logit and a probability"
+        )
+    return decision, grounding

@@ -76,6 +76,10 @@ class StopRule:
     against every training name: a second, independent head, trained on every object seen rather
     than on the few decisions with the goal in view, that vetoes most false stops but also many
     right ones (off by default: docs/deviations.md §5 says how that was chosen).
+
+    For a goal name outside the encoder's training vocabulary, an encoder calibrated for such names
+    (`ViewEncoder.novel_name_stop`) supplies both the decision threshold and the least grounding
+    probability instead (`thresholds`).
     """
 
     min_grounding: float = 0.5
@@ -98,12 +102,23 @@ class StopRule:
     def read(self, encoder: ViewEncoder, view: AgentView) -> HeadReadout:
         return read_heads(encoder, view, naming=self.min_naming > 0)
 
-    def goal_index(self, encoder: ViewEncoder, heads: HeadReadout) -> int | None:
+    def thresholds(self, encoder: ViewEncoder, instruction: str) -> tuple[float, float]:
+        """(decision threshold, least grounding probability) for this goal name: the encoder's
+        calibrated pair for names outside its training vocabulary when it has one
+        (`train.stop_calibration`: a name it never saw is grounded less confidently), else the
+        encoder's decision threshold and `min_grounding`."""
+        novel = encoder.novel_name_stop
+        if novel is not None and encoder.vocabulary and instruction not in encoder.vocabulary:
+            return novel
+        return encoder.decision_threshold, self.min_grounding
+
+    def goal_index(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> int | None:
         """The index of the object that is the goal, or None."""
-        if not len(heads.grounding_probs) or heads.decision_logit <= encoder.decision_threshold:
+        decision_threshold, min_grounding = self.thresholds(encoder, instruction)
+        if not len(heads.grounding_probs) or heads.decision_logit <= decision_threshold:
             return None
         best = int(np.argmax(heads.grounding_probs))
-        if heads.grounding_probs[best] < self.min_grounding:
+        if heads.grounding_probs[best] < min_grounding:
             return None
         if heads.naming_probs is not None and heads.naming_probs[best] < self.min_naming:
             return None
@@ -149,7 +164,7 @@ class ThreeDPolicyAgent:
             return rescue_decision(view.position)
         heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
-        goal = self.stop_rule.goal_index(self.encoder, heads) if view.objects else None
+        goal = self.stop_rule.goal_index(self.encoder, heads, view.instruction) if view.objects else None
         if goal is not None:
             return object_decision(view.objects[goal], float(view.position[1]))
         if view.frontiers:
@@ -195,5 +210,5 @@ class EncoderRecogniser:
             return None
         heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
-        goal = self.stop_rule.goal_index(self.encoder, heads)
+        goal = self.stop_rule.goal_index(self.encoder, heads, view.instruction)
         return None if goal is None else view.objects[goal]

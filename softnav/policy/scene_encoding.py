@@ -53,6 +53,9 @@ class ViewEncoder(Protocol):
 
     decision_threshold: float  # a "go to an object" decision logit must exceed this
     vocabulary: list[str]  # the names its open-vocabulary head was trained on ([] when none)
+    # the stop rule's (decision threshold, least grounding probability) for a goal name outside
+    # `vocabulary`; None: the same rule as for a trained name
+    novel_name_stop: tuple[float, float] | None
 
     @property
     def text_encoder(self) -> TextEncoder: ...  # the sentence encoder the token selector conditions on
@@ -86,6 +89,10 @@ class FrozenSceneEncoder(nn.Module):
     @property
     def vocabulary(self) -> list[str]:
         return self.encoder.vocabulary
+
+    @property
+    def novel_name_stop(self) -> tuple[float, float] | None:
+        return self.encoder.novel_name_stop
 
     @property
     def text_encoder(self) -> TextEncoder:

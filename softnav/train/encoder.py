@@ -25,8 +25,9 @@ seen-name bias of calibrated stacking (`choose_seen_bias`) come from.
 
 One JSON line per epoch goes to `out_dir/train_log.jsonl` (train losses; val accuracies and their
 chance levels). After the last epoch the decision head's threshold is calibrated on the same
-held-out homes (`calibrate_decision_threshold`, F-beta with `decision_fbeta`), and the encoder is
-saved with `save_pretrained(out_dir)`, threshold included.
+held-out homes (`calibrate_decision_threshold`, F-beta with `decision_fbeta`), so is the stop rule
+for goal names outside training (`train.stop_calibration`, on the held-out names), and the encoder
+is saved with `save_pretrained(out_dir)`, calibration included.
 """
 
 from __future__ import annotations
@@ -484,6 +485,7 @@ def train_encoder(
     calibration: dict[str, float] = {}
     stacking: dict[str, float] = {}
     held_out_zero_shot: dict[str, float] = {}
+    novel_stop: dict[str, float] = {}
     if val:
         calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
         logits, labels = object_name_logits(model, val, eval_vocab)
@@ -492,6 +494,9 @@ def train_encoder(
             stacking = choose_seen_bias(logits, labels, seen)
             model.seen_name_bias = stacking["seen_name_bias"]
         if set(vocabulary(val)) - set(train_vocab):
+            from softnav.train.stop_calibration import calibrate_novel_name_stop
+
+            novel_stop = calibrate_novel_name_stop(model, val, train_vocab, cfg.decision_fbeta, seed)
             held_out_zero_shot = zero_shot_metrics(model, val, train_vocab)
             metrics = {**metrics, **{f"held_out_names_{k}": v for k, v in held_out_zero_shot.items()}}
     model.eval().cpu()
@@ -500,7 +505,7 @@ def train_encoder(
     summary = {
         "seed": seed, "train_vocab": train_vocab, "eval_vocab": eval_vocab, "final_val": metrics,
         "decision_calibration": calibration, "held_out_names": held_out, "seen_name_bias": stacking,
-        "held_out_names_zero_shot": held_out_zero_shot,
+        "held_out_names_zero_shot": held_out_zero_shot, "novel_name_stop": novel_stop,
         "train_scenes": sorted({r.scene_id for r in train}), "val_scenes": sorted({r.scene_id for r in val}),
     }  # fmt: skip
     (out_path / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))

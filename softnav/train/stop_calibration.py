@@ -1,0 +1,165 @@
+"""The stop rule's thresholds for a goal name the encoder never trained on, chosen on held-out train names.
+
+Why a second pair: the decision threshold (`calibrate_decision_threshold`) and the grounding
+threshold (`eval.recogniser_threshold`) are set on held-out train decisions, nearly all of whose
+goals are trained names. A name absent from training gets lower grounding logits, so both the
+best grounding probability and the decision logit (which adds a multiple of the best grounding
+logit) fall short of them, and the stop rarely fires for such a goal. The stop rule uses this pair
+instead when the instruction's name is outside the encoder's training vocabulary
+(`policy.agents.StopRule`); a trained name keeps the first pair.
+
+The pair is chosen on the held-out train homes, for the names training never saw there
+(`encoder_training.held_out_names`, plus names that occur only in those homes). Real decisions
+with such a goal are few (the goal is in view in a handful), so hindsight relabelling
+(`train.encoder.relabel`'s rule) adds, for every held-out decision, each such name with an object
+in view as a goal to stop at, and one such name that is not in view as a goal to explore for.
+Decisions are weighted so that those with the goal in view weigh their share among all held-out
+decisions, and the pair maximises F-beta of "stop at a goal object" (a stop at another object is
+a false one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from softnav.encoders.scene import SceneEncoder
+from softnav.teacher.decision_lists import DecisionRecord
+from softnav.train.encoder import _batched_outputs
+
+GROUNDING_CANDIDATES = tuple(round(0.025 * k, 3) for k in range(1, 40))  # 0.025 to 0.975
+DECISION_QUANTILES = tuple(k / 40 for k in range(41))
+
+
+def choose_stop_thresholds(
+    decision_logits: np.ndarray,
+    top_probs: np.ndarray,
+    top_is_goal: np.ndarray,
+    goal_in_view: np.ndarray,
+    weights: np.ndarray,
+    beta: float,
+    decision_candidates: np.ndarray | None = None,
+    grounding_candidates: tuple[float, ...] = GROUNDING_CANDIDATES,
+) -> dict[str, float]:
+    """The (decision, grounding) thresholds with the best weighted F-beta of "stop at a goal object".
+
+    One entry per decision: its decision logit, its best grounding probability, whether that best
+    object is a goal instance and whether any goal is in view. A stop (logit above the first,
+    probability at least the second) is right when the best object is a goal. Decision candidates
+    default to the logits' 40-quantiles. Ties: the larger thresholds (fewer stops)."""
+    arrays = [np.asarray(a, dtype=np.float64) for a in (decision_logits, top_probs, weights)]
+    logits, probs, w = arrays
+    hit, positive = np.asarray(top_is_goal, dtype=bool), np.asarray(goal_in_view, dtype=bool)
+    if not (logits.ndim == 1 and all(a.shape == logits.shape for a in (probs, w, hit, positive))):
+        raise ValueError("choose_stop_thresholds needs matching 1-D arrays, one entry per decision")
+    if (hit & ~positive).any():
+        raise ValueError("choose_stop_thresholds: a best object that is a goal needs the goal in view")
+    if not positive.any() or beta <= 0:
+        raise ValueError("choose_stop_thresholds needs decisions with the goal in view and beta > 0")
+    if decision_candidates is None:
+        decision_candidates = np.unique(np.quantile(logits, DECISION_QUANTILES))
+    n_pos, b2 = float(w[positive].sum()), beta * beta
+
+    def scores(t_dec: float, t_ground: float) -> tuple[float, float, float]:
+        stop = (logits > t_dec) & (probs >= t_ground)
+        tp, stops = float(w[stop & hit].sum()), float(w[stop].sum())
+        precision, recall = tp / max(stops, 1e-12), tp / n_pos
+        f = (1 + b2) * precision * recall / (b2 * precision + recall) if tp > 0 else 0.0
+        return precision, recall, f
+
+    grid = [(float(d), float(g)) for d in decision_candidates for g in grounding_candidates]
+    best = max(grid, key=lambda dg: (round(scores(*dg)[2], 12), dg[1], dg[0]))
+    p, r, f = scores(*best)
+    return {"decision_threshold": best[0], "grounding_threshold": best[1], "precision": p, "recall": r,
+            "fbeta": f, "beta": float(beta)}  # fmt: skip
+
+
+def novel_goal_decisions(
+    records: list[DecisionRecord], train_vocab: list[str], seed: int
+) -> tuple[list[DecisionRecord], np.ndarray]:
+    """Held-out decisions whose goal is a name absent from `train_vocab`: the real ones, plus the
+    relabelled ones (see the module docstring), and each one's weight."""
+    known = set(train_vocab)
+    novel = sorted({c for r in records for c in r.object_categories if c and c not in known})
+    novel_set = set(novel)
+    rng = np.random.default_rng([seed, 13])
+    out = [r for r in records if r.category not in known]
+    for r in records:
+        in_view = sorted({c for c in r.object_categories if c in novel_set and c != r.category})
+        extra = {**r.extra, "relabelled_from": r.category}
+        for name in in_view:
+            target = r.object_categories.index(name)
+            out.append(dataclasses.replace(r, instruction=name, category=name, target_object=target,
+                                           is_object_decision=True, best_frontier=-1, extra=extra))  # fmt: skip
+        absent = [n for n in novel if n not in in_view and n != r.category]
+        if absent:
+            name = absent[int(rng.integers(len(absent)))]
+            out.append(dataclasses.replace(r, instruction=name, category=name, target_object=-1,
+                                           is_object_decision=False, best_frontier=-1, extra=extra))  # fmt: skip
+    goal = np.array([_goal_in_view(r) for r in out], dtype=bool)
+    share = float(np.mean([_goal_in_view(r) for r in records])) if records else 0.0
+    weights = np.where(goal, share / max(goal.mean(), 1e-12), (1 - share) / max(1 - goal.mean(), 1e-12))
+    return out, weights
+
+
+def _goal_mask(record: DecisionRecord) -> np.ndarray:
+    goal = np.array([c == record.category for c in record.object_categories], dtype=bool)
+    if record.target_object >= 0:
+        goal[record.target_object] = True
+    return goal
+
+
+def _goal_in_view(record: DecisionRecord) -> bool:
+    return bool(_goal_mask(record).any())
+
+
+@torch.no_grad()
+def stop_readouts(model: SceneEncoder, records: list[DecisionRecord], batch_size: int = 32) -> dict[str, np.ndarray]:
+    """Per decision: the decision logit, the best grounding probability, whether that object is a goal
+    instance, and whether a goal is in view (what the stop rule reads)."""
+    model.eval()
+    logits, probs, hits = [], [], []
+    for chunk, out in _batched_outputs(model, records, batch_size):
+        out = out.float()
+        for i, record in enumerate(chunk):
+            n = len(record.object_categories)
+            logits.append(float(out.decision_logits[i]))
+            if n == 0:
+                probs.append(0.0)
+                hits.append(False)
+                continue
+            grounding = torch.sigmoid(out.grounding_logits[i, :n]).cpu().numpy()
+            best = int(np.argmax(grounding))
+            probs.append(float(grounding[best]))
+            hits.append(bool(_goal_mask(record)[best]))
+    return {
+        "decision_logits": np.array(logits), "top_probs": np.array(probs), "top_is_goal": np.array(hits, dtype=bool),
+        "goal_in_view": np.array([_goal_in_view(r) for r in records], dtype=bool),
+    }  # fmt: skip
+
+
+def calibrate_novel_name_stop(
+    model: SceneEncoder, val: list[DecisionRecord], train_vocab: list[str], beta: float, seed: int
+) -> dict[str, float]:
+    """Set `model.novel_name_stop` from the held-out decisions `val`; returns the figures, with those of
+    the trained names' pair (the encoder's decision threshold, grounding 0.5) on the same decisions."""
+    records, weights = novel_goal_decisions(val, train_vocab, seed)
+    if not records:
+        return {}
+    readouts = stop_readouts(model, records)
+    if not readouts["goal_in_view"].any():
+        return {}
+    chosen = choose_stop_thresholds(**readouts, weights=weights, beta=beta)
+    before = choose_stop_thresholds(
+        **readouts, weights=weights, beta=beta, decision_candidates=np.array([model.decision_threshold]),
+        grounding_candidates=(0.5,),
+    )  # fmt: skip
+    model.novel_name_stop = (chosen["decision_threshold"], chosen["grounding_threshold"])
+    real = np.array(["relabelled_from" not in r.extra for r in records])
+    return {
+        **chosen, **{f"{k}_at_trained_names_pair": before[k] for k in ("precision", "recall", "fbeta")},
+        "n": float(len(records)), "n_goal_in_view": float(readouts["goal_in_view"].sum()),
+        "n_real": float(real.sum()), "n_real_goal_in_view": float((real & readouts["goal_in_view"]).sum()),
+    }  # fmt: skip
