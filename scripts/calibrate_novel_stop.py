@@ -1,4 +1,4 @@
-"""Add the stop rule's pair for goal names outside training to an encoder trained before it existed.
+"""Add the stop rule for goal names outside training to an encoder trained before it existed.
 
 `softnav train encoder` now chooses it at the end of training (`train.stop_calibration`); this
 applies the same function to the same held-out train homes and names of an older checkpoint and
@@ -26,7 +26,7 @@ from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import load_decision_lists
 from softnav.train.encoder import SUMMARY_NAME
 from softnav.train.holdout import split_by_scene
-from softnav.train.stop_calibration import calibrate_novel_name_stop, stop_readouts
+from softnav.train.stop_calibration import best_objects, calibrate_novel_name_stop, stop_readouts
 
 
 def _quantiles(values: np.ndarray) -> list[float]:
@@ -43,15 +43,16 @@ def diagnosis(model: SceneEncoder, val: list, train_vocab: list[str]) -> dict[st
         if not records:
             continue
         x = stop_readouts(model, records)
+        top_probs, top_is_goal = best_objects(x, 0.0)
         for view, mask in (("goal_in_view", x["goal_in_view"]), ("goal_not_in_view", ~x["goal_in_view"])):
             if not mask.any():
                 continue
-            dec, top = x["decision_logits"][mask] > model.decision_threshold, x["top_probs"][mask] >= 0.5
+            dec, top = x["decision_logits"][mask] > model.decision_threshold, top_probs[mask] >= 0.5
             out[f"{tag}/{view}"] = {
                 "n": int(mask.sum()), "decision_above": float(dec.mean()), "grounding_at_least_0.5": float(top.mean()),
-                "both": float((dec & top).mean()), "best_object_is_goal": float(x["top_is_goal"][mask].mean()),
+                "both": float((dec & top).mean()), "best_object_is_goal": float(top_is_goal[mask].mean()),
                 "decision_logit_quantiles_10_25_50_75_90": _quantiles(x["decision_logits"][mask]),
-                "best_grounding_quantiles_10_25_50_75_90": _quantiles(x["top_probs"][mask]),
+                "best_grounding_quantiles_10_25_50_75_90": _quantiles(top_probs[mask]),
             }  # fmt: skip
     return out
 

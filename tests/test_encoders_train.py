@@ -11,7 +11,7 @@ import torch
 from test_encoders_synthetic import write_synthetic
 
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
-from softnav.encoders.scene import CALIBRATION_NAME, SceneEncoder
+from softnav.encoders.scene import CALIBRATION_NAME, NovelNameStop, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.teacher.decision_lists import load_decision_lists
 from softnav.train.encoder import (
@@ -240,6 +240,10 @@ def test_held_out_names_are_never_trained_on(tmp_path) -> None:
     bias = summary["seen_name_bias"]["seen_name_bias"]
     assert bias in SEEN_BIAS_CANDIDATES
     assert SceneEncoder.from_pretrained(tmp_path / "out").seen_name_bias == bias
+    stop = summary["novel_name_stop"]  # the stop rule for names outside training, chosen on them
+    assert stop["n_real"] > 0 and stop["n"] > stop["n_real"] and stop["naming_weight"] in (0.0, 0.5, 1.0, 2.0)
+    saved = SceneEncoder.from_pretrained(tmp_path / "out").novel_name_stop
+    assert saved == NovelNameStop(stop["decision_threshold"], stop["grounding_threshold"], stop["naming_weight"])
 
 
 def test_without_names_drops_goals_and_unlabels_objects(tmp_path) -> None:

@@ -9,9 +9,9 @@ import pytest
 from test_agents_3d_policy import _encoder, _view, text  # noqa: F401  (module fixture)
 from test_encoders_synthetic import write_synthetic
 
-from softnav.encoders.scene import CALIBRATION_NAME, SceneEncoder
+from softnav.encoders.scene import CALIBRATION_NAME, NovelNameStop, SceneEncoder
 from softnav.encoders.text import TextEncoder
-from softnav.policy.agents import EncoderRecogniser, StopRule, ThreeDPolicyAgent, read_heads
+from softnav.policy.agents import EncoderRecogniser, StopRule, ThreeDPolicyAgent, novel_goal_probs, read_heads
 from softnav.teacher.decision_lists import load_decision_lists
 from softnav.train.stop_calibration import choose_stop_thresholds, novel_goal_decisions
 from softnav.types import FRONTIER, OBJECT
@@ -27,12 +27,13 @@ def test_stop_thresholds_known_answer() -> None:
     in_view = np.array([True, True, True, False, False, False])
     out = choose_stop_thresholds(logits, probs, hit, in_view, np.ones(6), beta=1.0,
                                  decision_candidates=np.array([-2.0, 0.5, 0.75, 1.5]),
-                                 grounding_candidates=(0.1, 0.2, 0.3, 0.5))  # fmt: skip
+                                 grounding_candidates=np.array([0.1, 0.2, 0.3, 0.5]))  # fmt: skip
     assert (out["decision_threshold"], out["grounding_threshold"]) == (0.75, 0.3)
     assert out["precision"] == pytest.approx(2 / 3) and out["recall"] == pytest.approx(2 / 3)
     # weights enter both counts: stops at decisions 0-4, the first three weighing 3 each
-    weighted = choose_stop_thresholds(logits, probs, hit, in_view, np.array([3, 3, 3, 1, 1, 1.0]), beta=1.0,
-                                      decision_candidates=np.array([-2.0]), grounding_candidates=(0.3,))  # fmt: skip
+    weights = np.array([3, 3, 3, 1, 1, 1.0])
+    one = {"decision_candidates": np.array([-2.0]), "grounding_candidates": np.array([0.3])}
+    weighted = choose_stop_thresholds(logits, probs, hit, in_view, weights, beta=1.0, **one)
     assert weighted["precision"] == pytest.approx(6 / 11) and weighted["recall"] == pytest.approx(2 / 3)
     none = np.zeros(6, dtype=bool)
     with pytest.raises(ValueError, match="decisions with the goal in view"):
@@ -61,31 +62,43 @@ def test_novel_goal_decisions_relabel_with_names_outside_training(tmp_path) -> N
 
 
 def test_stop_rule_uses_the_novel_pair_only_for_names_outside_training(text: TextEncoder, tmp_path) -> None:  # noqa: F811
-    encoder = _encoder(text, decision_bias=5.0)  # vocabulary: chair, table, ...
+    encoder = _encoder(text, decision_bias=20.0)  # vocabulary: chair, table, ...
     view = _view(3, 5)  # instruction "chair"
     heads = read_heads(encoder, view)
     top = float(heads.grounding_probs.max())
     rule = StopRule(min_grounding=min(1.0, top + 1e-3))  # a trained name's rule rejects the best object
     novel = dataclasses.replace(view, instruction="armchair")
-    encoder.novel_name_stop = (-1e3, 0.0)  # a novel name's pair that accepts any object
+    encoder.novel_name_stop = NovelNameStop(-1e3, 0.0)  # a novel name's rule that accepts any object
     assert ThreeDPolicyAgent(encoder, rule).decide(view).kind == FRONTIER  # "chair" is a trained name
     assert EncoderRecogniser(encoder, rule).find_goal(view) is None
     assert ThreeDPolicyAgent(encoder, rule).decide(novel).kind == OBJECT
     assert EncoderRecogniser(encoder, rule).find_goal(novel) is not None
-    encoder.novel_name_stop = (1e3, 0.0)  # the novel pair's decision threshold applies as well
+    encoder.novel_name_stop = NovelNameStop(1e3, 0.0)  # its decision threshold applies as well
     assert ThreeDPolicyAgent(encoder, StopRule(0.0)).decide(novel).kind == FRONTIER
     assert ThreeDPolicyAgent(encoder, StopRule(0.0)).decide(view).kind == OBJECT  # a trained name: unchanged
-    encoder.novel_name_stop = None  # an encoder without the pair: one rule for every name
+    encoder.novel_name_stop = None  # an encoder without it: one rule for every name
     assert ThreeDPolicyAgent(encoder, rule).decide(novel).kind == FRONTIER
 
-    encoder.novel_name_stop = (0.25, 0.125)
+    # the naming head: with a weight, an object the open-vocabulary head names the instruction wins
+    encoder.novel_name_stop = NovelNameStop(-1e3, 0.0, naming_weight=1.0)
+    heads = read_heads(encoder, novel, naming=True)
+    fused = novel_goal_probs(heads.grounding_probs, heads.naming_probs, 1.0)
+    np.testing.assert_allclose(fused, heads.grounding_probs * heads.naming_probs
+                               / (1 - heads.grounding_probs + heads.grounding_probs * heads.naming_probs))  # fmt: skip
+    chosen = ThreeDPolicyAgent(encoder, rule).decide(novel)
+    assert chosen.kind == OBJECT and chosen.entity_id == novel.objects[int(np.argmax(fused))].object_id
+    np.testing.assert_array_equal(novel_goal_probs(heads.grounding_probs, None, 0.0), heads.grounding_probs)
+    with pytest.raises(ValueError, match="naming probabilities"):
+        novel_goal_probs(heads.grounding_probs, None, 1.0)
+
+    encoder.novel_name_stop = NovelNameStop(0.25, 0.125, 2.0)
     encoder.save_pretrained(tmp_path / "enc")
-    assert SceneEncoder.from_pretrained(tmp_path / "enc", text).novel_name_stop == (0.25, 0.125)
-    (tmp_path / "enc" / CALIBRATION_NAME).write_text('{"decision_threshold": 0, "novel_name_decision_threshold": 1}')
-    with pytest.raises(ValueError, match="expected both novel_name_decision_threshold and"):
+    assert SceneEncoder.from_pretrained(tmp_path / "enc", text).novel_name_stop == NovelNameStop(0.25, 0.125, 2.0)
+    path = tmp_path / "enc" / CALIBRATION_NAME
+    path.write_text('{"decision_threshold": 0, "novel_name_decision_threshold": 1}')
+    with pytest.raises(ValueError, match=r"expected novel_name_decision_threshold, .* as finite numbers"):
         SceneEncoder.from_pretrained(tmp_path / "enc", text)
-    (tmp_path / "enc" / CALIBRATION_NAME).write_text(
-        '{"decision_threshold": 0, "novel_name_decision_threshold": 1, "novel_name_grounding_threshold": 2}'
-    )
-    with pytest.raises(ValueError, match="a finite logit and a probability"):
+    path.write_text('{"decision_threshold": 0, "novel_name_decision_threshold": 1, "novel_name_grounding_threshold": 2,'
+                    ' "novel_name_naming_weight": 0}')  # fmt: skip
+    with pytest.raises(ValueError, match="must be a probability"):
         SceneEncoder.from_pretrained(tmp_path / "enc", text)

@@ -62,8 +62,25 @@ CONFIG_NAME = "scene_encoder_config.json"
 WEIGHTS_NAME = "scene_encoder.safetensors"
 CALIBRATION_NAME = "decision_calibration.json"  # written by training; absent: threshold 0
 VOCABULARY_NAME = "vocabulary.json"  # the category names trained on; absent: no naming probabilities
-NOVEL_NAME_STOP_KEYS = ("novel_name_decision_threshold", "novel_name_grounding_threshold")
+NOVEL_NAME_STOP_KEYS = ("novel_name_decision_threshold", "novel_name_grounding_threshold", "novel_name_naming_weight")
 _NEG = -1e4  # finite "minus infinity" for masked logits (keeps softmax and max NaN-free)
+
+
+@dataclass(frozen=True)
+class NovelNameStop:
+    """The stop rule for a goal name outside the training vocabulary (chosen on held-out train names
+    by `train.stop_calibration`; `policy.agents.StopRule` applies it). A name the encoder never saw
+    is grounded less confidently and less accurately than a trained one, so such a goal gets its own
+    decision threshold and least goal probability, and its goal probability also reads the
+    open-vocabulary head: sigmoid(grounding logit + `naming_weight` x log naming probability)."""
+
+    decision_threshold: float
+    min_grounding: float
+    naming_weight: float = 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(zip(NOVEL_NAME_STOP_KEYS, (self.decision_threshold, self.min_grounding, self.naming_weight),
+                        strict=True))  # fmt: skip
 
 
 @dataclass
@@ -234,9 +251,9 @@ class SceneEncoder(nn.Module):
         # calibrated stacking: taken off every training name's open-vocabulary logit when a name is
         # ranked against them (chosen on held-out train names and homes; 0 = uncalibrated)
         self.seen_name_bias = 0.0
-        # the stop rule's (decision threshold, least grounding probability) for a goal name outside
-        # `vocabulary`, chosen on held-out train names (train.stop_calibration); None: the trained names' pair
-        self.novel_name_stop: tuple[float, float] | None = None
+        # the stop rule for a goal name outside `vocabulary`, chosen on held-out train names
+        # (train.stop_calibration); None: the trained names' rule for every name
+        self.novel_name_stop: NovelNameStop | None = None
         self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
 
     @property
@@ -394,7 +411,7 @@ class SceneEncoder(nn.Module):
         save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(out / WEIGHTS_NAME))
         calibration = {"decision_threshold": self.decision_threshold, "seen_name_bias": self.seen_name_bias}
         if self.novel_name_stop is not None:
-            calibration |= dict(zip(NOVEL_NAME_STOP_KEYS, self.novel_name_stop, strict=True))
+            calibration |= self.novel_name_stop.as_dict()
         (out / CALIBRATION_NAME).write_text(json.dumps(calibration, indent=2))
         if self.vocabulary:
             (out / VOCABULARY_NAME).write_text(json.dumps(sorted(self.vocabulary), indent=0))
@@ -428,17 +445,18 @@ class SceneEncoder(nn.Module):
         return model.eval()
 
 
-def _novel_name_stop(calibration: dict, path: Path) -> tuple[float, float] | None:
-    """The calibration's stop-rule pair for names outside the training vocabulary (absent: None)."""
+def _novel_name_stop(calibration: dict, path: Path) -> NovelNameStop | None:
+    """The calibration's stop rule for names outside the training vocabulary (absent: None)."""
     present = [key for key in NOVEL_NAME_STOP_KEYS if key in calibration]
     if not present:
         return None
     values = [calibration.get(key) for key in NOVEL_NAME_STOP_KEYS]
-    if len(present) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-        raise ValueError(f"{path}: expected both {' and '.join(NOVEL_NAME_STOP_KEYS)} as numbers, got {values}")
-    decision, grounding = (float(v) for v in values)
-    if not math.isfinite(decision) or not 0.0 <= grounding <= 1.0:
-        raise ValueError(
-            f"{path}: novel-name stop pair ({decision}, {grounding}): expected a finite logit and a probability"
-        )
-    return decision, grounding
+    if len(present) != len(NOVEL_NAME_STOP_KEYS) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values
+    ):
+        raise ValueError(f"{path}: expected {', '.join(NOVEL_NAME_STOP_KEYS)} as finite numbers, got {values}")
+    decision, grounding, weight = (float(v) for v in values)
+    if not 0.0 <= grounding <= 1.0 or weight < 0:
+        raise ValueError(f"{path}: novel_name_grounding_threshold {grounding} must be a probability and"
+                         f" novel_name_naming_weight {weight} at least 0")  # fmt: skip
+    return NovelNameStop(decision, grounding, weight)

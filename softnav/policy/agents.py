@@ -25,7 +25,7 @@ from typing import Protocol
 
 import numpy as np
 
-from softnav.encoders.scene import CONFIG_NAME, SceneEncoder
+from softnav.encoders.scene import CONFIG_NAME, NovelNameStop, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.policy.baselines import frontier_decision, frontier_distances, object_decision
 from softnav.policy.protocol import AgentView, rescue_decision
@@ -65,6 +65,20 @@ def read_heads(encoder: ViewEncoder | SceneEncoder, view: AgentView, naming: boo
     return heads
 
 
+def novel_goal_probs(grounding_probs: np.ndarray, naming_probs: np.ndarray | None, weight: float) -> np.ndarray:
+    """A goal probability for a name outside training: sigmoid(grounding logit + `weight` x log naming
+    probability). The naming probability (calibrated stacking against every training name) says the
+    object is not better named by a name the encoder knows, which the grounding head cannot say."""
+    if weight == 0:
+        return np.asarray(grounding_probs, dtype=np.float64)
+    if naming_probs is None:
+        raise ValueError("a naming weight needs the open-vocabulary head's naming probabilities")
+    eps = 1e-12
+    g = np.clip(np.asarray(grounding_probs, dtype=np.float64), eps, 1 - eps)
+    logit = np.log(g) - np.log1p(-g) + weight * np.log(np.clip(np.asarray(naming_probs, dtype=np.float64), eps, 1.0))
+    return 1.0 / (1.0 + np.exp(-logit))
+
+
 @dataclass(frozen=True)
 class StopRule:
     """When the encoder's verdict on a view is "the goal is this object" (shared by the 3d-policy and
@@ -78,8 +92,8 @@ class StopRule:
     right ones (off by default: docs/deviations.md §5 says how that was chosen).
 
     For a goal name outside the encoder's training vocabulary, an encoder calibrated for such names
-    (`ViewEncoder.novel_name_stop`) supplies both the decision threshold and the least grounding
-    probability instead (`thresholds`).
+    (`ViewEncoder.novel_name_stop`) supplies the decision threshold and the least goal probability
+    instead, and the goal probability also reads the naming head (`novel_rule`, `novel_goal_probs`).
     """
 
     min_grounding: float = 0.5
@@ -99,26 +113,33 @@ class StopRule:
                 " an older checkpoint); or set eval.naming_threshold=0"
             )
 
-    def read(self, encoder: ViewEncoder, view: AgentView) -> HeadReadout:
-        return read_heads(encoder, view, naming=self.min_naming > 0)
-
-    def thresholds(self, encoder: ViewEncoder, instruction: str) -> tuple[float, float]:
-        """(decision threshold, least grounding probability) for this goal name: the encoder's
-        calibrated pair for names outside its training vocabulary when it has one
-        (`train.stop_calibration`: a name it never saw is grounded less confidently), else the
-        encoder's decision threshold and `min_grounding`."""
+    def novel_rule(self, encoder: ViewEncoder, instruction: str) -> NovelNameStop | None:
+        """The encoder's rule for a goal name outside its training vocabulary, when it has one and
+        `instruction` is such a name (`train.stop_calibration`: a name it never saw is grounded
+        less confidently and less accurately); None: the trained names' rule."""
         novel = encoder.novel_name_stop
         if novel is not None and encoder.vocabulary and instruction not in encoder.vocabulary:
             return novel
-        return encoder.decision_threshold, self.min_grounding
+        return None
+
+    def read(self, encoder: ViewEncoder, view: AgentView) -> HeadReadout:
+        novel = self.novel_rule(encoder, view.instruction)
+        naming = self.min_naming > 0 or (novel is not None and novel.naming_weight > 0)
+        return read_heads(encoder, view, naming=naming)
 
     def goal_index(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> int | None:
         """The index of the object that is the goal, or None."""
-        decision_threshold, min_grounding = self.thresholds(encoder, instruction)
+        novel = self.novel_rule(encoder, instruction)
+        decision_threshold = encoder.decision_threshold if novel is None else novel.decision_threshold
         if not len(heads.grounding_probs) or heads.decision_logit <= decision_threshold:
             return None
-        best = int(np.argmax(heads.grounding_probs))
-        if heads.grounding_probs[best] < min_grounding:
+        if novel is None:
+            probs, least = heads.grounding_probs, self.min_grounding
+        else:
+            probs = novel_goal_probs(heads.grounding_probs, heads.naming_probs, novel.naming_weight)
+            least = novel.min_grounding
+        best = int(np.argmax(probs))
+        if probs[best] < least:
             return None
         if heads.naming_probs is not None and heads.naming_probs[best] < self.min_naming:
             return None

@@ -23,7 +23,7 @@ from torch import nn
 
 from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures, scene_features
-from softnav.encoders.scene import SceneEncoder
+from softnav.encoders.scene import NovelNameStop, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.policy.protocol import AgentView
 from softnav.types import Pose, SceneTokens
@@ -53,9 +53,7 @@ class ViewEncoder(Protocol):
 
     decision_threshold: float  # a "go to an object" decision logit must exceed this
     vocabulary: list[str]  # the names its open-vocabulary head was trained on ([] when none)
-    # the stop rule's (decision threshold, least grounding probability) for a goal name outside
-    # `vocabulary`; None: the same rule as for a trained name
-    novel_name_stop: tuple[float, float] | None
+    novel_name_stop: NovelNameStop | None  # the stop rule for a goal name outside `vocabulary` (None: the same)
 
     @property
     def text_encoder(self) -> TextEncoder: ...  # the sentence encoder the token selector conditions on
@@ -91,7 +89,7 @@ class FrozenSceneEncoder(nn.Module):
         return self.encoder.vocabulary
 
     @property
-    def novel_name_stop(self) -> tuple[float, float] | None:
+    def novel_name_stop(self) -> NovelNameStop | None:
         return self.encoder.novel_name_stop
 
     @property

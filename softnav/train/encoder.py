@@ -496,6 +496,7 @@ def train_encoder(
         if set(vocabulary(val)) - set(train_vocab):
             from softnav.train.stop_calibration import calibrate_novel_name_stop
 
+            model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
             novel_stop = calibrate_novel_name_stop(model, val, train_vocab, cfg.decision_fbeta, seed)
             held_out_zero_shot = zero_shot_metrics(model, val, train_vocab)
             metrics = {**metrics, **{f"held_out_names_{k}": v for k, v in held_out_zero_shot.items()}}

@@ -1,21 +1,24 @@
-"""The stop rule's thresholds for a goal name the encoder never trained on, chosen on held-out train names.
+"""The stop rule for a goal name the encoder never trained on, chosen on held-out train names.
 
-Why a second pair: the decision threshold (`calibrate_decision_threshold`) and the grounding
+Why a second rule: the decision threshold (`calibrate_decision_threshold`) and the grounding
 threshold (`eval.recogniser_threshold`) are set on held-out train decisions, nearly all of whose
 goals are trained names. A name absent from training gets lower grounding logits, so both the
 best grounding probability and the decision logit (which adds a multiple of the best grounding
-logit) fall short of them, and the stop rarely fires for such a goal. The stop rule uses this pair
+logit) fall short of them, and the stop rarely fires for such a goal. The stop rule uses this rule
 instead when the instruction's name is outside the encoder's training vocabulary
-(`policy.agents.StopRule`); a trained name keeps the first pair.
+(`policy.agents.StopRule`); a trained name keeps the first one.
 
-The pair is chosen on the held-out train homes, for the names training never saw there
+It is chosen on the held-out train homes, for the names training never saw there
 (`encoder_training.held_out_names`, plus names that occur only in those homes). Real decisions
 with such a goal are few (the goal is in view in a handful), so hindsight relabelling
 (`train.encoder.relabel`'s rule) adds, for every held-out decision, each such name with an object
 in view as a goal to stop at, and one such name that is not in view as a goal to explore for.
 Decisions are weighted so that those with the goal in view weigh their share among all held-out
-decisions, and the pair maximises F-beta of "stop at a goal object" (a stop at another object is
-a false one).
+decisions. The goal probability may also read the open-vocabulary head (`NovelNameStop.naming_weight`,
+`policy.agents.novel_goal_probs`): its naming probability, ranked by calibrated stacking against
+every training name, says an object is not better named by a name the encoder knows. The weight
+and the two thresholds together maximise F-beta of "stop at a goal object" (a stop at another
+object is a false one).
 """
 
 from __future__ import annotations
@@ -25,12 +28,13 @@ import dataclasses
 import numpy as np
 import torch
 
-from softnav.encoders.scene import SceneEncoder
+from softnav.encoders.scene import NovelNameStop, SceneEncoder
+from softnav.policy.agents import novel_goal_probs
 from softnav.teacher.decision_lists import DecisionRecord
 from softnav.train.encoder import _batched_outputs
 
-GROUNDING_CANDIDATES = tuple(round(0.025 * k, 3) for k in range(1, 40))  # 0.025 to 0.975
-DECISION_QUANTILES = tuple(k / 40 for k in range(41))
+CANDIDATE_QUANTILES = tuple(k / 40 for k in range(41))  # both thresholds' candidates: these quantiles
+NAMING_WEIGHTS = (0.0, 0.5, 1.0, 2.0)  # how much the goal probability reads the naming head (ties: less)
 
 
 def choose_stop_thresholds(
@@ -41,14 +45,14 @@ def choose_stop_thresholds(
     weights: np.ndarray,
     beta: float,
     decision_candidates: np.ndarray | None = None,
-    grounding_candidates: tuple[float, ...] = GROUNDING_CANDIDATES,
+    grounding_candidates: np.ndarray | None = None,
 ) -> dict[str, float]:
     """The (decision, grounding) thresholds with the best weighted F-beta of "stop at a goal object".
 
     One entry per decision: its decision logit, its best grounding probability, whether that best
     object is a goal instance and whether any goal is in view. A stop (logit above the first,
-    probability at least the second) is right when the best object is a goal. Decision candidates
-    default to the logits' 40-quantiles. Ties: the larger thresholds (fewer stops)."""
+    probability at least the second) is right when the best object is a goal. Candidates default to
+    the 40-quantiles of the logits and of the probabilities. Ties: the larger thresholds (fewer stops)."""
     arrays = [np.asarray(a, dtype=np.float64) for a in (decision_logits, top_probs, weights)]
     logits, probs, w = arrays
     hit, positive = np.asarray(top_is_goal, dtype=bool), np.asarray(goal_in_view, dtype=bool)
@@ -59,7 +63,9 @@ def choose_stop_thresholds(
     if not positive.any() or beta <= 0:
         raise ValueError("choose_stop_thresholds needs decisions with the goal in view and beta > 0")
     if decision_candidates is None:
-        decision_candidates = np.unique(np.quantile(logits, DECISION_QUANTILES))
+        decision_candidates = np.unique(np.quantile(logits, CANDIDATE_QUANTILES))
+    if grounding_candidates is None:
+        grounding_candidates = np.unique(np.quantile(probs, CANDIDATE_QUANTILES))
     n_pos, b2 = float(w[positive].sum()), beta * beta
 
     def scores(t_dec: float, t_ground: float) -> tuple[float, float, float]:
@@ -117,49 +123,76 @@ def _goal_in_view(record: DecisionRecord) -> bool:
 
 @torch.no_grad()
 def stop_readouts(model: SceneEncoder, records: list[DecisionRecord], batch_size: int = 32) -> dict[str, np.ndarray]:
-    """Per decision: the decision logit, the best grounding probability, whether that object is a goal
-    instance, and whether a goal is in view (what the stop rule reads)."""
+    """Per decision: the decision logit, every object's grounding and naming probability (the
+    encoder's `naming_probs` for the instruction), which objects are goal instances, and whether a
+    goal is in view: what the stop rule reads."""
     model.eval()
-    logits, probs, hits = [], [], []
+    logits, grounding, naming = [], [], []
     for chunk, out in _batched_outputs(model, records, batch_size):
         out = out.float()
+        names = {name: model.naming_probs(out, name).cpu().numpy() for name in {r.instruction for r in chunk}}
+        probs = torch.sigmoid(out.grounding_logits).cpu().numpy()
         for i, record in enumerate(chunk):
             n = len(record.object_categories)
             logits.append(float(out.decision_logits[i]))
-            if n == 0:
-                probs.append(0.0)
-                hits.append(False)
-                continue
-            grounding = torch.sigmoid(out.grounding_logits[i, :n]).cpu().numpy()
-            best = int(np.argmax(grounding))
-            probs.append(float(grounding[best]))
-            hits.append(bool(_goal_mask(record)[best]))
+            grounding.append(probs[i, :n].astype(np.float64))
+            naming.append(names[record.instruction][i, :n].astype(np.float64))
     return {
-        "decision_logits": np.array(logits), "top_probs": np.array(probs), "top_is_goal": np.array(hits, dtype=bool),
-        "goal_in_view": np.array([_goal_in_view(r) for r in records], dtype=bool),
+        "decision_logits": np.array(logits), "grounding": grounding, "naming": naming,
+        "goal": [_goal_mask(r) for r in records], "goal_in_view": np.array([_goal_in_view(r) for r in records]),
     }  # fmt: skip
+
+
+def best_objects(readouts: dict, naming_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per decision: the stop rule's best goal probability at `naming_weight`, and whether that object
+    is a goal instance (no object: probability 0, not a goal)."""
+    top, hit = [], []
+    for g, nm, goal in zip(readouts["grounding"], readouts["naming"], readouts["goal"], strict=True):
+        if not len(g):
+            top.append(0.0)
+            hit.append(False)
+            continue
+        probs = novel_goal_probs(g, nm, naming_weight)
+        best = int(np.argmax(probs))
+        top.append(float(probs[best]))
+        hit.append(bool(goal[best]))
+    return np.array(top), np.array(hit, dtype=bool)
 
 
 def calibrate_novel_name_stop(
     model: SceneEncoder, val: list[DecisionRecord], train_vocab: list[str], beta: float, seed: int
 ) -> dict[str, float]:
-    """Set `model.novel_name_stop` from the held-out decisions `val`; returns the figures, with those of
-    the trained names' pair (the encoder's decision threshold, grounding 0.5) on the same decisions."""
+    """Set `model.novel_name_stop` from the held-out decisions `val` (the model's `vocabulary` must be
+    `train_vocab`); returns the figures, with those of the trained names' rule (the encoder's decision
+    threshold, grounding 0.5, no naming) on the same decisions."""
+    if sorted(model.vocabulary) != sorted(train_vocab):
+        raise ValueError("calibrate_novel_name_stop: the encoder's vocabulary must be the names it trained on")
     records, weights = novel_goal_decisions(val, train_vocab, seed)
     if not records:
         return {}
     readouts = stop_readouts(model, records)
     if not readouts["goal_in_view"].any():
         return {}
-    chosen = choose_stop_thresholds(**readouts, weights=weights, beta=beta)
+    rows = {}
+    for weight in NAMING_WEIGHTS:
+        top, hit = best_objects(readouts, weight)
+        rows[weight] = choose_stop_thresholds(readouts["decision_logits"], top, hit, readouts["goal_in_view"],
+                                              weights, beta)  # fmt: skip
+        rows[weight]["goal_top1"] = float(hit[readouts["goal_in_view"]].mean())
+    weight = max(NAMING_WEIGHTS, key=lambda w: (round(rows[w]["fbeta"], 12), -w))
+    chosen = rows[weight]
+    top, hit = best_objects(readouts, 0.0)
     before = choose_stop_thresholds(
-        **readouts, weights=weights, beta=beta, decision_candidates=np.array([model.decision_threshold]),
-        grounding_candidates=(0.5,),
+        readouts["decision_logits"], top, hit, readouts["goal_in_view"], weights, beta,
+        decision_candidates=np.array([model.decision_threshold]), grounding_candidates=np.array([0.5]),
     )  # fmt: skip
-    model.novel_name_stop = (chosen["decision_threshold"], chosen["grounding_threshold"])
+    model.novel_name_stop = NovelNameStop(chosen["decision_threshold"], chosen["grounding_threshold"], weight)
     real = np.array(["relabelled_from" not in r.extra for r in records])
     return {
-        **chosen, **{f"{k}_at_trained_names_pair": before[k] for k in ("precision", "recall", "fbeta")},
+        **chosen, "naming_weight": weight,
+        **{f"{k}_at_trained_names_rule": before[k] for k in ("precision", "recall", "fbeta")},
+        **{f"fbeta_at_naming_weight_{w:g}": rows[w]["fbeta"] for w in NAMING_WEIGHTS},
+        **{f"goal_top1_at_naming_weight_{w:g}": rows[w]["goal_top1"] for w in NAMING_WEIGHTS},
         "n": float(len(records)), "n_goal_in_view": float(readouts["goal_in_view"].sum()),
         "n_real": float(real.sum()), "n_real_goal_in_view": float((real & readouts["goal_in_view"]).sum()),
     }  # fmt: skip
