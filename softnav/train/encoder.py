@@ -302,6 +302,8 @@ def zero_shot_metrics(
     the bias toward training names that generalised zero-shot also measures. `*_calibrated` are the
     generalised figures with calibrated stacking: `seen_bias` (default: the encoder's own) taken off
     every training name's logit; `seen_open_vocab_top1*` score the objects of training names.
+    `novel_grounding_top1_named` (an encoder with a `novel_name_stop` that reads the naming head):
+    grounding top-1 of novel goals in view by the stop rule's goal probability for such names.
     """
     if not records:
         raise ValueError("zero-shot grounding needs at least one decision record")
@@ -330,6 +332,14 @@ def zero_shot_metrics(
         for suffix in ("", "_chance", "_n"):
             if "open_vocab_top1" + suffix in scores:
                 out[f"novel_only_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
+    stop = model.novel_name_stop
+    in_view = [r for r in novel_goal if r.is_object_decision or r.category in r.object_categories]
+    if stop is not None and stop.naming_weight > 0 and in_view and model.vocabulary:
+        from softnav.train.stop_calibration import best_objects, stop_readouts
+
+        _, hits = best_objects(stop_readouts(model, in_view), stop.naming_weight)
+        out["novel_grounding_top1_named"] = float(hits.mean())
+        out["novel_grounding_top1_named_n"] = float(len(hits))
     bias = model.seen_name_bias if seen_bias is None else float(seen_bias)
     logits, labels = object_name_logits(model, records, vocab)
     seen = np.array([name in known for name in vocab], dtype=np.float64)
