@@ -26,20 +26,23 @@ from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import load_decision_lists
 from softnav.train.encoder import SUMMARY_NAME
 from softnav.train.holdout import split_by_scene
-from softnav.train.stop_calibration import best_objects, calibrate_novel_name_stop, stop_readouts
+from softnav.train.stop_calibration import best_objects, calibrate_novel_name_stop, novel_goal_decisions, stop_readouts
 
 
 def _quantiles(values: np.ndarray) -> list[float]:
     return [round(float(v), 3) for v in np.quantile(values, [0.1, 0.25, 0.5, 0.75, 0.9])] if len(values) else []
 
 
-def diagnosis(model: SceneEncoder, val: list, train_vocab: list[str]) -> dict[str, dict]:
-    """Real held-out decisions, trained-name goals vs novel-name goals: how often the trained names'
-    rule (decision > threshold, best grounding >= 0.5) holds, with and without the goal in view."""
+def diagnosis(model: SceneEncoder, val: list, train_vocab: list[str], seed: int) -> dict[str, dict]:
+    """Held-out decisions with a trained-name goal, with a novel-name goal, and the relabelled ones
+    with a novel-name goal: how often the trained names' rule (decision > threshold, best grounding
+    >= 0.5) holds, with and without the goal in view."""
     known = set(train_vocab)
+    relabelled = [r for r in novel_goal_decisions(val, train_vocab, seed)[0] if "relabelled_from" in r.extra]
     out: dict[str, dict] = {}
     for tag, records in (("trained_name_goal", [r for r in val if r.category in known]),
-                         ("novel_name_goal", [r for r in val if r.category not in known])):  # fmt: skip
+                         ("novel_name_goal", [r for r in val if r.category not in known]),
+                         ("novel_name_goal_relabelled", relabelled)):  # fmt: skip
         if not records:
             continue
         x = stop_readouts(model, records)
@@ -67,7 +70,7 @@ def main(run: Path, out: Path) -> None:
         raise SystemExit(f"{run}: the held-out homes differ from the ones the encoder was validated on")
     model = SceneEncoder.from_pretrained(encoder_dir)
     report = {"decision_threshold": model.decision_threshold,
-              "diagnosis": diagnosis(model, val, summary["train_vocab"])}  # fmt: skip
+              "diagnosis": diagnosis(model, val, summary["train_vocab"], summary["seed"])}  # fmt: skip
     calibration = calibrate_novel_name_stop(model, val, summary["train_vocab"], cfg.decision_fbeta, summary["seed"])
     if not calibration:
         raise SystemExit(f"{run}: no held-out decision has a goal name outside training to calibrate on")
