@@ -124,9 +124,12 @@ def projector_alone(agent: SoftNavAgent, n_tokens: int, width: int, repeats: int
     return _median(times[10:])
 
 
-# The decision as it ran before `runtime.precision`, forced-token skipping and lean decoding steps
-# (same weights, same inputs); `--old-path` compares against another old path instead.
-OLD_PATH = ["runtime.precision=fp32", "decision.skip_forced_tokens=false", "decision.lean_decode=false"]
+# The decision as it ran before `runtime.precision`, forced-token skipping, lean decoding steps and
+# the map-bounded answer grammar (same weights, same inputs); `--old-path` compares against another.
+OLD_PATH = [
+    "runtime.precision=fp32", "decision.skip_forced_tokens=false", "decision.lean_decode=false",
+    "decision.integer_digits=3",
+]  # fmt: skip
 
 
 def _summary(timings: list[DecisionTiming], frames: int) -> dict[str, Any]:

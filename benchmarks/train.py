@@ -9,6 +9,10 @@ run measures fp32 and `--precision` (default `auto`: bf16 where the CPU has AMX/
 `runtime.precision` picks it) one after the other, each in a fresh process, and prints the ratio.
 Peak memory: each process's maximum resident set (resource.getrusage), and on CUDA torch's peak
 allocation. Weights are random: this measures speed, not learning.
+Where the time goes (CPU): one more step of each precision runs under torch's profiler, and the
+output splits its operator time into matrix products (mm, addmm, bmm, linear's kernels: what AMX
+speeds up), attention, and the rest; `precision_bound` is the speed-up that bf16 could give if it
+sped up only the matrix products and attention by the ratio measured here (Amdahl's law).
 Usage: python benchmarks/train.py [--out FILE] [--steps N] [--batch-size B] [--grad-accum A]
        [--entities N] [--interface soft|text-hint|rich-text] [--precision auto|fp32|bf16]
        [--threads T] [--device cpu|cuda]
@@ -83,6 +87,41 @@ def _rss_mb() -> float:
     return peak / (1024.0 * 1024.0) if sys.platform == "darwin" else peak / 1024.0
 
 
+MATRIX_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_weight_int8pack_mm")
+ATTENTION_PREFIX = "aten::_scaled_dot_product"
+
+
+def _profile_step(step: Any) -> dict[str, float]:
+    """Self CPU seconds of one step's operators: matrix products, attention, everything else."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        step()
+    parts = {"matrix_products": 0.0, "attention": 0.0, "other": 0.0}
+    for event in prof.key_averages():
+        seconds = event.self_cpu_time_total / 1e6
+        if event.key in MATRIX_OPS:
+            parts["matrix_products"] += seconds
+        elif event.key.startswith(ATTENTION_PREFIX):
+            parts["attention"] += seconds
+        else:
+            parts["other"] += seconds
+    return {key: round(value, 4) for key, value in parts.items()}
+
+
+def precision_bound(base: dict[str, float], new: dict[str, float]) -> dict[str, float]:
+    """Amdahl: the step's speed-up if only matrix products and attention ran at `new`'s speed."""
+    fast = ("matrix_products", "attention")
+    total = sum(base.values())
+    sped = sum(base[k] for k in fast)
+    ratio = sped / max(sum(new[k] for k in fast), 1e-9)
+    return {
+        "fp32_share_matrix_and_attention": round(sped / total, 3),
+        "matrix_and_attention_speedup": round(ratio, 2),
+        "precision_bound": round(total / (total - sped + sped / ratio), 2),
+    }
+
+
 def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
     """Samples/s and peak memory of SFT steps at one `runtime.precision`, in this process."""
     if args.threads:
@@ -102,7 +141,7 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
             mixed_precision=mixed_precision(dtype),
         )  # fmt: skip
         per_step = args.batch_size * args.grad_accum
-        samples = _samples(per_step * (args.steps + 1), args.entities, lm_cfg.hidden_size, seed=0)
+        samples = _samples(per_step * (args.steps + 2), args.entities, lm_cfg.hidden_size, seed=0)
         # as train_sft builds it: accelerate's mixed precision autocasts forward and backward
         accelerator = Accelerator(mixed_precision=cfg.mixed_precision, cpu=args.device == "cpu")
         torch.manual_seed(0)
@@ -127,6 +166,8 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
             if args.device == "cuda":
                 torch.cuda.synchronize()
             times.append(time.perf_counter() - t0)
+        breakdown = _profile_step(lambda: train_step(accelerator, module, optimizer, scheduler,
+                                                      micro_batches(args.steps + 1), cfg.grad_clip))  # fmt: skip
         trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
         total = sum(p.numel() for p in module.parameters())
     step_s = float(np.median(times))
@@ -146,6 +187,7 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
         "last_loss": round(stats.loss, 4),
         "peak_rss_mb": round(_rss_mb(), 1),
         "rss_at_start_mb": round(rss_start, 1),
+        "operator_seconds": breakdown,
     }
     if args.device == "cuda":
         result["cuda_peak_allocated_mb"] = round(torch.cuda.max_memory_allocated() / 2**20, 1)
@@ -189,11 +231,15 @@ def main() -> None:
         "speedup_vs_fp32": round(new["samples_per_s"] / base["samples_per_s"], 2),
         "peak_rss_mb": new["peak_rss_mb"],
         "peak_rss_mb_fp32": base["peak_rss_mb"],
+        **precision_bound(base["operator_seconds"], new["operator_seconds"]),
         "runs": runs,
     }
     print(
         f"{args.interface}: {new['samples_per_s']} samples/s at {new['dtype']} vs {base['samples_per_s']} at fp32"
-        f" ({result['speedup_vs_fp32']}x); peak RSS {new['peak_rss_mb']} vs {base['peak_rss_mb']} MB",
+        f" ({result['speedup_vs_fp32']}x); peak RSS {new['peak_rss_mb']} vs {base['peak_rss_mb']} MB; matrix"
+        f" products + attention are {result['fp32_share_matrix_and_attention']:.0%} of an fp32 step and run"
+        f" {result['matrix_and_attention_speedup']}x faster, so precision alone can give at most"
+        f" {result['precision_bound']}x",
         file=sys.stderr,
     )
     emit(result, args.out)

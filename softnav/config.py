@@ -101,6 +101,18 @@ class Config:
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)
 
+    def _check_answer_digits(self, where: str) -> None:
+        """The coordinate grammar's digits reach every point of the map grid (centred on the start)."""
+        digits = self.decision.integer_digits
+        if isinstance(digits, bool) or digits not in (1, 2, 3):
+            raise ConfigError(f"{where}: decision.integer_digits = {digits!r}; expected 1, 2 or 3")
+        reach = self.mapping.size_cells * self.mapping.resolution / 2
+        if reach >= 10**digits:
+            raise ConfigError(
+                f"{where}: decision.integer_digits = {digits} writes at most {10**digits - 0.1:.1f} m, but the map"
+                f" grid (mapping.size_cells x mapping.resolution) reaches {reach:.1f} m from the start; raise it"
+            )
+
     def check(self, where: str = "config") -> Config:
         """Widths that must agree across parts do; otherwise a ConfigError says which."""
         pairs = [
@@ -133,6 +145,7 @@ class Config:
         if self.sft.mixed_precision != SFTConfig().mixed_precision:
             raise ConfigError(f"{where}: set runtime.precision at the top level, not sft.mixed_precision")
         self.sim.check_scan_frame(where)
+        self._check_answer_digits(where)
         if self.sim.renderer not in RENDERERS:
             raise ConfigError(f"{where}: sim.renderer = {self.sim.renderer!r}; expected one of {', '.join(RENDERERS)}")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
@@ -178,6 +191,7 @@ ADDED_LATER: dict[str, Any] = {
     "encoder_training.loss_position": 1.0,
     "sft.align_samples": 0,  # projector alignment before SFT; none before it existed
     "sft.init_from": "",
+    "decision.integer_digits": 3,  # the grammar's bound before it was a setting
 }
 
 

@@ -116,3 +116,12 @@ def test_the_scan_frame_override_is_typed_checked_and_leaves_digests_alone_when_
     ]:
         with pytest.raises(ConfigError, match=message):
             load_config("micro", overrides)
+
+
+def test_the_answer_grammar_must_reach_the_whole_map():
+    assert load_config("tiny").decision.integer_digits == 2
+    with pytest.raises(ConfigError, match=r"decision.integer_digits = 1 writes at most 9.9 m.*reaches 16.0 m"):
+        load_config("tiny", ["decision.integer_digits=1"])
+    with pytest.raises(ConfigError, match=r"decision.integer_digits = 4; expected 1, 2 or 3"):
+        load_config("tiny", ["decision.integer_digits=4"])
+    load_config("tiny", ["decision.integer_digits=1", "mapping.size_cells=380"])  # +-9.5 m: one digit is enough

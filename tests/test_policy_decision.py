@@ -193,6 +193,31 @@ def test_grammar_accepts_what_the_formatter_writes_and_nothing_else():
         assert state is None or not grammar.accepting(state), bad
 
 
+def test_a_two_digit_grammar_stops_at_99_9_and_forces_the_dot_after_two_digits(tokenizer):
+    grammar = CoordinateGrammar(integer_digits=2)
+    for good in ["-12.0, 99.9", "0.5, -3.2"]:
+        assert grammar.accepting(grammar.advance(grammar.start, good)), good
+    for bad in ["100.0, 1.0", "1.0, -123.4"]:
+        state = grammar.advance(grammar.start, bad)
+        assert state is None or not grammar.accepting(state), bad
+    ids = special_ids(tokenizer, CFG)
+    vocab = constrained_vocabulary(tokenizer, ids.delimiter, len(tokenizer), integer_digits=2)
+    assert vocab.texts[vocab.forced(grammar.advance(grammar.start, "-42"))] == "."
+    three_digits = constrained_vocabulary(tokenizer, ids.delimiter, len(tokenizer))
+    assert three_digits.forced(CoordinateGrammar().advance(CoordinateGrammar.start, "42")) is None  # a choice
+    lm = build_tiny_lm(LMConfig(hidden_size=32, intermediate_size=64, num_layers=1, seed=0), len(tokenizer))
+    torch.manual_seed(0)
+    embeds = torch.randn(4, 5, 32) * 3.0
+    out = generate_from_embeds(
+        lm, embeds, torch.ones(4, 5, dtype=torch.long), tokenizer=tokenizer, delimiter_id=ids.delimiter,
+        pad_id=ids.pad, max_new_tokens=15, constrained=True, integer_digits=2,
+    )  # fmt: skip
+    for text in out.texts:
+        assert all(abs(v) < 100 for v in parse_coordinate(text)), text
+    with pytest.raises(ValueError, match="integer_digits"):
+        CoordinateGrammar(integer_digits=4)
+
+
 def test_constrained_decoding_always_parses_on_random_lms(tokenizer):
     ids = special_ids(tokenizer, CFG)
     for seed in range(8):
@@ -324,7 +349,13 @@ def test_the_lean_decoding_step_gives_the_lm_s_own_logits_bit_for_bit_and_the_sa
             own = lm_forward(lm, embed(step_ids), step_mask, positions, cache=copy.deepcopy(cache), use_cache=True,
                              last_logits_only=True).logits  # fmt: skip
             lean = lean_decode_step(lm, embed(step_ids), step_mask, positions, copy.deepcopy(cache))
-        assert torch.equal(own, lean), seed
+            assert torch.equal(own, lean), seed
+            merged = copy.deepcopy(lm)
+            merged.merge_adapter()  # as a bf16 agent merges its fp32 LM: the base layers alone run
+            own_merged = lm_forward(merged, embed(step_ids), step_mask, positions, cache=copy.deepcopy(cache),
+                                    use_cache=True, last_logits_only=True).logits  # fmt: skip
+            lean_merged = lean_decode_step(merged, embed(step_ids), step_mask, positions, copy.deepcopy(cache))
+            assert torch.equal(own_merged, lean_merged), seed
         for constrained in (False, True):
             runs = {}
             for use_lean in (False, True):

@@ -74,6 +74,9 @@ class DecisionConfig:
 
     max_new_tokens: int = 16
     constrained: bool = False  # logits mask: only a well-formed coordinate, then the delimiter
+    # constrained: digits before the point (1-3). 2 reaches +-99.9 m, past every preset's map grid
+    # (640 cells x 5 cm: +-16 m), so a third digit could only name a point off the map
+    integer_digits: int = 2
     skip_forced_tokens: bool = True  # constrained: no forward for a token the grammar forces (same tokens)
     lean_decode: bool = True  # decoding steps without transformers' per-call plumbing (same logits, bit for bit)
     ratio: float = 2.0  # frontier guardrail r: ineligible if > r x the nearest frontier's distance

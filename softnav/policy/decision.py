@@ -49,12 +49,19 @@ MIN_CONSTRAINED_TOKENS = 15
 
 
 class CoordinateGrammar:
-    """Character automaton for ``-?\\d{1,3}\\.\\d, -?\\d{1,3}\\.\\d`` without leading zeros."""
+    """Character automaton for ``-?\\d{1,n}\\.\\d, -?\\d{1,n}\\.\\d`` without leading zeros, where
+    n = `integer_digits` (1 to 3; what `geometry.parse_coordinate` accepts is n = 3). A bound below 3
+    keeps answers inside the map: with n = 2 the LM cannot name a point 100 m away, and the dot after
+    a second digit is forced (no forward with `skip_forced`)."""
 
     start: GrammarState = (0, _START)
 
-    @staticmethod
-    def step(state: GrammarState, char: str) -> GrammarState | None:
+    def __init__(self, integer_digits: int = 3) -> None:
+        if isinstance(integer_digits, bool) or integer_digits not in (1, 2, 3):
+            raise ValueError(f"integer_digits must be 1, 2 or 3, got {integer_digits!r}")
+        self.last_integer_phase = _INT1 + integer_digits - 1
+
+    def step(self, state: GrammarState, char: str) -> GrammarState | None:
         number, phase = state
         digit = char in _DIGITS
         if phase in (_START, _SIGN):
@@ -65,7 +72,7 @@ class CoordinateGrammar:
         elif phase in (_ZERO, _INT1, _INT2, _INT3):
             if char == ".":
                 return (number, _DOT)
-            if digit and phase in (_INT1, _INT2):
+            if digit and _INT1 <= phase < self.last_integer_phase:
                 return (number, phase + 1)
         elif phase == _DOT:
             if digit:
@@ -93,8 +100,10 @@ class CoordinateGrammar:
 class ConstrainedVocabulary:
     """Which token ids may follow each grammar state, computed once per tokenizer and state."""
 
-    def __init__(self, tokenizer: PreTrainedTokenizerBase, delimiter_id: int, vocab_size: int) -> None:
-        self.grammar = CoordinateGrammar()
+    def __init__(
+        self, tokenizer: PreTrainedTokenizerBase, delimiter_id: int, vocab_size: int, integer_digits: int = 3
+    ) -> None:
+        self.grammar = CoordinateGrammar(integer_digits)
         self.delimiter_id = delimiter_id
         self.vocab_size = vocab_size
         n = min(len(tokenizer), vocab_size)
@@ -132,13 +141,13 @@ _VOCAB_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def constrained_vocabulary(
-    tokenizer: PreTrainedTokenizerBase, delimiter_id: int, vocab_size: int
+    tokenizer: PreTrainedTokenizerBase, delimiter_id: int, vocab_size: int, integer_digits: int = 3
 ) -> ConstrainedVocabulary:
     """One `ConstrainedVocabulary` per live tokenizer (decoding a 150k vocabulary once is enough)."""
     per_tokenizer = _VOCAB_CACHE.setdefault(tokenizer, {})
-    key = (delimiter_id, vocab_size)
+    key = (delimiter_id, vocab_size, integer_digits)
     if key not in per_tokenizer:
-        per_tokenizer[key] = ConstrainedVocabulary(tokenizer, delimiter_id, vocab_size)
+        per_tokenizer[key] = ConstrainedVocabulary(tokenizer, delimiter_id, vocab_size, integer_digits)
     return per_tokenizer[key]
 
 
@@ -168,8 +177,12 @@ def generate_from_embeds(
     skip_forced: bool = True,
     prefill_dtype: torch.dtype | None = None,
     lean: bool = True,
+    integer_digits: int = 3,
 ) -> Generation:
     """Greedy decoding with a KV cache from a left-padded batch of embeddings.
+
+    `integer_digits` (constrained): at most that many digits before each number's point
+    (`CoordinateGrammar`; the agent passes `decision.integer_digits`).
 
     With `skip_forced` (and `constrained`), a token the grammar makes the only legal one (the
     comma and space between the numbers, the delimiter after the last digit, the dot after
@@ -227,7 +240,7 @@ def generate_from_embeds(
         logits = logits_out[:, -1, :].float()
         if constrained:
             if vocab is None:
-                vocab = constrained_vocabulary(tokenizer, delimiter_id, logits.shape[-1])
+                vocab = constrained_vocabulary(tokenizer, delimiter_id, logits.shape[-1], integer_digits)
             allowed = torch.zeros_like(logits, dtype=torch.bool)
             for row in range(batch):
                 allowed[row, vocab.allowed(states[row]).to(device)] = True

@@ -407,22 +407,19 @@ def lean_decode_step(
 
 def _linear(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
     """`module(x)` for an `nn.Linear` or a PEFT LoRA linear, by the same operations as their forward
-    (base, then each active adapter's ``B(A(x)) * scaling`` added), without the module call; any
-    case those forwards treat specially (merged, disabled, dropout active, a LoRA variant, a dtype
-    cast) is left to the module itself."""
+    (base, then each active adapter's ``B(A(x)) * scaling`` added; merged: the base alone), without
+    the module call; any case those forwards treat specially (disabled, dropout active, a LoRA
+    variant, a dtype cast) is left to the module itself."""
     if type(module) is nn.Linear:
         return torch.nn.functional.linear(x, module.weight, module.bias)
     from peft.tuners.lora.layer import Linear as LoraLinear
 
     base = getattr(module, "base_layer", None)
-    if (
-        type(module) is not LoraLinear
-        or type(base) is not nn.Linear
-        or module.training
-        or module.disable_adapters
-        or module.merged
-        or module.lora_variant
-    ):
+    if type(module) is not LoraLinear or type(base) is not nn.Linear or module.training or module.disable_adapters:
+        return module(x)
+    if module.merged:  # the adapters live in the base weights: PEFT's forward runs the base layer alone
+        return torch.nn.functional.linear(x, base.weight, base.bias)
+    if module.lora_variant:
         return module(x)
     adapters = [name for name in module.active_adapters if name in module.lora_A]
     if any(module.lora_A[name].weight.dtype != x.dtype for name in adapters):

@@ -273,6 +273,7 @@ class SoftNavAgent:
                 skip_forced=self.decision_cfg.skip_forced_tokens,
                 lean=self.decision_cfg.lean_decode,
                 prefill_dtype=self.dtype,
+                integer_digits=self.decision_cfg.integer_digits,
             )
             end = self._clock.now()
         finally:

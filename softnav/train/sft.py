@@ -50,6 +50,7 @@ from transformers import PreTrainedTokenizerBase
 from softnav._configbase import ConfigError, from_dict, to_dict
 from softnav.geometry import CoordinateParseError, parse_coordinate
 from softnav.persistence import read_json, write_durable, write_json
+from softnav.policy.config import DecisionConfig
 from softnav.policy.policy import POLICY_CONFIG, SELECTOR_WEIGHTS, PolicyConfig, SoftNavPolicy, load_base_lm
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
 from softnav.train.config import SFTConfig
@@ -303,10 +304,12 @@ def evaluate_policy(
     batch_size: int,
     max_new_tokens: int = 16,
     constrained: bool = False,
+    integer_digits: int = DecisionConfig.integer_digits,
 ) -> dict[str, float | None]:
     """Held-out scores: teacher-forced loss and token accuracy; greedy answers' coordinate error (metres,
     episode frame), parse rate, and the share whose nearest entity is the teacher's target.
-    `constrained` decodes under the coordinate grammar, as the agent does with `decision.constrained`."""
+    `constrained` decodes under the coordinate grammar, as the agent does with `decision.constrained`
+    (and `decision.integer_digits`)."""
     if not samples:
         return {"n": 0}
     was_training = module.training
@@ -325,7 +328,7 @@ def evaluate_policy(
         loss_sum, correct, tokens = loss_sum + float(loss) * float(n), correct + float(ok), tokens + float(n)
         batch = prompt(chunk, module.selector).to(module.lm.device)
         gen = module.generate(module.embed(batch), batch.attention_mask, max_new_tokens=max_new_tokens,
-                              constrained=constrained)  # fmt: skip
+                              constrained=constrained, integer_digits=integer_digits)  # fmt: skip
         for sample, text in zip(chunk, gen.texts, strict=True):
             try:
                 xy = np.asarray(parse_coordinate(text))
