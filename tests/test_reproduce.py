@@ -4,6 +4,7 @@ filled from real result lines, and a second run resumes with nothing left to do.
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 from typer.testing import CliRunner
@@ -58,6 +59,8 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     for heading in ("OVON table", "Representation-gap ablation", "Significance", "Token selection", "Decisions on"):
         assert heading in report
     assert (rep.out / "umap_embeddings.png").exists() and (rep.out / "latency.png").exists()
+    number = r"\*\*-?[01]\.\d{3}\*\*"  # C5: cluster agreement with the raw tokens, beside the UMAP figure
+    assert re.search(rf"projected \(SoftNav\) {number}, text-serialised \(Text-Hint\) {number}", report)
     assert list((rep.out / "trajectories").glob("*.png")), "SoftNav's val_unseen episode is drawn during eval"
     capsys.readouterr()
     rep.run()  # resumes: every stage is skipped

@@ -29,6 +29,7 @@ OVON_ROWS = ("random-frontier", "nearest-frontier", "3d-policy", "text-hint", "r
 ABLATION_ROWS = tuple((name, BY_NAME[name].label) for name in ("text-hint", "rich-text", "text-hint-lora", "softnav"))
 SELECTION_ROWS = (("softnav", "all"), ("softnav-select-32", "32"), ("softnav-select-96", "96"))
 SPLIT_NAMES = {name: OBJECT_GOAL.split(name).label for name in OBJECT_GOAL.eval_splits}
+CLUSTERS = 8  # K-means clusters of the UMAP figure and of its agreement numbers (C5)
 PACKAGES = ("softnav", "torch", "transformers", "peft", "accelerate", "numpy", "scipy", "embreex", "scikit-fmm")
 
 
@@ -165,8 +166,8 @@ def _umap_figure(rep: ReproductionSetup) -> list[str]:
     import matplotlib.pyplot as plt
     import torch
     import umap
-    from sklearn.cluster import KMeans
 
+    from softnav.evaluate.cluster_agreement import cluster_agreement
     from softnav.geometry import format_coordinate
     from softnav.policy.policy import SoftNavPolicy
     from softnav.teacher.sft_samples import load_sft_samples
@@ -186,7 +187,9 @@ def _umap_figure(rep: ReproductionSetup) -> list[str]:
         projected = policy.projector(torch.as_tensor(raw, dtype=torch.float32)).numpy()
         table = policy.lm.get_input_embeddings().weight
         serialised = np.stack([table[policy.tokenizer(t)["input_ids"]].mean(0).float().numpy() for t in texts])
-    colours = KMeans(n_clusters=8, n_init=4, random_state=rep.cfg.seed).fit_predict(raw)
+    colours, agreement = cluster_agreement(
+        raw, {"projected": projected, "serialised": serialised}, k=CLUSTERS, seed=rep.cfg.seed
+    )
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.4))
     for ax, (title, data) in zip(axes, (("raw scene tokens", raw), ("projected (SoftNav)", projected),
                                         ("text-serialised (Text-Hint)", serialised)), strict=True):  # fmt: skip
@@ -199,11 +202,18 @@ def _umap_figure(rep: ReproductionSetup) -> list[str]:
         ax.set_title(f"{title}, {data.shape[1]}-d")
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle("UMAP of entity embeddings; colours: K-means (k = 8) on the raw embeddings")
+    fig.suptitle(f"UMAP of entity embeddings; colours: K-means (k = {CLUSTERS}) on the raw embeddings")
     fig.tight_layout()
     fig.savefig(rep.out / "umap_embeddings.png", dpi=110)
     plt.close(fig)
-    return ["![UMAP of entity embeddings](umap_embeddings.png)"]
+    return [
+        "![UMAP of entity embeddings](umap_embeddings.png)",
+        "",
+        f"Cluster agreement with the raw scene tokens (K-means, k = {CLUSTERS}, on {len(raw)} entities of"
+        f" {len(samples)} SFT samples; adjusted Rand index, 1 = the same clusters, 0 = unrelated):"
+        f" projected (SoftNav) **{agreement['projected']:.3f}**, text-serialised (Text-Hint)"
+        f" **{agreement['serialised']:.3f}**.",
+    ]
 
 
 def _trajectory_figures(rep: ReproductionSetup) -> list[str]:
