@@ -58,6 +58,9 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     report = (rep.out / "README.md").read_text()
     for heading in ("OVON table", "Representation-gap ablation", "Significance", "Token selection", "Decisions on"):
         assert heading in report
+    for versus in ("Text-Hint + LoRA (A) vs SoftNav (B)", "Rich-Text (A) vs SoftNav (B)", "3d-policy, the teacher (A)"):
+        table = report.split(versus, 1)[1].split("\n\n", 2)[1]  # the paired bootstrap's rows after the title
+        assert table.count("| Val Seen | Δ") == 2, versus  # ΔSR and ΔSPL
     assert (rep.out / "umap_embeddings.png").exists() and (rep.out / "latency.png").exists()
     number = r"\*\*-?[01]\.\d{3}\*\*"  # C5: cluster agreement with the raw tokens, beside the UMAP figure
     assert re.search(rf"projected \(SoftNav\) {number}, text-serialised \(Text-Hint\) {number}", report)
