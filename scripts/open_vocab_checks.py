@@ -25,9 +25,9 @@ import torch
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists
-from softnav.train.encoder import SUMMARY_NAME, _batched_outputs, without_names
+from softnav.train.encoder import SUMMARY_NAME, batched_outputs, without_names
 from softnav.train.holdout import split_by_scene
-from softnav.train.stop_calibration import _goal_mask, novel_goal_decisions
+from softnav.train.stop_calibration import goal_mask, novel_goal_decisions
 
 BIASES = tuple(0.25 * k for k in range(121))
 TEXT_SCALES = (0.0, 2.0, 4.0, 8.0, 15.0, 20.0, 30.0)
@@ -37,7 +37,7 @@ TEXT_SCALES = (0.0, 2.0, 4.0, 8.0, 15.0, 20.0, 30.0)
 def object_embeddings(model: SceneEncoder, records: list[DecisionRecord]) -> tuple[np.ndarray, list[str]]:
     """Every labelled object's open-vocabulary embedding and its label."""
     rows, labels = [], []
-    for chunk, out in _batched_outputs(model, records, 64):
+    for chunk, out in batched_outputs(model, records, 64):
         for i, record in enumerate(chunk):
             for j, name in enumerate(record.object_categories):
                 if name:
@@ -99,16 +99,16 @@ def main() -> None:
     report["open_vocab"]["n_objects"] = {"seen": int(seen[labels].sum()), "novel": int((~seen[labels]).sum())}
 
     decisions, _ = novel_goal_decisions(val, train_vocab, summary["seed"])
-    in_view = [r for r in decisions if _goal_mask(r).any()]
+    in_view = [r for r in decisions if goal_mask(r).any()]
     rows = []
     with torch.no_grad():
-        for chunk, out in _batched_outputs(model, in_view, 64):
+        for chunk, out in batched_outputs(model, in_view, 64):
             text = model.text_features([r.instruction for r in chunk])
             cosine = (out.object_text * text.pooled[:, None, :]).sum(-1)
             own = out.grounding_logits - model.ground_text_scale * cosine
             for i, r in enumerate(chunk):
                 n = len(r.object_categories)
-                rows.append((own[i, :n].float().numpy(), cosine[i, :n].float().numpy(), _goal_mask(r)))
+                rows.append((own[i, :n].float().numpy(), cosine[i, :n].float().numpy(), goal_mask(r)))
     learned = float(model.ground_text_scale.detach())
     report["grounding_text_scale"] = {
         f"{a:g}": float(np.mean([goal[np.argmax(h + a * c)] for h, c, goal in rows])) for a in (*TEXT_SCALES, learned)

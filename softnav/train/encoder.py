@@ -189,7 +189,7 @@ class _Tally:
         return out
 
 
-def _batched_outputs(
+def batched_outputs(
     model: SceneEncoder, records: list[DecisionRecord], batch_size: int
 ) -> Iterator[tuple[list[DecisionRecord], SceneOutput]]:
     """The model's outputs over `records`, `batch_size` decisions at a time (callers set eval/no-grad)."""
@@ -211,7 +211,7 @@ def evaluate_encoder(
     names = (model.text_encoder.encode(vocab) if vocab else torch.zeros(0, model.cfg.text_dim)).to(device)
     tally = _Tally()
     positives = sum(r.is_object_decision for r in records) / max(len(records), 1)
-    for chunk, out in _batched_outputs(model, records, batch_size):
+    for chunk, out in batched_outputs(model, records, batch_size):
         labels = _labels(chunk, index, out.object_mask.shape[1], device)
         has_goal = labels["goal"].any(1)
         if has_goal.any():
@@ -245,7 +245,7 @@ def object_name_logits(
     device = next(model.parameters()).device
     names = model.text_encoder.encode(vocab).to(device)
     rows, labels = [], []
-    for chunk, out in _batched_outputs(model, records, batch_size):
+    for chunk, out in batched_outputs(model, records, batch_size):
         logits = model.open_vocab_logits(out, names).float().cpu()
         for i, record in enumerate(chunk):
             for j, name in enumerate(record.object_categories):
@@ -360,7 +360,7 @@ def zero_shot_metrics(
 def decision_logits(model: SceneEncoder, records: list[DecisionRecord], batch_size: int = 32) -> np.ndarray:
     """The decision head's logit for every record (eval mode)."""
     model.eval()
-    logits = [out.decision_logits.cpu() for _, out in _batched_outputs(model, records, batch_size)]
+    logits = [out.decision_logits.cpu() for _, out in batched_outputs(model, records, batch_size)]
     return torch.cat(logits).numpy().astype(np.float64) if logits else np.zeros(0)
 
 

@@ -31,7 +31,7 @@ import torch
 from softnav.encoders.scene import NovelNameStop, SceneEncoder
 from softnav.policy.agents import novel_goal_probs
 from softnav.teacher.decision_lists import DecisionRecord
-from softnav.train.encoder import _batched_outputs
+from softnav.train.encoder import batched_outputs
 
 CANDIDATE_QUANTILES = tuple(k / 40 for k in range(41))  # both thresholds' candidates: these quantiles
 NAMING_WEIGHTS = (0.0, 0.5, 1.0, 2.0)  # how much the goal probability reads the naming head (ties: less)
@@ -104,21 +104,23 @@ def novel_goal_decisions(
             name = absent[int(rng.integers(len(absent)))]
             out.append(dataclasses.replace(r, instruction=name, category=name, target_object=-1,
                                            is_object_decision=False, best_frontier=-1, extra=extra))  # fmt: skip
-    goal = np.array([_goal_in_view(r) for r in out], dtype=bool)
-    share = float(np.mean([_goal_in_view(r) for r in records])) if records else 0.0
+    goal = np.array([goal_in_view_of(r) for r in out], dtype=bool)
+    share = float(np.mean([goal_in_view_of(r) for r in records])) if records else 0.0
     weights = np.where(goal, share / max(goal.mean(), 1e-12), (1 - share) / max(1 - goal.mean(), 1e-12))
     return out, weights
 
 
-def _goal_mask(record: DecisionRecord) -> np.ndarray:
+def goal_mask(record: DecisionRecord) -> np.ndarray:
+    """Which of the decision's objects are goal instances (its name, or its target object)."""
     goal = np.array([c == record.category for c in record.object_categories], dtype=bool)
     if record.target_object >= 0:
         goal[record.target_object] = True
     return goal
 
 
-def _goal_in_view(record: DecisionRecord) -> bool:
-    return bool(_goal_mask(record).any())
+def goal_in_view_of(record: DecisionRecord) -> bool:
+    """Whether a goal instance is among the decision's objects."""
+    return bool(goal_mask(record).any())
 
 
 @torch.no_grad()
@@ -128,7 +130,7 @@ def stop_readouts(model: SceneEncoder, records: list[DecisionRecord], batch_size
     goal is in view: what the stop rule reads."""
     model.eval()
     logits, grounding, naming = [], [], []
-    for chunk, out in _batched_outputs(model, records, batch_size):
+    for chunk, out in batched_outputs(model, records, batch_size):
         out = out.float()
         names = {name: model.naming_probs(out, name).cpu().numpy() for name in {r.instruction for r in chunk}}
         probs = torch.sigmoid(out.grounding_logits).cpu().numpy()
@@ -139,7 +141,7 @@ def stop_readouts(model: SceneEncoder, records: list[DecisionRecord], batch_size
             naming.append(names[record.instruction][i, :n].astype(np.float64))
     return {
         "decision_logits": np.array(logits), "grounding": grounding, "naming": naming,
-        "goal": [_goal_mask(r) for r in records], "goal_in_view": np.array([_goal_in_view(r) for r in records]),
+        "goal": [goal_mask(r) for r in records], "goal_in_view": np.array([goal_in_view_of(r) for r in records]),
     }  # fmt: skip
 
 
