@@ -25,8 +25,9 @@ seen-name bias of calibrated stacking (`choose_seen_bias`) come from.
 
 One JSON line per epoch goes to `out_dir/train_log.jsonl` (train losses; val accuracies and their
 chance levels). After the last epoch the decision head's threshold is calibrated on the same
-held-out homes (`calibrate_decision_threshold`, F-beta with `decision_fbeta`), and the encoder is
-saved with `save_pretrained(out_dir)`, threshold included.
+held-out homes (`calibrate_decision_threshold`, F-beta with `decision_fbeta`), so is the stop rule
+for goal names outside training (`train.stop_calibration`, on the held-out names), and the encoder
+is saved with `save_pretrained(out_dir)`, calibration included.
 """
 
 from __future__ import annotations
@@ -188,7 +189,7 @@ class _Tally:
         return out
 
 
-def _batched_outputs(
+def batched_outputs(
     model: SceneEncoder, records: list[DecisionRecord], batch_size: int
 ) -> Iterator[tuple[list[DecisionRecord], SceneOutput]]:
     """The model's outputs over `records`, `batch_size` decisions at a time (callers set eval/no-grad)."""
@@ -210,7 +211,7 @@ def evaluate_encoder(
     names = (model.text_encoder.encode(vocab) if vocab else torch.zeros(0, model.cfg.text_dim)).to(device)
     tally = _Tally()
     positives = sum(r.is_object_decision for r in records) / max(len(records), 1)
-    for chunk, out in _batched_outputs(model, records, batch_size):
+    for chunk, out in batched_outputs(model, records, batch_size):
         labels = _labels(chunk, index, out.object_mask.shape[1], device)
         has_goal = labels["goal"].any(1)
         if has_goal.any():
@@ -244,7 +245,7 @@ def object_name_logits(
     device = next(model.parameters()).device
     names = model.text_encoder.encode(vocab).to(device)
     rows, labels = [], []
-    for chunk, out in _batched_outputs(model, records, batch_size):
+    for chunk, out in batched_outputs(model, records, batch_size):
         logits = model.open_vocab_logits(out, names).float().cpu()
         for i, record in enumerate(chunk):
             for j, name in enumerate(record.object_categories):
@@ -301,6 +302,8 @@ def zero_shot_metrics(
     the bias toward training names that generalised zero-shot also measures. `*_calibrated` are the
     generalised figures with calibrated stacking: `seen_bias` (default: the encoder's own) taken off
     every training name's logit; `seen_open_vocab_top1*` score the objects of training names.
+    `novel_grounding_top1_named` (an encoder with a `novel_name_stop` that reads the naming head):
+    grounding top-1 of novel goals in view by the stop rule's goal probability for such names.
     """
     if not records:
         raise ValueError("zero-shot grounding needs at least one decision record")
@@ -329,6 +332,14 @@ def zero_shot_metrics(
         for suffix in ("", "_chance", "_n"):
             if "open_vocab_top1" + suffix in scores:
                 out[f"novel_only_open_vocab_top1{suffix}"] = scores["open_vocab_top1" + suffix]
+    stop = model.novel_name_stop
+    in_view = [r for r in novel_goal if r.is_object_decision or r.category in r.object_categories]
+    if stop is not None and stop.naming_weight > 0 and in_view and model.vocabulary:
+        from softnav.train.stop_calibration import best_objects, stop_readouts
+
+        _, hits = best_objects(stop_readouts(model, in_view), stop.naming_weight)
+        out["novel_grounding_top1_named"] = float(hits.mean())
+        out["novel_grounding_top1_named_n"] = float(len(hits))
     bias = model.seen_name_bias if seen_bias is None else float(seen_bias)
     logits, labels = object_name_logits(model, records, vocab)
     seen = np.array([name in known for name in vocab], dtype=np.float64)
@@ -349,7 +360,7 @@ def zero_shot_metrics(
 def decision_logits(model: SceneEncoder, records: list[DecisionRecord], batch_size: int = 32) -> np.ndarray:
     """The decision head's logit for every record (eval mode)."""
     model.eval()
-    logits = [out.decision_logits.cpu() for _, out in _batched_outputs(model, records, batch_size)]
+    logits = [out.decision_logits.cpu() for _, out in batched_outputs(model, records, batch_size)]
     return torch.cat(logits).numpy().astype(np.float64) if logits else np.zeros(0)
 
 
@@ -484,6 +495,7 @@ def train_encoder(
     calibration: dict[str, float] = {}
     stacking: dict[str, float] = {}
     held_out_zero_shot: dict[str, float] = {}
+    novel_stop: dict[str, float] = {}
     if val:
         calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
         logits, labels = object_name_logits(model, val, eval_vocab)
@@ -492,6 +504,10 @@ def train_encoder(
             stacking = choose_seen_bias(logits, labels, seen)
             model.seen_name_bias = stacking["seen_name_bias"]
         if set(vocabulary(val)) - set(train_vocab):
+            from softnav.train.stop_calibration import calibrate_novel_name_stop
+
+            model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
+            novel_stop = calibrate_novel_name_stop(model, val, train_vocab, cfg.decision_fbeta, seed)
             held_out_zero_shot = zero_shot_metrics(model, val, train_vocab)
             metrics = {**metrics, **{f"held_out_names_{k}": v for k, v in held_out_zero_shot.items()}}
     model.eval().cpu()
@@ -500,7 +516,7 @@ def train_encoder(
     summary = {
         "seed": seed, "train_vocab": train_vocab, "eval_vocab": eval_vocab, "final_val": metrics,
         "decision_calibration": calibration, "held_out_names": held_out, "seen_name_bias": stacking,
-        "held_out_names_zero_shot": held_out_zero_shot,
+        "held_out_names_zero_shot": held_out_zero_shot, "novel_name_stop": novel_stop,
         "train_scenes": sorted({r.scene_id for r in train}), "val_scenes": sorted({r.scene_id for r in val}),
     }  # fmt: skip
     (out_path / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))
