@@ -518,6 +518,46 @@ def probe(
         typer.echo(f"written to {out}")
 
 
+@app.command("choice-probe")
+def choice_probe_command(
+    samples: Annotated[Path, typer.Option("--samples", help="An SFT sample pool (train sft-samples --out).")],
+    projector: Annotated[
+        Path | None,
+        typer.Option("--projector", help="Also probe the soft tokens of this trained projector or train checkpoint."),
+    ] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Write the figures here as JSON.")] = None,
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+) -> None:
+    """Probe whether the teacher's chosen entity can be read from a decision's tokens: a scorer over its
+    entities fitted on the pool's training homes, top-1 agreement on its held-out train homes."""
+    from softnav.pipeline.choice_probe import format_rows, run_choice_probe
+    from softnav.pipeline.probe import write_report
+
+    cfg = _config(preset, sets, seed)
+    if not samples.is_dir():
+        _fail(f"--samples {samples}: not a directory")
+    try:
+        result = run_choice_probe(samples, cfg.sft.val_fraction, cfg.seed, projector)
+    except (ValueError, FileNotFoundError) as err:
+        _fail(str(err))
+        return
+    typer.echo(
+        f"fit on {result['fit_decisions']} decisions of {result['fit_homes']} homes, scored on"
+        f" {result['held_out_decisions']} of the held-out train homes {', '.join(result['held_out_homes'])}"
+        f" ({result['entities_per_decision']:.1f} entities each):"
+    )
+    for title, key in (("references", "references"), ("scene tokens", "scene_tokens"), ("soft tokens", "soft_tokens")):
+        if key in result:
+            typer.echo(f"{title}:")
+            for line in format_rows(result[key]):
+                typer.echo(f"  {line}")
+    if out is not None:
+        write_report(out, result)
+        typer.echo(f"written to {out}")
+
+
 train_app = typer.Typer(no_args_is_help=True, help="Train a part of SoftNav (and collect what it learns from).")
 app.add_typer(train_app, name="train")
 OutDir = Annotated[Path, typer.Option("--out", help="Output directory; rerun to resume, finished stages are skipped.")]
@@ -763,13 +803,17 @@ def train_study_command(
         Path | None,
         typer.Option("--held-out-from", help="Score on this sample set's held-out homes (default: --samples)."),
     ] = None,
+    rescore: Annotated[
+        bool,
+        typer.Option("--rescore", help="Score a finished point again (newer readouts, and its training samples)."),
+    ] = False,
     preset: Preset = "tiny",
     seed: Seed = 0,
     sets: Sets = None,
 ) -> None:
     """One point of the learning study: SFT on N pool samples, scored on held-out train homes under
     free decoding and under the grammar (resumable after a kill; a finished point is not rerun)."""
-    from softnav.pipeline.learning_study import DECODINGS, point_config, run_point
+    from softnav.pipeline.learning_study import DECODINGS, point_config, rescore_point, run_point
     from softnav.policy.agents import resolve_encoder_dir
 
     cfg = _config(preset, sets, seed)
@@ -781,8 +825,11 @@ def train_study_command(
     try:
         encoder_dir = resolve_encoder_dir(encoder, "--encoder")
         sft = point_config(cfg, agent, base_lm)
-        record = run_point(sft, agent, samples, encoder_dir, base_lm, out, train_samples,
-                           held_out_dir=held_out_from, overrides=sets or [])  # fmt: skip
+        if rescore:
+            record = rescore_point(out, samples, held_out_from)
+        else:
+            record = run_point(sft, agent, samples, encoder_dir, base_lm, out, train_samples,
+                               held_out_dir=held_out_from, overrides=sets or [])  # fmt: skip
     except (ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return

@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 from softnav.pipeline.learning_study import (
     load_points,
     plot_scaling,
+    rescore_point,
     run_point,
     study_split,
     study_table,
@@ -95,6 +96,20 @@ def test_a_point_scores_both_decodings_and_resumes_after_a_kill(base_lm, pool, t
     stamp = done.stat().st_mtime_ns
     again = run_point(tiny_sft_config(base_lm, epochs=9), "softnav", pool, None, None, killed, 8)
     assert again == json.loads(done.read_text()) and done.stat().st_mtime_ns == stamp
+
+
+def test_a_point_scores_its_training_samples_and_a_rescore_agrees(base_lm, pool, tmp_path) -> None:
+    """A point also scores as many of its training samples as it holds out (does it fit them?); a
+    rescore of the finished point rebuilds it from its files and gets the same figures."""
+    record = run_point(tiny_sft_config(base_lm, epochs=2), "softnav", pool, None, None, tmp_path / "p", 8)
+    assert record["train_free"]["n"] == 8 and record["lora"]["r"] == tiny_sft_config(base_lm).lora.r
+    for key in ("nearest_entity_in_teacher_top3", "nearest_entity_kind_is_target_kind"):
+        assert key in record["free"] and key in record["train_free"]
+    again = rescore_point(tmp_path / "p", pool)
+    assert again["free"] == record["free"] and again["train_free"] == record["train_free"]
+    assert json.loads((tmp_path / "p" / "study.json").read_text()) == again
+    with pytest.raises(FileNotFoundError, match=r"no study\.json"):
+        rescore_point(tmp_path / "missing", pool)
 
 
 def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> None:

@@ -17,6 +17,7 @@ returns it without training.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -64,6 +65,44 @@ def training_subset(train: Sequence[SFTSample], n: int, seed: int) -> list[SFTSa
     return [train[i] for i in sorted(order[:n])]
 
 
+def point_samples(
+    sft: SFTConfig, samples_dir: Path, n_train: int, held_out_dir: Path | None = None
+) -> tuple[list[SFTSample], list[SFTSample], list[SFTSample]]:
+    """(pool, training samples, held-out decisions) of a point, as `run_point` draws them."""
+    pool = load_sft_samples(samples_dir)
+    reference = pool if held_out_dir is None else load_sft_samples(held_out_dir)
+    _, held_out = study_split(reference, sft.val_fraction, sft.seed)
+    held_homes = {s.scene_id for s in held_out}
+    train_pool = [s for s in pool if s.scene_id not in held_homes]
+    return pool, training_subset(train_pool, n_train, sft.seed), held_out
+
+
+def rescore_point(out: Path, samples_dir: Path, held_out_dir: Path | None = None) -> dict[str, Any]:
+    """Score a finished point's final policy again, free decoding, on its held-out decisions and on as
+    many of its training samples (as a point run now records them): for points trained before those
+    readouts existed. Writes them into its study.json as `free` (updated) and `train_free`."""
+    from softnav._configbase import from_dict
+    from softnav.policy.policy import SoftNavPolicy
+    from softnav.train.sft import build_policy, evaluate_policy, load_weights
+
+    record_path = out / RESULT_NAME
+    if not record_path.is_file():
+        raise FileNotFoundError(f"{out}: no {RESULT_NAME}; expected a finished `softnav train study --out` directory")
+    record = json.loads(record_path.read_text())
+    final = out / "policy" / "final"
+    sft = from_dict(SFTConfig, SoftNavPolicy.read_recipe(final), str(final))
+    base = out / "base_lm"
+    sft = dataclasses.replace(sft, base_lm=str(base.resolve()) if base.exists() else sft.base_lm, init_from="")
+    _, train, held_out = point_samples(sft, samples_dir, record["n_train"], held_out_dir)
+    module, _ = build_policy(sft, train)
+    load_weights(module, final)
+    record["free"] = {**record["free"], **evaluate_policy(module, held_out, sft.val_batch_size)}
+    pick = np.random.default_rng([sft.seed, 11]).permutation(len(train))[: len(held_out)]
+    record["train_free"] = evaluate_policy(module, [train[i] for i in sorted(pick)], sft.val_batch_size)
+    write_json(record_path, record)
+    return record
+
+
 def point_config(cfg: Config, agent: str, base_lm_dir: Path | None) -> SFTConfig:
     """The SFT recipe of one trained variant under `cfg` (as `softnav train sft` builds it)."""
     variants = {v.name: v for v in trained_variants()}
@@ -98,12 +137,7 @@ def run_point(
     done = out / RESULT_NAME
     if done.is_file():
         return json.loads(done.read_text())
-    pool = load_sft_samples(samples_dir)
-    reference = pool if held_out_dir is None else load_sft_samples(held_out_dir)
-    _, held_out = study_split(reference, sft.val_fraction, sft.seed)
-    held_homes = {s.scene_id for s in held_out}
-    train_pool = [s for s in pool if s.scene_id not in held_homes]
-    train = training_subset(train_pool, n_train, sft.seed)
+    pool, train, held_out = point_samples(sft, samples_dir, n_train, held_out_dir)
     root = out
     if encoder_dir is not None:  # a checkpoint for `softnav eval` (tests train the policy alone)
         root = link_parts(out, encoder_dir.resolve(), base_lm_dir.resolve() if base_lm_dir else None)
@@ -115,7 +149,9 @@ def run_point(
         if on_step is not None:
             on_step(step)
 
-    result, aligned = train_with_alignment(train, root / "policy", sft, on_step=step_done, held_out=held_out)
+    result, aligned = train_with_alignment(
+        train, root / "policy", sft, on_step=step_done, held_out=held_out, score_training=len(held_out)
+    )
     evaluation = json.loads((result.final_dir / "eval.json").read_text())
     per_step = sft.batch_size * sft.grad_accum
     rate = None
@@ -134,6 +170,7 @@ def run_point(
         "held_out_from": str(held_out_dir or samples_dir),
         "overrides": list(overrides),
         "recipe": {k: to_dict(sft)[k] for k in RECIPE_KEYS},
+        "lora": to_dict(sft.lora),
         "base_lm": sft.base_lm,
         "steps": result.steps,
         "epochs_run": result.steps * per_step / len(train),
@@ -143,6 +180,7 @@ def run_point(
         "align_steps": None if aligned is None else aligned.steps,
         "align_seconds_this_session": None if aligned is None else aligned.seconds,
         **{decoding: evaluation["val_by_decoding"][decoding] for decoding in DECODINGS},
+        "train_free": evaluation.get("train_free"),  # as many training samples, free decoding
     }
     write_json(done, record)
     return record
@@ -163,18 +201,22 @@ def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
     """Markdown rows: one per point (its name, recipe, and the held-out scores both ways)."""
     out = [
         "| point | agent | train samples | steps | epochs | proj. lr | LoRA lr | parse free | parse grammar"
-        " | target = teacher's, free | grammar | median error free (m) | grammar (m) | token acc. | samples/s |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        " | target = teacher's, free | grammar | in teacher's top 3, free | median error free (m) | grammar (m)"
+        " | token acc. | training samples: target = teacher's | their median error (m) | samples/s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in points:
         f, g, rec = r["free"], r["grammar"], r["recipe"]
         rate = r.get("samples_per_second")
+        fit = r.get("train_free") or {}
         out.append(
             f"| {name} | {r['agent']} | {r['n_train']} | {r['steps']} | {r['epochs_run']:.1f} |"
             f" {rec['projector_lr']:g} | {rec['lora_lr']:g} | {_pct(f['parse_rate'])} | {_pct(g['parse_rate'])} |"
             f" {_pct(f['nearest_entity_is_target'])} | {_pct(g['nearest_entity_is_target'])} |"
+            f" {_pct(f.get('nearest_entity_in_teacher_top3'))} |"
             f" {_m(f['coordinate_error_median'])} | {_m(g['coordinate_error_median'])} |"
-            f" {100 * f['token_accuracy']:.1f} | {'–' if rate is None else f'{rate:.1f}'} |"
+            f" {100 * f['token_accuracy']:.1f} | {_pct(fit.get('nearest_entity_is_target'))} |"
+            f" {_m(fit.get('coordinate_error_median'))} | {'–' if rate is None else f'{rate:.1f}'} |"
         )
     return out
 

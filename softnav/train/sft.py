@@ -318,7 +318,7 @@ def evaluate_policy(
                          instruction_encoder=collator.instruction_encoder)  # fmt: skip
     loss_sum = tokens = correct = 0.0
     errors: list[float] = []
-    parsed = matched = with_target = 0
+    parsed = matched = with_target = in_top3 = with_scores = same_kind = 0
     for start in range(0, len(samples), batch_size):
         chunk = list(samples[start : start + batch_size])
         loss, ok, n = module(chunk)
@@ -336,7 +336,12 @@ def evaluate_policy(
             if sample.target_index >= 0 and len(sample.scene.kinds):
                 entity_xy = sample.frame.to_episode(np.asarray(sample.scene.positions)).reshape(-1, 2)
                 with_target += 1
-                matched += int(np.argmin(np.linalg.norm(entity_xy - xy, axis=1)) == sample.target_index)
+                snapped = int(np.argmin(np.linalg.norm(entity_xy - xy, axis=1)))
+                matched += int(snapped == sample.target_index)
+                same_kind += int(sample.scene.kinds[snapped] == sample.target_kind)
+                if sample.scene.scores is not None:  # the teacher's own head scores
+                    with_scores += 1
+                    in_top3 += int(snapped in np.argsort(-np.asarray(sample.scene.scores), kind="stable")[:3])
     module.train(was_training)
     nan = None  # JSON has no NaN: a score with nothing to average is null
     return {
@@ -347,6 +352,10 @@ def evaluate_policy(
         "coordinate_error_mean": float(np.mean(errors)) if errors else nan,
         "coordinate_error_median": float(np.median(errors)) if errors else nan,
         "nearest_entity_is_target": matched / with_target if with_target else nan,
+        # a looser reading of the same answers: the snapped entity is of the teacher's target's kind,
+        # or among the three entities the teacher's heads scored highest
+        "nearest_entity_kind_is_target_kind": same_kind / with_target if with_target else nan,
+        "nearest_entity_in_teacher_top3": in_top3 / with_scores if with_scores else nan,
     }
 
 
@@ -497,6 +506,7 @@ def train_sft(
     on_step: Callable[[int], None] | None = None,
     evaluate: bool = True,
     held_out: Sequence[SFTSample] | None = None,
+    score_training: int = 0,
 ) -> SFTResult:
     """Train the policy on SFT samples (a directory or a list) into `out_dir` (see the module docstring).
 
@@ -504,6 +514,8 @@ def train_sft(
     optimizer step (and its checkpoint, if one was due); `evaluate=False` skips the held-out scoring.
     `held_out` gives the held-out samples instead of `sft.val_fraction`'s split (then every sample of
     `samples` trains): the learning study scores runs of different sizes on the same homes.
+    `score_training` > 0 also scores that many training samples (a seeded draw) under free decoding,
+    written to eval.json as `train_free`: whether the LM fits the decisions it was trained on.
     """
     cfg.validate()
     cfg = with_absolute_base_lm(cfg)  # the recipe then finds its base LM from any working directory
@@ -603,14 +615,20 @@ def train_sft(
     unwrapped = accelerator.unwrap_model(model)
     by_decoding = score_both_decodings(unwrapped, val, cfg.val_batch_size) if evaluate and main else {}
     metrics = by_decoding.get(GRAMMAR if cfg.val_constrained else FREE, {"n": len(val)})
+    train_scores = None
+    if score_training > 0 and evaluate and main:
+        pick = np.random.default_rng([cfg.seed, 11]).permutation(len(train))[: min(score_training, len(train))]
+        train_scores = evaluate_policy(unwrapped, [train[i] for i in sorted(pick)], cfg.val_batch_size)
     final = out / "final"
     if main:
         tmp = out / "final.tmp"
         if tmp.exists():
             shutil.rmtree(tmp)
         unwrapped.save_pretrained(tmp)
-        write_json(tmp / EVAL_NAME, {"step": position.step, "val": metrics, "val_by_decoding": by_decoding,
-                                     "n_train": len(train)})  # fmt: skip
+        record = {"step": position.step, "val": metrics, "val_by_decoding": by_decoding, "n_train": len(train)}
+        if train_scores is not None:
+            record["train_free"] = train_scores
+        write_json(tmp / EVAL_NAME, record)
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
