@@ -539,7 +539,7 @@ def choice_probe_command(
     if not samples.is_dir():
         _fail(f"--samples {samples}: not a directory")
     try:
-        result = run_choice_probe(samples, cfg.sft.val_fraction, cfg.seed, projector)
+        result = run_choice_probe(samples, cfg.sft.val_fraction, cfg.seed, projector, log=typer.echo)
     except (ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return
@@ -843,6 +843,27 @@ def train_study_command(
             f"  {decoding:8s} parse {r['parse_rate']:.3f}  target = teacher's {r['nearest_entity_is_target']}"
             f"  median error {r['coordinate_error_median']}"
         )
+
+
+@app.command("study-compare")
+def study_compare_command(
+    a: Annotated[Path, typer.Argument(help="A finished `softnav train study --out` point.")],
+    b: Annotated[Path, typer.Argument(help="Another point on the same held-out decisions.")],
+    resamples: Annotated[int, typer.Option("--resamples", help="Bootstrap resamples.")] = 10_000,
+    seed: Seed = 0,
+) -> None:
+    """Paired bootstrap of point B against point A on their held-out decisions (free decoding): target =
+    teacher's ("sr") and snapped entity in the teacher's top 3."""
+    from softnav.evaluate.stats import PairingError
+    from softnav.evaluate.tables import comparison_table
+    from softnav.pipeline.learning_study import compare_points
+
+    try:
+        comparison = compare_points(a, b, resamples, seed)
+    except (PairingError, FileNotFoundError, ValueError) as err:
+        _fail(str(err))
+        return
+    typer.echo(comparison_table(comparison, fmt="text"))
 
 
 @app.command("study-table")

@@ -30,6 +30,7 @@ def _decisions(rng: np.random.Generator, n_homes: int, per_home: int, rule) -> C
 
 
 def _probe(rule, scorers, seed=0, steps=200):
+    """Fit on 8 homes, score on 3 others, each of 60 decisions."""
     rng = np.random.default_rng(seed)
     fit, test = _decisions(rng, 8, 60, rule), _decisions(rng, 3, 60, rule)
     return choice_probe(fit, test, scorers, steps=steps), test

@@ -13,6 +13,7 @@ from _train_helpers import make_base_lm, make_samples, one_thread, tiny_sft_conf
 from safetensors.torch import load_file
 
 from softnav.pipeline.learning_study import (
+    compare_points,
     load_points,
     plot_scaling,
     rescore_point,
@@ -105,8 +106,13 @@ def test_a_point_scores_its_training_samples_and_a_rescore_agrees(base_lm, pool,
     assert record["train_free"]["n"] == 8 and record["lora"]["r"] == tiny_sft_config(base_lm).lora.r
     for key in ("nearest_entity_in_teacher_top3", "nearest_entity_kind_is_target_kind"):
         assert key in record["free"] and key in record["train_free"]
+    trained = (tmp_path / "p" / "policy" / "final" / "val_decisions-free.jsonl").read_text()
+    assert len(trained.splitlines()) == 8
     again = rescore_point(tmp_path / "p", pool)
     assert again["free"] == record["free"] and again["train_free"] == record["train_free"]
+    assert (tmp_path / "p" / "policy" / "final" / "val_decisions-free.jsonl").read_text() == trained
+    same = compare_points(tmp_path / "p", tmp_path / "p", resamples=200)
+    assert same.n == 8 and same.metrics["sr"].delta == 0.0
     assert json.loads((tmp_path / "p" / "study.json").read_text()) == again
     with pytest.raises(FileNotFoundError, match=r"no study\.json"):
         rescore_point(tmp_path / "missing", pool)

@@ -13,7 +13,7 @@ decisions of the learning study's pool (`pipeline.learning_study.study_split`), 
 its held-out train homes: the share of held-out decisions whose top-scored entity is the
 teacher's (top-1), and top-3. Scorers: linear on the token; a one-hidden-layer MLP on the token;
 the same MLP on the token joined with the decision's mean token (the context the teacher's
-decision head reads). Features are standardised on the fit decisions. The weight decay of each
+decision head reads). Features are standardised on the fit decisions. The L2 penalty of each
 scorer is chosen by cross-validation grouped by home within the fit decisions, so the held-out
 homes choose nothing.
 
@@ -28,7 +28,8 @@ something other than the argmax, e.g. a grounded object below the stop threshold
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,8 @@ from torch import nn
 from softnav.teacher.sft_samples import SFTSample
 from softnav.types import FRONTIER
 
-WEIGHT_DECAYS = (1e-4, 1e-3, 1e-2, 1e-1)
+# L2 on the weight matrices, added to the mean cross-entropy: the grid each scorer's CV chooses from
+PENALTIES = {"linear": (1e-4, 1e-3, 1e-2), "mlp": (1e-3, 1e-2), "mlp_context": (1e-3, 1e-2)}
 SCORERS = ("linear", "mlp", "mlp_context")
 
 
@@ -99,7 +101,7 @@ def choice_set(samples: Sequence[SFTSample], tokens: Sequence[np.ndarray] | None
 class Scorer(nn.Module):
     """One logit per entity: linear, or an MLP; `context` joins each token with its decision's mean token."""
 
-    def __init__(self, dim: int, kind: str, hidden: int = 64) -> None:
+    def __init__(self, dim: int, kind: str, hidden: int = 32) -> None:
         super().__init__()
         if kind not in SCORERS:
             raise ValueError(f"choice probe scorer {kind!r}: expected one of {', '.join(SCORERS)}")
@@ -122,7 +124,7 @@ class FittedScorer:
     scorer: Scorer
     mean: np.ndarray
     scale: np.ndarray
-    weight_decay: float
+    penalty: float
 
     @torch.no_grad()
     def logits(self, data: ChoiceSet) -> np.ndarray:
@@ -141,8 +143,9 @@ def _inputs(data: ChoiceSet, mean: np.ndarray, scale: np.ndarray, context: bool)
     return torch.from_numpy(rows.astype(np.float32)), torch.from_numpy(data.mask)
 
 
-def fit_scorer(data: ChoiceSet, kind: str, weight_decay: float, steps: int = 300, seed: int = 0) -> FittedScorer:
-    """Full-batch AdamW on the decisions' softmax cross-entropy (seeded: a refit gives the same scorer)."""
+def fit_scorer(data: ChoiceSet, kind: str, penalty: float, steps: int = 150, seed: int = 0) -> FittedScorer:
+    """Full-batch Adam on the decisions' softmax cross-entropy plus `penalty` x the squared weights
+    (seeded: a refit gives the same scorer)."""
     flat = data.tokens[data.mask].astype(np.float64)
     mean, scale = flat.mean(0), flat.std(0)
     scale = np.where(scale > 1e-8, scale, 1.0)
@@ -151,35 +154,38 @@ def fit_scorer(data: ChoiceSet, kind: str, weight_decay: float, steps: int = 300
         scorer = Scorer(data.tokens.shape[-1], kind)
     rows, mask = _inputs(data, mean, scale, scorer.context)
     target = torch.from_numpy(data.target)
-    optimiser = torch.optim.AdamW(scorer.parameters(), lr=1e-2 if kind == "linear" else 3e-3, weight_decay=weight_decay)
+    optimiser = torch.optim.Adam(scorer.parameters(), lr=1e-2 if kind == "linear" else 3e-3)
+    matrices = [p for p in scorer.parameters() if p.ndim == 2]
     for _ in range(steps):
         optimiser.zero_grad()
         loss = nn.functional.cross_entropy(scorer(rows, mask), target)
+        loss = loss + penalty * sum((p**2).sum() for p in matrices)
         loss.backward()
         optimiser.step()
-    return FittedScorer(scorer.eval(), mean, scale, weight_decay)
+    return FittedScorer(scorer.eval(), mean, scale, penalty)
 
 
-def choose_weight_decay(
-    data: ChoiceSet, kind: str, decays: Sequence[float] = WEIGHT_DECAYS, folds: int = 3, steps: int = 300
+def choose_penalty(
+    data: ChoiceSet, kind: str, penalties: Sequence[float] | None = None, folds: int = 3, steps: int = 150
 ) -> float:
-    """The weight decay with the least held-out cross-entropy under CV grouped by home (as the score
+    """The L2 penalty with the least held-out cross-entropy under CV grouped by home (as the score
     holds out whole homes). One home: the middle of the grid."""
+    penalties = PENALTIES[kind] if penalties is None else penalties
     names = np.unique(data.homes)
     if len(names) < 2:
-        return float(decays[len(decays) // 2])
+        return float(penalties[len(penalties) // 2])
     order = np.random.default_rng(0).permutation(len(names))
     fold_of = {names[i]: k % min(folds, len(names)) for k, i in enumerate(order)}
     fold = np.array([fold_of[h] for h in data.homes])
     losses = []
-    for decay in decays:
+    for penalty in penalties:
         total = 0.0
         for k in np.unique(fold):
             held = fold == k
-            fitted = fit_scorer(data.subset(~held), kind, decay, steps)
+            fitted = fit_scorer(data.subset(~held), kind, penalty, steps)
             total += _nll(fitted.logits(data.subset(held)), data.target[held]) * int(held.sum())
         losses.append(total)
-    return float(decays[int(np.argmin(losses))])
+    return float(penalties[int(np.argmin(losses))])
 
 
 # --------------------------------------------------------------------------- scoring
@@ -253,18 +259,25 @@ def references(data: ChoiceSet) -> dict[str, dict[str, Any]]:
 
 
 def choice_probe(
-    fit: ChoiceSet, test: ChoiceSet, scorers: Sequence[str] = SCORERS, steps: int = 300
+    fit: ChoiceSet,
+    test: ChoiceSet,
+    scorers: Sequence[str] = SCORERS,
+    steps: int = 150,
+    log: Callable[[str], None] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """{scorer: held-out figures, weight decay chosen, fit-set top-1} for each scorer."""
+    """{scorer: held-out figures, L2 penalty chosen, fit-set top-1} for each scorer."""
     out = {}
     for kind in scorers:
-        decay = choose_weight_decay(fit, kind, steps=steps)
-        fitted = fit_scorer(fit, kind, decay, steps)
+        t0 = time.perf_counter()
+        penalty = choose_penalty(fit, kind, steps=steps)
+        fitted = fit_scorer(fit, kind, penalty, steps)
         out[kind] = {
             **score_choices(fitted.logits(test), test),
             "fit_top1": score_choices(fitted.logits(fit), fit)["top1"],
-            "weight_decay": decay, "n_fit": len(fit),
+            "penalty": penalty, "n_fit": len(fit),
         }  # fmt: skip
+        if log is not None:
+            log(f"{kind}: top-1 {out[kind]['top1']:.3f} (penalty {penalty:g}, {time.perf_counter() - t0:.0f} s)")
     return out
 
 
@@ -303,7 +316,8 @@ def run_choice_probe(
     seed: int,
     projector: str | Path | None = None,
     scorers: Sequence[str] = SCORERS,
-    steps: int = 300,
+    steps: int = 150,
+    log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """The probe on an SFT sample pool, split as the learning study splits it: scene tokens, and
     with `projector` (a trained projector or `softnav train sft`/`train study` checkpoint) the soft
@@ -318,7 +332,7 @@ def run_choice_probe(
         "samples": str(samples_dir), "fit_decisions": len(fit), "fit_homes": len(set(fit.homes)),
         "held_out_decisions": len(test), "held_out_homes": sorted(set(test.homes)),
         "entities_per_decision": float(test.mask.sum(1).mean()),
-        "references": references(test), "scene_tokens": choice_probe(fit, test, scorers, steps),
+        "references": references(test), "scene_tokens": choice_probe(fit, test, scorers, steps, log),
     }  # fmt: skip
     if projector is not None:
         proj = load_projector(projector)
@@ -328,5 +342,5 @@ def run_choice_probe(
         pfit = choice_set(fit_samples, project(fit_samples, proj))
         ptest = choice_set(test_samples, project(test_samples, proj))
         result["projector"] = str(projector)
-        result["soft_tokens"] = choice_probe(pfit, ptest, scorers, steps)
+        result["soft_tokens"] = choice_probe(pfit, ptest, [k for k in scorers if k != "mlp_context"], steps, log)
     return result

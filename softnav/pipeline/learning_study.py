@@ -30,12 +30,13 @@ import numpy as np
 from softnav._configbase import to_dict
 from softnav.config import Config
 from softnav.evaluate.variants import trained_variants
-from softnav.persistence import write_json
+from softnav.persistence import write_durable, write_json
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
 from softnav.train.config import SFTConfig
 from softnav.train.holdout import split_by_scene
 
 RESULT_NAME = "study.json"
+DECISIONS_FREE = "val_decisions-free.jsonl"  # per held-out decision, free decoding (`train.sft.train_sft`)
 DECODINGS = ("free", "grammar")
 RECIPE_KEYS = (
     "epochs",
@@ -80,7 +81,8 @@ def point_samples(
 def rescore_point(out: Path, samples_dir: Path, held_out_dir: Path | None = None) -> dict[str, Any]:
     """Score a finished point's final policy again, free decoding, on its held-out decisions and on as
     many of its training samples (as a point run now records them): for points trained before those
-    readouts existed. Writes them into its study.json as `free` (updated) and `train_free`."""
+    readouts existed. Writes them into its study.json as `free` (updated) and `train_free`, and the
+    held-out decisions one per line for `compare_points`."""
     from softnav._configbase import from_dict
     from softnav.policy.policy import SoftNavPolicy
     from softnav.train.sft import build_policy, evaluate_policy, load_weights
@@ -96,7 +98,9 @@ def rescore_point(out: Path, samples_dir: Path, held_out_dir: Path | None = None
     _, train, held_out = point_samples(sft, samples_dir, record["n_train"], held_out_dir)
     module, _ = build_policy(sft, train)
     load_weights(module, final)
-    record["free"] = {**record["free"], **evaluate_policy(module, held_out, sft.val_batch_size)}
+    lines: list[dict[str, Any]] = []
+    record["free"] = {**record["free"], **evaluate_policy(module, held_out, sft.val_batch_size, records=lines)}
+    write_durable(final / DECISIONS_FREE, "".join(json.dumps(x) + "\n" for x in lines).encode())
     pick = np.random.default_rng([sft.seed, 11]).permutation(len(train))[: len(held_out)]
     record["train_free"] = evaluate_policy(module, [train[i] for i in sorted(pick)], sft.val_batch_size)
     write_json(record_path, record)
@@ -186,6 +190,22 @@ def run_point(
     return record
 
 
+def compare_points(a: Path, b: Path, resamples: int = 10_000, seed: int = 0) -> Any:
+    """Paired bootstrap of point B against point A over their held-out decisions (free decoding):
+    "sr" is target = teacher's, and the share whose snapped entity is in the teacher's top 3."""
+    from softnav.evaluate.stats import paired_bootstrap
+
+    def lines(point: Path) -> list[dict[str, Any]]:
+        path = point / "policy" / "final" / DECISIONS_FREE
+        if not path.is_file():
+            raise FileNotFoundError(f"{point}: no policy/final/{DECISIONS_FREE}; rescore it (train study --rescore)")
+        return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+    return paired_bootstrap(
+        lines(a), lines(b), ("sr", "in_teacher_top3"), resamples, seed, label_a=a.name, label_b=b.name
+    )
+
+
 # --------------------------------------------------------------------------- table and figure
 
 
@@ -202,8 +222,9 @@ def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
     out = [
         "| point | agent | train samples | steps | epochs | proj. lr | LoRA lr | parse free | parse grammar"
         " | target = teacher's, free | grammar | in teacher's top 3, free | median error free (m) | grammar (m)"
-        " | token acc. | training samples: target = teacher's | their median error (m) | samples/s |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        " | answer to its snapped entity, free (m) | token acc. | training samples: target = teacher's"
+        " | their median error (m) | samples/s |",
+        "|---|---|" + "---:|" * 17,
     ]
     for name, r in points:
         f, g, rec = r["free"], r["grammar"], r["recipe"]
@@ -215,7 +236,8 @@ def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
             f" {_pct(f['nearest_entity_is_target'])} | {_pct(g['nearest_entity_is_target'])} |"
             f" {_pct(f.get('nearest_entity_in_teacher_top3'))} |"
             f" {_m(f['coordinate_error_median'])} | {_m(g['coordinate_error_median'])} |"
-            f" {100 * f['token_accuracy']:.1f} | {_pct(fit.get('nearest_entity_is_target'))} |"
+            f" {_m(f.get('snap_distance_median'))} | {100 * f['token_accuracy']:.1f} |"
+            f" {_pct(fit.get('nearest_entity_is_target'))} |"
             f" {_m(fit.get('coordinate_error_median'))} | {'–' if rate is None else f'{rate:.1f}'} |"
         )
     return out

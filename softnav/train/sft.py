@@ -303,10 +303,13 @@ def evaluate_policy(
     batch_size: int,
     max_new_tokens: int = 16,
     constrained: bool = False,
+    records: list[dict[str, Any]] | None = None,
 ) -> dict[str, float | None]:
     """Held-out scores: teacher-forced loss and token accuracy; greedy answers' coordinate error (metres,
     episode frame), parse rate, and the share whose nearest entity is the teacher's target.
-    `constrained` decodes under the coordinate grammar, as the agent does with `decision.constrained`."""
+    `constrained` decodes under the coordinate grammar, as the agent does with `decision.constrained`.
+    `records`, when given, gets one line per decision (its answer and whether it snapped to the
+    teacher's target), for paired comparisons of two policies on the same decisions."""
     if not samples:
         return {"n": 0}
     was_training = module.training
@@ -318,6 +321,7 @@ def evaluate_policy(
                          instruction_encoder=collator.instruction_encoder)  # fmt: skip
     loss_sum = tokens = correct = 0.0
     errors: list[float] = []
+    snap_gaps: list[float] = []  # how far each answer is from the entity it snaps to
     parsed = matched = with_target = in_top3 = with_scores = same_kind = 0
     for start in range(0, len(samples), batch_size):
         chunk = list(samples[start : start + batch_size])
@@ -327,6 +331,10 @@ def evaluate_policy(
         gen = module.generate(module.embed(batch), batch.attention_mask, max_new_tokens=max_new_tokens,
                               constrained=constrained)  # fmt: skip
         for sample, text in zip(chunk, gen.texts, strict=True):
+            line: dict[str, Any] = {"episode_id": f"{sample.episode_id}@{sample.step}", "answer": text,
+                                    "success": False, "in_teacher_top3": 0.0}  # fmt: skip
+            if records is not None:
+                records.append(line)
             try:
                 xy = np.asarray(parse_coordinate(text))
             except CoordinateParseError:
@@ -336,12 +344,17 @@ def evaluate_policy(
             if sample.target_index >= 0 and len(sample.scene.kinds):
                 entity_xy = sample.frame.to_episode(np.asarray(sample.scene.positions)).reshape(-1, 2)
                 with_target += 1
-                snapped = int(np.argmin(np.linalg.norm(entity_xy - xy, axis=1)))
+                gaps = np.linalg.norm(entity_xy - xy, axis=1)
+                snapped = int(np.argmin(gaps))
+                snap_gaps.append(float(gaps[snapped]))
                 matched += int(snapped == sample.target_index)
+                line.update(success=snapped == sample.target_index, snapped=snapped, target=sample.target_index)
                 same_kind += int(sample.scene.kinds[snapped] == sample.target_kind)
                 if sample.scene.scores is not None:  # the teacher's own head scores
                     with_scores += 1
-                    in_top3 += int(snapped in np.argsort(-np.asarray(sample.scene.scores), kind="stable")[:3])
+                    top3 = snapped in np.argsort(-np.asarray(sample.scene.scores), kind="stable")[:3]
+                    in_top3 += int(top3)
+                    line["in_teacher_top3"] = float(top3)
     module.train(was_training)
     nan = None  # JSON has no NaN: a score with nothing to average is null
     return {
@@ -356,6 +369,8 @@ def evaluate_policy(
         # or among the three entities the teacher's heads scored highest
         "nearest_entity_kind_is_target_kind": same_kind / with_target if with_target else nan,
         "nearest_entity_in_teacher_top3": in_top3 / with_scores if with_scores else nan,
+        # small: the answer copies some entity's coordinate; large: it writes a place between them
+        "snap_distance_median": float(np.median(snap_gaps)) if snap_gaps else nan,
     }
 
 
@@ -363,14 +378,18 @@ FREE, GRAMMAR = "free", "grammar"  # the two ways held-out answers are decoded
 
 
 def score_both_decodings(
-    module: SoftNavPolicy, samples: Sequence[SFTSample], batch_size: int
+    module: SoftNavPolicy,
+    samples: Sequence[SFTSample],
+    batch_size: int,
+    records: dict[str, list[dict[str, Any]]] | None = None,
 ) -> dict[str, dict[str, float | None]]:
     """Held-out scores under free greedy decoding and under the coordinate grammar: the first says
     whether the LM writes the answer format itself, the second what the agent gets with
     `decision.constrained`."""
+    lines = {} if records is None else records
     return {
-        FREE: evaluate_policy(module, samples, batch_size, constrained=False),
-        GRAMMAR: evaluate_policy(module, samples, batch_size, constrained=True),
+        FREE: evaluate_policy(module, samples, batch_size, constrained=False, records=lines.setdefault(FREE, [])),
+        GRAMMAR: evaluate_policy(module, samples, batch_size, constrained=True, records=lines.setdefault(GRAMMAR, [])),
     }
 
 
@@ -613,7 +632,8 @@ def train_sft(
     log.close()
 
     unwrapped = accelerator.unwrap_model(model)
-    by_decoding = score_both_decodings(unwrapped, val, cfg.val_batch_size) if evaluate and main else {}
+    decisions: dict[str, list[dict[str, Any]]] = {}
+    by_decoding = score_both_decodings(unwrapped, val, cfg.val_batch_size, decisions) if evaluate and main else {}
     metrics = by_decoding.get(GRAMMAR if cfg.val_constrained else FREE, {"n": len(val)})
     train_scores = None
     if score_training > 0 and evaluate and main:
@@ -629,6 +649,9 @@ def train_sft(
         if train_scores is not None:
             record["train_free"] = train_scores
         write_json(tmp / EVAL_NAME, record)
+        for decoding, lines in decisions.items():  # per held-out decision, for paired comparisons
+            text = "".join(json.dumps(x) + "\n" for x in lines)
+            write_durable(tmp / f"val_decisions-{decoding}.jsonl", text.encode())
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
