@@ -4,6 +4,8 @@ only with the context MLP), and finds nothing where the choice does not depend o
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from _train_helpers import make_samples
@@ -105,3 +107,29 @@ def test_choice_set_from_samples() -> None:
     samples[0].target_index = -1
     with pytest.raises(ValueError, match="no teacher target"):
         choice_set(samples)
+
+
+def test_cli_runs_the_probe_on_a_pool_and_names_bad_input(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from softnav.cli import app
+    from softnav.teacher.sft_samples import SFTSampleWriter
+
+    writer = SFTSampleWriter(tmp_path / "pool")
+    for s in make_samples(n_scenes=5, per_scene=4):  # two decisions per episode, steps 0 and 1
+        writer.add(s)
+        if s.step % 2:
+            writer.end_episode(s.episode_id)
+    writer.close()
+    out = tmp_path / "probe.json"
+    result = CliRunner().invoke(
+        app, ["choice-probe", "--samples", str(tmp_path / "pool"), "--out", str(out), "--set", "sft.val_fraction=0.3"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "scene tokens:" in result.output and "random_entity" in result.output
+    data = json.loads(out.read_text())
+    assert data["held_out_decisions"] == 8 and set(data["scene_tokens"]) == {"linear", "mlp", "mlp_context"}
+    missing = CliRunner().invoke(app, ["choice-probe", "--samples", str(tmp_path / "nope")])
+    assert missing.exit_code != 0 and "--samples" in missing.output and "not a directory" in missing.output
+    bad = CliRunner().invoke(app, ["study-compare", str(tmp_path), str(tmp_path)])
+    assert bad.exit_code != 0 and "rescore it" in bad.output
