@@ -21,6 +21,10 @@ def test_presets_load_and_inherit():
     # what tiny changes for the CPU must not leak into the paper's recipe through `extends`
     assert paper.visual.memory_frames == 16 and not paper.decision.constrained
     assert (paper.sft.epochs, paper.reproduce.sft_samples, paper.prompt.max_entities) == (6, 1200, 128)
+    # the paper's LoRA (r 8, alpha 32, four projections, lr 2e-5); tiny's is full-rank on all seven
+    assert (paper.lora.r, paper.lora.alpha, paper.sft.lora_lr) == (8, 32, 2e-5)
+    assert paper.lora.target_modules == ["q_proj", "v_proj", "up_proj", "down_proj"]
+    assert (tiny.lora.r, tiny.lora.alpha, len(tiny.lora.target_modules)) == (tiny.lm.hidden_size, 256, 7)
 
 
 def test_overrides_and_seed():

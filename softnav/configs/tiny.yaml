@@ -41,5 +41,13 @@ decision:
 # reads 1e-3 as a string.
 sft:
   projector_lr: 0.001
-  lora_lr: 0.0002
+  lora_lr: 0.001
   warmup_steps: 20
+# Full-rank LoRA on every projection of the tiny LM (rank 256 = its width): full fine-tuning of its
+# linear layers. Rank 8 on four projections did not fit even the training decisions; this raised
+# held-out agreement with the teacher from 2.8 % to 9.8 % (paired bootstrap p = 0.009) and cut the
+# median error from 4.72 to 3.13 m (docs/results-learning-study.md, docs/deviations.md §14).
+lora:
+  r: 256
+  alpha: 256
+  target_modules: [q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj]
