@@ -1,6 +1,6 @@
 """SFT training speed and memory of the tiny preset on this machine (CPU unless --device cuda).
 
-A random-initialised tiny Qwen2 (the tiny preset's LMConfig: hidden 256, 4 layers) with a
+A random-initialised LM of `--preset` (tiny: Qwen2, hidden 256, 4 layers) and its LoRA, with a
 tokenizer trained on a small text, and synthetic samples shaped like the tiny preset's: 16
 frames x 15 visual tokens at the LM width, `--entities` scene tokens of the scene encoder's
 width (256) and the soft interface. Timed: optimizer steps of `train_step` (forward, backward,
@@ -13,7 +13,7 @@ Where the time goes (CPU): one more step of each precision runs under torch's pr
 output splits its operator time into matrix products (mm, addmm, bmm, linear's kernels: what AMX
 speeds up), attention, and the rest; `precision_bound` is the speed-up that bf16 could give if it
 sped up only the matrix products and attention by the ratio measured here (Amdahl's law).
-Usage: python benchmarks/train.py [--out FILE] [--steps N] [--batch-size B] [--grad-accum A]
+Usage: python benchmarks/train.py [--preset tiny] [--out FILE] [--steps N] [--batch-size B] [--grad-accum A]
        [--entities N] [--interface soft|text-hint|rich-text] [--precision auto|fp32|bf16]
        [--threads T] [--device cpu|cuda]
 """
@@ -36,8 +36,9 @@ import torch
 from _output import emit  # benchmarks/ is on sys.path when a script runs
 from accelerate import Accelerator
 
+from softnav.config import load_config
 from softnav.geometry import EpisodeFrame
-from softnav.policy.config import LMConfig, ProjectorConfig, PromptConfig
+from softnav.policy.config import ProjectorConfig, PromptConfig
 from softnav.policy.lm import build_tiny_lm, build_tokenizer
 from softnav.runtime import PRECISIONS, RuntimeConfig, bf16_support, mixed_precision, resolve_precision
 from softnav.teacher.sft_samples import SFTSample
@@ -128,7 +129,8 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
         torch.set_num_threads(args.threads)
     device = "cuda" if args.device == "cuda" else "cpu"
     dtype = resolve_precision(RuntimeConfig(precision), device)
-    lm_cfg = LMConfig()  # the tiny preset's LM
+    preset = load_config(args.preset)
+    lm_cfg = preset.lm  # the preset's LM and LoRA (tiny: hidden 256, 4 layers; full-rank LoRA on every projection)
     rss_start = _rss_mb()
     with tempfile.TemporaryDirectory() as tmp:
         prompt = PromptConfig(interface=args.interface)
@@ -136,7 +138,8 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
         build_tiny_lm(lm_cfg, len(tokenizer)).save_pretrained(tmp)
         tokenizer.save_pretrained(tmp)
         cfg = SFTConfig(
-            base_lm=tmp, batch_size=args.batch_size, grad_accum=args.grad_accum, lm=lm_cfg, prompt=prompt,
+            base_lm=tmp, batch_size=args.batch_size, grad_accum=args.grad_accum, lm=lm_cfg, lora=preset.lora,
+            prompt=prompt,
             projector=ProjectorConfig(in_dim=ENTITY_DIM, out_dim=lm_cfg.hidden_size), progress=False,
             mixed_precision=mixed_precision(dtype),
         )  # fmt: skip
@@ -197,6 +200,7 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--preset", default="tiny", help="the preset whose LM and LoRA are trained")
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--grad-accum", type=int, default=4)
@@ -215,12 +219,15 @@ def main() -> None:
         with context.Pool(1) as pool:
             runs[precision] = pool.apply(measure, (args, precision))
     base, new = runs["fp32"], runs[args.precision]
+    lora = load_config(args.preset).lora
     result = {
         "benchmark": "train_sft_tiny",
         "platform": platform.platform(),
         "cpu_bf16": bf16_support(args.device)[1],
         "load_average_1min": round(os.getloadavg()[0], 2),  # other jobs on the machine make figures noisy
         "interface": args.interface,
+        "preset": args.preset,
+        "lora": {"r": lora.r, "target_modules": list(lora.target_modules)},
         "batch_size": args.batch_size,
         "grad_accum": args.grad_accum,
         "entities": args.entities,
