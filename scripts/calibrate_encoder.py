@@ -20,19 +20,16 @@ import torch
 
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.scene import SceneEncoder
-from softnav.teacher.decision_lists import load_decision_lists
-from softnav.train.encoder import SUMMARY_NAME, calibrate_encoder, vocabulary
-from softnav.train.holdout import split_by_scene
+from softnav.train.encoder import SUMMARY_NAME, calibrate_encoder, held_out_split, vocabulary
 
 
 def main(root: Path, fbeta: float | None = None) -> None:
     encoder_dir = root / "encoder"
-    summary = json.loads((encoder_dir / SUMMARY_NAME).read_text())
     cfg = EncoderTrainConfig()
-    records = load_decision_lists(root / "decisions" / "train").records
-    train, val = split_by_scene(records, cfg.val_fraction, summary["seed"])
-    if sorted({r.scene_id for r in val}) != summary["val_scenes"]:
-        raise SystemExit(f"{root}: the held-out homes differ from the ones the encoder was validated on")
+    try:
+        summary, train, val = held_out_split(root)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     model = SceneEncoder.from_pretrained(encoder_dir)
     calibration = calibrate_encoder(model, val, cfg.decision_fbeta if fbeta is None else fbeta)
     model.vocabulary = vocabulary(train)

@@ -23,9 +23,7 @@ import torch
 
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.scene import SceneEncoder
-from softnav.teacher.decision_lists import load_decision_lists
-from softnav.train.encoder import SUMMARY_NAME
-from softnav.train.holdout import split_by_scene
+from softnav.train.encoder import SUMMARY_NAME, held_out_split
 from softnav.train.stop_calibration import best_objects, calibrate_novel_name_stop, novel_goal_decisions, stop_readouts
 
 
@@ -62,12 +60,11 @@ def diagnosis(model: SceneEncoder, val: list, train_vocab: list[str], seed: int)
 
 def main(run: Path, out: Path) -> None:
     encoder_dir = run / "encoder"
-    summary = json.loads((encoder_dir / SUMMARY_NAME).read_text())
     cfg = EncoderTrainConfig()
-    records = load_decision_lists(run / "decisions" / "train").records
-    _, val = split_by_scene(records, cfg.val_fraction, summary["seed"])
-    if sorted({r.scene_id for r in val}) != summary["val_scenes"]:
-        raise SystemExit(f"{run}: the held-out homes differ from the ones the encoder was validated on")
+    try:
+        summary, _, val = held_out_split(run)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     model = SceneEncoder.from_pretrained(encoder_dir)
     report = {"decision_threshold": model.decision_threshold,
               "diagnosis": diagnosis(model, val, summary["train_vocab"], summary["seed"])}  # fmt: skip

@@ -22,11 +22,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.scene import SceneEncoder
-from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists
-from softnav.train.encoder import SUMMARY_NAME, batched_outputs, without_names
-from softnav.train.holdout import split_by_scene
+from softnav.teacher.decision_lists import DecisionRecord
+from softnav.train.encoder import batched_outputs, held_out_split, without_names
 from softnav.train.stop_calibration import goal_mask, novel_goal_decisions
 
 BIASES = tuple(0.25 * k for k in range(121))
@@ -70,9 +68,10 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    summary = json.loads((args.run / "encoder" / SUMMARY_NAME).read_text())
-    records = load_decision_lists(args.run / "decisions" / "train").records
-    train, val = split_by_scene(records, EncoderTrainConfig().val_fraction, summary["seed"])
+    try:
+        summary, train, val = held_out_split(args.run)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     train = without_names(train, summary["held_out_names"])
     model = SceneEncoder.from_pretrained(args.run / "encoder").eval()
     train_vocab, names = summary["train_vocab"], summary["eval_vocab"]

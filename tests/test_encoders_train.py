@@ -17,8 +17,10 @@ from softnav.teacher.decision_lists import load_decision_lists
 from softnav.train.encoder import (
     LOG_NAME,
     SEEN_BIAS_CANDIDATES,
+    SUMMARY_NAME,
     choose_seen_bias,
     held_out_names,
+    held_out_split,
     relabel,
     train_encoder,
     without_names,
@@ -47,6 +49,22 @@ def test_split_is_by_scene(tmp_path) -> None:
     assert split_by_scene(records, 0.4, seed=3)[1] == val
     with pytest.raises(ValueError, match="val_fraction"):
         split_by_scene(records, 1.0, seed=0)
+
+
+def test_held_out_split_gives_the_homes_the_encoder_was_validated_on(tmp_path) -> None:
+    write_synthetic(tmp_path / "decisions" / "train", n_scenes=20, decisions_per_scene=2)
+    records = load_decision_lists(tmp_path / "decisions" / "train").records
+    _, val = split_by_scene(records, EncoderTrainConfig().val_fraction, seed=5)
+    (tmp_path / "encoder").mkdir()
+    summary = {"seed": 5, "val_scenes": sorted({r.scene_id for r in val})}
+    (tmp_path / "encoder" / SUMMARY_NAME).write_text(json.dumps(summary))
+    read, train, held_out = held_out_split(tmp_path)
+    assert read == summary and len(train) + len(held_out) == len(records)
+    assert [(r.scene_id, r.episode_id, r.step) for r in held_out] == [(r.scene_id, r.episode_id, r.step) for r in val]
+    summary["val_scenes"] = summary["val_scenes"][1:]  # the list changed since the encoder trained
+    (tmp_path / "encoder" / SUMMARY_NAME).write_text(json.dumps(summary))
+    with pytest.raises(ValueError, match="the held-out homes differ from the ones the encoder was validated on"):
+        held_out_split(tmp_path)
 
 
 def test_accuracies_rise_above_chance(trained) -> None:

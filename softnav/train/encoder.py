@@ -56,6 +56,20 @@ LOG_NAME = "train_log.jsonl"
 SUMMARY_NAME = "train_summary.json"
 
 
+def held_out_split(run: str | Path) -> tuple[dict, list[DecisionRecord], list[DecisionRecord]]:
+    """An encoder run's summary and its train decisions split into (train, held-out) homes as its
+    training split them (`RUN/encoder`, `RUN/decisions/train`); the train side keeps every name
+    (`without_names` drops the held-out ones). ValueError if the split no longer gives the homes
+    the encoder was validated on (a changed decision list or `val_fraction`)."""
+    run = Path(run)
+    summary = json.loads((run / "encoder" / SUMMARY_NAME).read_text())
+    records = load_decision_lists(run / "decisions" / "train").records
+    train, val = split_by_scene(records, EncoderTrainConfig().val_fraction, summary["seed"])
+    if sorted({r.scene_id for r in val}) != summary["val_scenes"]:
+        raise ValueError(f"{run}: the held-out homes differ from the ones the encoder was validated on")
+    return summary, train, val
+
+
 def vocabulary(records: list[DecisionRecord]) -> list[str]:
     """Every name the records hold: the instructions' categories and the objects' labels, sorted."""
     names = {c for r in records for c in r.object_categories if c} | {r.category for r in records}
