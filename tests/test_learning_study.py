@@ -170,3 +170,22 @@ def test_sft_starts_from_the_aligned_weights(base_lm, pool, tmp_path) -> None:
 
 def _tensors_of(final: Path) -> dict[str, torch.Tensor]:
     return load_file(str(final / "projector" / "projector.safetensors"))
+
+
+def test_the_alignment_stage_is_scored_on_single_entities_of_the_held_out_homes(base_lm, pool, tmp_path) -> None:
+    """Stage 1 writes one token's coordinate: it is scored on that, on entities of held-out homes only."""
+    from softnav.teacher.sft_samples import load_sft_samples
+    from softnav.train.alignment import train_with_alignment
+
+    samples = load_sft_samples(pool)
+    train, held_out = study_split(samples, 0.3, 0)
+    cfg = tiny_sft_config(base_lm, max_steps=1, align_samples=8)
+    _, aligned = train_with_alignment(train, tmp_path / "a", cfg, held_out=held_out)
+    entities = sum(len(s.scene.kinds) for s in held_out)
+    assert aligned is not None and aligned.val["n"] == min(200, entities)
+    assert aligned.val["loss_by_place"]["units"] is not None
+    lines = (tmp_path / "a" / "align" / "final" / "val_decisions-free.jsonl").read_text().splitlines()
+    held_homes = {s.scene_id for s in held_out}
+    assert len(lines) == aligned.val["n"]
+    assert {json.loads(x)["episode_id"].split("@")[0] for x in lines} <= {s.episode_id for s in held_out}
+    assert not held_homes & {s.scene_id for s in train}

@@ -183,6 +183,8 @@ def run_point(
         "seconds_this_session": result.seconds,
         "align_steps": None if aligned is None else aligned.steps,
         "align_seconds_this_session": None if aligned is None else aligned.seconds,
+        # stage 1 scored on single-entity examples of the held-out homes (free decoding)
+        "align_held_out": None if aligned is None else aligned.val,
         **{decoding: evaluation["val_by_decoding"][decoding] for decoding in DECODINGS},
         "train_free": evaluation.get("train_free"),  # as many training samples, free decoding
     }

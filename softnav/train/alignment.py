@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from softnav.train.sft import SFTResult
 
 ALIGN_DIR = "align"  # under the SFT output directory
+HELD_OUT_SINGLES = 200  # single-entity examples of the held-out homes that score stage 1
 
 
 def one_entity(sample: SFTSample, index: int) -> SFTSample:
@@ -86,7 +87,12 @@ def train_with_alignment(
     else:
         train = all_samples
     examples = alignment_samples(train, cfg.align_samples, cfg.seed)
-    aligned = train_sft(examples, out / ALIGN_DIR, alignment_config(cfg), held_out=[], evaluate=False,
+    # stage 1's own read-out: single-entity examples of the held-out homes, scored as SFT scores its
+    # decisions (whether the LM writes one token's coordinate before it has to choose among tokens)
+    entities = sum(len(s.scene.kinds) for s in held_out)
+    scored = entities > 0 and kwargs.get("evaluate", True)
+    singles = alignment_samples(held_out, min(HELD_OUT_SINGLES, entities), cfg.seed + 1) if scored else []
+    aligned = train_sft(examples, out / ALIGN_DIR, alignment_config(cfg), held_out=singles, evaluate=bool(singles),
                         resume=kwargs.get("resume", True))  # fmt: skip
     cfg = dataclasses.replace(cfg, init_from=str((out / ALIGN_DIR / "final").resolve()))
     return train_sft(train, out, cfg, held_out=held_out, **kwargs), aligned

@@ -53,6 +53,7 @@ from softnav.persistence import read_json, write_durable, write_json
 from softnav.policy.config import DecisionConfig
 from softnav.policy.policy import POLICY_CONFIG, SELECTOR_WEIGHTS, PolicyConfig, SoftNavPolicy, load_base_lm
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
+from softnav.train.answer_places import loss_by_place
 from softnav.train.config import SFTConfig
 from softnav.train.data import InstructionEncoder, SFTCollator, epoch_order
 from softnav.train.holdout import split_by_scene
@@ -306,13 +307,13 @@ def evaluate_policy(
     constrained: bool = False,
     integer_digits: int = DecisionConfig.integer_digits,
     records: list[dict[str, Any]] | None = None,
-) -> dict[str, float | None]:
-    """Held-out scores: teacher-forced loss and token accuracy; greedy answers' coordinate error (metres,
-    episode frame), parse rate, and the share whose nearest entity is the teacher's target.
-    `constrained` decodes under the coordinate grammar, as the agent does with `decision.constrained`
-    (and `decision.integer_digits`). `records`, when given, gets one line per decision (its answer
-    and whether it snapped to the teacher's target), for paired comparisons of two policies on the
-    same decisions."""
+) -> dict[str, Any]:
+    """Held-out scores: teacher-forced loss (also by place in the answer, `train.answer_places`) and
+    token accuracy; greedy answers' coordinate error (metres, episode frame), parse rate, and the
+    share whose nearest entity is the teacher's target. `constrained` decodes under the coordinate
+    grammar, as the agent does with `decision.constrained` (and `decision.integer_digits`).
+    `records`, when given, gets one line per decision (its answer and whether it snapped to the
+    teacher's target), for paired comparisons of two policies on the same decisions."""
     if not samples:
         return {"n": 0}
     was_training = module.training
@@ -358,6 +359,7 @@ def evaluate_policy(
                     top3 = snapped in np.argsort(-np.asarray(sample.scene.scores), kind="stable")[:3]
                     in_top3 += int(top3)
                     line["in_teacher_top3"] = float(top3)
+    by_place = loss_by_place(module, samples, batch_size)
     module.train(was_training)
     nan = None  # JSON has no NaN: a score with nothing to average is null
     return {
@@ -374,6 +376,9 @@ def evaluate_policy(
         "nearest_entity_in_teacher_top3": in_top3 / with_scores if with_scores else nan,
         # small: the answer copies some entity's coordinate; large: it writes a place between them
         "snap_distance_median": float(np.median(snap_gaps)) if snap_gaps else nan,
+        # teacher-forced loss per place of the answer (sign, tens, units, tenths, format): which
+        # digits the LM reads (`train.answer_places`)
+        "loss_by_place": by_place,
     }
 
 
@@ -405,7 +410,7 @@ class SFTResult:
     final_dir: Path
     steps: int
     last_loss: float
-    val: dict[str, float | None]
+    val: dict[str, Any]
     seconds: float
 
 
