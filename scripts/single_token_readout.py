@@ -12,7 +12,10 @@ position code makes the coordinate easier to write; it is a diagnostic, not an o
 
 Usage: python scripts/single_token_readout.py POOL BASE_LM OUT [--examples N] [--epochs E]
            [--position-code SCALE] [--set key=value ...]
-Writes OUT/readout.json (the held-out and training read-outs, with the loss by place in the answer).
+Writes OUT/readout.json: the held-out and training read-outs (with the loss by place in the
+answer), and the read-out's ceiling: how often a chooser that always picks the teacher's entity,
+but writes its coordinate with the read-out's errors (each held-out decision's target plus 50 of
+the single-entity errors, drawn at random), would snap to the teacher's target.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from softnav.config import load_config
+from softnav.geometry import parse_coordinate
 from softnav.persistence import write_json
 from softnav.pipeline.learning_study import point_config, study_split
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
@@ -56,6 +60,28 @@ def with_position_code(samples: list[SFTSample], scale: float, seed: int = 123) 
     return out
 
 
+def readout_ceiling(
+    singles: list[SFTSample], answers: list[str], decisions: list[SFTSample], draws: int = 50, seed: int = 0
+) -> dict[str, float]:
+    """Snap-hit rate of the teacher's own choice written with the single-token read-out's errors
+    (as is, and halved), over the decisions that have a target among their entities."""
+    errors = np.asarray(
+        [np.asarray(parse_coordinate(a)) - np.asarray(s.target_xy) for s, a in zip(singles, answers, strict=True)]
+    )
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, scale in (("as_is", 1.0), ("halved", 0.5)):
+        hits = []
+        for d in decisions:
+            if d.target_index < 0:
+                continue
+            xy = d.frame.to_episode(np.asarray(d.scene.positions))
+            for e in errors[rng.choice(len(errors), draws)] * scale:
+                hits.append(int(np.argmin(np.linalg.norm(xy - (xy[d.target_index] + e), axis=1)) == d.target_index))
+        out[name] = float(np.mean(hits))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("pool", type=Path)
@@ -76,9 +102,12 @@ def main() -> None:
     result = train_sft(examples, args.out, dataclasses.replace(alignment_config(sft), epochs=args.epochs),
                        held_out=singles, score_training=HELD_OUT_SINGLES)  # fmt: skip
     scores = json.loads((result.final_dir / "eval.json").read_text())
+    lines = (result.final_dir / "val_decisions-free.jsonl").read_text().splitlines()
+    answers = [json.loads(x)["answer"] for x in lines]
     record = {"examples": args.examples, "epochs": args.epochs, "steps": result.steps,
               "position_code": args.position_code, "overrides": args.set, "last_loss": result.last_loss,
-              "held_out": scores["val"], "training": scores.get("train_free")}  # fmt: skip
+              "held_out": scores["val"], "training": scores.get("train_free"),
+              "ceiling": readout_ceiling(singles, answers, held_out)}  # fmt: skip
     write_json(args.out / "readout.json", record)
     print(json.dumps(record, indent=1))
 
