@@ -124,6 +124,8 @@ def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> N
     points = load_points([tmp_path / "n4", tmp_path / "n12" / "study.json"])
     rows = study_table(points)
     assert len(rows) == 4 and rows[2].startswith("| n4 | softnav | 4 | 1 |") and "| n12 | softnav | 12 |" in rows[3]
+    sign, units, tenths = rows[2].rstrip(" |").split("| ")[-1].split(" / ")  # the answer's loss by place
+    assert all(float(v) > 0 for v in (sign, units, tenths))
     figure = plot_scaling(points, tmp_path / "fig" / "scaling.png")
     assert figure.stat().st_size > 10_000
     with pytest.raises(FileNotFoundError, match=r"no study\.json"):

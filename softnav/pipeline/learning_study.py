@@ -219,14 +219,21 @@ def _m(value: float | None) -> str:
     return "–" if value is None or not math.isfinite(value) else f"{value:.2f}"
 
 
+def _places(by_place: dict[str, float | None] | None) -> str:
+    """Sign, units and tenths losses of a point scored with `train.answer_places` ("–" before it)."""
+    if not by_place:
+        return "–"
+    return " / ".join(_m(by_place.get(place)) for place in ("sign", "units", "tenths"))
+
+
 def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
     """Markdown rows: one per point (its name, recipe, and the held-out scores both ways)."""
     out = [
         "| point | agent | train samples | steps | epochs | proj. lr | LoRA lr | parse free | parse grammar"
         " | target = teacher's, free | grammar | in teacher's top 3, free | median error free (m) | grammar (m)"
         " | answer to its snapped entity, free (m) | token acc. | training samples: target = teacher's"
-        " | their median error (m) | samples/s |",
-        "|---|---|" + "---:|" * 17,
+        " | their median error (m) | samples/s | answer loss by place, free: sign / units / tenths (nats) |",
+        "|---|---|" + "---:|" * 18,
     ]
     for name, r in points:
         f, g, rec = r["free"], r["grammar"], r["recipe"]
@@ -241,6 +248,7 @@ def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
             f" {_m(f.get('snap_distance_median'))} | {100 * f['token_accuracy']:.1f} |"
             f" {_pct(fit.get('nearest_entity_is_target'))} |"
             f" {_m(fit.get('coordinate_error_median'))} | {'–' if rate is None else f'{rate:.1f}'} |"
+            f" {_places(f.get('loss_by_place'))} |"
         )
     return out
 
