@@ -23,6 +23,7 @@ from softnav.policy.agents import (
     load_frozen_encoder,
     read_heads,
 )
+from softnav.policy.baselines import FrontierAgent
 from softnav.policy.protocol import AgentView, MapState, run_decision_agent
 from softnav.policy.scene_encoding import view_features
 from softnav.sim.benchmark import load_episodes
@@ -40,7 +41,7 @@ def text() -> TextEncoder:
     return TextEncoder()
 
 
-MTU3D_RULE = StopRule(min_grounding=0.0, min_naming=0.0)
+MTU3D_RULE = StopRule(min_grounding=0.0, min_naming=0.0, exhausted="rescue")
 CATEGORIES = ["chair", "table", "sink", "bed", "lamp", "sofa"]
 
 
@@ -116,6 +117,40 @@ def test_naming_ranks_a_new_name_against_every_training_name(text: TextEncoder) 
         ThreeDPolicyAgent(encoder, StopRule(min_naming=0.5))  # naming needs the names it was trained on
 
 
+def test_an_exhausted_home_sends_the_agent_to_the_best_scoring_object(text: TextEncoder) -> None:
+    """No frontier, objects none of which passes the stop rule: best-object goes to the object of
+    highest goal probability and stops there (3d-policy and encoder recogniser alike); rescue rescues."""
+    view = _view(0, 5)
+    for bias in (20.0, -20.0):  # the decision head says "object" under a too-high threshold, or "frontier"
+        encoder = _encoder(text, decision_bias=bias)
+        heads = read_heads(encoder, view)
+        best = int(np.argmax(heads.grounding_probs))
+        assert np.sum(heads.grounding_probs == heads.grounding_probs[best]) == 1  # one best object
+        strict = min(1.0, float(heads.grounding_probs[best]) + 1e-6)
+        assert StopRule(strict, 0.0).goal_index(encoder, heads, view.instruction) is None  # sub-threshold
+        decision = ThreeDPolicyAgent(encoder, StopRule(strict, 0.0, "best-object")).decide(view)
+        assert decision.kind == OBJECT and decision.stop_at_target and not decision.rescue
+        assert decision.entity_id == view.objects[best].object_id
+        np.testing.assert_allclose(decision.target[[0, 2]], view.objects[best].center[[0, 2]])
+        assert ThreeDPolicyAgent(encoder, StopRule(strict, 0.0, "rescue")).decide(view).rescue
+        assert EncoderRecogniser(encoder, StopRule(strict, 0.0)).find_goal(view) is view.objects[best]
+        assert EncoderRecogniser(encoder, StopRule(strict, 0.0, "rescue")).find_goal(view) is None
+        frontier_agent = FrontierAgent("nearest", EncoderRecogniser(encoder, StopRule(strict, 0.0)), seed=0)
+        decision = frontier_agent.decide(view)
+        assert (
+            decision.kind == OBJECT and decision.stop_at_target and decision.entity_id == view.objects[best].object_id
+        )
+        rescuer = FrontierAgent("nearest", EncoderRecogniser(encoder, StopRule(strict, 0.0, "rescue")), seed=0)
+        assert rescuer.decide(view).rescue
+    # a frontier left: explore it, as before; nothing at all: rescue under either setting
+    explores = ThreeDPolicyAgent(_encoder(text, decision_bias=-20.0), StopRule(1.0, 0.0)).decide(_view(2, 5))
+    assert explores.kind == FRONTIER
+    assert EncoderRecogniser(_encoder(text, decision_bias=-20.0), StopRule(1.0, 0.0)).find_goal(_view(2, 5)) is None
+    assert ThreeDPolicyAgent(_encoder(text), StopRule(1.0, 0.0)).decide(_view(0, 0)).rescue
+    with pytest.raises(ValueError, match="exhausted 'explore': expected one of best-object, rescue"):
+        StopRule(exhausted="explore")
+
+
 def test_recogniser_follows_the_same_stop_rule(text: TextEncoder) -> None:
     view = _view(3, 6)
     encoder = _encoder(text, decision_bias=20.0)
@@ -158,6 +193,7 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
     expected = {
         "recogniser_threshold": 0.5,
         "naming_threshold": 0.0,
+        "exhausted": "best-object",
         "frontier_distance_weight": 0.0,
         "checkpoint": run,
     }
@@ -186,6 +222,13 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
         check_agent("nearest-frontier", None, bad)
     weighted = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, frontier_distance_weight=0.5))
     assert build_agent("3d-policy", None, weighted, seed=0, checkpoint=run).agent.distance_weight == 0.5
+    rescue = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, exhausted="rescue"))
+    assert build_agent("3d-policy", None, rescue, seed=0, checkpoint=run).agent.stop_rule.exhausted == "rescue"
+    assert build_agent("3d-policy", None, rescue, seed=0, checkpoint=run).extra["exhausted"] == "rescue"
+    odd = dataclasses.replace(enc_cfg, eval=dataclasses.replace(enc_cfg.eval, exhausted="explore"))
+    for agent_name in ("3d-policy", "nearest-frontier"):
+        with pytest.raises(AgentError, match=r"eval\.exhausted 'explore': expected one of best-object, rescue"):
+            check_agent(agent_name, run, odd)
     negative = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, frontier_distance_weight=-1.0))
     with pytest.raises(AgentError, match=r"frontier_distance_weight -1\.0: expected a number >= 0"):
         build_agent("3d-policy", None, negative, seed=0, checkpoint=run)

@@ -44,7 +44,10 @@ def test_summary_recomputes_means_per_agent_and_split() -> None:
 
 def test_summary_keeps_recognisers_apart_and_refuses_duplicate_episodes() -> None:
     gt = {**rec("e1", "nearest-frontier", "val_seen", 1.0, 0.5, 0.5), "extra": {"recogniser": "ground-truth"}}
-    enc = {**rec("e1", "nearest-frontier", "val_seen", 0.0, 0.0, 0.1), "extra": {"recogniser": "encoder"}}
+    enc = {
+        **rec("e1", "nearest-frontier", "val_seen", 0.0, 0.0, 0.1),
+        "extra": {"recogniser": "encoder", "exhausted": "best-object"},
+    }
     rows = summarize([gt, enc])
     assert [(r.agent, r.episodes, r.sr) for r in rows] == [
         ("nearest-frontier", 1, 1.0),
@@ -53,13 +56,32 @@ def test_summary_keeps_recognisers_apart_and_refuses_duplicate_episodes() -> Non
     with pytest.raises(ValueError, match="'e1' appears twice for agent 'nearest-frontier' on split 'val_seen'"):
         summarize([gt, gt])
     assert summarize([gt, gt], by=("split",))[0].episodes == 2  # pooling on purpose is allowed
-    rule = {"recogniser": "encoder-heads", "recogniser_threshold": 0.5, "naming_threshold": 0.0}
+    rule = {
+        "recogniser": "encoder-heads",
+        "recogniser_threshold": 0.5,
+        "naming_threshold": 0.0,
+        "exhausted": "best-object",
+    }
     default = {**rec("e1", "3d-policy", "val_seen", 1.0, 0.5, 0.5), "extra": rule}
     named = {**rec("e1", "3d-policy", "val_seen", 0.0, 0.0, 0.1), "extra": {**rule, "naming_threshold": 0.5}}
     assert [r.agent for r in summarize([default, named])] == ["3d-policy", "3d-policy [naming_threshold=0.5]"]
     # a line from before the stop rule existed ran MTU3D's rule: never pooled with today's default
     mtu3d = {**rec("e1", "3d-policy", "val_seen", 0.0, 0.0, 0.1), "extra": {"recogniser": "encoder-heads"}}
-    assert [r.agent for r in summarize([default, mtu3d])] == ["3d-policy", "3d-policy [recogniser_threshold=0]"]
+    assert [r.agent for r in summarize([default, mtu3d])] == [
+        "3d-policy",
+        "3d-policy [recogniser_threshold=0, exhausted=rescue]",
+    ]
+    # a line from before `exhausted` existed rescued in an exhausted home, the 3d-policy's and the
+    # encoder recogniser's alike; today's default is not named
+    before = {**named, "extra": {**rule, "exhausted": None}}
+    before["extra"].pop("exhausted")
+    assert [r.agent for r in summarize([default, before])] == ["3d-policy", "3d-policy [exhausted=rescue]"]
+    enc_before = {**enc, "extra": {"recogniser": "encoder"}}
+    assert [r.agent for r in summarize([enc, enc_before])] == [
+        "nearest-frontier (encoder recogniser)",
+        "nearest-frontier (encoder recogniser) [exhausted=rescue]",
+    ]
+    assert summarize([gt])[0].agent == "nearest-frontier"  # ground truth has no such setting
 
 
 def test_summary_table_markdown_and_text() -> None:

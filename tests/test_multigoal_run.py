@@ -226,3 +226,80 @@ def test_a_task_encoder_collects_at_most_its_train_split(micro_tasks):
         assert train_episode_count(10**6, task, data_dir) == available
         assert train_episode_count(1, task, data_dir) == 1
     assert train_episode_count(10**6, "ovon", data_dir) == 10**6  # OVON keeps the one-line error
+
+
+class UnsureGoalEncoder:
+    """A stand-in for a trained encoder that has seen the running sub-task's goal but is never sure
+    enough to stop there: the decision head says "object", the goal (known by the simulator's
+    instance ids, as the ground-truth recogniser knows it) is grounded 0.4, below the stop rule's
+    0.5, every other object 0.1, every frontier alike."""
+
+    decision_threshold = 0.0
+    novel_name_stop = None
+    text_encoder = None
+
+    def __init__(self, episode) -> None:
+        from softnav.teacher.privileged import GroundTruthRecogniser
+
+        self.vocabulary: list[str] = []
+        self.truth = GroundTruthRecogniser()
+        self.truth.reset(episode)
+
+    def goal(self, view: AgentView):
+        return self.truth.find_goal(view)
+
+    def encode_view(self, view: AgentView, naming: bool = False):
+        from softnav.policy.scene_encoding import EncodedView, HeadReadout
+
+        goal = self.goal(view)
+        probs = [0.4 if goal is not None and obj.instance_key == goal.instance_key else 0.1 for obj in view.objects]
+        return EncodedView(None, HeadReadout(1.0, np.zeros(len(view.frontiers)), np.asarray(probs)))
+
+
+class GoalRecordingAgent:
+    """An agent, recording each decision with its sub-task, frontier count and the goal in the bank."""
+
+    def __init__(self, inner, encoder: UnsureGoalEncoder) -> None:
+        self.inner, self.encoder, self.name = inner, encoder, inner.name
+        self.decisions: list[tuple] = []
+
+    def reset(self, episode) -> None:
+        self.inner.reset(episode)
+
+    def observe(self, frame) -> None:
+        self.inner.observe(frame)
+
+    def decide(self, view: AgentView):
+        decision = self.inner.decide(view)
+        self.decisions.append((view.subtask, len(view.frontiers), self.encoder.goal(view), decision))
+        return decision
+
+
+def test_after_a_stop_a_goal_seen_below_the_stop_rule_is_reached_not_given_up(micro_tasks):
+    """In an explored home (no frontier left) a later sub-task whose goal the bank holds, grounded
+    below the stop rule, goes to that object and stops there (best-object); under the paper's rescue
+    it rescues twice and stops in place: 25 steps, 0 m."""
+    from softnav.policy.agents import StopRule, ThreeDPolicyAgent
+    from softnav.types import OBJECT
+
+    cfg, data_dir = micro_tasks
+    env = make_env(dataclasses.replace(cfg.sim, renderer="embree"), data_dir, task=GOAT)
+    episode = GOAT.episodes(data_dir, "val_seen")[1]
+    runs = {}
+    for exhausted in ("best-object", "rescue"):
+        encoder = UnsureGoalEncoder(episode)
+        agent = GoalRecordingAgent(ThreeDPolicyAgent(encoder, StopRule(0.5, 0.0, exhausted)), encoder)
+        run_decision_agent(env, agent, episode, cfg.protocol, cfg.mapping, cfg.sim.camera_height, cfg.perception)
+        runs[exhausted] = (env.subtask_metrics(), agent.decisions)
+    records, decisions = runs["best-object"]
+    assert records[0]["steps"] < cfg.sim.max_steps  # the first sub-task ended with a STOP
+    frontiers, goal, decision = next(d[1:] for d in decisions if d[0] == 1)  # the next one's first decision
+    assert frontiers == 0 and goal is not None  # nothing left to explore; its goal is in the bank
+    assert decision.kind == OBJECT and decision.stop_at_target and decision.entity_id == goal.object_id
+    assert records[1]["path_length"] > 0 and records[1]["success"] == 1.0  # it went there, and reached it
+    rescued, rescue_decisions = runs["rescue"]
+    assert rescued[0]["steps"] < cfg.sim.max_steps  # its first sub-task also ended with a STOP
+    assert [d[3].rescue for d in rescue_decisions if d[0] == 1] == [True, True]
+    assert rescued[1]["steps"] == 2 * cfg.protocol.look_around_turns + 1 and rescued[1]["path_length"] == 0.0
+    assert rescued[1]["success"] == 0.0
+    assert sum(r["success"] for r in records[1:]) > sum(r["success"] for r in rescued[1:])

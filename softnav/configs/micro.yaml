@@ -29,4 +29,7 @@ reproduce:
   # train episodes when measured), so the demo distils the privileged teacher instead
   sft_teacher: privileged
 eval:
+  # no frontier left and no object passes the stop rule (encoder recogniser, 3d-policy): go to the
+  # object the rule scores best and stop there, not the paper's rescue (docs/deviations.md §17)
+  exhausted: best-object
   episodes_per_split: 2

@@ -12,6 +12,9 @@ dataset:
 mapping:
   size_cells: 640
 eval:
+  # no frontier left and no object passes the stop rule (encoder recogniser, 3d-policy): go to the
+  # object the rule scores best and stop there, not the paper's rescue (docs/deviations.md §17)
+  exhausted: best-object
   episodes_per_split: 120
   workers: 2
 scene_encoder:

@@ -49,6 +49,8 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
             raise AgentError(str(err)) from None
     family = variant(name).family
     uses_encoder = family == ENCODER
+    if cfg is not None and family in (ENCODER, FRONTIER):
+        check_exhausted(cfg)
     if cfg is not None and family == FRONTIER:
         if cfg.eval.recogniser not in RECOGNISERS:
             raise AgentError(f"eval.recogniser '{cfg.eval.recogniser}': expected one of {', '.join(RECOGNISERS)}")
@@ -168,12 +170,22 @@ def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any
 
 
 def _stop_rule(cfg: Config) -> tuple[Any, dict[str, Any]]:
-    """The encoder agents' shared `StopRule` from `eval.recogniser_threshold` and `eval.naming_threshold`."""
-    from softnav.policy.agents import StopRule
+    """The encoder agents' shared `StopRule` from `eval.recogniser_threshold`, `eval.naming_threshold`
+    and `eval.exhausted`."""
+    from softnav.policy.agents import stop_rule
 
+    check_exhausted(cfg)
     grounding, naming = cfg.eval.recogniser_threshold, cfg.eval.naming_threshold
     try:
-        rule = StopRule(min_grounding=grounding, min_naming=naming)
+        rule = stop_rule(cfg.eval)
     except ValueError as err:
         raise AgentError(f"eval.recogniser_threshold / eval.naming_threshold: {err}") from None
-    return rule, {"recogniser_threshold": grounding, "naming_threshold": naming}
+    return rule, {"recogniser_threshold": grounding, "naming_threshold": naming, "exhausted": cfg.eval.exhausted}
+
+
+def check_exhausted(cfg: Config) -> None:
+    """`eval.exhausted` names one of the stop rule's choices for a home with nothing left to explore."""
+    from softnav.policy.agents import EXHAUSTED
+
+    if cfg.eval.exhausted not in EXHAUSTED:
+        raise AgentError(f"eval.exhausted {cfg.eval.exhausted!r}: expected one of {', '.join(EXHAUSTED)}")

@@ -18,6 +18,9 @@ class EvalConfig:
     # least open-vocabulary probability that the goal is the instruction's name, against every training
     # name (encoder recogniser, 3d-policy); 0 = no naming gate: chosen on held-out train homes (docs/deviations.md §5)
     naming_threshold: float = 0.0
+    # encoder recogniser, 3d-policy: no frontier left and no object passes the stop rule → "best-object"
+    # (go to the object the rule scores best and stop there) | "rescue" (the paper's; docs/deviations.md §17)
+    exhausted: str = "best-object"
     # 3d-policy: frontier score = frontier-head logit - this x metres to the frontier; 0 = MTU3D's argmax
     # (chosen on held-out train homes: docs/deviations.md §5)
     frontier_distance_weight: float = 0.0

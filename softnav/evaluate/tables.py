@@ -42,21 +42,28 @@ def split_rank(split: str) -> tuple[int, str]:
     return (SPLIT_ORDER.index(split), "") if split in SPLIT_ORDER else (len(SPLIT_ORDER), split)
 
 
-_RULE_KEYS = ("recogniser_threshold", "naming_threshold", "frontier_distance_weight")
+_RULE_KEYS = ("recogniser_threshold", "naming_threshold", "exhausted", "frontier_distance_weight")
 _RULE_DEFAULTS = {name: getattr(EvalConfig(), name) for name in _RULE_KEYS}
 # a 3d-policy line written before a setting existed ran with this value (MTU3D's rule throughout),
 # whatever the default is now
-_RULE_BEFORE_KEY = {"recogniser_threshold": 0.0, "naming_threshold": 0.0, "frontier_distance_weight": 0.0}
+_RULE_BEFORE_KEY = {
+    "recogniser_threshold": 0.0,
+    "naming_threshold": 0.0,
+    "exhausted": "rescue",
+    "frontier_distance_weight": 0.0,
+}
+# an encoder recogniser's line from before `exhausted` existed rescued in an exhausted home
+_RECOGNISER_BEFORE_KEY = {"exhausted": "rescue"}
 
 
 def agent_label(record: Mapping[str, Any]) -> str:
     """The agent's name, plus its recogniser when that is not the default ground truth, plus any
-    stop-rule threshold or frontier distance weight that is not the default.
+    stop-rule setting or frontier distance weight that is not the default.
 
     A frontier baseline run with the encoder's recognition is a different agent from the same
     baseline with ground truth, and a 3d-policy with another stop rule is another agent: neither
-    may be pooled into one row with the default. A 3d-policy line that predates a setting is
-    read with the value it ran with, so a later change of default cannot relabel it.
+    may be pooled into one row with the default. A line of an encoder agent that predates a
+    setting is read with the value it ran with, so a later change of default cannot hide it.
     """
     extra = record.get("extra") or {}
     extra = extra if isinstance(extra, Mapping) else {}
@@ -66,8 +73,14 @@ def agent_label(record: Mapping[str, Any]) -> str:
         label += f" ({recogniser} recogniser)"
     if recogniser == "encoder-heads":
         extra = {**_RULE_BEFORE_KEY, **extra}
-    changed = [f"{k}={extra[k]:g}" for k, v in _RULE_DEFAULTS.items() if k in extra and extra[k] != v]
+    elif recogniser == "encoder":
+        extra = {**_RECOGNISER_BEFORE_KEY, **extra}
+    changed = [_setting(k, extra[k]) for k, v in _RULE_DEFAULTS.items() if k in extra and extra[k] != v]
     return label + (f" [{', '.join(changed)}]" if changed else "")
+
+
+def _setting(name: str, value: Any) -> str:
+    return f"{name}={value:g}" if isinstance(value, (int, float)) else f"{name}={value}"
 
 
 def summarize(records: Iterable[Mapping[str, Any]], by: Sequence[str] = _GROUP_KEYS) -> list[SummaryRow]:

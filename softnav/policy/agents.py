@@ -11,7 +11,10 @@ stage-2 heads and never read privileged state:
 
 Both ask one `StopRule` whether the best-grounded object is the goal: the decision head says
 "object", its grounding probability reaches a threshold, and (optionally) the open-vocabulary
-head names it the instruction's category.
+head names it the instruction's category. When no frontier is left and the rule accepts no
+object of the bank, the rule's `exhausted` setting says what follows: go to the object it scores
+best and stop there (`best-object`, the default), or the protocol's rescue (`rescue`, MTU3D's
+and the paper's), which in a home already explored stops in place (docs/deviations.md §17).
 
 They use the encoder through the `ViewEncoder` seam (`policy.scene_encoding`); this project's
 `SceneEncoder` is adapted there, any other encoder that implements the seam works as it is.
@@ -79,6 +82,11 @@ def novel_goal_probs(grounding_probs: np.ndarray, naming_probs: np.ndarray | Non
     return 1.0 / (1.0 + np.exp(-logit))
 
 
+BEST_OBJECT = "best-object"
+RESCUE = "rescue"
+EXHAUSTED = (BEST_OBJECT, RESCUE)  # what `StopRule.exhausted` may say
+
+
 @dataclass(frozen=True)
 class StopRule:
     """When the encoder's verdict on a view is "the goal is this object" (shared by the 3d-policy and
@@ -94,16 +102,25 @@ class StopRule:
     For a goal name outside the encoder's training vocabulary, an encoder calibrated for such names
     (`ViewEncoder.novel_name_stop`) supplies the decision threshold and the least goal probability
     instead, and the goal probability also reads the naming head (`novel_rule`, `novel_goal_probs`).
+
+    `exhausted` is what an agent does when no frontier is left and no object passes the rule:
+    `best-object` goes to the object of highest goal probability (the rule's own ranking, without
+    its thresholds) and stops there, since a lifelong agent's later sub-tasks start in a home it
+    has already explored, where a rescue finds nothing new and stops in place; `rescue` is the
+    protocol's rescue (`exhausted_index`).
     """
 
     min_grounding: float = 0.5
     min_naming: float = 0.0
+    exhausted: str = BEST_OBJECT
 
     def __post_init__(self) -> None:
         for name in ("min_grounding", "min_naming"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
                 raise ValueError(f"stop rule {name} {value!r}: expected a probability in [0, 1]")
+        if self.exhausted not in EXHAUSTED:
+            raise ValueError(f"stop rule exhausted {self.exhausted!r}: expected one of {', '.join(EXHAUSTED)}")
 
     def check(self, encoder: ViewEncoder) -> None:
         if self.min_naming > 0 and not encoder.vocabulary:
@@ -127,23 +144,34 @@ class StopRule:
         naming = self.min_naming > 0 or (novel is not None and novel.naming_weight > 0)
         return read_heads(encoder, view, naming=naming)
 
+    def goal_probs(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> np.ndarray:
+        """Each object's probability of being the goal: what the rule ranks objects by."""
+        novel = self.novel_rule(encoder, instruction)
+        if novel is None:
+            return np.asarray(heads.grounding_probs, dtype=np.float64)
+        return novel_goal_probs(heads.grounding_probs, heads.naming_probs, novel.naming_weight)
+
     def goal_index(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> int | None:
         """The index of the object that is the goal, or None."""
         novel = self.novel_rule(encoder, instruction)
         decision_threshold = encoder.decision_threshold if novel is None else novel.decision_threshold
         if not len(heads.grounding_probs) or heads.decision_logit <= decision_threshold:
             return None
-        if novel is None:
-            probs, least = heads.grounding_probs, self.min_grounding
-        else:
-            probs = novel_goal_probs(heads.grounding_probs, heads.naming_probs, novel.naming_weight)
-            least = novel.min_grounding
+        probs = self.goal_probs(encoder, heads, instruction)
+        least = self.min_grounding if novel is None else novel.min_grounding
         best = int(np.argmax(probs))
         if probs[best] < least:
             return None
         if heads.naming_probs is not None and heads.naming_probs[best] < self.min_naming:
             return None
         return best
+
+    def exhausted_index(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> int | None:
+        """With no frontier left and no object accepted: the object to go to and stop at (the best
+        goal probability, no threshold and no decision head), or None for the rescue."""
+        if self.exhausted == RESCUE or not len(heads.grounding_probs):
+            return None
+        return int(np.argmax(self.goal_probs(encoder, heads, instruction)))
 
 
 class ThreeDPolicyAgent:
@@ -152,7 +180,8 @@ class ThreeDPolicyAgent:
     MTU3D goes to the best-grounded object whenever the decision head says "object". Here the
     `StopRule` decides whether that object is the goal (by default: also grounded at least 0.5,
     the encoder recogniser's rule), so that a confident "object" decision about an object that is
-    not the goal explores on instead of stopping there; `StopRule(0, 0)` is MTU3D's rule.
+    not the goal explores on instead of stopping there; `StopRule(0, 0, "rescue")` is MTU3D's rule.
+    With nothing left to explore and no object accepted, the rule's `exhausted` setting decides.
 
     `distance_weight` (logit per metre, Euclidean as for nearest-frontier) trades the frontier
     head's preference against the walk to it: 0 is MTU3D's argmax, a large weight is
@@ -190,7 +219,11 @@ class ThreeDPolicyAgent:
             return object_decision(view.objects[goal], float(view.position[1]))
         if view.frontiers:
             return frontier_decision(self.choose_frontier(heads, view), view)
-        return rescue_decision(view.position)  # objects but none is the goal, and nothing left to explore
+        # objects but none is the goal, and nothing left to explore
+        fallback = self.stop_rule.exhausted_index(self.encoder, heads, view.instruction)
+        if fallback is None:
+            return rescue_decision(view.position)
+        return object_decision(view.objects[fallback], float(view.position[1]))
 
     def choose_frontier(self, heads: HeadReadout, view: AgentView) -> int:
         scores = heads.frontier_logits
@@ -204,17 +237,27 @@ class ThreeDPolicySettings(Protocol):
 
     recogniser_threshold: float
     naming_threshold: float
+    exhausted: str
     frontier_distance_weight: float
+
+
+def stop_rule(settings: ThreeDPolicySettings) -> StopRule:
+    """The encoder agents' shared stop rule from the `eval.*` settings."""
+    return StopRule(
+        min_grounding=settings.recogniser_threshold, min_naming=settings.naming_threshold, exhausted=settings.exhausted
+    )
 
 
 def three_d_policy(encoder: ViewEncoder | SceneEncoder, settings: ThreeDPolicySettings) -> ThreeDPolicyAgent:
     """The 3d-policy as configured: the agent evaluated and the SFT teacher are built here alike."""
-    rule = StopRule(min_grounding=settings.recogniser_threshold, min_naming=settings.naming_threshold)
+    rule = stop_rule(settings)
     return ThreeDPolicyAgent(encoder, rule, settings.frontier_distance_weight)
 
 
 class EncoderRecogniser:
-    """The goal is the object the `StopRule` accepts (frontier baselines with learned recognition)."""
+    """The goal is the object the `StopRule` accepts (frontier baselines with learned recognition);
+    with no frontier left in the view, the object the rule's `exhausted` setting names, if any (the
+    frontier agent would otherwise rescue, as the 3d-policy would)."""
 
     def __init__(self, encoder: ViewEncoder | SceneEncoder, stop_rule: StopRule | None = None) -> None:
         self.encoder = as_view_encoder(encoder)
@@ -232,4 +275,6 @@ class EncoderRecogniser:
         heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
         goal = self.stop_rule.goal_index(self.encoder, heads, view.instruction)
+        if goal is None and not view.frontiers:
+            goal = self.stop_rule.exhausted_index(self.encoder, heads, view.instruction)
         return None if goal is None else view.objects[goal]
