@@ -43,7 +43,7 @@ def main() -> None:
     print(f"| file | after a STOP | ended within {args.within} steps at 0 m | succeeded |\n|---|---:|---:|---:|")
     for path in args.files:
         after, at_once, succeeded = count(path, budget, args.within)
-        print(f"| {path.name} | {after} | {at_once} | {succeeded} |")
+        print(f"| {path} | {after} | {at_once} | {succeeded} |")
 
 
 if __name__ == "__main__":
