@@ -714,8 +714,15 @@ def train_sft_command(
     else:
         typer.echo("held-out SFT samples (train homes the trainer kept aside):")
         for key, value in result.val.items():
-            typer.echo(f"  {key:26s} {value if value is None or isinstance(value, int) else f'{value:.4f}'}")
+            typer.echo(f"  {key:26s} {_score_text(value)}")
     typer.echo(f"checkpoint {out}; evaluate with `softnav eval --agent {agent} --checkpoint {out}`")
+
+
+def _score_text(value: object) -> str:
+    """One held-out score as the SFT command prints it (a mapping, e.g. the loss by place, inline)."""
+    if isinstance(value, dict):
+        return ", ".join(f"{k} {_score_text(v)}" for k, v in value.items())
+    return str(value) if value is None or isinstance(value, int) else f"{value:.4f}"
 
 
 @train_app.command("base-lm")
