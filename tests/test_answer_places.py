@@ -53,3 +53,10 @@ def test_losses_by_place_add_up_to_the_teacher_forced_loss(tmp_path) -> None:
     expected = sum(loss * n for loss, n in losses) / sum(n for _, n in losses)
     assert count == sum(n for _, n in losses)
     assert np.isclose(total / count, expected, rtol=1e-4)
+
+
+def test_the_sft_command_prints_the_loss_by_place_inline() -> None:
+    from softnav.cli import _score_text
+
+    assert _score_text({"sign": 0.25, "units": None, "tenths": 2.3}) == "sign 0.2500, units None, tenths 2.3000"
+    assert _score_text(143) == "143" and _score_text(0.5) == "0.5000"

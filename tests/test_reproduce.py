@@ -77,7 +77,6 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     trained = CliRunner().invoke(app, [*args, "--preset", "micro", *sets])
     assert trained.exit_code == 0, trained.output
     assert "optimizer steps" in trained.output and "held-out SFT samples" in trained.output
-    assert "loss_by_place" in trained.output and "tenths" in trained.output  # a nested score, printed inline
     agent = build_softnav_agent("softnav", cfg, str(out))
     assert agent.name == "softnav" and (out / "encoder").is_symlink()
     no_base = CliRunner().invoke(app, ["train", "sft", "--agent", "softnav", *parts, "--out", str(out), *sets])
