@@ -11,7 +11,9 @@ orthonormal map into the token's width, times SCALE. It asks whether an explicit
 position code makes the coordinate easier to write; it is a diagnostic, not an option of the product.
 
 Usage: python scripts/single_token_readout.py POOL BASE_LM OUT [--examples N] [--epochs E]
-           [--position-code SCALE] [--set key=value ...]
+           [--position-code SCALE] [--set key=value ...] [--score POLICY]
+(`--score POLICY` scores a policy directory that already exists, e.g. a study point's
+policy/align/final, and trains nothing.)
 Writes OUT/readout.json: the held-out and training read-outs (with the loss by place in the
 answer), and the read-out's ceiling: how often a chooser that always picks the teacher's entity,
 but writes its coordinate with the read-out's errors (each held-out decision's target plus 50 of
@@ -33,7 +35,7 @@ from softnav.persistence import write_json
 from softnav.pipeline.learning_study import point_config, study_split
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
 from softnav.train.alignment import HELD_OUT_SINGLES, alignment_config, alignment_samples
-from softnav.train.sft import train_sft
+from softnav.train.sft import build_policy, evaluate_policy, load_weights, train_sft
 
 WAVELENGTHS = (20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.2)
 
@@ -91,14 +93,26 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=1)
     parser.add_argument("--position-code", type=float, default=0.0, metavar="SCALE")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--score", type=Path, default=None, metavar="POLICY", help="score this policy, train nothing")
     args = parser.parse_args()
     sft = point_config(load_config("tiny", args.set), "softnav", args.base_lm)
     pool = load_sft_samples(args.pool)
     if args.position_code:
         pool = with_position_code(pool, args.position_code)
     train, held_out = study_split(pool, sft.val_fraction, sft.seed)
-    examples = alignment_samples(train, args.examples, sft.seed)
     singles = alignment_samples(held_out, HELD_OUT_SINGLES, sft.seed + 1)
+    if args.score is not None:  # an alignment stage that already ran (a study point's policy/align/final)
+        module, _ = build_policy(sft, train)
+        load_weights(module, args.score)
+        lines: list[dict] = []
+        held = evaluate_policy(module, singles, sft.val_batch_size, records=lines)
+        record = {"scored": str(args.score), "held_out": held,
+                  "ceiling": readout_ceiling(singles, [x["answer"] for x in lines], held_out)}  # fmt: skip
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_json(args.out / "readout.json", record)
+        print(json.dumps(record, indent=1))
+        return
+    examples = alignment_samples(train, args.examples, sft.seed)
     result = train_sft(examples, args.out, dataclasses.replace(alignment_config(sft), epochs=args.epochs),
                        held_out=singles, score_training=HELD_OUT_SINGLES)  # fmt: skip
     scores = json.loads((result.final_dir / "eval.json").read_text())
