@@ -299,6 +299,22 @@ def load_checkpoint(
 
 
 @torch.no_grad()
+def teacher_forced_scores(module: SoftNavPolicy, samples: Sequence[SFTSample], batch_size: int) -> dict[str, Any]:
+    """The held-out scores that do not depend on decoding: teacher-forced loss, token accuracy and
+    the loss by place in the answer (`train.answer_places`)."""
+    was_training = module.training
+    module.eval()
+    loss_sum = tokens = correct = 0.0
+    for start in range(0, len(samples), batch_size):
+        loss, ok, n = module(list(samples[start : start + batch_size]))
+        loss_sum, correct, tokens = loss_sum + float(loss) * float(n), correct + float(ok), tokens + float(n)
+    by_place = loss_by_place(module, samples, batch_size)
+    module.train(was_training)
+    tokens = max(tokens, 1.0)
+    return {"loss": loss_sum / tokens, "token_accuracy": correct / tokens, "loss_by_place": by_place}
+
+
+@torch.no_grad()
 def evaluate_policy(
     module: SoftNavPolicy,
     samples: Sequence[SFTSample],
@@ -307,15 +323,18 @@ def evaluate_policy(
     constrained: bool = False,
     integer_digits: int = DecisionConfig.integer_digits,
     records: list[dict[str, Any]] | None = None,
+    teacher_forced: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Held-out scores: teacher-forced loss (also by place in the answer, `train.answer_places`) and
-    token accuracy; greedy answers' coordinate error (metres, episode frame), parse rate, and the
-    share whose nearest entity is the teacher's target. `constrained` decodes under the coordinate
-    grammar, as the agent does with `decision.constrained` (and `decision.integer_digits`).
-    `records`, when given, gets one line per decision (its answer and whether it snapped to the
-    teacher's target), for paired comparisons of two policies on the same decisions."""
+    """Held-out scores: the teacher-forced ones (`teacher_forced_scores`, computed here unless given:
+    they are the same under either decoding); greedy answers' coordinate error (metres, episode
+    frame), parse rate, and the share whose nearest entity is the teacher's target. `constrained`
+    decodes under the coordinate grammar, as the agent does with `decision.constrained` (and
+    `decision.integer_digits`). `records`, when given, gets one line per decision (its answer and
+    whether it snapped to the teacher's target), for paired comparisons of two policies on the same
+    decisions."""
     if not samples:
         return {"n": 0}
+    forced = teacher_forced if teacher_forced is not None else teacher_forced_scores(module, samples, batch_size)
     was_training = module.training
     module.eval()
     collator = module.batcher
@@ -323,14 +342,11 @@ def evaluate_policy(
         raise TypeError("evaluate_policy needs a policy built by build_policy (its batcher is an SFTCollator)")
     prompt = SFTCollator(collator.tokenizer, collator.cfg, padding_side="left", with_target=False,
                          instruction_encoder=collator.instruction_encoder)  # fmt: skip
-    loss_sum = tokens = correct = 0.0
     errors: list[float] = []
     snap_gaps: list[float] = []  # how far each answer is from the entity it snaps to
     parsed = matched = with_target = in_top3 = with_scores = same_kind = 0
     for start in range(0, len(samples), batch_size):
         chunk = list(samples[start : start + batch_size])
-        loss, ok, n = module(chunk)
-        loss_sum, correct, tokens = loss_sum + float(loss) * float(n), correct + float(ok), tokens + float(n)
         batch = prompt(chunk, module.selector).to(module.lm.device)
         gen = module.generate(module.embed(batch), batch.attention_mask, max_new_tokens=max_new_tokens,
                               constrained=constrained, integer_digits=integer_digits)  # fmt: skip
@@ -359,13 +375,12 @@ def evaluate_policy(
                     top3 = snapped in np.argsort(-np.asarray(sample.scene.scores), kind="stable")[:3]
                     in_top3 += int(top3)
                     line["in_teacher_top3"] = float(top3)
-    by_place = loss_by_place(module, samples, batch_size)
     module.train(was_training)
     nan = None  # JSON has no NaN: a score with nothing to average is null
     return {
         "n": len(samples),
-        "loss": loss_sum / max(tokens, 1.0),
-        "token_accuracy": correct / max(tokens, 1.0),
+        "loss": forced["loss"],
+        "token_accuracy": forced["token_accuracy"],
         "parse_rate": parsed / len(samples),
         "coordinate_error_mean": float(np.mean(errors)) if errors else nan,
         "coordinate_error_median": float(np.median(errors)) if errors else nan,
@@ -378,7 +393,7 @@ def evaluate_policy(
         "snap_distance_median": float(np.median(snap_gaps)) if snap_gaps else nan,
         # teacher-forced loss per place of the answer (sign, tens, units, tenths, format): which
         # digits the LM reads (`train.answer_places`)
-        "loss_by_place": by_place,
+        "loss_by_place": forced["loss_by_place"],
     }
 
 
@@ -395,9 +410,17 @@ def score_both_decodings(
     whether the LM writes the answer format itself, the second what the agent gets with
     `decision.constrained`."""
     lines = {} if records is None else records
+    forced = teacher_forced_scores(module, samples, batch_size) if samples else None
     return {
-        FREE: evaluate_policy(module, samples, batch_size, constrained=False, records=lines.setdefault(FREE, [])),
-        GRAMMAR: evaluate_policy(module, samples, batch_size, constrained=True, records=lines.setdefault(GRAMMAR, [])),
+        decoding: evaluate_policy(
+            module,
+            samples,
+            batch_size,
+            constrained=decoding == GRAMMAR,
+            records=lines.setdefault(decoding, []),
+            teacher_forced=forced,
+        )
+        for decoding in (FREE, GRAMMAR)
     }
 
 
