@@ -104,24 +104,22 @@ def main() -> None:
     if args.score is not None:  # an alignment stage that already ran (a study point's policy/align/final)
         module, _ = build_policy(sft, train)
         load_weights(module, args.score)
-        lines: list[dict] = []
-        held = evaluate_policy(module, singles, sft.val_batch_size, records=lines)
-        record = {"scored": str(args.score), "held_out": held,
-                  "ceiling": readout_ceiling(singles, [x["answer"] for x in lines], held_out)}  # fmt: skip
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_json(args.out / "readout.json", record)
-        print(json.dumps(record, indent=1))
-        return
-    examples = alignment_samples(train, args.examples, sft.seed)
-    result = train_sft(examples, args.out, dataclasses.replace(alignment_config(sft), epochs=args.epochs),
-                       held_out=singles, score_training=HELD_OUT_SINGLES)  # fmt: skip
-    scores = json.loads((result.final_dir / "eval.json").read_text())
-    lines = (result.final_dir / "val_decisions-free.jsonl").read_text().splitlines()
-    answers = [json.loads(x)["answer"] for x in lines]
-    record = {"examples": args.examples, "epochs": args.epochs, "steps": result.steps,
-              "position_code": args.position_code, "overrides": args.set, "last_loss": result.last_loss,
-              "held_out": scores["val"], "training": scores.get("train_free"),
-              "ceiling": readout_ceiling(singles, answers, held_out)}  # fmt: skip
+        records: list[dict] = []
+        held = evaluate_policy(module, singles, sft.val_batch_size, records=records)
+        answers = [x["answer"] for x in records]
+        record = {"scored": str(args.score), "held_out": held}
+    else:
+        examples = alignment_samples(train, args.examples, sft.seed)
+        result = train_sft(examples, args.out, dataclasses.replace(alignment_config(sft), epochs=args.epochs),
+                           held_out=singles, score_training=HELD_OUT_SINGLES)  # fmt: skip
+        scores = json.loads((result.final_dir / "eval.json").read_text())
+        lines = (result.final_dir / "val_decisions-free.jsonl").read_text().splitlines()
+        answers = [json.loads(x)["answer"] for x in lines]
+        record = {"examples": args.examples, "epochs": args.epochs, "steps": result.steps,
+                  "position_code": args.position_code, "overrides": args.set, "last_loss": result.last_loss,
+                  "held_out": scores["val"], "training": scores.get("train_free")}  # fmt: skip
+    record["ceiling"] = readout_ceiling(singles, answers, held_out)
+    args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "readout.json", record)
     print(json.dumps(record, indent=1))
 
