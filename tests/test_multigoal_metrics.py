@@ -95,6 +95,18 @@ def test_sg3d_t_sr_needs_every_step():
     assert "s-SR" in multigoal_table(lines, fmt="text")
 
 
+def test_two_runs_of_one_agent_are_not_pooled_into_one_row():
+    """The same episode twice for one agent, task and split is refused (two checkpoints' runs read
+    together), as `softnav table` refuses it for OVON; other agents' lines of that episode are fine."""
+    first = line("e1", "goat", [sub("object", 1, 0.5)], split="val_seen")
+    again = line("e1", "goat", [sub("object", 0, 0.0)], split="val_seen")
+    with pytest.raises(ValueError, match=r"episode 'e1' appears twice for agent 'a' on goat split 'val_seen'"):
+        multigoal_rows([first, again])
+    other = line("e1", "goat", [sub("object", 0, 0.0)], agent="b", split="val_seen")
+    assert [r.agent for r in multigoal_rows([first, other])] == ["a", "b"]
+    assert len(multigoal_rows([first, line("e1", "goat", [sub("object", 0, 0.0)], split="val_unseen")])) == 2
+
+
 def test_goat_rates_pool_subtasks_and_split_by_goal_type():
     lines = [
         line("e1", "goat", [sub("object", 1, 0.5), sub("image", 0, 0.0)], split="val_seen"),

@@ -55,11 +55,21 @@ def _subtasks(record: Mapping[str, Any]) -> list[Mapping[str, Any]]:
 
 
 def multigoal_rows(records: Iterable[Mapping[str, Any]]) -> list[MultiGoalRow]:
-    """One row per agent, task and split."""
+    """One row per agent, task and split; an episode that appears twice in one row is an error (two
+    runs of one agent, e.g. two checkpoints, would otherwise be pooled into one row), as in `summarize`."""
     groups: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
+    seen: set[tuple[str, str, str, str]] = set()
     for record in records:
         task = str((record.get("extra") or {}).get("task", ""))
-        groups.setdefault((agent_label(record), task, str(record["split"])), []).append(record)
+        key = (agent_label(record), task, str(record["split"]))
+        episode = (*key, str(record["episode_id"]))
+        if episode in seen:
+            raise ValueError(
+                f"episode {episode[3]!r} appears twice for agent {key[0]!r} on {task or 'the task'} split {key[2]!r}:"
+                " are these two runs of one agent? Table them separately"
+            )
+        seen.add(episode)
+        groups.setdefault(key, []).append(record)
     rows = []
     for (agent, task, split), members in groups.items():
         subs = [s for r in members for s in _subtasks(r)]
