@@ -215,6 +215,14 @@ def eval_command(
         ),
     ] = None,
     task: TaskName = "ovon",
+    scenes: Annotated[
+        str | None,
+        typer.Option(
+            "--scenes",
+            help="Run only the episodes in these homes, comma-separated (e.g. the learning study's held-out"
+            " train homes, its study.json's held_out_homes); every one of them unless --episodes is given.",
+        ),
+    ] = None,
 ) -> None:
     """Evaluate an agent on a split; print SR / SPL / SoftSPL (and a multi-goal task's sub-task
     table). Killed and rerun, it resumes."""
@@ -234,6 +242,7 @@ def eval_command(
     if out.is_dir():
         _fail(f"--out {out}: is a directory; expected a results file (JSON lines)")
     root = _data_dir(cfg, data_dir)
+    homes = None if scenes is None else [h.strip() for h in scenes.split(",") if h.strip()]
     try:
         ids = (
             None if episodes_of is None else [r["episode_id"] for r in read_results(episodes_of) if r["split"] == split]
@@ -244,10 +253,10 @@ def eval_command(
         _ensure(root, cfg, task)
         plan = plan_eval(
             cfg, preset, sets or [], root, split, agent,
-            episodes if episodes is not None else cfg.eval.episodes_per_split, out,
+            episodes if episodes is not None else None if homes is not None else cfg.eval.episodes_per_split, out,
             workers if workers is not None else cfg.eval.workers,
             checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0, episode_ids=ids,
-            task=task,
+            task=task, scenes=homes,
         )  # fmt: skip
         report, lines = evaluate(plan)
     except (AgentError, ResultsFileError, ValueError, FileNotFoundError) as err:

@@ -69,3 +69,25 @@ def test_eval_reports_bad_input_without_a_traceback(micro_benchmark, tmp_path):
         eval_command(data_dir, tmp_path / "y.jsonl", "oracle", 999, 1), capture_output=True, text=True
     )
     assert too_many.returncode == 2 and "has only" in too_many.stderr
+
+
+def test_eval_runs_only_the_homes_named_by_scenes(micro_benchmark, tmp_path):
+    """`--scenes` runs every episode of the named homes and nothing else (the learning study's
+    held-out train homes); a home the split does not have is refused in one line."""
+    from softnav.sim.benchmark import load_episodes
+
+    _, data_dir = micro_benchmark
+    episodes = load_episodes(data_dir, "val_seen")
+    home = sorted({e.scene_id for e in episodes})[0]
+    command = [arg for arg in eval_command(data_dir, tmp_path / "h.jsonl", "oracle", 1, 1) if arg]
+    at = command.index("--episodes")
+    del command[at : at + 2]  # every episode of the home
+    done = subprocess.run([*command, "--scenes", home], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert sorted(r["episode_id"] for r in read_results(tmp_path / "h.jsonl")) == sorted(
+        e.episode_id for e in episodes if e.scene_id == home
+    )
+    unknown = subprocess.run([*command, "--scenes", "no-such-home"], capture_output=True, text=True, timeout=600)
+    assert unknown.returncode == 2
+    assert "--scenes: ['no-such-home']: expected homes of split 'val_seen'" in unknown.stderr
+    assert "Traceback" not in unknown.stderr

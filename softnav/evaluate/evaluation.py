@@ -210,16 +210,26 @@ def plan_eval(
     digests: dict[Any, str] | None = None,
     episode_ids: Sequence[str] | None = None,
     task: str = "ovon",
+    scenes: Sequence[str] | None = None,
 ) -> PlannedEval:
     """Check the agent, the output and the config; choose (the first `episodes`, or exactly
-    `episode_ids`, e.g. those another system's imported run covers) and check the episodes; take
-    the run's identity. Nothing runs yet (the benchmark must exist)."""
+    `episode_ids`, e.g. those another system's imported run covers; only in the homes `scenes`
+    when given, e.g. the learning study's held-out train homes) and check the episodes; take the
+    run's identity. Nothing runs yet (the benchmark must exist)."""
     check_agent(agent, checkpoint, cfg)  # the config's own counts (sim.max_steps, ...) were checked when it loaded
     if isinstance(workers, bool) or not isinstance(workers, int) or workers <= 0:
         raise ConfigError(f"--workers {workers!r}: expected a positive integer")
     if Path(out).is_dir():
         raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
-    chosen = select_episodes(load_episodes(data_dir, split, task), None if episode_ids is not None else episodes)
+    chosen = load_episodes(data_dir, split, task)
+    if scenes is not None:
+        unknown = sorted(set(scenes) - {e.scene_id for e in chosen})
+        if unknown or not scenes:
+            raise ConfigError(
+                f"--scenes: {unknown[:5] or 'none given'}: expected homes of split '{split}' of {data_dir}"
+            )
+        chosen = [e for e in chosen if e.scene_id in set(scenes)]
+    chosen = select_episodes(chosen, None if episode_ids is not None else episodes)
     if episode_ids is not None:
         unknown = sorted(set(episode_ids) - {e.episode_id for e in chosen})
         if unknown:
