@@ -80,6 +80,7 @@ class Config:
             lora=self.lora, projector=self.projector, prompt=dataclasses.replace(self.prompt, interface=interface),
             selector=selector,
             val_constrained=self.decision.constrained, mixed_precision=mixed_precision(self.compute_dtype()),
+            frontier_targets=self.decision.encoder_stop,
         )  # fmt: skip
 
     def compute_dtype(self, device: str | None = None) -> Any:
@@ -144,8 +145,15 @@ class Config:
             )
         if self.sft.mixed_precision != SFTConfig().mixed_precision:
             raise ConfigError(f"{where}: set runtime.precision at the top level, not sft.mixed_precision")
+        if self.sft.frontier_targets != SFTConfig().frontier_targets:
+            raise ConfigError(f"{where}: set decision.encoder_stop at the top level, not sft.frontier_targets")
         self.sim.check_scan_frame(where)
         self._check_answer_digits(where)
+        if not self.decision.snap_to_objects and not self.decision.encoder_stop:
+            raise ConfigError(
+                f"{where}: decision.snap_to_objects = false and decision.encoder_stop = false: nothing would ever"
+                " stop at an object; set decision.encoder_stop=true (the scene encoder's stop rule decides)"
+            )
         if self.sim.renderer not in RENDERERS:
             raise ConfigError(f"{where}: sim.renderer = {self.sim.renderer!r}; expected one of {', '.join(RENDERERS)}")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}
@@ -192,6 +200,8 @@ ADDED_LATER: dict[str, Any] = {
     "sft.align_samples": 0,  # projector alignment before SFT; none before it existed
     "sft.init_from": "",
     "decision.integer_digits": 3,  # the grammar's bound before it was a setting
+    "decision.encoder_stop": False,  # the LM decided every stop before the encoder's rule could
+    "sft.frontier_targets": False,
 }
 
 

@@ -82,6 +82,16 @@ def test_summary_keeps_recognisers_apart_and_refuses_duplicate_episodes() -> Non
         "nearest-frontier (encoder recogniser) [exhausted=rescue]",
     ]
     assert summarize([gt])[0].agent == "nearest-frontier"  # ground truth has no such setting
+    # an LM agent whose stops are the encoder's (decision.encoder_stop) and whose answers snap to
+    # frontiers only is neither the LM-stopping agent nor the encoder stop alone
+    lm = rec("e1", "softnav", "val_seen", 0.0, 0.0, 0.1)
+    ruled = {**lm, "extra": {**enc["extra"], "snap_to_objects": True}}
+    frontiers = {**lm, "extra": {**enc["extra"], "snap_to_objects": False}}
+    assert [r.agent for r in summarize([lm, ruled, frontiers])] == [
+        "softnav",
+        "softnav (encoder recogniser)",
+        "softnav (encoder recogniser) [frontiers only]",
+    ]
 
 
 def test_summary_table_markdown_and_text() -> None:

@@ -80,7 +80,7 @@ def test_bf16_decisions_agree_with_fp32_on_a_fixed_set():
         same_target += (a.kind, a.entity_id) == (b.kind, b.entity_id)
         same_text += a.raw_output == b.raw_output
         for exact, approx in ([agent.memory.tokens().float() for agent in (fp32, bf16)],
-                              [agent.encode_scene(view).embeddings for agent in (fp32, bf16)]):  # fmt: skip
+                              [agent.encode_scene(view).tokens.embeddings for agent in (fp32, bf16)]):  # fmt: skip
             assert approx.dtype == exact.dtype == torch.float32
             assert float((approx - exact).norm() / exact.norm()) < 0.03
     assert same_target >= 15 and same_text >= 12, (same_target, same_text)

@@ -17,7 +17,7 @@ from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.policy.softnav_agent import AgentSetupError, SoftNavAgent
 from softnav.sim.benchmark import ensure_benchmark, load_episodes
 from softnav.sim.env import NavEnv, SceneStore
-from softnav.types import OBJECT, Frontier, SceneObject
+from softnav.types import FRONTIER, OBJECT, Frontier, SceneObject
 
 MICRO = [
     "dataset.homes={train: 0, val_seen: 1, val_seen_synonyms: 0, val_unseen: 0}",
@@ -126,3 +126,58 @@ def test_object_answers_stop_and_interface_mismatch_is_refused() -> None:
         SoftNavAgent(components, cfg, "pictures")
     with pytest.raises(AgentSetupError, match=r"decision.object_snap_radius -1\.0: expected metres >= 0"):
         SoftNavAgent(components, load_config("micro", ["decision.object_snap_radius=-1"]), "soft")
+
+
+def _encoder_stop_agent(overrides: list[str], threshold: float) -> SoftNavAgent:
+    """A random SoftNav agent whose encoder's decision threshold accepts every object (-inf) or none (+inf)."""
+    cfg = load_config("micro", ["decision.constrained=true", "decision.encoder_stop=true", *overrides])
+    components = SoftNavPolicy.random(cfg, "soft")
+    components.scene_encoder.decision_threshold = threshold
+    return SoftNavAgent(components, cfg, "soft")
+
+
+def test_encoder_stop_takes_an_accepted_object_without_the_lm() -> None:
+    """`decision.encoder_stop`: an object the stop rule accepts is the decision (drive there, STOP),
+    the LM is not run; the rule's goal is the best-grounded object."""
+    agent = _encoder_stop_agent(["eval.recogniser_threshold=0.0"], -math.inf)
+    view = _view(load_config("micro"), 3, 4, seed=1)
+    decision = agent.decide(view)
+    assert decision.kind == OBJECT and decision.stop_at_target
+    assert agent.last_timing is not None and agent.last_timing.lm_prefill == 0.0 and agent.last_timing.encoder > 0
+    heads = agent.scene_encoder.encode_view(view).heads
+    assert heads is not None and decision.entity_id == view.objects[int(np.argmax(heads.grounding_probs))].object_id
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_encoder_stop_with_frontier_snapping_asks_the_lm_for_a_frontier_only(seed: int) -> None:
+    """With no object accepted and `decision.snap_to_objects=false` (the paper's §III-D), the LM's
+    answer always lands on a frontier, however many objects the view holds."""
+    agent = _encoder_stop_agent(["decision.snap_to_objects=false"], math.inf)
+    decision = agent.decide(_view(load_config("micro"), 3, 8, seed=seed))
+    assert decision.kind == FRONTIER and not decision.stop_at_target and decision.parse_ok
+    assert agent.last_timing is not None and agent.last_timing.lm_prefill > 0
+
+
+@pytest.mark.parametrize(("exhausted", "kind"), [("best-object", OBJECT), ("rescue", None)])
+def test_encoder_stop_with_no_frontier_left_follows_eval_exhausted(exhausted: str, kind: int | None) -> None:
+    agent = _encoder_stop_agent(["decision.snap_to_objects=false", f"eval.exhausted={exhausted}"], math.inf)
+    decision = agent.decide(_view(load_config("micro"), 0, 3))
+    assert agent.last_timing is not None and agent.last_timing.lm_prefill == 0.0
+    if kind is None:
+        assert decision.rescue
+    else:
+        assert decision.kind == kind and decision.stop_at_target
+
+
+def test_frontier_snapping_without_a_stop_rule_is_refused() -> None:
+    from softnav._configbase import ConfigError
+
+    with pytest.raises(ConfigError, match=r"decision\.snap_to_objects = false and decision\.encoder_stop = false"):
+        load_config("micro", ["decision.snap_to_objects=false"])
+    with pytest.raises(ConfigError, match=r"set decision\.encoder_stop at the top level"):
+        load_config("micro", ["sft.frontier_targets=true"])
+    cfg = load_config("micro", ["decision.encoder_stop=true"])
+    assert cfg.sft_config("soft").frontier_targets and not load_config("micro").sft_config("soft").frontier_targets
+    with pytest.raises(AgentSetupError, match=r"decision\.encoder_stop: stop rule min_grounding 2\.0"):
+        SoftNavAgent(SoftNavPolicy.random(cfg, "soft"), load_config("micro", [
+            "decision.encoder_stop=true", "eval.recogniser_threshold=2.0"]), "soft")  # fmt: skip

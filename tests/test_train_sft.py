@@ -229,3 +229,28 @@ def test_the_recipe_stores_the_base_lm_absolute_and_old_relative_checkpoints_sti
     assert resumed.steps == 6 and cut.steps == 2
     monkeypatch.chdir(tmp_path)
     assert SoftNavPolicy.from_pretrained(resumed.final_dir).recipe["base_lm"] == str(base_lm)
+
+
+def test_frontier_targets_train_and_score_only_the_teachers_frontier_decisions(base_lm, samples, tmp_path):
+    """`sft.frontier_targets` (from `decision.encoder_stop`): the teacher's object decisions are left
+    out of training and scoring (the encoder's stop rule takes them), and a held-out answer snaps
+    among the decision's frontiers only."""
+    from softnav.train.data import lm_decisions
+    from softnav.train.sft import evaluate_policy
+    from softnav.types import FRONTIER, OBJECT
+
+    train, held = samples[:8], samples[8:]
+    kinds = [s.target_kind for s in samples]
+    assert FRONTIER in kinds and OBJECT in kinds  # the fixture has both, so the filter is tested
+    frontier_train = lm_decisions(train, True)
+    assert lm_decisions(train, False) == train
+    assert frontier_train == [s for s in train if s.target_kind == FRONTIER]
+    cfg = tiny_sft_config(base_lm, max_steps=1, frontier_targets=True)
+    result = train_sft(train, tmp_path / "a", cfg, held_out=held)
+    saved = json.loads((result.final_dir / "eval.json").read_text())
+    assert saved["n_train"] == len(frontier_train)
+    assert result.val["n"] == len(lm_decisions(held, True))
+    # every parsed answer snaps to a frontier: its snapped entity is of the (frontier) target's kind
+    module, _ = build_policy(cfg, train)
+    scores = evaluate_policy(module, lm_decisions(held, True), 4, constrained=True, frontiers_only=True)
+    assert scores["parse_rate"] == 1.0 and scores["nearest_entity_kind_is_target_kind"] == 1.0

@@ -108,8 +108,12 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
         from softnav.policy.policy import ComponentError
         from softnav.policy.softnav_agent import AgentSetupError
 
+        extra: dict[str, Any] = {}
+        if cfg.decision.encoder_stop:  # the encoder recogniser's stop rule decides, the LM explores
+            _, rule = _stop_rule(cfg)
+            extra = {"recogniser": "encoder", **rule, "snap_to_objects": cfg.decision.snap_to_objects}
         try:
-            return BuiltAgent(build_softnav_agent(name, cfg, str(checkpoint)), steps_itself=False)
+            return BuiltAgent(build_softnav_agent(name, cfg, str(checkpoint)), steps_itself=False, extra=extra)
         except (ComponentError, AgentSetupError) as err:
             raise AgentError(f"agent '{name}': {err}") from None
     if family == ENCODER:

@@ -58,7 +58,8 @@ _RECOGNISER_BEFORE_KEY = {"exhausted": "rescue"}
 
 def agent_label(record: Mapping[str, Any]) -> str:
     """The agent's name, plus its recogniser when that is not the default ground truth, plus any
-    stop-rule setting or frontier distance weight that is not the default.
+    stop-rule setting or frontier distance weight that is not the default, plus "frontiers only" for
+    an LM agent whose answers snap to frontiers only (`decision.snap_to_objects` off).
 
     A frontier baseline run with the encoder's recognition is a different agent from the same
     baseline with ground truth, and a 3d-policy with another stop rule is another agent: neither
@@ -76,6 +77,8 @@ def agent_label(record: Mapping[str, Any]) -> str:
     elif recogniser == "encoder":
         extra = {**_RECOGNISER_BEFORE_KEY, **extra}
     changed = [_setting(k, extra[k]) for k, v in _RULE_DEFAULTS.items() if k in extra and extra[k] != v]
+    if extra.get("snap_to_objects") is False:  # an LM agent whose answers snap to frontiers only
+        changed.append("frontiers only")
     return label + (f" [{', '.join(changed)}]" if changed else "")
 
 

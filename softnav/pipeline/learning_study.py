@@ -33,6 +33,7 @@ from softnav.evaluate.variants import trained_variants
 from softnav.persistence import write_durable, write_json
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
 from softnav.train.config import SFTConfig
+from softnav.train.data import lm_decisions
 from softnav.train.holdout import split_by_scene
 
 RESULT_NAME = "study.json"
@@ -74,7 +75,9 @@ def point_samples(
     reference = pool if held_out_dir is None else load_sft_samples(held_out_dir)
     _, held_out = study_split(reference, sft.val_fraction, sft.seed)
     held_homes = {s.scene_id for s in held_out}
-    train_pool = [s for s in pool if s.scene_id not in held_homes]
+    # the homes are split on the whole pool, so a point is held out on the same homes either way
+    train_pool = lm_decisions([s for s in pool if s.scene_id not in held_homes], sft.frontier_targets)
+    held_out = lm_decisions(held_out, sft.frontier_targets)
     return pool, training_subset(train_pool, n_train, sft.seed), held_out
 
 
@@ -99,10 +102,16 @@ def rescore_point(out: Path, samples_dir: Path, held_out_dir: Path | None = None
     module, _ = build_policy(sft, train)
     load_weights(module, final)
     lines: list[dict[str, Any]] = []
-    record["free"] = {**record["free"], **evaluate_policy(module, held_out, sft.val_batch_size, records=lines)}
+    only = sft.frontier_targets
+    record["free"] = {
+        **record["free"],
+        **evaluate_policy(module, held_out, sft.val_batch_size, records=lines, frontiers_only=only),
+    }
     write_durable(final / DECISIONS_FREE, "".join(json.dumps(x) + "\n" for x in lines).encode())
     pick = np.random.default_rng([sft.seed, 11]).permutation(len(train))[: len(held_out)]
-    record["train_free"] = evaluate_policy(module, [train[i] for i in sorted(pick)], sft.val_batch_size)
+    record["train_free"] = evaluate_policy(
+        module, [train[i] for i in sorted(pick)], sft.val_batch_size, frontiers_only=only
+    )
     write_json(record_path, record)
     return record
 

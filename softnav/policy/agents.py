@@ -139,10 +139,13 @@ class StopRule:
             return novel
         return None
 
+    def needs_naming(self, encoder: ViewEncoder, instruction: str) -> bool:
+        """Whether the rule reads the open-vocabulary head for this instruction."""
+        novel = self.novel_rule(encoder, instruction)
+        return self.min_naming > 0 or (novel is not None and novel.naming_weight > 0)
+
     def read(self, encoder: ViewEncoder, view: AgentView) -> HeadReadout:
-        novel = self.novel_rule(encoder, view.instruction)
-        naming = self.min_naming > 0 or (novel is not None and novel.naming_weight > 0)
-        return read_heads(encoder, view, naming=naming)
+        return read_heads(encoder, view, naming=self.needs_naming(encoder, view.instruction))
 
     def goal_probs(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> np.ndarray:
         """Each object's probability of being the goal: what the rule ranks objects by."""
@@ -172,6 +175,19 @@ class StopRule:
         if self.exhausted == RESCUE or not len(heads.grounding_probs):
             return None
         return int(np.argmax(self.goal_probs(encoder, heads, instruction)))
+
+    def decide(self, encoder: ViewEncoder, heads: HeadReadout, view: AgentView) -> Decision | None:
+        """The rule's part of a decision: the accepted goal object (drive there and stop); with no
+        frontier left, what `exhausted` says (an object, or the rescue); None: explore a frontier."""
+        goal = self.goal_index(encoder, heads, view.instruction) if view.objects else None
+        if goal is not None:
+            return object_decision(view.objects[goal], float(view.position[1]))
+        if view.frontiers:
+            return None
+        fallback = self.exhausted_index(encoder, heads, view.instruction) if view.objects else None
+        if fallback is None:
+            return rescue_decision(view.position)
+        return object_decision(view.objects[fallback], float(view.position[1]))
 
 
 class ThreeDPolicyAgent:
@@ -214,16 +230,10 @@ class ThreeDPolicyAgent:
             return rescue_decision(view.position)
         heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
-        goal = self.stop_rule.goal_index(self.encoder, heads, view.instruction) if view.objects else None
-        if goal is not None:
-            return object_decision(view.objects[goal], float(view.position[1]))
-        if view.frontiers:
-            return frontier_decision(self.choose_frontier(heads, view), view)
-        # objects but none is the goal, and nothing left to explore
-        fallback = self.stop_rule.exhausted_index(self.encoder, heads, view.instruction)
-        if fallback is None:
-            return rescue_decision(view.position)
-        return object_decision(view.objects[fallback], float(view.position[1]))
+        decision = self.stop_rule.decide(self.encoder, heads, view)
+        if decision is not None:
+            return decision
+        return frontier_decision(self.choose_frontier(heads, view), view)
 
     def choose_frontier(self, heads: HeadReadout, view: AgentView) -> int:
         scores = heads.frontier_logits

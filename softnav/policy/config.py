@@ -83,6 +83,11 @@ class DecisionConfig:
     ratio_floor: float = 0.5  # metres: the guardrail's reference distance is at least this
     snap_to_objects: bool = True  # detected objects are candidates (choosing one = drive there and STOP)
     object_snap_radius: float = 0.0  # metres; > 0: an object is a candidate only within this of the answer
+    # the scene encoder's stop rule (eval.recogniser_threshold, eval.naming_threshold, eval.exhausted:
+    # the 3d-policy's) is asked first at every decision; an object it accepts is driven to and stopped
+    # at without asking the LM, which then only ever explores. With snap_to_objects off this is the
+    # paper's frontier decision (§III-D: the answer snaps to frontiers only)
+    encoder_stop: bool = False
 
 
 @dataclass

@@ -13,6 +13,12 @@ candidates, rescue when nothing is eligible (lines 9-13). An unparseable answer 
 `decision.fallback_decision` (the nearest frontier, else rescue) with ``parse_ok=False``, which the
 protocol counts. With no frontier and no object at all the LM is not run: the rescue rule decides.
 
+With `decision.encoder_stop` the scene encoder's `StopRule` (the 3d-policy's, from the same forward
+that gives the tokens) decides first: an object it accepts is driven to and stopped at, and with
+no frontier left its exhausted-home choice is taken; the LM is run only to choose where to explore.
+With `decision.snap_to_objects` off as well, the answer snaps to frontiers only: the paper's frontier
+decision (§III-D), which leaves open how its agent stops (docs/deviations.md §4).
+
 Snapping uses every frontier and object the agent has, not only those shown to the LM (with the
 selector or a budget the answer may name any of them). The scene encoder reads the goal category
 ("toilet") through the `ViewEncoder` seam (`policy.scene_encoding`), exactly as its decision lists were collected; the
@@ -49,16 +55,17 @@ from peft import PeftModel
 
 from softnav.encoders.visual import FrameMemory
 from softnav.errors import SoftNavError
+from softnav.policy.agents import StopRule, stop_rule
 from softnav.policy.config import DecisionConfig, PromptConfig
 from softnav.policy.decision import decide_from_text
 from softnav.policy.injection import collate
 from softnav.policy.policy import SoftNavPolicy
 from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, special_ids
 from softnav.policy.protocol import AgentView, rescue_decision
-from softnav.policy.scene_encoding import ViewEncoder, as_view_encoder
+from softnav.policy.scene_encoding import EncodedView, ViewEncoder, as_view_encoder
 from softnav.policy.selector import select_scene_tokens
 from softnav.runtime import cast_frozen, resolve_precision
-from softnav.types import Decision, EpisodeSpec, Frame, Pose, SceneTokens
+from softnav.types import Decision, EpisodeSpec, Frame, Pose
 
 
 class AgentSetupError(SoftNavError, ValueError):
@@ -168,6 +175,15 @@ class SoftNavAgent:
         if not isinstance(radius, (int, float)) or not 0 <= radius < float("inf"):
             raise AgentSetupError(f"decision.object_snap_radius {radius!r}: expected metres >= 0 (0: no radius)")
         self.decision_cfg: DecisionConfig = cfg.decision
+        self.stop_rule: StopRule | None = None
+        if cfg.decision.encoder_stop:
+            if not cfg.decision.snap_to_objects and cfg.decision.object_snap_radius:
+                raise AgentSetupError("decision.object_snap_radius applies only with decision.snap_to_objects=true")
+            try:
+                self.stop_rule = stop_rule(cfg.eval)
+                self.stop_rule.check(self.scene_encoder)
+            except ValueError as err:
+                raise AgentSetupError(f"decision.encoder_stop: {err}") from None
         self.use_visual_memory = use_visual_memory
         self.memory = FrameMemory(policy.visual, cfg.visual.memory_frames)
         self.ids = special_ids(policy.tokenizer, self.prompt_cfg)
@@ -214,9 +230,20 @@ class SoftNavAgent:
         """The sentence the scene encoder and the prompt read ("Find the toilet.")."""
         return instruction_for(category, self.prompt_cfg)
 
-    def encode_scene(self, view: AgentView) -> SceneTokens:
-        """The frozen scene encoder over the agent's own map, frontiers first (read as it was trained)."""
-        return self.scene_encoder.encode_view(view).tokens
+    def encode_scene(self, view: AgentView) -> EncodedView:
+        """The frozen scene encoder over the agent's own map, frontiers first (read as it was trained),
+        with the heads' verdict the stop rule reads (`decision.encoder_stop`)."""
+        naming = self.stop_rule is not None and self.stop_rule.needs_naming(self.scene_encoder, view.instruction)
+        return self.scene_encoder.encode_view(view, naming=naming)
+
+    def _stop_rule_decision(self, view: AgentView, encoded: EncodedView) -> Decision | None:
+        """`decision.encoder_stop`: the stop rule's decision (a goal object, or with no frontier left
+        its exhausted-home choice), or None when the LM is to choose a frontier."""
+        if self.stop_rule is None:
+            return None
+        if encoded.heads is None:
+            raise AgentSetupError("decision.encoder_stop needs a scene encoder with navigation heads")
+        return self.stop_rule.decide(self.scene_encoder, encoded.heads, view)
 
     def _timed(self, fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:
         start = self._clock.now()
@@ -226,7 +253,11 @@ class SoftNavAgent:
     def _decide_with_lm(self, view: AgentView, timing: DecisionTiming) -> Decision:
         c = self.policy
         instruction = self.instruction(view.instruction)
-        scene, timing.encoder = self._timed(self.encode_scene, view)
+        encoded, timing.encoder = self._timed(self.encode_scene, view)
+        ruled = self._stop_rule_decision(view, encoded)
+        if ruled is not None:
+            return ruled
+        scene = encoded.tokens
         if c.selector is not None:
             embedding = self.scene_encoder.text_encoder.encode([instruction])[0].to(c.device)
             scene, timing.selector = self._timed(select_scene_tokens, scene, c.selector, embedding)

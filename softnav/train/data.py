@@ -20,9 +20,18 @@ from softnav.policy.injection import PromptBatch, collate
 from softnav.policy.prompts import PromptInputs, build_inputs, special_ids
 from softnav.policy.selector import TokenSelector, select_scene_tokens
 from softnav.teacher.sft_samples import SFTSample
-from softnav.types import SceneTokens
+from softnav.types import FRONTIER, SceneTokens
 
 InstructionEncoder = Callable[[list[str]], torch.Tensor]
+
+
+def lm_decisions(samples: Sequence[SFTSample], frontier_targets: bool) -> list[SFTSample]:
+    """The samples whose decision the LM makes: all of them, or with `frontier_targets`
+    (`decision.encoder_stop`) those where the teacher chose a frontier; where it chose an object the
+    encoder's stop rule decides instead of the LM."""
+    if not frontier_targets:
+        return list(samples)
+    return [s for s in samples if s.target_kind == FRONTIER]
 
 
 def epoch_order(n: int, epoch: int, seed: int) -> np.ndarray:

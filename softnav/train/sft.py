@@ -55,8 +55,9 @@ from softnav.policy.policy import POLICY_CONFIG, SELECTOR_WEIGHTS, PolicyConfig,
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
 from softnav.train.answer_places import loss_by_place
 from softnav.train.config import SFTConfig
-from softnav.train.data import InstructionEncoder, SFTCollator, epoch_order
+from softnav.train.data import InstructionEncoder, SFTCollator, epoch_order, lm_decisions
 from softnav.train.holdout import split_by_scene
+from softnav.types import FRONTIER
 
 METRICS_NAME = "metrics.jsonl"
 EVAL_NAME = "eval.json"
@@ -324,6 +325,7 @@ def evaluate_policy(
     integer_digits: int = DecisionConfig.integer_digits,
     records: list[dict[str, Any]] | None = None,
     teacher_forced: dict[str, Any] | None = None,
+    frontiers_only: bool = False,
 ) -> dict[str, Any]:
     """Held-out scores: the teacher-forced ones (`teacher_forced_scores`, computed here unless given:
     they are the same under either decoding); greedy answers' coordinate error (metres, episode
@@ -331,7 +333,8 @@ def evaluate_policy(
     decodes under the coordinate grammar, as the agent does with `decision.constrained` (and
     `decision.integer_digits`). `records`, when given, gets one line per decision (its answer and
     whether it snapped to the teacher's target), for paired comparisons of two policies on the same
-    decisions."""
+    decisions. `frontiers_only` snaps answers among a decision's frontiers only (`sft.frontier_targets`,
+    as the agent snaps them without `decision.snap_to_objects`)."""
     if not samples:
         return {"n": 0}
     forced = teacher_forced if teacher_forced is not None else teacher_forced_scores(module, samples, batch_size)
@@ -365,6 +368,8 @@ def evaluate_policy(
                 entity_xy = sample.frame.to_episode(np.asarray(sample.scene.positions)).reshape(-1, 2)
                 with_target += 1
                 gaps = np.linalg.norm(entity_xy - xy, axis=1)
+                if frontiers_only:
+                    gaps[np.asarray(sample.scene.kinds) != FRONTIER] = np.inf
                 snapped = int(np.argmin(gaps))
                 snap_gaps.append(float(gaps[snapped]))
                 matched += int(snapped == sample.target_index)
@@ -405,6 +410,7 @@ def score_both_decodings(
     samples: Sequence[SFTSample],
     batch_size: int,
     records: dict[str, list[dict[str, Any]]] | None = None,
+    frontiers_only: bool = False,
 ) -> dict[str, dict[str, float | None]]:
     """Held-out scores under free greedy decoding and under the coordinate grammar: the first says
     whether the LM writes the answer format itself, the second what the agent gets with
@@ -419,6 +425,7 @@ def score_both_decodings(
             constrained=decoding == GRAMMAR,
             records=lines.setdefault(decoding, []),
             teacher_forced=forced,
+            frontiers_only=frontiers_only,
         )
         for decoding in (FREE, GRAMMAR)
     }
@@ -580,8 +587,12 @@ def train_sft(
         if shared:
             raise ValueError(f"held-out samples share homes with the training samples: {sorted(shared)[:4]}")
         train = all_samples
+    train, val = lm_decisions(train, cfg.frontier_targets), lm_decisions(val, cfg.frontier_targets)
     if not train:
-        raise ValueError("no training samples: the sample set is empty (or every scene went to validation)")
+        raise ValueError(
+            "no training samples: the sample set is empty (or every scene went to validation, or with"
+            " decision.encoder_stop no sample has a frontier target)"
+        )
     digest = data_digest(train)
 
     accelerator = _accelerator(cfg.mixed_precision)
@@ -664,12 +675,18 @@ def train_sft(
 
     unwrapped = accelerator.unwrap_model(model)
     decisions: dict[str, list[dict[str, Any]]] = {}
-    by_decoding = score_both_decodings(unwrapped, val, cfg.val_batch_size, decisions) if evaluate and main else {}
+    by_decoding = (
+        score_both_decodings(unwrapped, val, cfg.val_batch_size, decisions, frontiers_only=cfg.frontier_targets)
+        if evaluate and main
+        else {}
+    )
     metrics = by_decoding.get(GRAMMAR if cfg.val_constrained else FREE, {"n": len(val)})
     train_scores = None
     if score_training > 0 and evaluate and main:
         pick = np.random.default_rng([cfg.seed, 11]).permutation(len(train))[: min(score_training, len(train))]
-        train_scores = evaluate_policy(unwrapped, [train[i] for i in sorted(pick)], cfg.val_batch_size)
+        train_scores = evaluate_policy(
+            unwrapped, [train[i] for i in sorted(pick)], cfg.val_batch_size, frontiers_only=cfg.frontier_targets
+        )
     final = out / "final"
     if main:
         tmp = out / "final.tmp"
