@@ -49,7 +49,9 @@ def test_casting_keeps_rotary_frequencies_in_fp32():
 
 
 def _agent(precision: str) -> SoftNavAgent:
-    cfg = load_config("micro", ["decision.constrained=true", f"runtime.precision={precision}"])
+    # the LM makes every decision (no encoder stop rule in front of it): each one compares its answers
+    lm_decides = ["decision.encoder_stop=false", "decision.snap_to_objects=true"]
+    cfg = load_config("micro", [*lm_decides, "decision.constrained=true", f"runtime.precision={precision}"])
     return SoftNavAgent(SoftNavPolicy.random(cfg, "soft"), cfg, "soft")
 
 

@@ -41,7 +41,9 @@ def _view(cfg) -> AgentView:
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
     """A checkpoint with a random encoder, a random base LM and a policy saved by the SFT trainer's writer."""
-    cfg = load_config("micro", ["decision.constrained=true"])
+    # the LM makes every decision (no encoder stop rule in front of it), so that decisions compare answers
+    lm_decides = ["decision.encoder_stop=false", "decision.snap_to_objects=true"]
+    cfg = load_config("micro", ["decision.constrained=true", *lm_decides])
     return write_random_checkpoint(tmp_path_factory.mktemp("ckpt"), cfg), cfg
 
 

@@ -25,7 +25,8 @@ MICRO = [
     "protocol.max_decisions=3",
     "protocol.max_steps_per_target=15",
 ]
-
+# the LM decides every target (its own stops too), so that every decision of a test exercises it
+LM_DECIDES = ["decision.encoder_stop=false", "decision.snap_to_objects=true"]
 
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)  # tiny matmuls: one thread
 
@@ -63,7 +64,7 @@ def _view(cfg, n_frontiers: int, n_objects: int, seed: int = 0) -> AgentView:
     [("soft", True, "Scene tokens:"), ("text-hint", False, "frontier 1: "), ("rich-text", True, " m, ")],
 )
 def test_agent_runs_a_real_episode(bench_dir: Path, interface: str, constrained: bool, marker: str) -> None:
-    cfg = load_config("micro", [*MICRO, f"decision.constrained={str(constrained).lower()}"])
+    cfg = load_config("micro", [*MICRO, *LM_DECIDES, f"decision.constrained={str(constrained).lower()}"])
     episode = load_episodes(bench_dir, "val_seen")[0]
     env = NavEnv(cfg.sim, SceneStore(bench_dir / "homes", cfg.sim))
     agent = SoftNavAgent(SoftNavPolicy.random(cfg, interface), cfg, interface)
@@ -86,7 +87,7 @@ def test_agent_runs_a_real_episode(bench_dir: Path, interface: str, constrained:
 
 
 def test_unparseable_answer_falls_back_to_the_nearest_frontier() -> None:
-    cfg = load_config("micro", ["decision.constrained=false"])
+    cfg = load_config("micro", [*LM_DECIDES, "decision.constrained=false"])
     agent = SoftNavAgent(SoftNavPolicy.random(cfg, "text-hint"), cfg, "text-hint")
     view = _view(cfg, 3, 0)
     decision = agent.decide(view)
@@ -96,7 +97,7 @@ def test_unparseable_answer_falls_back_to_the_nearest_frontier() -> None:
 
 
 def test_selector_keeps_k_tokens_and_snaps_over_all_entities() -> None:
-    cfg = load_config("micro", ["selector.enabled=true", "selector.k=4", "decision.constrained=true"])
+    cfg = load_config("micro", [*LM_DECIDES, "selector.enabled=true", "selector.k=4", "decision.constrained=true"])
     components = SoftNavPolicy.random(cfg, "soft")
     agent = SoftNavAgent(components, cfg, "soft")
     decision = agent.decide(_view(cfg, 5, 5))
@@ -115,7 +116,9 @@ def test_no_entities_means_rescue_without_the_lm() -> None:
 
 
 def test_object_answers_stop_and_interface_mismatch_is_refused() -> None:
-    cfg = load_config("micro", ["decision.constrained=true", "decision.ratio=1.0", "decision.ratio_floor=0.01"])
+    cfg = load_config(
+        "micro", [*LM_DECIDES, "decision.constrained=true", "decision.ratio=1.0", "decision.ratio_floor=0.01"]
+    )
     components = SoftNavPolicy.random(cfg, "soft")
     agent = SoftNavAgent(components, cfg, "soft")
     decision = agent.decide(_view(cfg, 1, 6, seed=3))
@@ -125,7 +128,7 @@ def test_object_answers_stop_and_interface_mismatch_is_refused() -> None:
     with pytest.raises(AgentSetupError, match="unknown"):
         SoftNavAgent(components, cfg, "pictures")
     with pytest.raises(AgentSetupError, match=r"decision.object_snap_radius -1\.0: expected metres >= 0"):
-        SoftNavAgent(components, load_config("micro", ["decision.object_snap_radius=-1"]), "soft")
+        SoftNavAgent(components, load_config("micro", [*LM_DECIDES, "decision.object_snap_radius=-1"]), "soft")
 
 
 def _encoder_stop_agent(overrides: list[str], threshold: float) -> SoftNavAgent:
@@ -173,11 +176,12 @@ def test_frontier_snapping_without_a_stop_rule_is_refused() -> None:
     from softnav._configbase import ConfigError
 
     with pytest.raises(ConfigError, match=r"decision\.snap_to_objects = false and decision\.encoder_stop = false"):
-        load_config("micro", ["decision.snap_to_objects=false"])
+        load_config("micro", ["decision.snap_to_objects=false", "decision.encoder_stop=false"])
     with pytest.raises(ConfigError, match=r"set decision\.encoder_stop at the top level"):
         load_config("micro", ["sft.frontier_targets=true"])
     cfg = load_config("micro", ["decision.encoder_stop=true"])
-    assert cfg.sft_config("soft").frontier_targets and not load_config("micro").sft_config("soft").frontier_targets
+    assert cfg.sft_config("soft").frontier_targets
+    assert not load_config("micro", LM_DECIDES).sft_config("soft").frontier_targets
     with pytest.raises(AgentSetupError, match=r"decision\.encoder_stop: stop rule min_grounding 2\.0"):
         SoftNavAgent(SoftNavPolicy.random(cfg, "soft"), load_config("micro", [
             "decision.encoder_stop=true", "eval.recogniser_threshold=2.0"]), "soft")  # fmt: skip

@@ -45,3 +45,7 @@ prompt:
   delimiter_token: "<|im_end|>"
 decision:
   constrained: false  # the 3B VLM writes coordinates unaided (tiny decodes under the grammar)
+  # the paper's frontier decision (§III-D): the answer snaps to frontiers only; the scene encoder's
+  # stop rule says when an object is the goal (the paper leaves it open: docs/deviations.md §4)
+  encoder_stop: true
+  snap_to_objects: false

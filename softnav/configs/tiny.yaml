@@ -38,6 +38,12 @@ lm:
 # coordinate grammar the LM still chooses the numbers; the paper's 3B VLM needs no grammar.
 decision:
   constrained: true
+  # the paper's frontier decision (§III-D): the answer snaps to frontiers only, and the scene
+  # encoder's stop rule (the 3d-policy's) says when an object is the goal. Chosen on the learning
+  # study's held-out train homes: SR 37.5 against 4.2 when the LM's answer could stop at an object
+  # (48 episodes, p < 0.0001; docs/results-learning-study.md, docs/deviations.md §4)
+  encoder_stop: true
+  snap_to_objects: false
 # SFT at 10x the paper's learning rates with a short warmup: the projector and LoRA start from
 # random and zero on a 3M-parameter LM. Chosen on held-out train homes (docs/results-learning-study.md,
 # docs/deviations.md §14); the paper preset keeps the paper's recipe. Written as decimals: YAML
