@@ -243,6 +243,8 @@ def eval_command(
         _fail(f"--out {out}: is a directory; expected a results file (JSON lines)")
     root = _data_dir(cfg, data_dir)
     homes = None if scenes is None else [h.strip() for h in scenes.split(",") if h.strip()]
+    if episodes is None:  # the preset's count, or with --scenes every episode of those homes
+        episodes = None if homes is not None else cfg.eval.episodes_per_split
     try:
         ids = (
             None if episodes_of is None else [r["episode_id"] for r in read_results(episodes_of) if r["split"] == split]
@@ -253,7 +255,7 @@ def eval_command(
         _ensure(root, cfg, task)
         plan = plan_eval(
             cfg, preset, sets or [], root, split, agent,
-            episodes if episodes is not None else None if homes is not None else cfg.eval.episodes_per_split, out,
+            episodes, out,
             workers if workers is not None else cfg.eval.workers,
             checkpoint=checkpoint, figures_dir=figures, n_figures=n_figures if figures else 0, episode_ids=ids,
             task=task, scenes=homes,

@@ -154,6 +154,8 @@ class Config:
                 f"{where}: decision.snap_to_objects = false and decision.encoder_stop = false: nothing would ever"
                 " stop at an object; set decision.encoder_stop=true (the scene encoder's stop rule decides)"
             )
+        if not self.decision.snap_to_objects and self.decision.object_snap_radius:
+            raise ConfigError(f"{where}: decision.object_snap_radius applies only with decision.snap_to_objects=true")
         if self.sim.renderer not in RENDERERS:
             raise ConfigError(f"{where}: sim.renderer = {self.sim.renderer!r}; expected one of {', '.join(RENDERERS)}")
         defaults = {"sft": SFTConfig(), "base_lm": BaseLMConfig()}

@@ -177,6 +177,8 @@ def test_frontier_snapping_without_a_stop_rule_is_refused() -> None:
 
     with pytest.raises(ConfigError, match=r"decision\.snap_to_objects = false and decision\.encoder_stop = false"):
         load_config("micro", ["decision.snap_to_objects=false", "decision.encoder_stop=false"])
+    with pytest.raises(ConfigError, match=r"decision\.object_snap_radius applies only with decision\.snap_to_objects"):
+        load_config("micro", ["decision.snap_to_objects=false", "decision.object_snap_radius=1.0"])
     with pytest.raises(ConfigError, match=r"set decision\.encoder_stop at the top level"):
         load_config("micro", ["sft.frontier_targets=true"])
     cfg = load_config("micro", ["decision.encoder_stop=true"])

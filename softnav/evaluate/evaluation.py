@@ -223,12 +223,13 @@ def plan_eval(
         raise ResultsFileError(f"--out {out}: is a directory; expected a results file (JSON lines)")
     chosen = load_episodes(data_dir, split, task)
     if scenes is not None:
-        unknown = sorted(set(scenes) - {e.scene_id for e in chosen})
-        if unknown or not scenes:
+        homes = set(scenes)
+        unknown = sorted(homes - {e.scene_id for e in chosen})
+        if unknown or not homes:
             raise ConfigError(
                 f"--scenes: {unknown[:5] or 'none given'}: expected homes of split '{split}' of {data_dir}"
             )
-        chosen = [e for e in chosen if e.scene_id in set(scenes)]
+        chosen = [e for e in chosen if e.scene_id in homes]
     chosen = select_episodes(chosen, None if episode_ids is not None else episodes)
     if episode_ids is not None:
         unknown = sorted(set(episode_ids) - {e.episode_id for e in chosen})

@@ -177,8 +177,6 @@ class SoftNavAgent:
         self.decision_cfg: DecisionConfig = cfg.decision
         self.stop_rule: StopRule | None = None
         if cfg.decision.encoder_stop:
-            if not cfg.decision.snap_to_objects and cfg.decision.object_snap_radius:
-                raise AgentSetupError("decision.object_snap_radius applies only with decision.snap_to_objects=true")
             try:
                 self.stop_rule = stop_rule(cfg.eval)
                 self.stop_rule.check(self.scene_encoder)
