@@ -22,6 +22,8 @@ docs/deviations.md §10 says what bf16 changes.
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -115,3 +117,21 @@ def cast_frozen(dtype: torch.dtype, *modules: nn.Module | None) -> None:
             for param in module.parameters():
                 if param.is_floating_point() and param.dtype != dtype:
                     param.data = param.data.to(dtype)
+
+
+@contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """Run the block with `threads` torch threads (0: leave them as they are), then restore them.
+
+    Results of float reductions depend on how they are split over threads, so a training run that
+    must be repeatable fixes the count rather than inheriting the machine's.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -287,3 +287,32 @@ def test_seen_bias_known_answer() -> None:
     assert out["seen_name_bias"] == 2.25
     with pytest.raises(ValueError, match="both seen and novel"):
         choose_seen_bias(logits[:2], labels[:2], seen)
+
+
+def test_training_runs_on_its_fixed_threads_and_repeats_bit_for_bit(tmp_path) -> None:
+    from safetensors.torch import load_file
+
+    from softnav.encoders.scene import WEIGHTS_NAME
+
+    write_synthetic(tmp_path / "lists", n_scenes=4, decisions_per_scene=8, seed=2)
+    cfg = EncoderTrainConfig(epochs=2, batch_size=8, val_fraction=0.25, progress=False, threads=1)
+    text = TextEncoder()
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # the machine's default must not leak into the training
+    try:
+        for name in ("a", "b"):
+            train_encoder(tmp_path / "lists", tmp_path / name, cfg, seed=0, encoder_cfg=SMALL, text_encoder=text)
+            assert torch.get_num_threads() == 2  # restored after training
+        a, b = (load_file(tmp_path / name / WEIGHTS_NAME) for name in ("a", "b"))
+    finally:
+        torch.set_num_threads(before)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert json.loads((tmp_path / "a" / SUMMARY_NAME).read_text())["threads"] == 1
+
+
+@pytest.mark.parametrize("threads", [-1, 1.5, True])
+def test_thread_count_is_checked(threads) -> None:
+    from softnav._configbase import ConfigError
+
+    with pytest.raises(ConfigError, match="encoder_training.threads"):
+        EncoderTrainConfig(threads=threads).check()

@@ -108,6 +108,11 @@ class EncoderTrainConfig:
     # in view (about 1 in 5); 0 = off, as MTU3D trains (docs/deviations.md §9)
     relabel_fraction: float = 0.5
     device: str = "cpu"
+    # torch threads while training (0: torch's default, the machine's cores). Float sums split over
+    # threads differ in their last bits, and thousands of steps grow that into another encoder: a
+    # retraining with two threads instead of one moved its 3d-policy by 9 pp on val_seen. Fixed, the
+    # same command on the same machine gives the same weights bit for bit (not across CPU models)
+    threads: int = 2
     progress: bool = True
     # decision-list collection by `softnav train encoder` (teacher episodes on train homes)
     # spread over all train homes; 479 is every train episode of the 40 tiny/paper homes. With the
@@ -131,6 +136,11 @@ class EncoderTrainConfig:
     def check(self, where: str = "encoder_training") -> None:
         """The checks of this section's values, for the config loader and for `train_encoder` called
         directly alike (a ConfigError naming `where`)."""
+        if isinstance(self.threads, bool) or not isinstance(self.threads, int) or self.threads < 0:
+            raise ConfigError(
+                f"{where}: encoder_training.threads = {self.threads!r}; expected a whole number >= 0"
+                " (0: torch's default)"
+            )
         for key in ("relabel_fraction", "held_out_names"):
             share = getattr(self, key)
             if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:

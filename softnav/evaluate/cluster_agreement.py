@@ -10,7 +10,14 @@ same partition (up to relabelling) and about 0 for an unrelated one.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from softnav.teacher.sft_samples import SFTSample
 
 
 def kmeans_labels(data: np.ndarray, k: int, seed: int) -> np.ndarray:
@@ -41,3 +48,43 @@ def cluster_agreement(
             )
         scores[name] = float(adjusted_rand_score(reference, kmeans_labels(data, k, seed)))
     return reference, scores
+
+
+def entity_representations(
+    policy_dir: str | Path, samples: Sequence[SFTSample], max_entities: int = 2000, untrained_seed: int | None = None
+) -> dict[str, np.ndarray]:
+    """The same entities three ways: raw scene tokens, through the policy's projector, and as text.
+
+    `policy_dir` is a trained soft-interface policy (`policy/final`). The text form is Text-Hint's
+    entity line (kind and episode-frame coordinate), embedded as the mean of its tokens' input
+    embeddings in the policy's LM: what the LM reads for that entity before any attention. With
+    `untrained_seed`, also "projected_untrained": a freshly initialised projector of the same shape
+    (that seed), the reference for what training changed.
+    """
+    import torch
+
+    from softnav.geometry import format_coordinate
+    from softnav.policy.policy import SoftNavPolicy
+    from softnav.policy.projector import Projector
+    from softnav.types import FRONTIER
+
+    if not samples:
+        raise ValueError("entity_representations needs at least one SFT sample")
+    raw = np.concatenate([np.asarray(s.scene.embeddings) for s in samples])[:max_entities]
+    texts = [
+        f"{'frontier' if k == FRONTIER else 'object'}: {format_coordinate(*s.frame.to_episode(p))}"
+        for s in samples for k, p in zip(s.scene.kinds, s.scene.positions, strict=True)
+    ][: len(raw)]  # fmt: skip
+    policy = SoftNavPolicy.from_pretrained(policy_dir)
+    if policy.projector is None:
+        raise ValueError(f"{policy_dir}: a policy of the soft interface is needed (it has no projector)")
+    with torch.no_grad():
+        projected = policy.projector(torch.as_tensor(raw, dtype=torch.float32)).float().numpy()
+        table = policy.lm.get_input_embeddings().weight
+        serialised = np.stack([table[policy.tokenizer(t)["input_ids"]].mean(0).float().numpy() for t in texts])
+        views = {"raw": raw, "projected": projected, "serialised": serialised}
+        if untrained_seed is not None:
+            torch.manual_seed(untrained_seed)
+            fresh = Projector(policy.projector.in_dim, policy.projector.out_dim, policy.projector.kind)
+            views["projected_untrained"] = fresh(torch.as_tensor(raw, dtype=torch.float32)).numpy()
+    return views

@@ -164,29 +164,17 @@ def _umap_figure(rep: ReproductionSetup) -> list[str]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import torch
     import umap
 
-    from softnav.evaluate.cluster_agreement import cluster_agreement
-    from softnav.geometry import format_coordinate
-    from softnav.policy.policy import SoftNavPolicy
+    from softnav.evaluate.cluster_agreement import cluster_agreement, entity_representations
     from softnav.teacher.sft_samples import load_sft_samples
 
     policy_dir = rep.checkpoint("softnav") / "policy" / "final"
     if not policy_dir.exists():
         return []
     samples = load_sft_samples(rep.out / "sft_samples")[:200]
-    raw = np.concatenate([np.asarray(s.scene.embeddings) for s in samples])[:2000]
-    texts = [
-        f"{'frontier' if k == 0 else 'object'}: {format_coordinate(*s.frame.to_episode(p))}"
-        for s in samples for k, p in zip(s.scene.kinds, s.scene.positions, strict=True)
-    ][: len(raw)]  # fmt: skip
-    policy = SoftNavPolicy.from_pretrained(policy_dir)
-    assert policy.projector is not None, "the softnav variant is trained for the soft interface"
-    with torch.no_grad():
-        projected = policy.projector(torch.as_tensor(raw, dtype=torch.float32)).numpy()
-        table = policy.lm.get_input_embeddings().weight
-        serialised = np.stack([table[policy.tokenizer(t)["input_ids"]].mean(0).float().numpy() for t in texts])
+    views = entity_representations(policy_dir, samples)
+    raw, projected, serialised = views["raw"], views["projected"], views["serialised"]
     colours, agreement = cluster_agreement(
         raw, {"projected": projected, "serialised": serialised}, k=CLUSTERS, seed=rep.cfg.seed
     )

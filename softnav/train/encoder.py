@@ -48,6 +48,7 @@ from softnav.encoders.features import collate
 from softnav.encoders.scene import SceneEncoder, SceneOutput
 from softnav.encoders.text import TextEncoder
 from softnav.geometry import EpisodeFrame
+from softnav.runtime import torch_threads
 from softnav.sim.vocabulary import goal_categories
 from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists, with_episode_frames
 from softnav.train.holdout import split_by_scene
@@ -438,8 +439,22 @@ def train_encoder(
 ) -> dict[str, float]:
     """Train a scene encoder on a decision list; returns the final validation metrics. `frames` (by
     episode id) fills in the episode frame of lists collected before it was recorded, which an
-    encoder with an `episode_position` needs."""
+    encoder with an `episode_position` needs. It runs on `cfg.threads` torch threads, so that a
+    rerun on the same machine gives the same weights."""
     cfg.check("train_encoder")
+    with torch_threads(cfg.threads):
+        return _train_encoder(decision_dir, out_dir, cfg, seed, encoder_cfg, text_encoder, frames)
+
+
+def _train_encoder(
+    decision_dir: str | Path,
+    out_dir: str | Path,
+    cfg: EncoderTrainConfig,
+    seed: int,
+    encoder_cfg: SceneEncoderConfig | None,
+    text_encoder: TextEncoder | None,
+    frames: dict[str, EpisodeFrame] | None,
+) -> dict[str, float]:
     data = load_decision_lists(decision_dir)
     if not data.records:
         raise ValueError(f"decision list {decision_dir} holds no decisions to train on")
@@ -528,7 +543,8 @@ def train_encoder(
     model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
     model.save_pretrained(out_path)
     summary = {
-        "seed": seed, "train_vocab": train_vocab, "eval_vocab": eval_vocab, "final_val": metrics,
+        "seed": seed, "threads": torch.get_num_threads(), "train_vocab": train_vocab, "eval_vocab": eval_vocab,
+        "final_val": metrics,
         "decision_calibration": calibration, "held_out_names": held_out, "seen_name_bias": stacking,
         "held_out_names_zero_shot": held_out_zero_shot, "novel_name_stop": novel_stop,
         "train_scenes": sorted({r.scene_id for r in train}), "val_scenes": sorted({r.scene_id for r in val}),
