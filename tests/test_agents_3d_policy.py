@@ -23,7 +23,7 @@ from softnav.policy.agents import (
     load_frozen_encoder,
     read_heads,
 )
-from softnav.policy.baselines import FrontierAgent
+from softnav.policy.baselines import FrontierAgent, frontier_distances
 from softnav.policy.protocol import AgentView, MapState, run_decision_agent
 from softnav.policy.scene_encoding import view_features
 from softnav.sim.benchmark import load_episodes
@@ -254,3 +254,46 @@ def test_frontier_distance_weight_runs_from_mtu3d_argmax_to_nearest_frontier(tex
     for bad in (-0.1, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="expected a number >= 0"):
             ThreeDPolicyAgent(encoder, MTU3D_RULE, distance_weight=bad)
+
+
+class _NoGoal:
+    """A recogniser that never finds the goal, so that every decision is the frontier choice."""
+
+    def reset(self, episode) -> None: ...
+
+    def find_goal(self, view):
+        return None
+
+
+def test_best_frontier_takes_the_shortest_geodesic_and_needs_one() -> None:
+    view = _view(4, 0)
+    straight = frontier_distances(view)
+    farthest = int(np.argmax(straight))  # the geodesic's best is the straight line's worst
+    geodesics = {f.waypoint.tobytes(): 1.0 if i == farthest else 5.0 + i for i, f in enumerate(view.frontiers)}
+    best = FrontierAgent("best", _NoGoal(), seed=0, geodesic=lambda point: geodesics[np.asarray(point).tobytes()])
+    assert best.decide(view).entity_id == view.frontiers[farthest].frontier_id
+    nearest = FrontierAgent("nearest", _NoGoal(), seed=0).decide(view)
+    assert (
+        nearest.entity_id
+        == view.frontiers[int(np.argmin(straight))].frontier_id
+        != view.frontiers[farthest].frontier_id
+    )
+    with pytest.raises(ValueError, match="needs a geodesic"):
+        FrontierAgent("best", _NoGoal(), seed=0)
+    with pytest.raises(ValueError, match="needs a geodesic"):
+        FrontierAgent("nearest", _NoGoal(), seed=0, geodesic=lambda point: 0.0)
+    with pytest.raises(ValueError, match="expected one of nearest, random, best"):
+        FrontierAgent("farthest", _NoGoal(), seed=0)
+
+
+def test_best_frontier_agent_reads_the_environments_geodesic(tmp_path) -> None:
+    from softnav.config import load_config
+
+    class _Env:
+        def privileged_geodesic(self, position, goals=None) -> float:
+            return float(np.linalg.norm(position))
+
+    env = _Env()
+    built = build_agent("best-frontier", env, load_config("micro"), seed=0)
+    assert built.agent.choice == "best" and built.agent.geodesic == env.privileged_geodesic
+    assert built.extra == {"recogniser": "ground-truth"}

@@ -134,7 +134,9 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
         )
     if family == FRONTIER:
         recogniser, extra = _recogniser(cfg, checkpoint)
-        return BuiltAgent(FrontierAgent(name.split("-")[0], recogniser, seed), steps_itself=False, extra=extra)
+        choice = name.split("-")[0]
+        geodesic = env.privileged_geodesic if choice == "best" else None
+        return BuiltAgent(FrontierAgent(choice, recogniser, seed, geodesic), steps_itself=False, extra=extra)
     strategy = "best" if name == "teacher" else name.split("-")[1]
     return BuiltAgent(TeacherAgent(env, strategy=strategy, seed=seed), steps_itself=False)
 

@@ -42,6 +42,8 @@ VARIANTS: tuple[Variant, ...] = (
     Variant("random", STEP, "Random"),
     Variant("random-frontier", FRONTIER, "Random frontier", reproduced=True),
     Variant("nearest-frontier", FRONTIER, "Nearest frontier", reproduced=True),
+    # privileged: with eval.recogniser=encoder, the bound of any frontier chooser behind the encoder's stops
+    Variant("best-frontier", FRONTIER, "Best frontier (privileged geodesic choice)"),
     Variant("teacher", TEACHER, "Teacher (privileged)"),
     Variant("teacher-closest", TEACHER, "Teacher, closest frontier (privileged)"),
     Variant("teacher-mixed", TEACHER, "Teacher, mixed (privileged)"),

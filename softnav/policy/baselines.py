@@ -1,13 +1,16 @@
-"""Baseline agents that need no learning: random actions, random and nearest frontier.
+"""Baseline agents that need no learning: random actions, random, nearest and best frontier.
 
 The frontier baselines explore with the shared decision protocol and go to an object once a
 `recognise` function says it is the goal. Recognising objects is the scene encoder's job; until
 one is trained, the CLI passes a ground-truth recogniser (privileged, and named so), which
 makes these rows an exploration-only comparison: any gap to them is a gap in exploration.
+The best frontier (privileged: the shortest geodesic path to the goal, the teacher's label) with
+the encoder's recogniser bounds what any frontier chooser can add to that recogniser's stops.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -78,13 +81,22 @@ class RandomAgent:
         return int(self._rng.choice(self.actions))
 
 
-class FrontierAgent:
-    """Explore frontiers (nearest first, or uniformly at random); go to a recognised goal."""
+FRONTIER_CHOICES = ("nearest", "random", "best")
 
-    def __init__(self, choice: str, recognise: Recogniser, seed: int) -> None:
-        if choice not in ("nearest", "random"):
-            raise ValueError(f"frontier choice '{choice}': expected 'nearest' or 'random'")
+
+class FrontierAgent:
+    """Explore frontiers (nearest first, uniformly at random, or the best by a privileged geodesic
+    distance to the goal); go to a recognised goal."""
+
+    def __init__(
+        self, choice: str, recognise: Recogniser, seed: int, geodesic: Callable[[np.ndarray], float] | None = None
+    ) -> None:
+        if choice not in FRONTIER_CHOICES:
+            raise ValueError(f"frontier choice '{choice}': expected one of {', '.join(FRONTIER_CHOICES)}")
+        if (choice == "best") != (geodesic is not None):
+            raise ValueError("the 'best' frontier choice needs a geodesic distance to the goal, and only it reads one")
         self.choice = choice
+        self.geodesic = geodesic
         self.name = f"{choice}-frontier"
         self.recognise = recognise
         self.seed = seed
@@ -105,6 +117,8 @@ class FrontierAgent:
             return rescue_decision(view.position)
         if self.choice == "random":
             return frontier_decision(int(self._rng.integers(len(view.frontiers))), view)
+        if self.geodesic is not None:  # "best": ties (or a home with no path left) go to the first
+            return frontier_decision(int(np.argmin([self.geodesic(f.waypoint) for f in view.frontiers])), view)
         return frontier_decision(int(np.argmin(frontier_distances(view))), view)
 
 
