@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from softnav.evaluate.stats import Comparison, paired_bootstrap
-from softnav.evaluate.tables import agent_label, percent, render_table, split_rank
+from softnav.evaluate.tables import agent_label, count_once, percent, render_table, split_rank
 from softnav.types import GOAL_TYPES
 
 
@@ -58,17 +58,11 @@ def multigoal_rows(records: Iterable[Mapping[str, Any]]) -> list[MultiGoalRow]:
     """One row per agent, task and split; an episode that appears twice in one row is an error (two
     runs of one agent, e.g. two checkpoints, would otherwise be pooled into one row), as in `summarize`."""
     groups: dict[tuple[str, str, str], list[Mapping[str, Any]]] = {}
-    seen: set[tuple[str, str, str, str]] = set()
+    seen: set[tuple[str, ...]] = set()
     for record in records:
         task = str((record.get("extra") or {}).get("task", ""))
         key = (agent_label(record), task, str(record["split"]))
-        episode = (*key, str(record["episode_id"]))
-        if episode in seen:
-            raise ValueError(
-                f"episode {episode[3]!r} appears twice for agent {key[0]!r} on {task or 'the task'} split {key[2]!r}:"
-                " are these two runs of one agent? Table them separately"
-            )
-        seen.add(episode)
+        count_once(seen, key, str(record["episode_id"]), f"{task or 'the task'} split {key[2]!r}")
         groups.setdefault(key, []).append(record)
     rows = []
     for (agent, task, split), members in groups.items():

@@ -86,6 +86,18 @@ def _setting(name: str, value: Any) -> str:
     return f"{name}={value:g}" if isinstance(value, (int, float)) else f"{name}={value}"
 
 
+def count_once(seen: set[tuple[str, ...]], row: tuple[str, ...], episode_id: str, where: str) -> None:
+    """Count an episode once in its table row (`row` starts with the agent's label; `where` names
+    the rest): seen twice, it is two runs of one agent, which would be pooled into one row."""
+    key = (*row, episode_id)
+    if key in seen:
+        raise ValueError(
+            f"episode {episode_id!r} appears twice for agent {row[0]!r} on {where}: are these two runs of one"
+            " agent? Table them separately"
+        )
+    seen.add(key)
+
+
 def summarize(records: Iterable[Mapping[str, Any]], by: Sequence[str] = _GROUP_KEYS) -> list[SummaryRow]:
     """One row per (agent, split) group; a key left out of `by` is pooled and shown as "all".
 
@@ -96,18 +108,12 @@ def summarize(records: Iterable[Mapping[str, Any]], by: Sequence[str] = _GROUP_K
     if unknown:
         raise ValueError(f"summarize can group by {list(_GROUP_KEYS)}, got {unknown}")
     groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
-    seen: set[tuple[str, str, str]] = set()
+    seen: set[tuple[str, ...]] = set()
     for record in records:
         values = {"agent": agent_label(record), "split": record["split"]}
         key = tuple(values[k] if k in by else "all" for k in _GROUP_KEYS)
         if len(by) == len(_GROUP_KEYS):
-            episode = (key[0], key[1], str(record["episode_id"]))
-            if episode in seen:
-                raise ValueError(
-                    f"episode {episode[2]!r} appears twice for agent {key[0]!r} on split {key[1]!r}: "
-                    "are these two runs of one agent? Table them separately"
-                )
-            seen.add(episode)
+            count_once(seen, key, str(record["episode_id"]), f"split {key[1]!r}")
         groups.setdefault(key, []).append(record)  # type: ignore[arg-type]
     rows = []
     for (agent, split), members in groups.items():
