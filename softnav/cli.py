@@ -328,6 +328,9 @@ def info(
 def table(
     files: Annotated[list[Path], typer.Argument(help="Results files (JSON lines).")],
     markdown: Annotated[bool, typer.Option("--markdown", help="Markdown instead of plain text.")] = False,
+    figure: Annotated[
+        Path | None, typer.Option("--figure", help="Also draw SR and SPL with 95 % CIs per agent and split (PNG).")
+    ] = None,
 ) -> None:
     """SR / SPL / SoftSPL per agent and split, recomputed from result lines (multi-goal lines: the
     GOAT and SG3D tables)."""
@@ -352,6 +355,12 @@ def table(
         return
     if rows:
         typer.echo(summary_table(rows, fmt="markdown" if markdown else "text"))
+    if figure is not None:
+        if not rows:
+            _fail("--figure draws object-goal result lines; these files hold only multi-goal ones")
+        from softnav.evaluate.figures import plot_summary
+
+        typer.echo(f"figure written to {plot_summary([r for r in lines if r not in multigoal], figure)}")
 
 
 @app.command()

@@ -314,5 +314,5 @@ def test_training_runs_on_its_fixed_threads_and_repeats_bit_for_bit(tmp_path) ->
 def test_thread_count_is_checked(threads) -> None:
     from softnav._configbase import ConfigError
 
-    with pytest.raises(ConfigError, match="encoder_training.threads"):
+    with pytest.raises(ConfigError, match=r"encoder_training\.threads"):
         EncoderTrainConfig(threads=threads).check()

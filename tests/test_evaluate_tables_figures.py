@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from softnav.evaluate.figures import plot_episode_topdown, plot_per_episode_spl
+from softnav.evaluate.figures import plot_episode_topdown, plot_per_episode_spl, plot_summary
 from softnav.evaluate.stats import PairingError, paired_bootstrap
 from softnav.evaluate.tables import comparison_table, format_p_value, summarize, summary_table
 from softnav.geometry import MapGrid
@@ -159,3 +159,13 @@ def test_per_episode_spl_figure(tmp_path: Path) -> None:
     assert out.stat().st_size > 10_000
     with pytest.raises(PairingError, match="missing from SoftNav"):
         plot_per_episode_spl(a, b[1:], tmp_path / "bad.png", "Text-Hint", "SoftNav")
+
+
+def test_summary_figure_draws_every_row_and_refuses_what_the_table_refuses(tmp_path: Path) -> None:
+    out = plot_summary(LINES, tmp_path / "figs" / "summary.png", resamples=200)
+    assert out.is_file() and Image.open(out).size[0] > 600
+    with pytest.raises(ValueError, match="'e1' appears twice for agent 'softnav' on split 'val_unseen'"):
+        plot_summary([*LINES, LINES[0]], tmp_path / "twice.png")
+    with pytest.raises(ValueError, match="at least one result line"):
+        plot_summary([], tmp_path / "empty.png")
+    assert not (tmp_path / "twice.png").exists() and not (tmp_path / "empty.png").exists()

@@ -200,6 +200,12 @@ def test_table_reads_a_file_without_header_with_a_one_line_warning(results: Path
     ]
 
 
+def test_table_draws_its_figure_where_asked(results: Path, tmp_path: Path) -> None:
+    figure = tmp_path / "figs" / "summary.png"
+    shown = run("table", results, "--figure", figure)
+    assert shown.exit_code == 0 and f"figure written to {figure}" in shown.stdout and figure.is_file()
+
+
 # -- episodes checked before they run ----------------------------------------------------------
 
 

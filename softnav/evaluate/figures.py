@@ -1,4 +1,5 @@
-"""Figures: an episode seen from above, and the paper's paired per-episode SPL plot.
+"""Figures: an episode seen from above, the paper's paired per-episode SPL plot, and SR / SPL per
+agent and split with their confidence intervals.
 
 Drawn with matplotlib's Agg backend (no display), in metres: the top-down map is placed on
 world x (horizontal) and z (vertical, growing downward like map rows) through `MapGrid`, so
@@ -22,7 +23,8 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
-from softnav.evaluate.stats import pair_records
+from softnav.evaluate.stats import mean_ci, pair_records
+from softnav.evaluate.tables import agent_label, count_once, split_rank
 from softnav.geometry import MapGrid
 from softnav.types import Frontier
 
@@ -221,4 +223,53 @@ def plot_per_episode_spl(
     ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, fontsize=8, frameon=False)
     if title:
         ax.set_title(title)
+    return _save(fig, out_png)
+
+
+def plot_summary(
+    records: Sequence[Mapping[str, Any]],
+    out_png: str | os.PathLike[str],
+    confidence: float = 0.95,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> Path:
+    """SR and SPL (%) of each agent on each split, as bars with a bootstrap CI of the mean over
+    that row's episodes: the table of `softnav table` as a picture, so overlapping intervals are
+    seen at once. Rows are grouped as the table groups them (an episode counts once per row)."""
+    rows: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    seen: set[tuple[str, ...]] = set()
+    for record in records:
+        key = (agent_label(record), str(record["split"]))
+        count_once(seen, key, str(record["episode_id"]), f"split {key[1]!r}")
+        rows.setdefault(key, []).append(record)
+    if not rows:
+        raise ValueError("plot_summary needs at least one result line")
+    agents = sorted({a for a, _ in rows})
+    splits = sorted({s for _, s in rows}, key=split_rank)
+    width = 0.8 / len(agents)
+    colours = plt.get_cmap("tab10" if len(agents) <= 10 else "tab20")
+    fig, axes = plt.subplots(1, 2, figsize=(max(7.0, 2.2 * len(splits) + 0.35 * len(agents)) * 2, 4.2), dpi=110)
+    for ax, metric, name in zip(axes, ("success", "spl"), ("SR", "SPL"), strict=True):
+        for i, agent in enumerate(agents):
+            labelled = False
+            for j, split in enumerate(splits):
+                members = rows.get((agent, split))
+                if not members:
+                    continue
+                values = np.array([float(r[metric]) for r in members]) * 100.0
+                mean = float(values.mean())
+                low, high = mean_ci(values, resamples, confidence, seed)
+                x = j - 0.4 + width * (i + 0.5)
+                ax.bar(x, mean, width * 0.9, color=colours(i), label=None if labelled else agent)
+                ax.errorbar(x, mean, yerr=[[mean - low], [high - mean]], color="0.2", capsize=2, lw=0.8)
+                labelled = True
+        ax.set_xticks(range(len(splits)))
+        ax.set_xticklabels([f"{s}\n(n = {', '.join(sorted({str(len(v)) for (a, t), v in rows.items() if t == s}))})"
+                            for s in splits], fontsize=8)  # fmt: skip
+        ax.set_ylabel(f"{name} (%)")
+        ax.set_ylim(0, 100)
+        ax.grid(axis="y", color="0.9")
+        ax.set_axisbelow(True)
+    axes[0].legend(loc="upper center", bbox_to_anchor=(1.1, -0.16), ncol=min(3, len(agents)), fontsize=8, frameon=False)
+    fig.suptitle(f"SR and SPL per agent and split; bars: {confidence:.0%} bootstrap CI of the mean over episodes")
     return _save(fig, out_png)
