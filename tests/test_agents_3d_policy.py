@@ -13,6 +13,7 @@ from softnav.encoders.config import SceneEncoderConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.evaluate.agents import AgentError, build_agent, check_agent
+from softnav.evaluate.tables import agent_label
 from softnav.geometry import EpisodeFrame
 from softnav.mapping.config import MappingConfig
 from softnav.mapping.occupancy import OccupancyMap
@@ -24,6 +25,7 @@ from softnav.policy.agents import (
     read_heads,
 )
 from softnav.policy.baselines import FrontierAgent, frontier_distances
+from softnav.policy.decision import eligible_frontiers
 from softnav.policy.protocol import AgentView, MapState, run_decision_agent
 from softnav.policy.scene_encoding import view_features
 from softnav.sim.benchmark import load_episodes
@@ -278,6 +280,12 @@ def test_best_frontier_takes_the_shortest_geodesic_and_needs_one() -> None:
         == view.frontiers[int(np.argmin(straight))].frontier_id
         != view.frontiers[farthest].frontier_id
     )
+    held = FrontierAgent("best", _NoGoal(), seed=0, geodesic=best.geodesic, eligible=lambda v: np.arange(4) != farthest)
+    second = min((i for i in range(4) if i != farthest), key=lambda i: geodesics[view.frontiers[i].waypoint.tobytes()])
+    assert held.decide(view).entity_id == view.frontiers[second].frontier_id  # the best the guardrail allows
+    only_nearest = lambda v: np.arange(4) == int(np.argmin(straight))  # noqa: E731
+    randomly = FrontierAgent("random", _NoGoal(), seed=0, eligible=only_nearest)
+    assert {randomly.decide(view).entity_id for _ in range(5)} == {nearest.entity_id}
     with pytest.raises(ValueError, match="needs a geodesic"):
         FrontierAgent("best", _NoGoal(), seed=0)
     with pytest.raises(ValueError, match="needs a geodesic"):
@@ -296,4 +304,10 @@ def test_best_frontier_agent_reads_the_environments_geodesic(tmp_path) -> None:
     env = _Env()
     built = build_agent("best-frontier", env, load_config("micro"), seed=0)
     assert built.agent.choice == "best" and built.agent.geodesic == env.privileged_geodesic
-    assert built.extra == {"recogniser": "ground-truth"}
+    assert built.extra == {"recogniser": "ground-truth"} and built.agent.eligible is None
+    held = build_agent("best-frontier", env, load_config("micro", ["eval.frontier_guardrail=true"]), seed=0)
+    assert held.extra == {"recogniser": "ground-truth", "frontier_guardrail": 2.0}
+    assert agent_label({"agent": "best-frontier", "extra": held.extra}) == "best-frontier [guardrail r=2]"
+    view = _view(4, 0)
+    mask = held.agent.eligible(view)
+    assert mask.tolist() == eligible_frontiers(view.frontiers, view.position, 2.0, 0.5).tolist() and mask.any()

@@ -136,7 +136,18 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
         recogniser, extra = _recogniser(cfg, checkpoint)
         choice = name.split("-")[0]
         geodesic = env.privileged_geodesic if choice == "best" else None
-        return BuiltAgent(FrontierAgent(choice, recogniser, seed, geodesic), steps_itself=False, extra=extra)
+        eligible = None
+        if cfg.eval.frontier_guardrail:
+            from softnav.policy.decision import eligible_frontiers
+
+            ratio, floor = cfg.decision.ratio, cfg.decision.ratio_floor
+
+            def eligible(view: Any) -> Any:  # SoftNav's guardrail mask of the view's frontiers
+                return eligible_frontiers(view.frontiers, view.position, ratio, floor)
+
+            extra = {**extra, "frontier_guardrail": ratio}
+        agent = FrontierAgent(choice, recogniser, seed, geodesic, eligible)
+        return BuiltAgent(agent, steps_itself=False, extra=extra)
     strategy = "best" if name == "teacher" else name.split("-")[1]
     return BuiltAgent(TeacherAgent(env, strategy=strategy, seed=seed), steps_itself=False)
 

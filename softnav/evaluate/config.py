@@ -24,6 +24,9 @@ class EvalConfig:
     # 3d-policy: frontier score = frontier-head logit - this x metres to the frontier; 0 = MTU3D's argmax
     # (chosen on held-out train homes: docs/deviations.md §5)
     frontier_distance_weight: float = 0.0
+    # random- and best-frontier: choose only among the frontiers SoftNav's answer may snap to (the
+    # paper's guardrail, decision.ratio and decision.ratio_floor), so that they bound SoftNav's choice
+    frontier_guardrail: bool = False
     # an episode whose stored geodesic differs from the one recomputed on its home by more than
     # this (metres) is refused before the run: its start or goals moved since it was written
     geodesic_tolerance: float = 0.05

@@ -59,7 +59,8 @@ _RECOGNISER_BEFORE_KEY = {"exhausted": "rescue"}
 def agent_label(record: Mapping[str, Any]) -> str:
     """The agent's name, plus its recogniser when that is not the default ground truth, plus any
     stop-rule setting or frontier distance weight that is not the default, plus "frontiers only" for
-    an LM agent whose answers snap to frontiers only (`decision.snap_to_objects` off).
+    an LM agent whose answers snap to frontiers only (`decision.snap_to_objects` off), plus the
+    guardrail of a frontier baseline held to SoftNav's (`eval.frontier_guardrail`).
 
     A frontier baseline run with the encoder's recognition is a different agent from the same
     baseline with ground truth, and a 3d-policy with another stop rule is another agent: neither
@@ -79,6 +80,8 @@ def agent_label(record: Mapping[str, Any]) -> str:
     changed = [_setting(k, extra[k]) for k, v in _RULE_DEFAULTS.items() if k in extra and extra[k] != v]
     if extra.get("snap_to_objects") is False:  # an LM agent whose answers snap to frontiers only
         changed.append("frontiers only")
+    if "frontier_guardrail" in extra:  # a frontier baseline held to SoftNav's guardrail
+        changed.append(f"guardrail r={extra['frontier_guardrail']:g}")
     return label + (f" [{', '.join(changed)}]" if changed else "")
 
 

@@ -89,7 +89,12 @@ class FrontierAgent:
     distance to the goal); go to a recognised goal."""
 
     def __init__(
-        self, choice: str, recognise: Recogniser, seed: int, geodesic: Callable[[np.ndarray], float] | None = None
+        self,
+        choice: str,
+        recognise: Recogniser,
+        seed: int,
+        geodesic: Callable[[np.ndarray], float] | None = None,
+        eligible: Callable[[AgentView], np.ndarray] | None = None,
     ) -> None:
         if choice not in FRONTIER_CHOICES:
             raise ValueError(f"frontier choice '{choice}': expected one of {', '.join(FRONTIER_CHOICES)}")
@@ -97,6 +102,7 @@ class FrontierAgent:
             raise ValueError("the 'best' frontier choice needs a geodesic distance to the goal, and only it reads one")
         self.choice = choice
         self.geodesic = geodesic
+        self.eligible = eligible  # a mask of the frontiers it may choose (SoftNav's guardrail); None: all
         self.name = f"{choice}-frontier"
         self.recognise = recognise
         self.seed = seed
@@ -115,10 +121,15 @@ class FrontierAgent:
             return object_decision(goal, float(view.position[1]))
         if not view.frontiers:
             return rescue_decision(view.position)
+        allowed = np.flatnonzero(self.eligible(view)) if self.eligible is not None else np.arange(len(view.frontiers))
+        if not allowed.size:
+            raise ValueError("the frontier guardrail left no frontier to choose; it always keeps the nearest")
         if self.choice == "random":
-            return frontier_decision(int(self._rng.integers(len(view.frontiers))), view)
+            return frontier_decision(int(allowed[self._rng.integers(len(allowed))]), view)
         if self.geodesic is not None:  # "best": ties (or a home with no path left) go to the first
-            return frontier_decision(int(np.argmin([self.geodesic(f.waypoint) for f in view.frontiers])), view)
+            return frontier_decision(
+                int(allowed[np.argmin([self.geodesic(view.frontiers[i].waypoint) for i in allowed])]), view
+            )
         return frontier_decision(int(np.argmin(frontier_distances(view))), view)
 
 
