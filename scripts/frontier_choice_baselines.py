@@ -1,6 +1,8 @@
 """How often a choice without the LM picks the teacher's frontier, on the learning study's held-out
 frontier decisions: a uniformly random frontier (its expected agreement) and the frontier nearest
 the agent. The chance level that `target = teacher's` of a frontier-only point is read against.
+Also SoftNav's guardrail (`decision.ratio`): how often the teacher's frontier lies outside it (the
+agent can never take it in an episode) and a random pick among the eligible ones.
 
 The held-out decisions are those `softnav train study` scores with `decision.encoder_stop`: the
 pool's split by scene (`sft.val_fraction`, `sft.seed`), the teacher's frontier decisions only.
@@ -19,6 +21,7 @@ import numpy as np
 
 from softnav.config import load_config
 from softnav.pipeline.learning_study import study_split
+from softnav.policy.decision import eligible_waypoints
 from softnav.teacher.sft_samples import load_sft_samples
 from softnav.train.data import lm_decisions
 from softnav.types import FRONTIER
@@ -29,23 +32,34 @@ def main() -> None:
     parser.add_argument("samples", type=Path, help="an SFT sample directory (softnav train sft-samples --out)")
     parser.add_argument("--preset", default="tiny")
     args = parser.parse_args()
-    sft = load_config(args.preset).sft
+    cfg = load_config(args.preset)
+    sft = cfg.sft
     _, held_out = study_split(load_sft_samples(args.samples), sft.val_fraction, sft.seed)
     decisions = lm_decisions(held_out, frontier_targets=True)
     if not decisions:
         raise SystemExit(f"{args.samples}: no held-out frontier decisions")
-    nearest, random_pick = [], []
+    nearest, random_pick, outside, random_eligible, n_eligible = [], [], [], [], []
     for sample in decisions:
         frontiers = np.flatnonzero(np.asarray(sample.scene.kinds) == FRONTIER)
-        xz = np.asarray(sample.scene.positions)[frontiers][:, [0, 2]]
-        agent = np.asarray(sample.agent.position)[[0, 2]]
-        nearest.append(int(frontiers[np.argmin(np.linalg.norm(xz - agent, axis=1))]) == sample.target_index)
+        waypoints = np.asarray(sample.scene.positions)[frontiers]
+        xz = waypoints[:, [0, 2]]
+        agent = np.asarray(sample.agent.position)
+        nearest.append(int(frontiers[np.argmin(np.linalg.norm(xz - agent[[0, 2]], axis=1))]) == sample.target_index)
         random_pick.append(1.0 / len(frontiers))
+        eligible = eligible_waypoints(waypoints, agent, cfg.decision.ratio, cfg.decision.ratio_floor)
+        target_eligible = bool(eligible[list(frontiers).index(sample.target_index)])
+        outside.append(not target_eligible)
+        random_eligible.append(target_eligible / eligible.sum())
+        n_eligible.append(int(eligible.sum()))
     print(json.dumps({
         "held_out_frontier_decisions": len(decisions),
         "frontiers_per_decision_mean": float(np.mean([1.0 / p for p in random_pick])),
         "random_frontier_is_target": float(np.mean(random_pick)),
         "nearest_frontier_is_target": float(np.mean(nearest)),
+        "guardrail_ratio": cfg.decision.ratio,
+        "target_outside_guardrail": float(np.mean(outside)),
+        "eligible_frontiers_per_decision_mean": float(np.mean(n_eligible)),
+        "random_eligible_frontier_is_target": float(np.mean(random_eligible)),
     }, indent=2))  # fmt: skip
 
 

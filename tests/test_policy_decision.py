@@ -11,6 +11,8 @@ from softnav.policy.decision import (
     CoordinateGrammar,
     constrained_vocabulary,
     decide_from_text,
+    eligible_frontiers,
+    eligible_waypoints,
     generate_from_embeds,
     snap_to_candidate,
 )
@@ -277,6 +279,18 @@ def test_snapping_honours_the_distance_ratio_guardrail():
     assert np.allclose(decision.target, mid.waypoint) and not decision.stop_at_target
     loose = snap_to_candidate((0.0, 5.0), [near, mid, far], [], AGENT, FRAME, ratio=6.0)
     assert loose.entity_id == 3
+
+
+def test_the_guardrail_mask_is_the_same_on_frontiers_and_on_their_waypoints():
+    near, mid, far = frontier(1, 1.0, 0.0), frontier(2, 0.0, -1.9), frontier(3, 0.0, -5.0)
+    mask = eligible_frontiers([near, mid, far], AGENT, 2.0)
+    assert mask.tolist() == [True, True, False]
+    waypoints = np.stack([f.waypoint for f in (near, mid, far)])
+    assert eligible_waypoints(waypoints, AGENT, 2.0).tolist() == mask.tolist()
+    assert eligible_waypoints(waypoints, AGENT, 2.0, ratio_floor=3.0).tolist() == [True, True, True]  # 2 x 3 m
+    assert eligible_frontiers([], AGENT, 2.0).shape == (0,)
+    with pytest.raises(ValueError, match="ratio must be >= 1"):
+        eligible_waypoints(waypoints, AGENT, 0.5)
 
 
 def test_objects_are_candidates_unless_disabled():

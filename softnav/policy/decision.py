@@ -297,11 +297,20 @@ def eligible_frontiers(
     frontiers: Sequence[Frontier], agent_position: np.ndarray, ratio: float, ratio_floor: float = 0.5
 ) -> np.ndarray:
     """Boolean mask of frontiers that pass the distance-ratio guardrail."""
+    waypoints = np.stack([f.waypoint for f in frontiers]) if frontiers else np.zeros((0, 3))
+    return eligible_waypoints(waypoints, agent_position, ratio, ratio_floor)
+
+
+def eligible_waypoints(
+    waypoints: np.ndarray, agent_position: np.ndarray, ratio: float, ratio_floor: float = 0.5
+) -> np.ndarray:
+    """The guardrail on (N, 3) frontier waypoints: within `ratio` x the nearest one's floor distance
+    (at least `ratio_floor`). Stored samples hold waypoints, not `Frontier`s."""
     if ratio < 1.0:
         raise ValueError(f"the guardrail ratio must be >= 1, got {ratio}")
-    if not frontiers:
+    if not len(waypoints):
         return np.zeros(0, dtype=bool)
-    dist = _floor_distance(np.stack([f.waypoint for f in frontiers]), agent_position)
+    dist = _floor_distance(waypoints, agent_position)
     reference = max(float(dist.min()), ratio_floor)
     return dist <= ratio * reference + 1e-9
 
