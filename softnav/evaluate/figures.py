@@ -254,7 +254,7 @@ def plot_summary(
             labelled = False
             for j, split in enumerate(splits):
                 members = rows.get((agent, split))
-                if not members:
+                if not members or any(r.get(metric) is None for r in members):  # e.g. an imported run's
                     continue
                 values = np.array([float(r[metric]) for r in members]) * 100.0
                 mean = float(values.mean())
