@@ -204,6 +204,9 @@ ADDED_LATER: dict[str, Any] = {
     "decision.integer_digits": 3,  # the grammar's bound before it was a setting
     "decision.encoder_stop": False,  # the LM decided every stop before the encoder's rule could
     "sft.frontier_targets": False,
+    # encoders were trained on torch's default threads, two on the 2-core machines that made them
+    "encoder_training.threads": 2,
+    "eval.frontier_guardrail": False,  # frontier baselines chose among every frontier before
 }
 
 

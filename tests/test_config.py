@@ -55,13 +55,27 @@ def test_digest_tracks_the_sections_asked_for():
 def test_a_setting_added_later_keeps_old_digests_at_its_neutral_value():
     off = load_config("tiny", ["encoder_training.relabel_fraction=0"])
     before = to_dict(off.encoder_training)
-    del before["relabel_fraction"], before["loss_position"]  # the section before these settings existed
+    del before["relabel_fraction"], before["loss_position"], before["threads"]  # the section before these existed
     old = hashlib.sha256(json.dumps({"encoder_training": before}, sort_keys=True).encode()).hexdigest()[:16]
     assert off.digest("encoder_training") == old and ADDED_LATER["encoder_training.relabel_fraction"] == 0.0
     assert load_config("tiny").digest("encoder_training") != old  # the default (0.5) is another training
     assert dataclasses.asdict(off.encoder_training)["relabel_fraction"] == 0.0  # the config itself keeps it
     with pytest.raises(ConfigError, match=r"relabel_fraction = 2\.0; expected a share in \[0, 1\]"):
         load_config("tiny", ["encoder_training.relabel_fraction=2"])
+
+
+def test_thread_count_and_frontier_guardrail_keep_old_digests_at_their_defaults():
+    cfg = load_config("tiny")
+    for key, changed in (("encoder_training.threads", "1"), ("eval.frontier_guardrail", "true")):
+        section, name = key.split(".")
+        before = {section: {k: v for k, v in to_dict(getattr(cfg, section)).items() if k != name}}
+        for added, neutral in ADDED_LATER.items():  # the section as digested, without this setting
+            other_section, other = added.split(".", 1)
+            if other_section == section and other != name and before[section].get(other) == neutral:
+                del before[section][other]
+        old = hashlib.sha256(json.dumps(before, sort_keys=True).encode()).hexdigest()[:16]
+        assert cfg.digest(section) == old, key
+        assert load_config("tiny", [f"{key}={changed}"]).digest(section) != old, key
 
 
 def test_episode_position_keeps_egocentric_digests_and_is_checked():
