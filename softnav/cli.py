@@ -344,8 +344,10 @@ def table(
             if not records:
                 _fail(f"{path}: holds no result lines; expected a results file with at least one episode")
             lines.extend(records)
-        multigoal = [r for r in lines if (r.get("extra") or {}).get("task") in ("goat", "sg3d")]
-        rows = summarize([r for r in lines if r not in multigoal])
+        is_multigoal = [(r.get("extra") or {}).get("task") in ("goat", "sg3d") for r in lines]
+        multigoal = [r for r, m in zip(lines, is_multigoal, strict=True) if m]
+        object_goal = [r for r, m in zip(lines, is_multigoal, strict=True) if not m]
+        rows = summarize(object_goal)
         if multigoal:
             from softnav.evaluate.multigoal_tables import multigoal_table
 
@@ -360,7 +362,7 @@ def table(
             _fail("--figure draws object-goal result lines; these files hold only multi-goal ones")
         from softnav.evaluate.figures import plot_summary
 
-        typer.echo(f"figure written to {plot_summary([r for r in lines if r not in multigoal], figure)}")
+        typer.echo(f"figure written to {plot_summary(object_goal, figure)}")
 
 
 @app.command()
