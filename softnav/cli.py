@@ -649,6 +649,41 @@ def train_encoder_command(
     typer.echo(f"encoder in {out / 'encoder'}; use it with `softnav eval --agent 3d-policy --checkpoint {out}`")
 
 
+@train_app.command("image-goals")
+def train_image_goals_command(
+    encoder: Annotated[Path, typer.Option("--encoder", help="The scene encoder (a `train encoder --out` directory).")],
+    out: Annotated[
+        Path, typer.Option("--out", help="A new directory: the encoder copied, with its image-goal map (resumable).")
+    ],
+    preset: Preset = "tiny",
+    seed: Seed = 0,
+    sets: Sets = None,
+    data_dir: DataDir = None,
+) -> None:
+    """Fit the map from GOAT image goals to the goal's name on the GOAT train split, so that an
+    encoder agent can read an image goal from its image (`softnav eval --task goat --set
+    eval.image_goals=visual --checkpoint OUT`)."""
+    from softnav.sim.episode_files import EpisodeFileError
+    from softnav.train.image_goals import fit_image_goals
+
+    cfg = _config(preset, sets, seed)
+    root = _data_dir(cfg, data_dir)
+    try:
+        _ensure(root, cfg, "goat")
+        summary = fit_image_goals(cfg, root, encoder, out)
+    except (ValueError, FileNotFoundError, EpisodeFileError) as err:
+        _fail(str(err))
+        return
+    chosen = summary["held_out"][str(summary["chosen_ridge"])]
+    typer.echo(
+        f"{summary['goals']} image goals of {summary['homes']} train homes ({summary['names']} names);"
+        f" ridge {summary['chosen_ridge']:g} chosen on {len(summary['held_out_homes'])} held-out train homes:"
+        f" top-1 {chosen['top1']:.3f}, top-5 {chosen['top5']:.3f} (chance {summary['chance_top1']:.3f},"
+        f" always the commonest name {summary['majority_top1']:.3f})"
+    )
+    typer.echo(f"encoder and its image-goal map in {out}: --set eval.image_goals=visual --checkpoint {out}")
+
+
 @train_app.command("decisions")
 def train_decisions_command(
     out: OutDir,

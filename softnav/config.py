@@ -18,8 +18,14 @@ from typing import Any
 import yaml
 
 from softnav._configbase import ConfigError, from_dict, merge, to_dict
-from softnav.encoders.config import EPISODE_POSITIONS, EncoderTrainConfig, SceneEncoderConfig, VisualConfig
-from softnav.evaluate.config import EvalConfig, ReproduceConfig
+from softnav.encoders.config import (
+    EPISODE_POSITIONS,
+    EncoderTrainConfig,
+    ImageGoalConfig,
+    SceneEncoderConfig,
+    VisualConfig,
+)
+from softnav.evaluate.config import IMAGE_GOAL_INPUTS, EvalConfig, ReproduceConfig
 from softnav.mapping.config import MappingConfig, PerceptionConfig
 from softnav.policy.config import (
     DecisionConfig,
@@ -57,6 +63,7 @@ class Config:
     scene_encoder: SceneEncoderConfig = field(default_factory=SceneEncoderConfig)
     encoder_training: EncoderTrainConfig = field(default_factory=EncoderTrainConfig)
     visual: VisualConfig = field(default_factory=VisualConfig)
+    image_goal: ImageGoalConfig = field(default_factory=ImageGoalConfig)
     projector: ProjectorConfig = field(default_factory=default_projector)
     lm: LMConfig = field(default_factory=LMConfig)
     lora: LoRAConfig = field(default_factory=LoRAConfig)
@@ -139,6 +146,11 @@ class Config:
                 f" {', '.join(EPISODE_POSITIONS)}"
             )
         self.encoder_training.check(where)
+        self.image_goal.check(f"{where}: image_goal")
+        if self.eval.image_goals not in IMAGE_GOAL_INPUTS:
+            raise ConfigError(
+                f"{where}: eval.image_goals = {self.eval.image_goals!r}; expected one of {', '.join(IMAGE_GOAL_INPUTS)}"
+            )
         if self.runtime.precision not in PRECISIONS:
             raise ConfigError(
                 f"{where}: runtime.precision = {self.runtime.precision!r}; expected one of {', '.join(PRECISIONS)}"
@@ -207,6 +219,7 @@ ADDED_LATER: dict[str, Any] = {
     # encoders were trained on torch's default threads, two on the 2-core machines that made them
     "encoder_training.threads": 2,
     "eval.frontier_guardrail": False,  # frontier baselines chose among every frontier before
+    "eval.image_goals": "category",  # image goals were given as their category before the visual path
 }
 
 

@@ -198,6 +198,7 @@ def test_eval_registry_builds_frozen_encoder_agents(micro_benchmark, tmp_path, t
         "exhausted": "best-object",
         "frontier_distance_weight": 0.0,
         "checkpoint": run,
+        "precision": str(cfg.compute_dtype("cpu")).removeprefix("torch."),  # as resolved here, per line
     }
     assert built.extra == {"recogniser": "encoder-heads", **expected}
     naming = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, naming_threshold=0.5))

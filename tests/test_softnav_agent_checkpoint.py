@@ -178,3 +178,27 @@ def test_a_checkpoint_whose_base_lm_is_gone_is_refused_in_one_line_from_the_comm
                                       "--episodes", "1", "--out", str(tmp_path / "r.jsonl")])  # fmt: skip
     assert result.exit_code == 2 and result.output.count("\n") == 1, result.output
     assert "its base LM 'ckpt/shared_base_lm' is not found" in result.output and "base_lm/" in result.output
+
+
+def test_a_softnav_agent_reads_image_goals_through_its_encoders_map(checkpoint, tmp_path: Path) -> None:
+    """`eval.image_goals=visual`: the SoftNav agent's scene encoder reads an image goal from its
+    image, with the map fitted for its checkpoint's encoder; a checkpoint without one is refused."""
+    import dataclasses
+    import shutil
+
+    from softnav.encoders.config import ImageGoalConfig
+    from softnav.encoders.image_goal import ImageGoalMap, image_goal_dir
+    from softnav.encoders.visual import VisualStream
+    from softnav.policy.scene_encoding import ImageGoalSceneEncoder
+
+    root, cfg = checkpoint
+    visual = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, image_goals="visual"))
+    with pytest.raises(AgentError, match=r"eval\.image_goals=visual: .* has no image-goal map"):
+        build_agent("softnav", None, visual, 0, str(root))
+    copy = tmp_path / "ckpt"
+    shutil.copytree(root, copy)
+    ImageGoalMap(VisualStream(cfg.visual), ImageGoalConfig(), 384).save_pretrained(image_goal_dir(copy / "encoder"))
+    built = build_agent("softnav", None, visual, 0, str(copy))
+    assert isinstance(built.agent.scene_encoder, ImageGoalSceneEncoder) and built.extra["image_goals"] == "visual"
+    image = np.zeros((cfg.sim.height, cfg.sim.width, 3), np.uint8)
+    assert built.agent.decide(dataclasses.replace(_view(cfg), goal_image=image)).parse_ok

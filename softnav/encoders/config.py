@@ -48,6 +48,27 @@ class VisualConfig:
 
 
 @dataclass
+class ImageGoalConfig:
+    """The image-goal map (`encoders/image_goal.py`): how a goal image is pooled from the visual
+    backbone, and how its ridge map to the goal name's text states is fitted (`train/image_goals.py`)."""
+
+    centre_fraction: float = 0.5  # the central window (this share of each side) pooled besides the frame
+    ridges: tuple[float, ...] = (0.0001, 0.001, 0.01, 0.1, 1.0, 10.0)  # penalties tried on held-out train homes
+    val_fraction: float = 0.1  # the train homes held out to choose the penalty
+    batch_size: int = 16  # goal images per backbone forward
+
+    def check(self, where: str = "image_goal") -> None:
+        if not 0.0 < self.centre_fraction <= 1.0:
+            raise ConfigError(f"{where}.centre_fraction = {self.centre_fraction!r}; expected a share in (0, 1]")
+        if not self.ridges or any(not isinstance(r, (int, float)) or r <= 0 for r in self.ridges):
+            raise ConfigError(f"{where}.ridges = {list(self.ridges)!r}; expected positive penalties")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ConfigError(f"{where}.val_fraction = {self.val_fraction!r}; expected a share in (0, 1)")
+        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int) or self.batch_size <= 0:
+            raise ConfigError(f"{where}.batch_size = {self.batch_size!r}; expected a positive integer")
+
+
+@dataclass
 class FeatureConfig:
     """How entity lists become fixed-size tensors (features.py); stored with every decision list."""
 

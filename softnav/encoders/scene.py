@@ -343,38 +343,46 @@ class SceneEncoder(nn.Module):
         return self.logit_scale.exp().clamp(max=100.0) * output.object_text @ names.T
 
     @torch.no_grad()
-    def naming_probs(self, output: SceneOutput, name: str) -> torch.Tensor:
+    def naming_probs(self, output: SceneOutput, name: str, embedding: torch.Tensor | None = None) -> torch.Tensor:
         """(B, No) probability that each object is a `name`, by the open-vocabulary head's softmax over
         the training vocabulary plus `name`: a new name must win against every name it was trained on,
-        whose logits carry the calibrated `seen_name_bias` less."""
+        whose logits carry the calibrated `seen_name_bias` less. `embedding` (its pooled text
+        embedding) stands for a goal that has no name, an image goal's: it is never a training name."""
         if not self.vocabulary:
             raise ValueError("this encoder has no training vocabulary (vocabulary.json): it cannot name objects")
         key = tuple(self.vocabulary)
         if self._vocabulary_embeddings is None or self._vocabulary_embeddings[0] != key:
             self._vocabulary_embeddings = (key, self.text_encoder.encode(list(key)))
-        names = list(key)
         embeddings = self._vocabulary_embeddings[1]
-        if name not in names:
-            names.append(name)
+        index = len(key)  # the goal's entry: a new one unless it is a training name
+        if embedding is not None:
+            embeddings = torch.cat([embeddings, embedding.reshape(1, -1).to(embeddings.dtype)])
+        elif name in key:
+            index = key.index(name)
+        else:
             embeddings = torch.cat([embeddings, self.text_encoder.encode([name])])
         device = output.object_text.device
         logits = self.open_vocab_logits(output, embeddings.to(device))
-        seen = torch.zeros(len(names), device=device, dtype=logits.dtype)
+        seen = torch.zeros(embeddings.shape[0], device=device, dtype=logits.dtype)
         seen[: len(key)] = self.seen_name_bias
         probs = torch.softmax(logits - seen, dim=-1)
-        return probs[..., names.index(name)]
+        return probs[..., index]
 
     def text_features(self, instructions: list[str]) -> TextFeatures:
         first = next(self.parameters())
         return self.text_encoder.encode_features(instructions).to(first.device, first.dtype)
 
     @torch.no_grad()
-    def encode_features(self, features: SceneFeatures, instruction: str) -> tuple[SceneTokens, SceneOutput]:
+    def encode_features(
+        self, features: SceneFeatures, instruction: str, text: TextFeatures | None = None
+    ) -> tuple[SceneTokens, SceneOutput]:
         """One decision's stored features -> `SceneTokens` (frontiers first) and the raw heads, in
         one forward over all its entities. Runs in the weights' dtype (`runtime.cast_frozen`);
-        everything comes back in fp32."""
+        everything comes back in fp32. `text` replaces the instruction's MiniLM features (an image
+        goal's, `encoders/image_goal.py`)."""
         first = next(self.parameters())
-        out = self(collate([features]).to(first.device, first.dtype), self.text_features([instruction])).float()
+        goal = self.text_features([instruction]) if text is None else text.to(first.device, first.dtype)
+        out = self(collate([features]).to(first.device, first.dtype), goal).float()
         nf, no = features.n_frontiers, features.n_objects
         slots = out.n_frontier_slots
         queries = torch.cat([out.queries[0, :nf], out.queries[0, slots : slots + no]], dim=0).cpu()

@@ -97,6 +97,24 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
 
 
 def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | None = None) -> BuiltAgent:
+    built = _build_agent(name, env, cfg, seed, checkpoint)
+    if uses_scene_encoder(name, cfg):
+        # the dtype its networks ran in, as resolved on this machine (runtime.precision=auto says
+        # only what was asked); per line, since a run may be resumed on another machine
+        dtype = getattr(built.agent, "dtype", None) or cfg.compute_dtype("cpu")
+        built.extra = {**built.extra, "precision": str(dtype).removeprefix("torch.")}
+        if cfg.eval.image_goals == "visual":  # its lines say so
+            built.extra["image_goals"] = "visual"
+    return built
+
+
+def uses_scene_encoder(name: str, cfg: Config) -> bool:
+    """Whether the agent reads a trained scene encoder (and so can read an image goal's image)."""
+    family = variant(name).family
+    return family in (ENCODER, SOFTNAV) or (family == FRONTIER and cfg.eval.recogniser == "encoder")
+
+
+def _build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | None = None) -> BuiltAgent:
     check_agent(name, checkpoint, cfg)
     family = variant(name).family
     if name == "oracle":
@@ -154,7 +172,7 @@ def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | N
 
 def _frozen_encoder(checkpoint: str, cfg: Config) -> Any:
     """The trained scene encoder, frozen, in `runtime.precision`; one torch thread (each eval
-    worker is one process)."""
+    worker is one process). With `eval.image_goals=visual` it reads image goals from their image."""
     import torch
 
     from softnav.policy.agents import load_frozen_encoder
@@ -166,7 +184,15 @@ def _frozen_encoder(checkpoint: str, cfg: Config) -> Any:
     except (FileNotFoundError, ValueError) as err:
         raise AgentError(str(err)) from None
     cast_frozen(cfg.compute_dtype("cpu"), encoder)
-    return encoder
+    if cfg.eval.image_goals != "visual":
+        return encoder
+    from softnav.policy.agents import load_image_goal_map
+    from softnav.policy.scene_encoding import ImageGoalSceneEncoder
+
+    try:
+        return ImageGoalSceneEncoder(encoder, load_image_goal_map(checkpoint))
+    except (FileNotFoundError, ValueError) as err:
+        raise AgentError(f"eval.image_goals=visual: {err}") from None
 
 
 def _recogniser(cfg: Config, checkpoint: str | None) -> tuple[Any, dict[str, Any]]:

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from softnav.evaluate.variants import SOFTNAV, Variant, variant
+from softnav.policy.agents import load_image_goal_map
 from softnav.policy.policy import SoftNavPolicy
 from softnav.policy.softnav_agent import AgentSetupError, SoftNavAgent
 
@@ -43,4 +44,10 @@ def build_softnav_agent(name: str, cfg: Any, checkpoint: str, device: str | None
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
     policy = SoftNavPolicy.from_checkpoint(checkpoint, cfg, zero_shot=not v.trained, device=dev)
     check_variant(v, policy)
-    return SoftNavAgent(policy, cfg, v.interface, name=name)
+    image_goals = None
+    if cfg.eval.image_goals == "visual":  # the scene encoder reads image goals from their image
+        try:
+            image_goals = load_image_goal_map(checkpoint)
+        except (FileNotFoundError, ValueError) as err:
+            raise AgentSetupError(f"eval.image_goals=visual: {err}") from None
+    return SoftNavAgent(policy, cfg, v.interface, name=name, image_goals=image_goals)

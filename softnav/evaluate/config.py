@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+IMAGE_GOAL_INPUTS = ("category", "visual")
+
 
 @dataclass
 class EvalConfig:
@@ -30,6 +32,9 @@ class EvalConfig:
     # an episode whose stored geodesic differs from the one recomputed on its home by more than
     # this (metres) is refused before the run: its start or goals moved since it was written
     geodesic_tolerance: float = 0.05
+    # how an encoder agent reads a GOAT image goal: "category" (its name, as MTU3D runs GOAT) | "visual"
+    # (the image alone, through the visual backbone and the checkpoint's image-goal map, encoders/image_goal.py)
+    image_goals: str = "category"
 
 
 @dataclass

@@ -22,7 +22,7 @@ from softnav.sim.episode_files import content_path
 # Settings that cannot change an episode's line: how many episodes and processes, what the
 # reproduction distils, the preset's name (its values are in the digest), the seed (its own field),
 # where the episodes run (a process pool and Ray write the same lines), how multi-goal episodes are
-# generated (the benchmark digest covers the episode files they make).
+# generated (the benchmark digest covers the episode files they make), how an image-goal map is fitted.
 NOT_OUTCOME = (
     "preset",
     "seed",
@@ -33,6 +33,7 @@ NOT_OUTCOME = (
     "eval.backend",
     "eval.ray_address",
     "multigoal",
+    "image_goal",  # how an image-goal map is fitted: the map itself is in the checkpoint's digest
 )
 _CHUNK = 1 << 20
 

@@ -60,7 +60,8 @@ def agent_label(record: Mapping[str, Any]) -> str:
     """The agent's name, plus its recogniser when that is not the default ground truth, plus any
     stop-rule setting or frontier distance weight that is not the default, plus "frontiers only" for
     an LM agent whose answers snap to frontiers only (`decision.snap_to_objects` off), plus the
-    guardrail of a frontier baseline held to SoftNav's (`eval.frontier_guardrail`).
+    guardrail of a frontier baseline held to SoftNav's (`eval.frontier_guardrail`), plus "image goals
+    visual" for an agent that read GOAT's image goals from their image (`eval.image_goals`).
 
     A frontier baseline run with the encoder's recognition is a different agent from the same
     baseline with ground truth, and a 3d-policy with another stop rule is another agent: neither
@@ -82,6 +83,8 @@ def agent_label(record: Mapping[str, Any]) -> str:
         changed.append("frontiers only")
     if "frontier_guardrail" in extra:  # a frontier baseline held to SoftNav's guardrail
         changed.append(f"guardrail r={extra['frontier_guardrail']:g}")
+    if extra.get("image_goals") == "visual":  # image goals read from the image, not their name
+        changed.append("image goals visual")
     return label + (f" [{', '.join(changed)}]" if changed else "")
 
 

@@ -28,11 +28,12 @@ from typing import Protocol
 
 import numpy as np
 
+from softnav.encoders.image_goal import ImageGoalMap, image_goal_dir
 from softnav.encoders.scene import CONFIG_NAME, NovelNameStop, SceneEncoder
 from softnav.encoders.text import TextEncoder
 from softnav.policy.baselines import frontier_decision, frontier_distances, object_decision
 from softnav.policy.protocol import AgentView, rescue_decision
-from softnav.policy.scene_encoding import HeadReadout, ViewEncoder, as_view_encoder, freeze
+from softnav.policy.scene_encoding import HeadReadout, ViewEncoder, as_view_encoder, freeze, goal_name
 from softnav.types import Decision, EpisodeSpec, Frame, SceneObject
 
 ENCODER_SUBDIR = "encoder"  # where `softnav train encoder --out DIR` puts the checkpoint
@@ -57,6 +58,17 @@ def load_frozen_encoder(checkpoint: str | Path, text_encoder: TextEncoder | None
     model = SceneEncoder.from_pretrained(resolve_encoder_dir(checkpoint), text_encoder)
     _ = model.text_encoder
     return freeze(model)
+
+
+def load_image_goal_map(checkpoint: str | Path) -> ImageGoalMap:
+    """The image-goal map fitted for an encoder checkpoint (`softnav train image-goals`), frozen."""
+    directory = image_goal_dir(resolve_encoder_dir(checkpoint))
+    if not directory.is_dir():
+        raise FileNotFoundError(
+            f"{checkpoint}: its encoder has no image-goal map ({directory} is missing); fit one with"
+            f" `softnav train image-goals --encoder {checkpoint}`, or set eval.image_goals=category"
+        )
+    return ImageGoalMap.from_pretrained(directory)
 
 
 def read_heads(encoder: ViewEncoder | SceneEncoder, view: AgentView, naming: bool = False) -> HeadReadout:
@@ -130,31 +142,34 @@ class StopRule:
                 " an older checkpoint); or set eval.naming_threshold=0"
             )
 
-    def novel_rule(self, encoder: ViewEncoder, instruction: str) -> NovelNameStop | None:
+    def novel_rule(self, encoder: ViewEncoder, instruction: str | None) -> NovelNameStop | None:
         """The encoder's rule for a goal name outside its training vocabulary, when it has one and
         `instruction` is such a name (`train.stop_calibration`: a name it never saw is grounded
-        less confidently and less accurately); None: the trained names' rule."""
+        less confidently and less accurately); None: the trained names' rule, which a goal without
+        a name (None: an image goal read from its image, `goal_name`) gets too."""
         novel = encoder.novel_name_stop
+        if instruction is None:
+            return None
         if novel is not None and encoder.vocabulary and instruction not in encoder.vocabulary:
             return novel
         return None
 
-    def needs_naming(self, encoder: ViewEncoder, instruction: str) -> bool:
+    def needs_naming(self, encoder: ViewEncoder, instruction: str | None) -> bool:
         """Whether the rule reads the open-vocabulary head for this instruction."""
         novel = self.novel_rule(encoder, instruction)
         return self.min_naming > 0 or (novel is not None and novel.naming_weight > 0)
 
     def read(self, encoder: ViewEncoder, view: AgentView) -> HeadReadout:
-        return read_heads(encoder, view, naming=self.needs_naming(encoder, view.instruction))
+        return read_heads(encoder, view, naming=self.needs_naming(encoder, goal_name(encoder, view)))
 
-    def goal_probs(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> np.ndarray:
+    def goal_probs(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str | None) -> np.ndarray:
         """Each object's probability of being the goal: what the rule ranks objects by."""
         novel = self.novel_rule(encoder, instruction)
         if novel is None:
             return np.asarray(heads.grounding_probs, dtype=np.float64)
         return novel_goal_probs(heads.grounding_probs, heads.naming_probs, novel.naming_weight)
 
-    def goal_index(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> int | None:
+    def goal_index(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str | None) -> int | None:
         """The index of the object that is the goal, or None."""
         novel = self.novel_rule(encoder, instruction)
         decision_threshold = encoder.decision_threshold if novel is None else novel.decision_threshold
@@ -169,7 +184,7 @@ class StopRule:
             return None
         return best
 
-    def exhausted_index(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str) -> int | None:
+    def exhausted_index(self, encoder: ViewEncoder, heads: HeadReadout, instruction: str | None) -> int | None:
         """With no frontier left and no object accepted: the object to go to and stop at (the best
         goal probability, no threshold and no decision head), or None for the rescue."""
         if self.exhausted == RESCUE or not len(heads.grounding_probs):
@@ -179,12 +194,12 @@ class StopRule:
     def decide(self, encoder: ViewEncoder, heads: HeadReadout, view: AgentView) -> Decision | None:
         """The rule's part of a decision: the accepted goal object (drive there and stop); with no
         frontier left, what `exhausted` says (an object, or the rescue); None: explore a frontier."""
-        goal = self.goal_index(encoder, heads, view.instruction) if view.objects else None
+        goal = self.goal_index(encoder, heads, goal_name(encoder, view)) if view.objects else None
         if goal is not None:
             return object_decision(view.objects[goal], float(view.position[1]))
         if view.frontiers:
             return None
-        fallback = self.exhausted_index(encoder, heads, view.instruction) if view.objects else None
+        fallback = self.exhausted_index(encoder, heads, goal_name(encoder, view)) if view.objects else None
         if fallback is None:
             return rescue_decision(view.position)
         return object_decision(view.objects[fallback], float(view.position[1]))
@@ -284,7 +299,7 @@ class EncoderRecogniser:
             return None
         heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
-        goal = self.stop_rule.goal_index(self.encoder, heads, view.instruction)
+        goal = self.stop_rule.goal_index(self.encoder, heads, goal_name(self.encoder, view))
         if goal is None and not view.frontiers:
-            goal = self.stop_rule.exhausted_index(self.encoder, heads, view.instruction)
+            goal = self.stop_rule.exhausted_index(self.encoder, heads, goal_name(self.encoder, view))
         return None if goal is None else view.objects[goal]

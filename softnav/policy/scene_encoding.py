@@ -23,8 +23,9 @@ from torch import nn
 
 from softnav.encoders.config import FeatureConfig
 from softnav.encoders.features import SceneFeatures, scene_features
-from softnav.encoders.scene import NovelNameStop, SceneEncoder
-from softnav.encoders.text import TextEncoder
+from softnav.encoders.image_goal import ImageGoalMap
+from softnav.encoders.scene import NovelNameStop, SceneEncoder, SceneOutput
+from softnav.encoders.text import TextEncoder, TextFeatures
 from softnav.policy.protocol import AgentView
 from softnav.types import Pose, SceneTokens
 
@@ -106,13 +107,66 @@ class FrozenSceneEncoder(nn.Module):
         names = None
         if naming:
             names = self.encoder.naming_probs(out, view.instruction)[0, :no].cpu().numpy().astype(np.float64)
-        heads = HeadReadout(
-            decision_logit=float(out.decision_logits[0]),
-            frontier_logits=out.frontier_logits[0, :nf].cpu().numpy().astype(np.float64),
-            grounding_probs=torch.sigmoid(out.grounding_logits[0, :no]).cpu().numpy().astype(np.float64),
-            naming_probs=names,
-        )
-        return EncodedView(tokens, heads)
+        return EncodedView(tokens, _readout(out, nf, no, names))
+
+
+def _readout(out: SceneOutput, nf: int, no: int, naming_probs: np.ndarray | None) -> HeadReadout:
+    """The heads of one encoded decision, trimmed to its `nf` frontiers and `no` objects."""
+    return HeadReadout(
+        decision_logit=float(out.decision_logits[0]),
+        frontier_logits=out.frontier_logits[0, :nf].cpu().numpy().astype(np.float64),
+        grounding_probs=torch.sigmoid(out.grounding_logits[0, :no]).cpu().numpy().astype(np.float64),
+        naming_probs=naming_probs,
+    )
+
+
+class ImageGoalSceneEncoder(FrozenSceneEncoder):
+    """Our encoder conditioned on an image goal's view, where the view has one, through an
+    `ImageGoalMap` (`encoders/image_goal.py`); on every other goal it is `FrozenSceneEncoder`.
+
+    The image stands in for the goal's name everywhere the encoder reads it: the goal-conditioning
+    features, and the open-vocabulary naming, where it is an entry that is never a training name.
+    Its goal has no name (`goal_name`), so stop rules apply the trained names' rule to it.
+    """
+
+    reads_goal_images = True
+
+    def __init__(self, encoder: SceneEncoder, image_goals: ImageGoalMap) -> None:
+        super().__init__(encoder)
+        if image_goals.text_dim != encoder.text_encoder.dim:
+            raise ValueError(
+                f"the image-goal map predicts {image_goals.text_dim}-d text states, the encoder reads"
+                f" {encoder.text_encoder.dim}-d ones: fit the map for this encoder"
+            )
+        self.image_goals = image_goals.eval()
+        self._last: tuple[np.ndarray, TextFeatures] | None = None  # a sub-task's image is one array
+
+    def goal_features(self, image: np.ndarray) -> TextFeatures:
+        if self._last is None or (self._last[0] is not image and not np.array_equal(self._last[0], image)):
+            with torch.no_grad():
+                self._last = (image, self.image_goals.text_features(image))
+        return self._last[1]
+
+    def encode_view(self, view: AgentView, naming: bool = False) -> EncodedView:
+        if view.goal_image is None:
+            return super().encode_view(view, naming)
+        goal = self.goal_features(view.goal_image)
+        feats = view_features(view, self.encoder.cfg.features)
+        with torch.no_grad():
+            tokens, out = self.encoder.encode_features(feats, view.instruction, text=goal)
+        names = None
+        if naming:
+            probs = self.encoder.naming_probs(out, view.instruction, embedding=goal.pooled[0])
+            names = probs[0, : feats.n_objects].cpu().numpy().astype(np.float64)
+        return EncodedView(tokens, _readout(out, feats.n_frontiers, feats.n_objects, names))
+
+
+def goal_name(encoder: ViewEncoder, view: AgentView) -> str | None:
+    """The name of the view's goal as `encoder` reads it: its instruction, or None for an image goal
+    read from its image (`ImageGoalSceneEncoder`), which names nothing."""
+    if view.goal_image is not None and getattr(encoder, "reads_goal_images", False):
+        return None
+    return view.instruction
 
 
 def as_view_encoder(encoder: ViewEncoder | SceneEncoder) -> ViewEncoder:

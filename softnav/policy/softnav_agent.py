@@ -53,6 +53,7 @@ from typing import Any
 import torch
 from peft import PeftModel
 
+from softnav.encoders.image_goal import ImageGoalMap
 from softnav.encoders.visual import FrameMemory
 from softnav.errors import SoftNavError
 from softnav.policy.agents import StopRule, stop_rule
@@ -62,7 +63,13 @@ from softnav.policy.injection import collate
 from softnav.policy.policy import SoftNavPolicy
 from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, special_ids
 from softnav.policy.protocol import AgentView, rescue_decision
-from softnav.policy.scene_encoding import EncodedView, ViewEncoder, as_view_encoder
+from softnav.policy.scene_encoding import (
+    EncodedView,
+    ImageGoalSceneEncoder,
+    ViewEncoder,
+    as_view_encoder,
+    goal_name,
+)
 from softnav.policy.selector import select_scene_tokens
 from softnav.runtime import cast_frozen, resolve_precision
 from softnav.types import Decision, EpisodeSpec, Frame, Pose
@@ -140,6 +147,7 @@ class SoftNavAgent:
         *,
         name: str | None = None,
         use_visual_memory: bool = True,
+        image_goals: ImageGoalMap | None = None,
     ) -> None:
         if interface not in INTERFACES:
             raise AgentSetupError(f"interface {interface!r} is unknown; expected one of {INTERFACES}")
@@ -167,7 +175,11 @@ class SoftNavAgent:
         if self.dtype != torch.float32 and fp32_lm and lora and not merged(policy.lm):
             policy.lm.merge_adapter()  # exact to fp32 rounding: half the matrix products per step
         self.policy = policy
-        self.scene_encoder: ViewEncoder = as_view_encoder(policy.scene_encoder)
+        self.scene_encoder: ViewEncoder = (
+            as_view_encoder(policy.scene_encoder)
+            if image_goals is None
+            else ImageGoalSceneEncoder(policy.scene_encoder, image_goals)
+        )
         self.name = name or {"soft": "softnav"}.get(interface, interface)
         self.interface = interface
         self.prompt_cfg: PromptConfig = dataclasses.replace(policy.prompt, interface=interface)
@@ -231,7 +243,9 @@ class SoftNavAgent:
     def encode_scene(self, view: AgentView) -> EncodedView:
         """The frozen scene encoder over the agent's own map, frontiers first (read as it was trained),
         with the heads' verdict the stop rule reads (`decision.encoder_stop`)."""
-        naming = self.stop_rule is not None and self.stop_rule.needs_naming(self.scene_encoder, view.instruction)
+        naming = self.stop_rule is not None and self.stop_rule.needs_naming(
+            self.scene_encoder, goal_name(self.scene_encoder, view)
+        )
         return self.scene_encoder.encode_view(view, naming=naming)
 
     def _stop_rule_decision(self, view: AgentView, encoded: EncodedView) -> Decision | None:

@@ -25,7 +25,7 @@ from softnav.geometry import EpisodeFrame, Intrinsics, MapGrid, camera_to_world,
 from softnav.sim.config import SimConfig
 from softnav.sim.hm3d import SceneFileError, ScenePaths, load_scan_mesh, resolve_scene
 from softnav.sim.homes import HomeSpec
-from softnav.sim.image_goals import camera_matrix, goal_intrinsics
+from softnav.sim.image_goals import render_image_goal
 from softnav.sim.mesh import build_mesh
 from softnav.sim.metrics import SubTaskMetrics
 from softnav.sim.navigation import GreedyFollowerError, NavGrid, ShortestPathFollower
@@ -422,8 +422,5 @@ class NavEnv:
         environment's sensor size (GOAT's image-goal sensor renders it from the same parameters)."""
         if self._goal_image is None:
             assert self.scene is not None and goal.image is not None
-            pose = camera_matrix(goal.image.position, goal.image.rotation)
-            intrinsics = goal_intrinsics(goal.image, self.sim.width, self.sim.height)
-            frame = self.scene.renderer.render(pose, intrinsics, rgb=True, depth=False, semantic=False)
-            self._goal_image = frame["rgb"]
+            self._goal_image = render_image_goal(self.scene.renderer, goal.image, self.sim.width, self.sim.height)
         return self._goal_image

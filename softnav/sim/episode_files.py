@@ -29,6 +29,7 @@ import gzip
 import json
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -389,3 +390,43 @@ def read_task_scene_episodes(path: Path, split: str) -> list[EpisodeSpec]:
 def read_task_split(root: Path, split: str) -> list[EpisodeSpec]:
     """Every multi-goal episode of a split, in a stable order (by scene file name, then file order)."""
     return _read_split_files(Path(root), split, read_task_scene_episodes)
+
+
+@dataclass(frozen=True)
+class StoredImageGoal:
+    """One image goal as a GOAT scene file stores it, with the instance it shows."""
+
+    scene_id: str
+    category: str
+    object_id: str
+    index: int  # its place in the instance's `image_goals`
+    goal: ImageGoal
+
+
+def read_image_goals(path: Path) -> list[StoredImageGoal]:
+    """Every image goal of every goal instance a GOAT scene file stores, whether or not one of its
+    episodes asks for it: what a map from goal images to the goal's name is fitted on."""
+    path = Path(path)
+    data = _load_episode_file(path)
+    goals = data.get("goals", data.get("goals_by_category")) if isinstance(data, dict) else None
+    if not isinstance(goals, dict):
+        raise EpisodeFileError(f"{path}: expected an object with 'goals' (a GOAT scene file)")
+    scene_id = path.name[: -len(".json.gz")] if path.name.endswith(".json.gz") else path.stem
+    reader = _TaskReader(path, {"goals_by_category": goals})
+    out = []
+    for key, entries in sorted(goals.items()):
+        for g, entry in enumerate(entries if isinstance(entries, list) else []):
+            where = f"goals['{key}'][{g}]"
+            reader.require(entry, ("object_category", "object_id"), where, "the goal")
+            for i, raw in enumerate(entry.get("image_goals") or []):
+                image = reader.image_goal(raw, f"{where}, image goal {i}")
+                out.append(StoredImageGoal(scene_id, str(entry["object_category"]), str(entry["object_id"]), i, image))
+    return out
+
+
+def read_split_image_goals(root: Path, split: str) -> list[StoredImageGoal]:
+    """Every stored image goal of a GOAT split, by scene file name, then file order."""
+    files = sorted((Path(root) / split / "content").glob("*.json.gz"))
+    if not files:
+        raise EpisodeFileError(f"{Path(root) / split / 'content'}: no scene files (generate the task first)")
+    return [goal for path in files for goal in read_image_goals(path)]

@@ -57,6 +57,14 @@ def goal_intrinsics(goal: ImageGoal, width: int | None = None, height: int | Non
     return Intrinsics(width or stored_w, height or stored_h, math.radians(goal.hfov))
 
 
+def render_image_goal(renderer: Any, goal: ImageGoal, width: int, height: int) -> np.ndarray:
+    """The goal's view (H x W x 3 uint8) from its stored camera at a sensor's size, as GOAT's
+    image-goal sensor renders it: what an agent is given, and what the image-goal map is fitted on."""
+    pose = camera_matrix(goal.position, goal.rotation)
+    frame = renderer.render(pose, goal_intrinsics(goal, width, height), rgb=True, depth=False, semantic=False)
+    return frame["rgb"]
+
+
 def coverage(renderer: Any, obj: HomeObject, pose: np.ndarray, intrinsics: Intrinsics) -> tuple[float, float]:
     """(frame coverage, object coverage) of `obj` seen from camera `pose`."""
     frame = renderer.render(pose, intrinsics, rgb=False, depth=False, semantic=True)["semantic"]
