@@ -66,7 +66,8 @@ def test_a_setting_added_later_keeps_old_digests_at_its_neutral_value():
 
 def test_thread_count_and_frontier_guardrail_keep_old_digests_at_their_defaults():
     cfg = load_config("tiny")
-    for key, changed in (("encoder_training.threads", "1"), ("eval.frontier_guardrail", "true")):
+    changes = (("encoder_training.threads", "1"), ("eval.frontier_guardrail", "true"), ("eval.image_goals", "visual"))
+    for key, changed in changes:
         section, name = key.split(".")
         before = {section: {k: v for k, v in to_dict(getattr(cfg, section)).items() if k != name}}
         for added, neutral in ADDED_LATER.items():  # the section as digested, without this setting
