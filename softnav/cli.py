@@ -670,7 +670,7 @@ def train_image_goals_command(
     root = _data_dir(cfg, data_dir)
     try:
         _ensure(root, cfg, "goat")
-        summary = fit_image_goals(cfg, root, encoder, out)
+        summary = fit_image_goals(cfg.image_goal, cfg.sim, cfg.visual, cfg.seed, root, encoder, out)
     except (ValueError, FileNotFoundError, EpisodeFileError) as err:
         _fail(str(err))
         return

@@ -178,7 +178,7 @@ def test_the_fit_chooses_its_penalty_on_held_out_homes_and_resumes(tmp_path, mon
     monkeypatch.setattr(fit, "read_split_image_goals", lambda root, split: goals)
     rendered: list[str] = []
 
-    def features(chunk, model, cfg, data_dir):
+    def features(chunk, model, sim, data_dir):
         rendered.append(chunk[0].scene_id)
         rng = np.random.default_rng(len(rendered))
         base = np.zeros((len(chunk), model.feature_dim), dtype=np.float32)
@@ -189,7 +189,8 @@ def test_the_fit_chooses_its_penalty_on_held_out_homes_and_resumes(tmp_path, mon
 
     monkeypatch.setattr(fit, "home_features", features)
     cfg = load_config("micro")
-    summary = fit.fit_image_goals(cfg, tmp_path / "data", tmp_path / "enc", tmp_path / "out", progress=False)
+    args = (cfg.image_goal, cfg.sim, cfg.visual, cfg.seed, tmp_path / "data", tmp_path / "enc", tmp_path / "out")
+    summary = fit.fit_image_goals(*args, progress=False)
     assert len(rendered) == 5 and summary["goals"] == len(goals) and summary["names"] == 4
     assert summary["held_out_homes"] and set(summary["held_out"]) == {str(r) for r in cfg.image_goal.ridges}
     assert summary["held_out"][str(summary["chosen_ridge"])]["top1"] > 0.9 > summary["majority_top1"]
@@ -197,7 +198,7 @@ def test_the_fit_chooses_its_penalty_on_held_out_homes_and_resumes(tmp_path, mon
     assert not (out_map / fit.CACHE_SUBDIR).exists() and (tmp_path / "out" / "scene_encoder_config.json").is_file()
     assert load_image_goal_map(tmp_path / "out").text_dim == 384
     assert not image_goal_dir(tmp_path / "enc").exists()  # the encoder it copied is unchanged
-    again = fit.fit_image_goals(cfg, tmp_path / "data", tmp_path / "enc", tmp_path / "out", progress=False)
+    again = fit.fit_image_goals(*args, progress=False)
     assert again == summary and len(rendered) == 5
 
 
@@ -207,7 +208,7 @@ def test_a_killed_fit_renders_only_the_homes_it_had_not_cached(tmp_path, monkeyp
     calls: list[str] = []
     kill_in: list[str] = ["train-001"]
 
-    def features(chunk, model, cfg, data_dir):
+    def features(chunk, model, sim, data_dir):
         calls.append(chunk[0].scene_id)
         if chunk[0].scene_id in kill_in:
             raise KeyboardInterrupt  # killed while this home is rendered

@@ -30,10 +30,11 @@ import torch
 from tqdm import tqdm
 
 from softnav._configbase import to_dict
-from softnav.config import Config
+from softnav.encoders.config import ImageGoalConfig, VisualConfig
 from softnav.encoders.image_goal import ImageGoalMap, image_goal_dir
 from softnav.encoders.text import TextEncoder
 from softnav.encoders.visual import VisualStream
+from softnav.sim.config import SimConfig
 from softnav.sim.episode_files import StoredImageGoal, read_split_image_goals
 from softnav.sim.image_goals import render_image_goal
 from softnav.sim.multigoal import task_root
@@ -47,15 +48,15 @@ class ImageGoalFitError(ValueError):
     """The fit cannot run on what it was given (no image goals, no encoder)."""
 
 
-def home_features(goals: list[StoredImageGoal], model: ImageGoalMap, cfg: Config, data_dir: Path) -> np.ndarray:
+def home_features(goals: list[StoredImageGoal], model: ImageGoalMap, sim: SimConfig, data_dir: Path) -> np.ndarray:
     """(n, F) pooled backbone features of one home's image goals, rendered as the agent gets them."""
     from softnav.sim.benchmark import load_home
     from softnav.sim.env import build_scene
 
-    scene = build_scene(load_home(data_dir, goals[0].scene_id), cfg.sim, render_threads=1)
+    scene = build_scene(load_home(data_dir, goals[0].scene_id), sim, render_threads=1)
     out = []
-    batch = cfg.image_goal.batch_size
-    width, height = cfg.sim.width, cfg.sim.height
+    batch = model.cfg.batch_size
+    width, height = sim.width, sim.height
     for start in range(0, len(goals), batch):
         chunk = goals[start : start + batch]
         images = np.stack([render_image_goal(scene.renderer, g.goal, width, height) for g in chunk])
@@ -63,7 +64,7 @@ def home_features(goals: list[StoredImageGoal], model: ImageGoalMap, cfg: Config
     return np.concatenate(out).astype(np.float32)
 
 
-def collect(goals: list[StoredImageGoal], model: ImageGoalMap, cfg: Config, data_dir: Path, cache: Path,
+def collect(goals: list[StoredImageGoal], model: ImageGoalMap, sim: SimConfig, data_dir: Path, cache: Path,
             progress: bool = True) -> np.ndarray:  # fmt: skip
     """Every goal's features, home by home; a home already in `cache` is read back, not rendered."""
     cache.mkdir(parents=True, exist_ok=True)
@@ -77,7 +78,7 @@ def collect(goals: list[StoredImageGoal], model: ImageGoalMap, cfg: Config, data
         if path.is_file():
             feats = np.load(path)
         else:
-            feats = home_features([goals[i] for i in index], model, cfg, data_dir)
+            feats = home_features([goals[i] for i in index], model, sim, data_dir)
             tmp = path.with_suffix(".tmp.npy")
             np.save(tmp, feats)
             tmp.replace(path)  # a home's cache is whole or absent
@@ -119,13 +120,23 @@ def retrieval(predicted: np.ndarray, categories: np.ndarray, names: list[str], s
     return {"top1": float(np.mean(rank == 0)), "top5": float(np.mean(rank < 5))}
 
 
-def fit_image_goals(cfg: Config, data_dir: Path, encoder_dir: Path, out: Path, progress: bool = True) -> dict[str, Any]:
-    """Fit the map on GOAT's train split and write `<out>/image_goal/`; `out` is a copy of the
-    encoder directory (or the encoder directory itself), so that the results of runs that read the
-    encoder before stay valid."""
+def fit_image_goals(
+    cfg: ImageGoalConfig,
+    sim: SimConfig,
+    visual: VisualConfig,
+    seed: int,
+    data_dir: Path,
+    encoder_dir: Path,
+    out: Path,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fit the map on GOAT's train split of the benchmark at `data_dir` and write
+    `<out>/image_goal/`, with the visual stream `visual` rendered at the sensor of `sim`; `out` is
+    a copy of the encoder directory (or the encoder directory itself), so that the results of runs
+    that read the encoder before stay valid. `seed` chooses the held-out train homes."""
     from softnav.policy.agents import load_frozen_encoder, resolve_encoder_dir
 
-    cfg.image_goal.check()
+    cfg.check()
     source = resolve_encoder_dir(encoder_dir, "--encoder")
     if out.resolve() != source.resolve():
         if out.exists() and not (out / "scene_encoder_config.json").is_file():
@@ -140,23 +151,23 @@ def fit_image_goals(cfg: Config, data_dir: Path, encoder_dir: Path, out: Path, p
         raise ImageGoalFitError(f"{task_root(data_dir, 'goat')}/train stores no image goals")
     start = time.perf_counter()
     text = load_frozen_encoder(source).text_encoder  # the MiniLM the encoder reads its goals with
-    model = ImageGoalMap(VisualStream(cfg.visual), cfg.image_goal, text.dim)
+    model = ImageGoalMap(VisualStream(visual), cfg, text.dim)
     with torch.no_grad():
-        features = collect(goals, model, cfg, data_dir, target / CACHE_SUBDIR, progress).astype(np.float64)
+        features = collect(goals, model, sim, data_dir, target / CACHE_SUBDIR, progress).astype(np.float64)
     categories = np.array([g.category for g in goals])
     names = sorted(set(categories.tolist()))
     states = name_states(text, names)
     targets = states[[names.index(c) for c in categories]]
     rows = [_Row(g.scene_id, i) for i, g in enumerate(goals)]
-    fit_rows, held_rows = split_by_scene(rows, cfg.image_goal.val_fraction, cfg.seed)
+    fit_rows, held_rows = split_by_scene(rows, cfg.val_fraction, seed)
     fit_i = np.array([r.index for r in fit_rows])
     held_i = np.array([r.index for r in held_rows])
     scores = {}
-    for penalty in cfg.image_goal.ridges:
+    for penalty in cfg.ridges:
         mean, scale, weight, bias = fit_ridge(features[fit_i], targets[fit_i], penalty)
         predicted = ((features[held_i] - mean) / scale) @ weight + bias
         scores[str(penalty)] = retrieval(predicted, categories[held_i], names, states)
-    best = max(cfg.image_goal.ridges, key=lambda p: (scores[str(p)]["top1"], scores[str(p)]["top5"], p))
+    best = max(cfg.ridges, key=lambda p: (scores[str(p)]["top1"], scores[str(p)]["top5"], p))
     model.set_map(*fit_ridge(features, targets, best))
     model.save_pretrained(target)
     held_names = sorted(set(categories[held_i].tolist()))
@@ -172,7 +183,7 @@ def fit_image_goals(cfg: Config, data_dir: Path, encoder_dir: Path, out: Path, p
         "majority_top1": _majority(categories[fit_i], categories[held_i]),
         "held_out": scores,
         "chosen_ridge": best,
-        "config": to_dict(cfg.image_goal),
+        "config": to_dict(cfg),
         "seconds": round(time.perf_counter() - start, 1),
     }
     (target / SUMMARY_NAME).write_text(json.dumps(summary, indent=2))
