@@ -25,11 +25,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 
 from softnav.config import load_config
 from softnav.encoders.features import collate
-from softnav.encoders.text import TextFeatures
+from softnav.encoders.image_goal import one_token_instructions
 from softnav.evaluate.stats import paired_bootstrap
 from softnav.policy.agents import load_frozen_encoder, load_image_goal_map
 from softnav.sim.benchmark import load_home
@@ -38,11 +37,7 @@ from softnav.sim.episode_files import read_split_image_goals
 from softnav.sim.image_goals import render_image_goal
 from softnav.sim.multigoal import task_root
 from softnav.train.encoder import held_out_split
-
-
-def one_token(states: torch.Tensor) -> TextFeatures:
-    """(B, D) mean states as B one-token instructions."""
-    return TextFeatures(states[:, None, :], torch.ones(len(states), 1, dtype=torch.bool), F.normalize(states, dim=-1))
+from softnav.train.image_goals import name_states
 
 
 def _other_side(a: list[dict[str, object]], b: list[dict[str, object]], field: str) -> float:
@@ -83,13 +78,12 @@ def main() -> None:
         for start in range(0, len(records), 32):
             chunk = records[start : start + 32]
             batch = collate([r.features for r in chunk])
-            named = text.encode_features([r.instruction for r in chunk])
-            mask = named.mask.unsqueeze(-1).float()
-            mean_states = (named.states * mask).sum(1) / mask.sum(1)
+            instructions = [r.instruction for r in chunk]
+            mean_states = torch.as_tensor(name_states(text, instructions), dtype=torch.float32)
             goals = {
-                "name": named,
-                "name, one token": one_token(mean_states),
-                "image": one_token(torch.stack([images[(r.scene_id, r.category)] for r in chunk])),
+                "name": text.encode_features(instructions),
+                "name, one token": one_token_instructions(mean_states),
+                "image": one_token_instructions(torch.stack([images[(r.scene_id, r.category)] for r in chunk])),
             }
             for condition, goal in goals.items():
                 out = encoder(batch, goal)

@@ -57,6 +57,12 @@ def pool_grid(grid: torch.Tensor, centre_fraction: float) -> torch.Tensor:
     return torch.cat(parts, dim=-1)
 
 
+def one_token_instructions(states: torch.Tensor) -> TextFeatures:
+    """(B, D) mean token states as B one-token instructions: each its state as the only token, and
+    that state normalised as the pooled embedding (as MiniLM pools)."""
+    return TextFeatures(states[:, None, :], torch.ones(len(states), 1, dtype=torch.bool), F.normalize(states, dim=-1))
+
+
 class ImageGoalMap(nn.Module):
     """Goal image -> the goal-conditioning features a category name would give the scene encoder."""
 
@@ -111,8 +117,7 @@ class ImageGoalMap(nn.Module):
 
     def text_features(self, image: np.ndarray | torch.Tensor) -> TextFeatures:
         """One goal image as a one-token instruction (states = the predicted mean state)."""
-        state = self.embed(image)[:1]
-        return TextFeatures(state[:, None, :], torch.ones(1, 1, dtype=torch.bool), F.normalize(state, dim=-1))
+        return one_token_instructions(self.embed(image)[:1])
 
     def save_pretrained(self, directory: str | Path) -> None:
         out = Path(directory)

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from softnav._configbase import to_dict
 from softnav.encoders.config import ImageGoalConfig, VisualConfig
 from softnav.encoders.image_goal import ImageGoalMap, image_goal_dir
+from softnav.encoders.scene import CONFIG_NAME as ENCODER_CONFIG
 from softnav.encoders.text import TextEncoder
 from softnav.encoders.visual import VisualStream
 from softnav.sim.config import SimConfig
@@ -139,7 +140,7 @@ def fit_image_goals(
     cfg.check()
     source = resolve_encoder_dir(encoder_dir, "--encoder")
     if out.resolve() != source.resolve():
-        if out.exists() and not (out / "scene_encoder_config.json").is_file():
+        if out.exists() and not (out / ENCODER_CONFIG).is_file():
             raise ImageGoalFitError(f"--out {out}: exists and is not a copy of the encoder; pass a new directory")
         if not out.exists():
             shutil.copytree(source, out, ignore=shutil.ignore_patterns("image_goal"))
