@@ -106,3 +106,46 @@ def test_reuse_encoder_needs_a_train_encoder_directory(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"no pipeline\.json; expected a `softnav train encoder --out` dir"):
         rep.encoder()
     assert not (rep.out / "encoder").exists()
+
+
+@pytest.mark.parametrize("task_encoders", [False, True])
+def test_task_rows_read_the_tasks_own_encoder_when_asked(tmp_path, monkeypatch, task_encoders):
+    """`reproduce.task_encoders`: each task's encoder is trained on that task (its stage writes
+    OUT/encoder-<task>), the 3d-policy and nearest-frontier read it as their checkpoint and SoftNav
+    under its own checkpoint's projector and LM; OVON's rows, and every row without it, read OVON's."""
+    import softnav.pipeline.encoder as encoder_pipeline
+    import softnav.pipeline.reproduce as reproduce
+
+    overrides = [*OVERRIDES, "reproduce.tasks=[goat, sg3d]", f"reproduce.task_encoders={str(task_encoders).lower()}"]
+    cfg = load_config("micro", overrides, seed=0)
+    rep = Reproduction(
+        cfg=cfg, preset="micro", overrides=overrides, data_dir=tmp_path / "data", out=tmp_path / "report",
+        episodes=1, workers=1, sft_samples=4, progress=False,
+    )  # fmt: skip
+    planned: dict[tuple[str, str], tuple[str, str]] = {}
+
+    def plan_eval(cfg, preset, overrides, data_dir, split, agent, episodes, out, workers, checkpoint=None, **kw):
+        planned[agent, kw.get("task", "ovon")] = (checkpoint, cfg.eval.scene_encoder)
+
+    monkeypatch.setattr(reproduce, "plan_eval", plan_eval)
+    for task, split in (("ovon", "val_seen"), ("goat", "val_unseen"), ("sg3d", "val")):
+        for agent in reproduce.TASK_AGENTS:
+            rep.plan(agent, split, task)
+    ovon = str(rep.out / "encoder")
+    for agent in ("3d-policy", "nearest-frontier"):
+        assert planned[agent, "ovon"] == (ovon, "")
+    assert planned["softnav", "ovon"] == (str(rep.checkpoint("softnav")), "")
+    for task in ("goat", "sg3d"):
+        own = str(rep.task_encoder(task)) if task_encoders else ovon
+        assert planned["3d-policy", task] == planned["nearest-frontier", task] == (own, "")
+        assert planned["softnav", task] == (str(rep.checkpoint("softnav")), own if task_encoders else "")
+
+    trained: list[tuple[str, object]] = []
+
+    def run_encoder_pipeline(cfg, preset, overrides, data_dir, out_dir, progress=True, task="ovon"):
+        trained.append((task, out_dir))
+        return encoder_pipeline.PipelineReport(out_dir)
+
+    monkeypatch.setattr(encoder_pipeline, "run_encoder_pipeline", run_encoder_pipeline)
+    rep.train_task_encoder("sg3d")
+    assert trained == [("sg3d", rep.task_encoder("sg3d"))]

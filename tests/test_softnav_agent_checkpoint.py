@@ -202,3 +202,46 @@ def test_a_softnav_agent_reads_image_goals_through_its_encoders_map(checkpoint, 
     assert isinstance(built.agent.scene_encoder, ImageGoalSceneEncoder) and built.extra["image_goals"] == "visual"
     image = np.zeros((cfg.sim.height, cfg.sim.width, 3), np.uint8)
     assert built.agent.decide(dataclasses.replace(_view(cfg), goal_image=image)).parse_ok
+
+
+def test_a_task_encoder_replaces_the_checkpoints_under_its_projector_and_lm(checkpoint, tmp_path: Path) -> None:
+    """`eval.scene_encoder`: a SoftNav agent reads another scene encoder (a task's own weights) with
+    its checkpoint's projector, LoRA and LM unchanged; its lines, label and run digest say so;
+    an encoder agent, a missing directory and an encoder of another width are refused in one line."""
+    import dataclasses
+
+    from softnav.encoders.scene import SceneEncoder
+    from softnav.evaluate.identity import checkpoint_digest
+    from softnav.evaluate.tables import agent_label
+
+    root, cfg = checkpoint
+    task_encoder = tmp_path / "encoder-task"
+    SceneEncoder(dataclasses.replace(cfg.scene_encoder, seed=7)).save_pretrained(task_encoder / "encoder")
+
+    def swapped(path: Path) -> object:
+        return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, scene_encoder=str(path)))
+
+    own = build_agent("softnav", None, cfg, 0, str(root)).agent.policy
+    built = build_agent("softnav", None, swapped(task_encoder), 0, str(root))
+    policy = built.agent.policy
+    expected = SceneEncoder.from_pretrained(task_encoder / "encoder").state_dict()
+    got = policy.scene_encoder.state_dict()
+    assert set(got) == set(expected) and all(torch.equal(got[k], expected[k]) for k in expected)
+    assert not all(torch.equal(got[k], own.scene_encoder.state_dict()[k]) for k in expected)
+    for name, tensor in own.projector.state_dict().items():
+        assert torch.equal(policy.projector.state_dict()[name], tensor), name
+    for name, tensor in own.lm.state_dict().items():
+        assert torch.equal(policy.lm.state_dict()[name], tensor), name
+    assert built.extra["scene_encoder"] == str(task_encoder)
+    assert agent_label({"agent": "softnav", "extra": built.extra}) == "softnav [encoder=encoder-task]"
+    assert built.agent.decide(_view(cfg)).parse_ok
+    assert checkpoint_digest("softnav", str(root), str(task_encoder)) != checkpoint_digest("softnav", str(root))
+
+    with pytest.raises(AgentError, match=r"eval.scene_encoder .*: agent '3d-policy' reads no SoftNav checkpoint"):
+        build_agent("3d-policy", None, swapped(task_encoder), 0, str(root))
+    with pytest.raises(AgentError, match=r"eval.scene_encoder .*missing.*: no scene encoder there"):
+        build_agent("softnav", None, swapped(tmp_path / "missing"), 0, str(root))
+    narrow = tmp_path / "encoder-narrow"
+    SceneEncoder(dataclasses.replace(cfg.scene_encoder, embed_dim=64)).save_pretrained(narrow / "encoder")
+    with pytest.raises(AgentError, match=r"projector.in_dim = \d+ but encoder embed_dim = 64"):
+        build_agent("softnav", None, swapped(narrow), 0, str(root))

@@ -18,6 +18,10 @@ eval:
   exhausted: best-object
   episodes_per_split: 120
   workers: 2
+reproduce:
+  # GOAT's and SG3D's rows on a scene encoder trained on each task's train split, as the paper
+  # trains PQ3D for each benchmark (SoftNav's projector, LoRA and LM stay the OVON-trained ones)
+  task_encoders: true
 scene_encoder:
   embed_dim: 768
   episode_position: output  # tokens carry their episode-frame position, as PQ3D's (docs/deviations.md §13)

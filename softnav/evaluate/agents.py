@@ -49,6 +49,8 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
             raise AgentError(str(err)) from None
     family = variant(name).family
     uses_encoder = family == ENCODER
+    if cfg is not None and cfg.eval.scene_encoder:
+        check_swapped_encoder(name, cfg.eval.scene_encoder)
     if cfg is not None and family in (ENCODER, FRONTIER):
         check_exhausted(cfg)
     if cfg is not None and family == FRONTIER:
@@ -96,6 +98,21 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
             raise AgentError(str(err)) from None
 
 
+def check_swapped_encoder(name: str, scene_encoder: str) -> None:
+    """`eval.scene_encoder` is read by the SoftNav family only, and must name an encoder."""
+    if variant(name).family != SOFTNAV:
+        raise AgentError(
+            f"eval.scene_encoder {scene_encoder}: agent '{name}' reads no SoftNav checkpoint whose encoder it"
+            " could replace (an encoder agent's encoder is its --checkpoint); leave eval.scene_encoder empty"
+        )
+    from softnav.policy.agents import resolve_encoder_dir
+
+    try:
+        resolve_encoder_dir(scene_encoder, "eval.scene_encoder")
+    except FileNotFoundError as err:
+        raise AgentError(str(err)) from None
+
+
 def build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | None = None) -> BuiltAgent:
     built = _build_agent(name, env, cfg, seed, checkpoint)
     if uses_scene_encoder(name, cfg):
@@ -130,6 +147,8 @@ def _build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | 
         if cfg.decision.encoder_stop:  # the encoder recogniser's stop rule decides, the LM explores
             _, rule = _stop_rule(cfg)
             extra = {"recogniser": "encoder", **rule, "snap_to_objects": cfg.decision.snap_to_objects}
+        if cfg.eval.scene_encoder:  # another encoder under the checkpoint's projector and LM: its lines say which
+            extra["scene_encoder"] = cfg.eval.scene_encoder
         try:
             return BuiltAgent(build_softnav_agent(name, cfg, str(checkpoint)), steps_itself=False, extra=extra)
         except (ComponentError, AgentSetupError) as err:

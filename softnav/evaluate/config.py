@@ -35,6 +35,10 @@ class EvalConfig:
     # how an encoder agent reads a GOAT image goal: "category" (its name, as MTU3D runs GOAT) | "visual"
     # (the image alone, through the visual backbone and the checkpoint's image-goal map, encoders/image_goal.py)
     image_goals: str = "category"
+    # SoftNav-family agents: the scene encoder to read instead of the checkpoint's own encoder/ (a
+    # `softnav train encoder --out DIR`, e.g. `--task goat`'s task-specific weights, as the paper runs
+    # GOAT and SG3D); the projector, LoRA and LM stay the checkpoint's. Empty = the checkpoint's encoder
+    scene_encoder: str = ""
 
 
 @dataclass
@@ -46,4 +50,9 @@ class ReproduceConfig:
     tasks: tuple[str, ...] = ("goat", "sg3d")
     goat_episodes: int = 30
     sg3d_episodes: int = 100
+    # the scene encoder of each task's rows: False = the OVON encoder (zero-shot); True = trained anew
+    # on the task's train split (the paper's task-specific weights, as MTU3D trains PQ3D's), read by
+    # the 3d-policy and nearest-frontier as their checkpoint and by SoftNav under its OVON projector,
+    # LoRA and LM (`eval.scene_encoder`); about an hour per task at the tiny preset on two cores
+    task_encoders: bool = False
     sft_teacher: str = "3d-policy"  # whose successful decisions are distilled: "3d-policy" (the paper) | "privileged"

@@ -34,6 +34,7 @@ NOT_OUTCOME = (
     "eval.ray_address",
     "multigoal",
     "image_goal",  # how an image-goal map is fitted: the map itself is in the checkpoint's digest
+    "eval.scene_encoder",  # a path: the encoder it names is in the checkpoint's digest
 )
 _CHUNK = 1 << 20
 
@@ -101,18 +102,23 @@ def outcome_settings(cfg: Config, leave_out: tuple[str, ...] = ()) -> dict[str, 
     return {name: value for name, value in flat.items() if name not in dropped and name.split(".", 1)[0] not in dropped}
 
 
-def checkpoint_digest(agent: str, checkpoint: str | None) -> str | None:
+def checkpoint_digest(agent: str, checkpoint: str | None, scene_encoder: str = "") -> str | None:
     """The digest of what the agent reads of its checkpoint: the encoder directory for the agents
     that read only the scene encoder (a `train encoder --out` dir also holds decision lists),
-    else the whole directory; None for an agent without one."""
+    else the whole directory, and with `scene_encoder` (`eval.scene_encoder`) the encoder read in
+    place of the checkpoint's own; None for an agent without one."""
     if checkpoint is None:
         return None
+    from softnav.policy.agents import resolve_encoder_dir
+
     path = Path(checkpoint)
     if reads_encoder_only(agent):
-        from softnav.policy.agents import resolve_encoder_dir
-
         path = resolve_encoder_dir(path)
-    return directory_digest(path)
+    digest = directory_digest(path)
+    if not scene_encoder:
+        return digest
+    swapped = directory_digest(resolve_encoder_dir(scene_encoder, "eval.scene_encoder"))
+    return hashlib.sha256(f"{digest}\0scene_encoder\0{swapped}".encode()).hexdigest()[:16]
 
 
 def run_identity(
@@ -127,9 +133,13 @@ def run_identity(
     """The header identity (`results.IDENTITY_FIELDS`) of one agent on one split; `digests`
     caches the checkpoint and benchmark digests across the plans of one reproduction."""
     cache: dict[Any, Any] = {} if digests is None else digests
-    ckpt_key = ("checkpoint", reads_encoder_only(agent), str(Path(checkpoint).resolve()) if checkpoint else None)
+    swapped = cfg.eval.scene_encoder
+    ckpt_key = (
+        "checkpoint", reads_encoder_only(agent), str(Path(checkpoint).resolve()) if checkpoint else None,
+        str(Path(swapped).resolve()) if swapped else None,
+    )  # fmt: skip
     if ckpt_key not in cache:
-        cache[ckpt_key] = checkpoint_digest(agent, checkpoint)
+        cache[ckpt_key] = checkpoint_digest(agent, checkpoint, swapped)
     bench_key = ("benchmark", str(Path(data_dir).resolve()), split, task)
     if bench_key not in cache:
         cache[bench_key] = benchmark_digest(data_dir, split, task)

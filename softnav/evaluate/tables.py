@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -61,7 +62,8 @@ def agent_label(record: Mapping[str, Any]) -> str:
     stop-rule setting or frontier distance weight that is not the default, plus "frontiers only" for
     an LM agent whose answers snap to frontiers only (`decision.snap_to_objects` off), plus the
     guardrail of a frontier baseline held to SoftNav's (`eval.frontier_guardrail`), plus "image goals
-    visual" for an agent that read GOAT's image goals from their image (`eval.image_goals`).
+    visual" for an agent that read GOAT's image goals from their image (`eval.image_goals`), plus
+    the encoder a SoftNav agent read in place of its checkpoint's (`eval.scene_encoder`).
 
     A frontier baseline run with the encoder's recognition is a different agent from the same
     baseline with ground truth, and a 3d-policy with another stop rule is another agent: neither
@@ -85,6 +87,9 @@ def agent_label(record: Mapping[str, Any]) -> str:
         changed.append(f"guardrail r={extra['frontier_guardrail']:g}")
     if extra.get("image_goals") == "visual":  # image goals read from the image, not their name
         changed.append("image goals visual")
+    if extra.get("scene_encoder"):  # a SoftNav agent on another encoder than its checkpoint's: its directory
+        path = Path(str(extra["scene_encoder"]).rstrip("/"))
+        changed.append(f"encoder={path.parent.name if path.name == 'encoder' else path.name}")
     return label + (f" [{', '.join(changed)}]" if changed else "")
 
 

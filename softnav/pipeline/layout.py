@@ -26,6 +26,10 @@ class ReproductionSetup:
     def encoder_dir(self) -> Path:
         return self.out / "encoder" / "encoder"
 
+    def task_encoder(self, task: str) -> Path:
+        """A multi-goal task's own scene encoder (`reproduce.task_encoders`), a `train encoder --task` dir."""
+        return self.out / f"encoder-{task}"
+
     def checkpoint(self, agent: str) -> Path:
         return self.out / "checkpoints" / agent
 

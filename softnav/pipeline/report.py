@@ -88,12 +88,18 @@ def _multigoal_section(rep: ReproductionSetup) -> list[str]:
     }
     if not runs:
         return []
+    encoders = (
+        "each task's scene encoder is trained on that task's train split (`reproduce.task_encoders`,"
+        " as the paper trains PQ3D for each benchmark); SoftNav reads it under its OVON projector, LoRA and LM"
+        if rep.cfg.reproduce.task_encoders
+        else "the scene encoder is the OVON-trained one"
+    )
     out = [
         "## Multi-goal transfer: GOAT and SG3D, zero-shot (rates in %)",
         "",
-        "SoftNav is the policy trained on OVON alone; the scene encoder is the OVON-trained one"
-        " (docs/deviations.md §16). GOAT: SR and SPL over every sub-task, task SR, partial success,"
-        " and SR / SPL per goal type (sub-tasks); SG3D: s-SR, t-SR and SPL per step.",
+        f"SoftNav is the policy trained on OVON alone; {encoders} (docs/deviations.md §16). GOAT: SR and SPL"
+        " over every sub-task, task SR, partial success, and SR / SPL per goal type (sub-tasks); SG3D: s-SR,"
+        " t-SR and SPL per step.",
         "",
         multigoal_table([line for lines in runs.values() for line in lines]),
         "",

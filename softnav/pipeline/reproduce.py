@@ -10,12 +10,14 @@ Stages (each skipped when its output is complete, so a killed run resumes where 
 6. eval          every agent on the three validation splits, through one pool of workers
 7. tasks         the transfer: GOAT's and SG3D's episodes on the same homes, and SoftNav (trained on
                  OVON alone, zero-shot), the 3d-policy and nearest-frontier on GOAT's three
-                 validation splits and SG3D's val (`reproduce.tasks`; `--skip-tasks` leaves it out)
+                 validation splits and SG3D's val (`reproduce.tasks`; `--skip-tasks` leaves it out);
+                 with `reproduce.task_encoders`, first each task's own scene encoder (encoder:<task>)
 8. report        tables and figures, recomputed from the per-episode result lines
 
 Output layout::
 
     OUT/encoder/                 decision lists and the trained encoder (encoder/encoder/)
+    OUT/encoder-<task>/          a task's own encoder (`reproduce.task_encoders`), laid out likewise
     OUT/base_lm/                 base LM + tokenizer
     OUT/sft_samples/             SFT samples
     OUT/checkpoints/<agent>/     what `softnav eval --checkpoint` reads: encoder/, base_lm/, policy/
@@ -102,6 +104,9 @@ class Reproduction(ReproductionSetup):
             self._stage(f"train:{v.name}", lambda v=v: self.train_variant(v))
         self._stage("eval", self.evaluate)
         if self.cfg.reproduce.tasks:
+            if self.cfg.reproduce.task_encoders:
+                for task in self.cfg.reproduce.tasks:
+                    self._stage(f"encoder:{task}", lambda task=task: self.train_task_encoder(task))
             self._stage("tasks", self.multigoal)
         self._stage("report", lambda: str(write_report(self)))
         return self.out
@@ -127,6 +132,16 @@ class Reproduction(ReproductionSetup):
         )  # fmt: skip
         reused = str(self.reuse_encoder) if self.reuse_encoder is not None else None
         return {"val": report.val_metrics, "zero_shot": report.zero_shot, "reused": reused, "skipped": report.skipped}
+
+    def train_task_encoder(self, task: str) -> dict[str, Any]:
+        """The scene encoder trained anew on a task's train split (its sub-tasks' instructions)."""
+        from softnav.pipeline.encoder import run_encoder_pipeline
+
+        report = run_encoder_pipeline(
+            self.cfg, self.preset, self.overrides, self.data_dir, self.task_encoder(task),
+            progress=self.progress, task=task,
+        )  # fmt: skip
+        return {"val": report.val_metrics, "skipped": report.skipped}
 
     def base_lm(self) -> dict[str, Any]:
         if self.cfg.lm.preset != "tiny":
@@ -171,19 +186,24 @@ class Reproduction(ReproductionSetup):
         return {"steps": result.steps, "last_loss": result.last_loss, "val": result.val}
 
     def plan(self, agent: str, split: str, task: str = "ovon") -> PlannedEval:
-        """One agent on one split, as the report names it; SoftNav's val_unseen run draws trajectories."""
+        """One agent on one split, as the report names it; SoftNav's val_unseen run draws trajectories.
+        With `reproduce.task_encoders` a multi-goal task's rows read that task's own encoder."""
         family = variant(agent).family
         overrides = list(self.overrides)
+        own_encoder = task != "ovon" and self.cfg.reproduce.task_encoders
+        encoder = str(self.task_encoder(task) if own_encoder else self.out / "encoder")
         if family == ENCODER:
-            checkpoint = str(self.out / "encoder")
+            checkpoint = encoder
         elif family == FRONTIER:
             # the same learned recognition as the 3d-policy, so the rows compare exploration
-            checkpoint = str(self.out / "encoder")
+            checkpoint = encoder
             overrides.append("eval.recogniser=encoder")
         elif not variant(agent).trained:
             checkpoint = str(self._link_parts(agent))
         else:
             checkpoint = str(self.checkpoint(agent))
+        if own_encoder and family not in (ENCODER, FRONTIER):  # the OVON policy on the task's encoder
+            overrides.append(f"eval.scene_encoder={encoder}")
         from softnav.config import load_config
 
         cfg = load_config(self.preset, overrides, seed=self.cfg.seed)

@@ -358,7 +358,13 @@ class SoftNavPolicy(nn.Module):
 
     @classmethod
     def from_checkpoint(
-        cls, checkpoint_dir: str | Path, cfg: Any, *, zero_shot: bool = False, device: str | torch.device = "cpu"
+        cls,
+        checkpoint_dir: str | Path,
+        cfg: Any,
+        *,
+        zero_shot: bool = False,
+        device: str | torch.device = "cpu",
+        encoder_dir: str | Path | None = None,
     ) -> SoftNavPolicy:
         """An agent's frozen policy with its perception parts, from a checkpoint directory::
 
@@ -368,14 +374,16 @@ class SoftNavPolicy(nn.Module):
             DIR/base_lm/   optional: the base LM, for the zero-shot agents
 
         `zero_shot=True` loads the base LM without LoRA, projector or selector (Text-Hint, Rich-Text).
+        `encoder_dir` loads that scene encoder instead of DIR/encoder/ (a task's own weights; its
+        width must be the projector's input).
         """
         root = Path(checkpoint_dir)
         if not root.is_dir():
             raise ComponentError(f"checkpoint {root} is not a directory")
-        if not (root / "encoder").is_dir():
+        if encoder_dir is None and not (root / "encoder").is_dir():
             raise ComponentError(f"checkpoint {root} has no encoder/ directory (SceneEncoder.save_pretrained output)")
         dev = torch.device(device)
-        scene_encoder = SceneEncoder.from_pretrained(root / "encoder").to(dev)
+        scene_encoder = SceneEncoder.from_pretrained(root / "encoder" if encoder_dir is None else encoder_dir).to(dev)
         saved_visual = root / "visual"
         visual = VisualStream.from_pretrained(saved_visual) if saved_visual.is_dir() else VisualStream(cfg.visual)
         policy_dir = policy_directory(root)
@@ -392,7 +400,7 @@ class SoftNavPolicy(nn.Module):
                 )
             policy = cls.from_pretrained(policy_dir)
         policy.visual, policy.scene_encoder = visual, scene_encoder
-        policy.check_widths(root)
+        policy.check_widths(root if encoder_dir is None else f"{root} with the encoder {encoder_dir}")
         return policy.to(dev).freeze()
 
 

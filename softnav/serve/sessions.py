@@ -353,7 +353,7 @@ def build_manager(cfg: Config, agent_name: str, checkpoint: str | None, limits: 
     extra = dict(built.extra)
     if cfg.perception.segmenter != "ground-truth":  # as `softnav eval` writes it
         extra["segmenter"] = cfg.perception.segmenter
-    digest = identity.checkpoint_digest(agent_name, checkpoint)
+    digest = identity.checkpoint_digest(agent_name, checkpoint, cfg.eval.scene_encoder)
     return SessionManager(cfg, agent_name, built.agent, extra, limits, digest)
 
 
