@@ -26,5 +26,6 @@ def test_transfer_section_reads_the_task_results(tmp_path):
         warnings.simplefilter("ignore")  # lines without a run header
         text = "\n".join(_multigoal_section(rep))
     assert "s-SR" in text and "| sg3d | val | softnav vs 3d-policy | +0.500 |" in text
+    assert "SG3D s-SR / t-SR / SPL 47.2 / 16.6 / 14.7" in text  # the paper's figures beside the rows
     row = next(r for r in text.splitlines() if r.startswith("| softnav "))
     assert [c.strip() for c in row.strip("|").split("|")] == ["softnav", "val", "12", "24", "100.0", "100.0", "50.0"]

@@ -29,6 +29,12 @@ OVON_ROWS = ("random-frontier", "nearest-frontier", "3d-policy", "text-hint", "r
 ABLATION_ROWS = tuple((name, BY_NAME[name].label) for name in ("text-hint", "rich-text", "text-hint-lora", "softnav"))
 SELECTION_ROWS = (("softnav", "all"), ("softnav-select-32", "32"), ("softnav-select-96", "96"))
 SPLIT_NAMES = {name: OBJECT_GOAL.split(name).label for name in OBJECT_GOAL.eval_splits}
+# The paper's zero-shot transfer (HM3D; its GOAT-Bench and SG3D tables), shown beside the rows measured here
+PAPER_TRANSFER = (
+    "The paper (HM3D): SoftNav zero-shot on GOAT-Bench SR / SPL 67.2 / 29.0, 63.2 / 25.8, 64.2 / 24.7 on"
+    " val_seen, val_seen_synonyms, val_unseen (MTU3D 52.2 / 30.5, 48.4 / 30.3, 47.2 / 27.7); on SG3D"
+    " s-SR / t-SR / SPL 47.2 / 16.6 / 14.7 (MTU3D 23.8 / 8.0 / 16.5)."
+)
 CLUSTERS = 8  # K-means clusters of the UMAP figure and of its agreement numbers (C5)
 PACKAGES = ("softnav", "torch", "transformers", "peft", "accelerate", "numpy", "scipy", "embreex", "scikit-fmm")
 
@@ -102,6 +108,8 @@ def _multigoal_section(rep: ReproductionSetup) -> list[str]:
         " t-SR and SPL per step.",
         "",
         multigoal_table([line for lines in runs.values() for line in lines]),
+        "",
+        PAPER_TRANSFER,
         "",
         "| Task | Split | B vs A | ΔSR (partial) | p | ΔSPL | p | Δtask SR | p | n |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
