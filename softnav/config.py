@@ -220,7 +220,6 @@ ADDED_LATER: dict[str, Any] = {
     "encoder_training.threads": 2,
     "eval.frontier_guardrail": False,  # frontier baselines chose among every frontier before
     "eval.image_goals": "category",  # image goals were given as their category before the visual path
-    "eval.scene_encoder": "",  # SoftNav agents read their checkpoint's encoder before it could be swapped
 }
 
 
