@@ -19,7 +19,8 @@ import argparse
 import json
 from pathlib import Path
 
-from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
+from softnav.checkpoint_parts import ENCODER_DIR
+from softnav.policy.agents import load_frozen_encoder
 from softnav.sim.task import OBJECT_GOAL
 from softnav.sim.vocabulary import goal_categories
 from softnav.teacher.decision_lists import load_decision_lists, with_episode_frames
@@ -35,7 +36,7 @@ def main() -> None:
     parser.add_argument("--val-seen-candidates", action="store_true")
     args = parser.parse_args()
     model = load_frozen_encoder(args.run_dir)
-    train_vocab = json.loads((args.run_dir / ENCODER_SUBDIR / SUMMARY_NAME).read_text())["train_vocab"]
+    train_vocab = json.loads((args.run_dir / ENCODER_DIR / SUMMARY_NAME).read_text())["train_vocab"]
     if args.val_seen_candidates:
         train_vocab = [n for n in goal_categories("val_seen") if n in set(train_vocab)]
     report = {}

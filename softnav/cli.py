@@ -13,6 +13,7 @@ import typer
 from typer.core import TyperGroup
 
 from softnav._configbase import ConfigError
+from softnav.checkpoint_parts import ENCODER_DIR, POLICY_DIR
 from softnav.config import Config, load_config
 from softnav.errors import SoftNavError
 
@@ -619,7 +620,7 @@ def train_encoder_command(
     typer.echo("validation (held-out train homes):")
     for line in format_metrics(report.val_metrics):
         typer.echo(f"  {line}")
-    summary_path = out / "encoder" / "train_summary.json"
+    summary_path = out / ENCODER_DIR / "train_summary.json"
     calibration = json.loads(summary_path.read_text()).get("decision_calibration") if summary_path.is_file() else None
     if calibration:
         typer.echo(
@@ -761,7 +762,7 @@ def train_sft_command(
     sft = cfg.sft_config(chosen.interface, selector_k=chosen.selector_k, base_lm_dir=base_dir)
     root = link_parts(out, encoder_dir.resolve(), base_lm.resolve() if base_lm else None)
     try:
-        result, _ = train_with_alignment(samples, root / "policy", sft)
+        result, _ = train_with_alignment(samples, root / POLICY_DIR, sft)
     except (ValueError, FileNotFoundError) as err:
         _fail(str(err))
         return

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from softnav.checkpoint_parts import ENCODER_DIR, POLICY_DIR
 from softnav.config import Config
 from softnav.errors import SoftNavError
 from softnav.evaluate.variants import AGENTS, ENCODER, FRONTIER, SOFTNAV, STEP, TEACHER, variant
@@ -68,7 +69,7 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
         raise AgentError(f"--checkpoint {checkpoint}: agent '{name}' reads no checkpoint; leave --checkpoint out")
     if checkpoint is not None and family == SOFTNAV:
         root = Path(checkpoint)
-        if not (root / "encoder").is_dir():
+        if not (root / ENCODER_DIR).is_dir():
             raise AgentError(
                 f"--checkpoint {checkpoint}: no encoder/ directory; agent '{name}' needs a checkpoint with encoder/"
                 " and policy/ (written by `softnav train sft`, or a reproduction's checkpoints/<agent>/)"
@@ -76,10 +77,10 @@ def check_agent(name: str, checkpoint: str | None, cfg: Config | None = None) ->
         from softnav.policy.agents import resolve_encoder_dir
 
         try:
-            resolve_encoder_dir(root / "encoder", "--checkpoint")
+            resolve_encoder_dir(root / ENCODER_DIR, "--checkpoint")
         except FileNotFoundError as err:
             raise AgentError(str(err)) from None
-        if variant(name).trained and not (root / "policy").is_dir():
+        if variant(name).trained and not (root / POLICY_DIR).is_dir():
             raise AgentError(
                 f"--checkpoint {checkpoint}: no policy/ directory; agent '{name}' is trained"
                 f" (`softnav train sft --agent {name} --out DIR`)"

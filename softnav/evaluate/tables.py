@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from softnav.checkpoint_parts import ENCODER_DIR
 from softnav.evaluate.config import EvalConfig
 from softnav.evaluate.stats import Comparison, metric_field
 from softnav.sim.task import OBJECT_GOAL
@@ -89,7 +90,7 @@ def agent_label(record: Mapping[str, Any]) -> str:
         changed.append("image goals visual")
     if extra.get("scene_encoder"):  # a SoftNav agent on another encoder than its checkpoint's: its directory
         path = Path(str(extra["scene_encoder"]).rstrip("/"))
-        changed.append(f"encoder={path.parent.name if path.name == 'encoder' else path.name}")
+        changed.append(f"encoder={path.parent.name if path.name == ENCODER_DIR else path.name}")
     return label + (f" [{', '.join(changed)}]" if changed else "")
 
 

@@ -24,9 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from softnav.checkpoint_parts import ENCODER_DIR
 from softnav.config import Config
 from softnav.encoders.scene import WEIGHTS_NAME, SceneEncoder
-from softnav.policy.agents import ENCODER_SUBDIR, load_frozen_encoder
+from softnav.policy.agents import load_frozen_encoder
 from softnav.sim.task import OBJECT_GOAL
 from softnav.teacher.collect import collect_decision_lists, is_collected
 from softnav.teacher.decision_lists import MANIFEST, load_decision_lists, with_episode_frames
@@ -125,7 +126,7 @@ def run_encoder_pipeline(
     state = _read_state(out_dir)
     report = PipelineReport(out_dir)
     decisions = out_dir / "decisions" / "train"
-    encoder_dir = out_dir / ENCODER_SUBDIR
+    encoder_dir = out_dir / ENCODER_DIR
 
     if is_collected(decisions, "train", data_dir, n_train, task):
         report.skipped.append("collect")

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from softnav.checkpoint_parts import ENCODER_DIR
 from softnav.config import Config
 
 
@@ -23,8 +24,21 @@ class ReproductionSetup:
     reuse_encoder: Path | None = None  # a `softnav train encoder --out` directory to start the encoder stage from
 
     @property
+    def encoder_run(self) -> Path:
+        """The encoder stage's `softnav train encoder --out` directory (what `--checkpoint` takes)."""
+        return self.out / "encoder"
+
+    @property
     def encoder_dir(self) -> Path:
-        return self.out / "encoder" / "encoder"
+        return self.encoder_run / ENCODER_DIR
+
+    @property
+    def base_lm_dir(self) -> Path:
+        return self.out / "base_lm"
+
+    @property
+    def sft_samples_dir(self) -> Path:
+        return self.out / "sft_samples"
 
     def task_encoder(self, task: str) -> Path:
         """A multi-goal task's own scene encoder (`reproduce.task_encoders`), a `train encoder --task` dir."""

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from softnav._configbase import to_dict
+from softnav.checkpoint_parts import BASE_LM_DIR, POLICY_DIR
 from softnav.config import Config
 from softnav.evaluate.variants import trained_variants
 from softnav.persistence import write_durable, write_json
@@ -94,9 +95,9 @@ def rescore_point(out: Path, samples_dir: Path, held_out_dir: Path | None = None
     if not record_path.is_file():
         raise FileNotFoundError(f"{out}: no {RESULT_NAME}; expected a finished `softnav train study --out` directory")
     record = json.loads(record_path.read_text())
-    final = out / "policy" / "final"
+    final = out / POLICY_DIR / "final"
     sft = from_dict(SFTConfig, SoftNavPolicy.read_recipe(final), str(final))
-    base = out / "base_lm"
+    base = out / BASE_LM_DIR
     sft = dataclasses.replace(sft, base_lm=str(base.resolve()) if base.exists() else sft.base_lm, init_from="")
     _, train, held_out = point_samples(sft, samples_dir, record["n_train"], held_out_dir)
     module, _ = build_policy(sft, train)
@@ -163,7 +164,7 @@ def run_point(
             on_step(step)
 
     result, aligned = train_with_alignment(
-        train, root / "policy", sft, on_step=step_done, held_out=held_out, score_training=len(held_out)
+        train, root / POLICY_DIR, sft, on_step=step_done, held_out=held_out, score_training=len(held_out)
     )
     evaluation = json.loads((result.final_dir / "eval.json").read_text())
     per_step = sft.batch_size * sft.grad_accum
@@ -207,7 +208,7 @@ def compare_points(a: Path, b: Path, resamples: int = 10_000, seed: int = 0) -> 
     from softnav.evaluate.stats import paired_bootstrap
 
     def lines(point: Path) -> list[dict[str, Any]]:
-        path = point / "policy" / "final" / DECISIONS_FREE
+        path = point / POLICY_DIR / "final" / DECISIONS_FREE
         if not path.is_file():
             raise FileNotFoundError(f"{point}: no policy/final/{DECISIONS_FREE}; rescore it (train study --rescore)")
         return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from softnav.checkpoint_parts import POLICY_DIR
 from softnav.encoders.features import collate, episode_xy
 from softnav.encoders.scene import SceneEncoder
 from softnav.policy.config import ProjectorConfig
@@ -205,7 +206,12 @@ def probe_report(fit: TokenSet, test: TokenSet) -> dict[str, dict[str, dict[str,
 def load_projector(path: str | Path) -> Projector:
     """A trained projector: its own directory, or a trained checkpoint's `policy/final/projector`."""
     root = Path(path)
-    for candidate in (root, root / "projector", root / "final" / "projector", root / "policy" / "final" / "projector"):
+    for candidate in (
+        root,
+        root / "projector",
+        root / "final" / "projector",
+        root / POLICY_DIR / "final" / "projector",
+    ):
         if (candidate / PROJECTOR_CONFIG).is_file():
             return Projector.from_pretrained(candidate).eval()
     raise FileNotFoundError(

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from softnav.checkpoint_parts import POLICY_DIR
 from softnav.evaluate.results import read_results
 from softnav.evaluate.stats import paired_bootstrap
 from softnav.evaluate.tables import format_p_value, summarize
@@ -131,7 +132,7 @@ def _decision_table(rep: ReproductionSetup) -> list[str]:
         "|---|---:|---:|---:|---:|---:|",
     ]
     for agent in (v.name for v in reproduced_trained()):
-        path = rep.checkpoint(agent) / "policy" / "final" / "eval.json"
+        path = rep.checkpoint(agent) / POLICY_DIR / "final" / "eval.json"
         if not path.exists():
             continue
         val = json.loads(path.read_text())
@@ -183,10 +184,10 @@ def _umap_figure(rep: ReproductionSetup) -> list[str]:
     from softnav.evaluate.cluster_agreement import cluster_agreement, entity_representations
     from softnav.teacher.sft_samples import load_sft_samples
 
-    policy_dir = rep.checkpoint("softnav") / "policy" / "final"
+    policy_dir = rep.checkpoint("softnav") / POLICY_DIR / "final"
     if not policy_dir.exists():
         return []
-    samples = load_sft_samples(rep.out / "sft_samples")[:200]
+    samples = load_sft_samples(rep.sft_samples_dir)[:200]
     views = entity_representations(policy_dir, samples)
     raw, projected, serialised = views["raw"], views["projected"], views["serialised"]
     colours, agreement = cluster_agreement(
@@ -251,7 +252,7 @@ def _latency_figure(rep: ReproductionSetup) -> list[str]:
     from softnav.sim.env import make_env
 
     checkpoint = rep.checkpoint("softnav")
-    if not (checkpoint / "policy").exists():
+    if not (checkpoint / POLICY_DIR).exists():
         return []
     cfg = load_config(rep.preset, rep.overrides, seed=rep.cfg.seed)
     agent = build_softnav_agent("softnav", cfg, str(checkpoint))

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from softnav._configbase import ConfigError
+from softnav.checkpoint_parts import POLICY_DIR
 from softnav.evaluate.evaluation import PlannedEval, evaluate_jobs, plan_eval, planned_lines
 from softnav.evaluate.variants import ENCODER, FRONTIER, Variant, reproduced_agents, reproduced_trained, variant
 from softnav.persistence import write_durable
@@ -117,7 +118,7 @@ class Reproduction(ReproductionSetup):
     def encoder(self) -> dict[str, Any]:
         from softnav.pipeline.encoder import PIPELINE_NAME, run_encoder_pipeline
 
-        target = self.out / "encoder"
+        target = self.encoder_run
         if self.reuse_encoder is not None and not target.exists():
             # copied, not linked: the stage may redo a part whose stamp differs, and must not write there
             if not (self.reuse_encoder / PIPELINE_NAME).is_file():
@@ -152,14 +153,14 @@ class Reproduction(ReproductionSetup):
 
         torch.set_num_threads(min(2, os.cpu_count() or 1))
         homes = [load_home(self.data_dir, scene) for scene in scene_ids(self.cfg, "train")]
-        result = train_base_lm(homes, self.out / "base_lm", self.cfg.base_lm_config(), self.cfg.seed)
+        result = train_base_lm(homes, self.base_lm_dir, self.cfg.base_lm_config(), self.cfg.seed)
         return {"eval_loss_before": result.eval_loss_before, "eval_loss_after": result.eval_loss_after}
 
     def sft(self) -> dict[str, Any]:
         from softnav.teacher.collect_sft import collect_sft_samples
 
         report = collect_sft_samples(
-            self.cfg, self.preset, self.overrides, self.data_dir, self.encoder_dir, self.out / "sft_samples",
+            self.cfg, self.preset, self.overrides, self.data_dir, self.encoder_dir, self.sft_samples_dir,
             target_samples=self.sft_samples, workers=self.workers, progress=self.progress,
         )  # fmt: skip
         if report.samples == 0:
@@ -169,7 +170,7 @@ class Reproduction(ReproductionSetup):
     def _link_parts(self, agent: str) -> Path:
         from softnav.policy.policy import link_parts
 
-        return link_parts(self.checkpoint(agent), self.encoder_dir, self.out / "base_lm")
+        return link_parts(self.checkpoint(agent), self.encoder_dir, self.base_lm_dir)
 
     def train_variant(self, v: Variant) -> dict[str, Any]:
         import torch
@@ -179,10 +180,10 @@ class Reproduction(ReproductionSetup):
         torch.set_num_threads(min(2, os.cpu_count() or 1))
         assert v.interface is not None
         root = self._link_parts(v.name)
-        base = str(self.out / "base_lm") if self.cfg.lm.preset == "tiny" else self.cfg.lm.path
+        base = str(self.base_lm_dir) if self.cfg.lm.preset == "tiny" else self.cfg.lm.path
         sft = self.cfg.sft_config(v.interface, selector_k=v.selector_k, base_lm_dir=base)
         sft.progress = self.progress
-        result, _ = train_with_alignment(self.out / "sft_samples", root / "policy", sft)
+        result, _ = train_with_alignment(self.sft_samples_dir, root / POLICY_DIR, sft)
         return {"steps": result.steps, "last_loss": result.last_loss, "val": result.val}
 
     def plan(self, agent: str, split: str, task: str = "ovon") -> PlannedEval:
@@ -191,7 +192,7 @@ class Reproduction(ReproductionSetup):
         family = variant(agent).family
         overrides = list(self.overrides)
         own_encoder = task != "ovon" and self.cfg.reproduce.task_encoders
-        encoder = str(self.task_encoder(task) if own_encoder else self.out / "encoder")
+        encoder = str(self.task_encoder(task) if own_encoder else self.encoder_run)
         if family == ENCODER:
             checkpoint = encoder
         elif family == FRONTIER:

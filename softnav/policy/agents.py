@@ -28,6 +28,7 @@ from typing import Protocol
 
 import numpy as np
 
+from softnav.checkpoint_parts import ENCODER_DIR
 from softnav.encoders.image_goal import ImageGoalMap, image_goal_dir
 from softnav.encoders.scene import CONFIG_NAME, NovelNameStop, SceneEncoder
 from softnav.encoders.text import TextEncoder
@@ -36,18 +37,16 @@ from softnav.policy.protocol import AgentView, rescue_decision
 from softnav.policy.scene_encoding import HeadReadout, ViewEncoder, as_view_encoder, freeze, goal_name
 from softnav.types import Decision, EpisodeSpec, Frame, SceneObject
 
-ENCODER_SUBDIR = "encoder"  # where `softnav train encoder --out DIR` puts the checkpoint
-
 
 def resolve_encoder_dir(checkpoint: str | Path, option: str = "--checkpoint") -> Path:
     """A scene-encoder checkpoint directory: `checkpoint` itself or its `encoder/` subdirectory;
     `option` is the command-line option the path came from, for the error."""
     path = Path(checkpoint)
-    for candidate in (path, path / ENCODER_SUBDIR):
+    for candidate in (path, path / ENCODER_DIR):
         if (candidate / CONFIG_NAME).is_file():
             return candidate
     raise FileNotFoundError(
-        f"{option} {path}: no scene encoder there (expected {CONFIG_NAME} in it or in {ENCODER_SUBDIR}/;"
+        f"{option} {path}: no scene encoder there (expected {CONFIG_NAME} in it or in {ENCODER_DIR}/;"
         " write one with `softnav train encoder --out DIR`)"
     )
 

@@ -42,6 +42,7 @@ from transformers import AutoModelForCausalLM, PreTrainedModel, PreTrainedTokeni
 
 from softnav._configbase import ConfigError, from_dict, to_dict
 from softnav._hf import quiet_weight_loading
+from softnav.checkpoint_parts import BASE_LM_DIR, ENCODER_DIR, POLICY_DIR
 from softnav.encoders.config import VisualConfig
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.text import TextEncoder
@@ -380,10 +381,10 @@ class SoftNavPolicy(nn.Module):
         root = Path(checkpoint_dir)
         if not root.is_dir():
             raise ComponentError(f"checkpoint {root} is not a directory")
-        if encoder_dir is None and not (root / "encoder").is_dir():
+        if encoder_dir is None and not (root / ENCODER_DIR).is_dir():
             raise ComponentError(f"checkpoint {root} has no encoder/ directory (SceneEncoder.save_pretrained output)")
         dev = torch.device(device)
-        scene_encoder = SceneEncoder.from_pretrained(root / "encoder" if encoder_dir is None else encoder_dir).to(dev)
+        scene_encoder = SceneEncoder.from_pretrained(root / ENCODER_DIR if encoder_dir is None else encoder_dir).to(dev)
         saved_visual = root / "visual"
         visual = VisualStream.from_pretrained(saved_visual) if saved_visual.is_dir() else VisualStream(cfg.visual)
         policy_dir = policy_directory(root)
@@ -422,7 +423,7 @@ def _load_selector(directory: Path) -> TokenSelector | None:
 
 def policy_directory(checkpoint_dir: str | Path) -> Path | None:
     """Where the trained policy of a checkpoint lies (`policy/` or `policy/final/`), or None."""
-    root = Path(checkpoint_dir) / "policy"
+    root = Path(checkpoint_dir) / POLICY_DIR
     for candidate in (root, root / "final"):
         if (candidate / POLICY_CONFIG).is_file():
             return candidate
@@ -451,7 +452,7 @@ def resolve_base_lm(base_lm: str, policy_dir: str | Path) -> str:
         places = [named]
     else:
         places = [folder / named for folder in policy_dir.parents] + [Path.cwd() / named]
-    own = [parent / "base_lm" for parent in policy_dir.parents if (parent / "policy").is_dir()][:1]
+    own = [parent / BASE_LM_DIR for parent in policy_dir.parents if (parent / POLICY_DIR).is_dir()][:1]
     for place in [*places, *own]:
         if (place / "config.json").is_file():
             return str(place)
@@ -480,7 +481,7 @@ def link_parts(root: Path, encoder_dir: Path, base_lm_dir: Path | None) -> Path:
     """Make `root` a checkpoint directory whose encoder/ and base_lm/ point (relative links) at
     the shared frozen parts, so that five variants do not hold five copies; returns `root`."""
     root.mkdir(parents=True, exist_ok=True)
-    for name, target in (("encoder", encoder_dir), ("base_lm", base_lm_dir)):
+    for name, target in ((ENCODER_DIR, encoder_dir), (BASE_LM_DIR, base_lm_dir)):
         link = root / name
         if target is not None and target.exists() and not link.exists():
             link.symlink_to(os.path.relpath(target, root))
@@ -489,8 +490,8 @@ def link_parts(root: Path, encoder_dir: Path, base_lm_dir: Path | None) -> Path:
 
 def _zero_shot_lm(checkpoint: Path, cfg: Any, policy_dir: Path | None) -> tuple[nn.Module, PreTrainedTokenizerBase]:
     """The base LM without LoRA: DIR/base_lm, else the policy's own base, else `lm.path`."""
-    if (checkpoint / "base_lm" / "config.json").is_file():
-        return load_base_lm(cfg.lm, str(checkpoint / "base_lm"))
+    if (checkpoint / BASE_LM_DIR / "config.json").is_file():
+        return load_base_lm(cfg.lm, str(checkpoint / BASE_LM_DIR))
     if policy_dir is not None:
         recipe = PolicyConfig.of(SoftNavPolicy.read_recipe(policy_dir))
         return load_base_lm(recipe.lm, policy_base_lm(policy_dir))

@@ -43,6 +43,7 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
+from softnav.checkpoint_parts import ENCODER_DIR
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
 from softnav.encoders.features import collate
 from softnav.encoders.scene import SceneEncoder, SceneOutput
@@ -63,7 +64,7 @@ def held_out_split(run: str | Path) -> tuple[dict, list[DecisionRecord], list[De
     (`without_names` drops the held-out ones). ValueError if the split no longer gives the homes
     the encoder was validated on (a changed decision list or `val_fraction`)."""
     run = Path(run)
-    summary = json.loads((run / "encoder" / SUMMARY_NAME).read_text())
+    summary = json.loads((run / ENCODER_DIR / SUMMARY_NAME).read_text())
     records = load_decision_lists(run / "decisions" / "train").records
     train, val = split_by_scene(records, EncoderTrainConfig().val_fraction, summary["seed"])
     if sorted({r.scene_id for r in val}) != summary["val_scenes"]:
