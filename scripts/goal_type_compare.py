@@ -16,17 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
+from softnav.evaluate.multigoal_tables import subtasks
 from softnav.evaluate.results import read_results
+from softnav.evaluate.stats import paired_ratio_bootstrap
 
 
-def subtasks(path: Path) -> dict[str, list[dict]]:
-    out = {}
-    for record in read_results(path):
-        found = (record.get("extra") or {}).get("subtasks")
-        if not found:
-            raise SystemExit(f"{path}: episode {record['episode_id']!r} has no sub-tasks (not a multi-goal run)")
-        out[record["episode_id"]] = found
-    return out
+def subtasks_by_episode(path: Path) -> dict[str, list[dict]]:
+    try:
+        return {record["episode_id"]: subtasks(record) for record in read_results(path)}
+    except ValueError as err:
+        raise SystemExit(f"{path}: {err}") from None
 
 
 def main() -> None:
@@ -36,7 +35,7 @@ def main() -> None:
     parser.add_argument("--goal-type", default="image", choices=("object", "description", "image"))
     parser.add_argument("--resamples", type=int, default=10_000)
     args = parser.parse_args()
-    a, b = subtasks(args.a), subtasks(args.b)
+    a, b = subtasks_by_episode(args.a), subtasks_by_episode(args.b)
     if set(a) != set(b):
         raise SystemExit(f"the runs cover different episodes ({len(set(a) ^ set(b))} differ)")
     ids = sorted(a)
@@ -53,24 +52,19 @@ def main() -> None:
         of_type = [(sa, sb) for sa, sb in zip(a[episode], b[episode], strict=True) if sa["goal_type"] == args.goal_type]
         counts.append([sum(x["success"] for x, _ in of_type), sum(y["success"] for _, y in of_type), len(of_type)])
     table = np.asarray(counts, dtype=np.float64)
-    n = table[:, 2].sum()
-    if n == 0:
+    if table[:, 2].sum() == 0:
         raise SystemExit(f"no {args.goal_type} sub-tasks in these runs")
-    rng = np.random.default_rng(0)
-    deltas = np.empty(args.resamples)
-    for r in range(args.resamples):
-        pick = table[rng.integers(0, len(ids), len(ids))]
-        deltas[r] = (pick[:, 1].sum() - pick[:, 0].sum()) / max(pick[:, 2].sum(), 1.0)
+    result = paired_ratio_bootstrap(table[:, 0], table[:, 1], table[:, 2], resamples=args.resamples)
     summary = {
         "goal_type": args.goal_type,
-        "episodes": len(ids),
-        "subtasks": int(n),
-        "sr_a": table[:, 0].sum() / n,
-        "sr_b": table[:, 1].sum() / n,
-        "delta_b_minus_a": (table[:, 1].sum() - table[:, 0].sum()) / n,
-        "ci95": [float(v) for v in np.quantile(deltas, [0.025, 0.975])],
-        "p_b_better": float((1 + np.sum(deltas <= 0)) / (args.resamples + 1)),
-        "p_a_better": float((1 + np.sum(deltas >= 0)) / (args.resamples + 1)),
+        "episodes": result.clusters,
+        "subtasks": result.trials,
+        "sr_a": result.rate_a,
+        "sr_b": result.rate_b,
+        "delta_b_minus_a": result.delta,
+        "ci95": list(result.delta_ci),
+        "p_b_better": result.p_b_better,
+        "p_a_better": result.p_a_better,
         "identical_subtasks_before_the_first_of_the_type": f"{same} of {before}",
     }
     print(json.dumps(summary, indent=2))

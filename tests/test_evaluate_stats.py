@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from softnav.evaluate.results import append_result
-from softnav.evaluate.stats import PairingError, compare_files, paired_bootstrap
+from softnav.evaluate.stats import PairingError, compare_files, paired_bootstrap, paired_ratio_bootstrap
 
 
 def runs(success_a: np.ndarray, success_b: np.ndarray, spl_a=None, spl_b=None) -> tuple[list[dict], list[dict]]:
@@ -124,3 +124,33 @@ def test_compare_files_per_split(tmp_path: Path) -> None:
     assert result.n == 4 and result.metrics["sr"].delta == 1.0
     with pytest.raises(PairingError, match=r"missing from .*b\.jsonl: \['extra'\]"):
         compare_files(tmp_path / "a.jsonl", tmp_path / "b.jsonl", split="val_unseen", resamples=500)
+
+
+def test_ratio_bootstrap_pools_trials_and_resamples_whole_clusters() -> None:
+    # 40 episodes of 1 to 5 sub-tasks; B wins one more sub-task than A in every even episode
+    rng = np.random.default_rng(5)
+    trials = rng.integers(1, 6, 40).astype(float)
+    a = np.floor(trials / 2)
+    b = a + (np.arange(40) % 2 == 0)
+    result = paired_ratio_bootstrap(a, b, trials, resamples=5000, seed=1)
+    assert result.rate_a == pytest.approx(a.sum() / trials.sum())  # pooled, not a mean of per-episode rates
+    assert result.delta == pytest.approx(20 / trials.sum())
+    assert result.p_b_better == pytest.approx(1 / 5001)  # B is never worse in any cluster
+    assert result.p_a_better > 0.999
+    assert 0.0 < result.delta_ci[0] < result.delta < result.delta_ci[1]
+    assert (result.clusters, result.trials) == (40, int(trials.sum()))
+    same = paired_ratio_bootstrap(a, a, trials, resamples=1000)
+    assert same.delta == 0.0 and same.delta_ci == (0.0, 0.0) and same.p_b_better == same.p_a_better == 1.0
+    # seeded: the same draw twice
+    assert paired_ratio_bootstrap(a, b, trials, resamples=1000, seed=7) == paired_ratio_bootstrap(
+        a, b, trials, resamples=1000, seed=7
+    )
+
+
+def test_ratio_bootstrap_refuses_impossible_counts() -> None:
+    with pytest.raises(ValueError, match="one length"):
+        paired_ratio_bootstrap([1.0, 0.0], [1.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match="0 <= successes <= trials"):
+        paired_ratio_bootstrap([2.0], [1.0], [1.0])
+    with pytest.raises(ValueError, match="no cluster holds a trial"):
+        paired_ratio_bootstrap([0.0], [0.0], [0.0])

@@ -43,7 +43,8 @@ class MultiGoalRow:
     by_type: dict[str, tuple[int, float, float]]  # goal type -> (sub-tasks, SR, SPL)
 
 
-def _subtasks(record: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+def subtasks(record: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+    """One multi-goal result line's sub-task records, in order (`extra.subtasks`)."""
     extra = record.get("extra") or {}
     subtasks = extra.get("subtasks")
     if not isinstance(subtasks, list) or not subtasks:
@@ -66,10 +67,10 @@ def multigoal_rows(records: Iterable[Mapping[str, Any]]) -> list[MultiGoalRow]:
         groups.setdefault(key, []).append(record)
     rows = []
     for (agent, task, split), members in groups.items():
-        subs = [s for r in members for s in _subtasks(r)]
+        subs = [s for r in members for s in subtasks(r)]
         success = np.array([float(s["success"]) for s in subs])
         spl = np.array([float(s["spl"]) for s in subs])
-        per_episode = [[float(s["success"]) for s in _subtasks(r)] for r in members]
+        per_episode = [[float(s["success"]) for s in subtasks(r)] for r in members]
         by_type = {}
         for goal_type in GOAL_TYPES:
             mask = np.array([s["goal_type"] == goal_type for s in subs])
@@ -124,7 +125,7 @@ def multigoal_table(records: Iterable[Mapping[str, Any]], fmt: str = "markdown")
 
 def episode_record(record: Mapping[str, Any]) -> dict[str, Any]:
     """A line with its episode-level multi-goal scores as fields the bootstrap reads."""
-    subs = _subtasks(record)
+    subs = subtasks(record)
     success = [float(s["success"]) for s in subs]
     return {
         **record,

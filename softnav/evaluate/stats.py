@@ -274,6 +274,69 @@ def paired_bootstrap(
     )
 
 
+@dataclass(frozen=True)
+class RatioComparison:
+    """A paired cluster bootstrap of a rate (a ratio of sums) of run B against run A."""
+
+    rate_a: float
+    rate_b: float
+    delta: float  # rate_b - rate_a
+    delta_ci: tuple[float, float]
+    p_b_better: float  # one-sided, P_VALUE_DEFINITION
+    p_a_better: float  # the other side: (1 + #{delta* >= 0}) / (resamples + 1)
+    clusters: int
+    trials: int
+    resamples: int
+    seed: int
+
+
+def paired_ratio_bootstrap(
+    successes_a: Sequence[float],
+    successes_b: Sequence[float],
+    trials: Sequence[float],
+    resamples: int = 10_000,
+    seed: int = 0,
+    confidence: float = 0.95,
+) -> RatioComparison:
+    """Paired bootstrap of a success rate pooled over clusters: cluster i (an episode) holds
+    `trials[i]` trials (its sub-tasks of one goal type), of which A and B each succeeded on some.
+    Clusters are resampled whole, since the trials of one lifelong episode share a map and are not
+    independent, and each resample's rate is its sums' ratio (an episode with more trials weighs more),
+    unlike `paired_bootstrap`, which averages one value per episode."""
+    a, b, n = (np.asarray(x, dtype=np.float64) for x in (successes_a, successes_b, trials))
+    if not (a.ndim == b.ndim == n.ndim == 1 and a.size == b.size == n.size):
+        raise ValueError(f"successes_a, successes_b and trials: expected three 1-D arrays of one length, got"
+                         f" shapes {a.shape}, {b.shape}, {n.shape}")  # fmt: skip
+    if np.any(n < 0) or np.any(a < 0) or np.any(b < 0) or np.any(a > n) or np.any(b > n):
+        raise ValueError("successes and trials: expected 0 <= successes <= trials in every cluster")
+    if n.sum() == 0:
+        raise ValueError("trials: no cluster holds a trial")
+    if not isinstance(resamples, int) or resamples < 100:
+        raise ValueError(f"resamples must be an integer >= 100, got {resamples!r}")
+    rng = np.random.default_rng(seed)
+    deltas = np.empty(resamples, dtype=np.float64)
+    chunk = max(1, 4_000_000 // a.size)
+    for start in range(0, resamples, chunk):
+        stop = min(resamples, start + chunk)
+        index = rng.integers(0, a.size, size=(stop - start, a.size))
+        deltas[start:stop] = (b[index].sum(axis=1) - a[index].sum(axis=1)) / np.maximum(n[index].sum(axis=1), 1.0)
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(deltas, [tail, 1.0 - tail])
+    total = float(n.sum())
+    return RatioComparison(
+        rate_a=float(a.sum() / total),
+        rate_b=float(b.sum() / total),
+        delta=float((b.sum() - a.sum()) / total),
+        delta_ci=(float(low), float(high)),
+        p_b_better=float((1 + np.count_nonzero(deltas <= _TIES)) / (resamples + 1)),
+        p_a_better=float((1 + np.count_nonzero(deltas >= -_TIES)) / (resamples + 1)),
+        clusters=int(a.size),
+        trials=int(total),
+        resamples=resamples,
+        seed=seed,
+    )
+
+
 def compare_files(
     path_a: str | os.PathLike[str],
     path_b: str | os.PathLike[str],
