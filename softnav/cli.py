@@ -937,18 +937,30 @@ def study_table_command(
     figure: Annotated[
         Path | None, typer.Option("--figure", help="Also draw the data-scaling figure (PNG) of these points.")
     ] = None,
+    chance: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--chance",
+            help="A chance level drawn across the figure's agreement panel, LABEL=SHARE"
+            " (e.g. 'random frontier=0.153', scripts/frontier_choice_baselines.py); repeatable.",
+        ),
+    ] = None,
 ) -> None:
     """The learning study's table (markdown) of finished points, and optionally its data-scaling figure."""
-    from softnav.pipeline.learning_study import load_points, plot_scaling, study_table
+    from softnav.pipeline.learning_study import load_points, parse_reference, plot_scaling, study_table
 
+    if chance and figure is None:
+        _fail("--chance draws on the figure: give --figure PATH as well")
+        return
     try:
+        references = [parse_reference(text) for text in chance or []]
         loaded = load_points(points)
-    except FileNotFoundError as err:
+    except (FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
     typer.echo("\n".join(study_table(loaded)))
     if figure is not None:
-        typer.echo(f"figure written to {plot_scaling(loaded, figure)}")
+        typer.echo(f"figure written to {plot_scaling(loaded, figure, references)}")
 
 
 def _token(cfg: Config, token_file: Path | None) -> str:

@@ -15,6 +15,7 @@ from safetensors.torch import load_file
 from softnav.pipeline.learning_study import (
     compare_points,
     load_points,
+    parse_reference,
     plot_scaling,
     rescore_point,
     run_point,
@@ -128,6 +129,13 @@ def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> N
     assert all(float(v) > 0 for v in (sign, units, tenths))
     figure = plot_scaling(points, tmp_path / "fig" / "scaling.png")
     assert figure.stat().st_size > 10_000
+    chance = [parse_reference("random frontier=0.153"), parse_reference("a = b=0.5")]
+    assert chance == [("random frontier", 0.153), ("a = b", 0.5)]
+    with_chance = plot_scaling(points, tmp_path / "fig" / "scaling-chance.png", chance)
+    assert with_chance.read_bytes() != figure.read_bytes()  # the reference lines are drawn
+    for bad in ("0.153", "random=", "random=1.5", "=0.2"):
+        with pytest.raises(ValueError, match="LABEL=SHARE"):
+            parse_reference(bad)
     with pytest.raises(FileNotFoundError, match=r"no study\.json"):
         load_points([tmp_path])
 

@@ -263,8 +263,26 @@ def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
     return out
 
 
-def plot_scaling(points: Sequence[tuple[str, dict[str, Any]]], path: Path) -> Path:
-    """The data-scaling figure: held-out scores against training samples, one line per agent."""
+def parse_reference(text: str) -> tuple[str, float]:
+    """`LABEL=SHARE` (a share in [0, 1], e.g. "random frontier=0.153") for `plot_scaling`'s references."""
+    label, sep, value = text.rpartition("=")
+    try:
+        share = float(value)
+    except ValueError:
+        share = math.nan
+    if not sep or not label.strip() or not 0.0 <= share <= 1.0:
+        raise ValueError(
+            f"--chance {text!r}: expected LABEL=SHARE with a share in [0, 1], e.g. 'random frontier=0.153'"
+        )
+    return label.strip(), share
+
+
+def plot_scaling(
+    points: Sequence[tuple[str, dict[str, Any]]], path: Path, references: Sequence[tuple[str, float]] = ()
+) -> Path:
+    """The data-scaling figure: held-out scores against training samples, one line per agent.
+    `references` (label, share) are drawn across the agreement panel: the chance levels a point's
+    agreement with the teacher is read against."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -289,6 +307,11 @@ def plot_scaling(points: Sequence[tuple[str, dict[str, Any]]], path: Path) -> Pa
         ax.set_xticks(sorted({r["n_train"] for _, r in points}))
         ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
         ax.get_xaxis().set_minor_formatter(matplotlib.ticker.NullFormatter())
+        if key == "nearest_entity_is_target":
+            for (label, share), style in zip(references, (":", "-.", (0, (1, 3))) * len(references), strict=False):
+                ax.axhline(100 * share, color="grey", linestyle=style, linewidth=1, label=label)
+            if references:
+                ax.legend(fontsize=7, loc="upper left")
         ax.set_ylim(0, 105 if key == "parse_rate" else None)  # from zero: small differences look small
         ax.set_xlabel("SFT training samples")
         ax.set_title(title + (" (%)" if share else ""))
