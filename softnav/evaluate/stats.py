@@ -205,17 +205,23 @@ def mean_ci(values: np.ndarray, resamples: int, confidence: float, seed: int) ->
     return low, high
 
 
-def _paired_resample_deltas(a: np.ndarray, b: np.ndarray, resamples: int, rng: np.random.Generator) -> np.ndarray:
-    """mean(b*) − mean(a*) for `resamples` paired resamples, in chunks to bound memory."""
-    n = a.size
-    diff = b - a
+def _resampled_sums(values: Sequence[np.ndarray], resamples: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Each array's sum over `resamples` resamples of its indices with replacement (the same
+    indices for every array: the pairing), drawn in chunks to bound memory."""
+    n = values[0].size
     chunk = max(1, 4_000_000 // n)
-    out = np.empty(resamples, dtype=np.float64)
+    out = [np.empty(resamples, dtype=np.float64) for _ in values]
     for start in range(0, resamples, chunk):
         stop = min(resamples, start + chunk)
         index = rng.integers(0, n, size=(stop - start, n))
-        out[start:stop] = diff[index].mean(axis=1)
+        for v, o in zip(values, out, strict=True):
+            o[start:stop] = v[index].sum(axis=1)
     return out
+
+
+def _paired_resample_deltas(a: np.ndarray, b: np.ndarray, resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """mean(b*) − mean(a*) for `resamples` paired resamples."""
+    return _resampled_sums([b - a], resamples, rng)[0] / a.size
 
 
 def paired_bootstrap(
@@ -313,13 +319,8 @@ def paired_ratio_bootstrap(
         raise ValueError("trials: no cluster holds a trial")
     if not isinstance(resamples, int) or resamples < 100:
         raise ValueError(f"resamples must be an integer >= 100, got {resamples!r}")
-    rng = np.random.default_rng(seed)
-    deltas = np.empty(resamples, dtype=np.float64)
-    chunk = max(1, 4_000_000 // a.size)
-    for start in range(0, resamples, chunk):
-        stop = min(resamples, start + chunk)
-        index = rng.integers(0, a.size, size=(stop - start, a.size))
-        deltas[start:stop] = (b[index].sum(axis=1) - a[index].sum(axis=1)) / np.maximum(n[index].sum(axis=1), 1.0)
+    gained, held = _resampled_sums([b - a, n], resamples, np.random.default_rng(seed))
+    deltas = gained / np.maximum(held, 1.0)
     tail = (1.0 - confidence) / 2.0
     low, high = np.quantile(deltas, [tail, 1.0 - tail])
     total = float(n.sum())

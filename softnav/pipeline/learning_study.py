@@ -18,6 +18,7 @@ returns it without training.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import time
@@ -308,7 +309,7 @@ def plot_scaling(
         ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
         ax.get_xaxis().set_minor_formatter(matplotlib.ticker.NullFormatter())
         if key == "nearest_entity_is_target":
-            for (label, share), style in zip(references, (":", "-.", (0, (1, 3))) * len(references), strict=False):
+            for (label, share), style in zip(references, itertools.cycle((":", "-.", (0, (1, 3))))):
                 ax.axhline(100 * share, color="grey", linestyle=style, linewidth=1, label=label)
             if references:
                 ax.legend(fontsize=7, loc="upper left")
