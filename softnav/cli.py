@@ -870,7 +870,10 @@ def train_study_command(
     ] = None,
     rescore: Annotated[
         bool,
-        typer.Option("--rescore", help="Score a finished point again (newer readouts, and its training samples)."),
+        typer.Option(
+            "--rescore",
+            help="Score a finished point again: newer readouts, its training samples, the preset's decision.tenths.",
+        ),
     ] = False,
     preset: Preset = "tiny",
     seed: Seed = 0,
@@ -891,7 +894,7 @@ def train_study_command(
         encoder_dir = resolve_encoder_dir(encoder, "--encoder")
         sft = point_config(cfg, agent, base_lm)
         if rescore:
-            record = rescore_point(out, samples, held_out_from)
+            record = rescore_point(out, samples, held_out_from, tenths=cfg.decision.tenths)
         else:
             record = run_point(sft, agent, samples, encoder_dir, base_lm, out, train_samples,
                                held_out_dir=held_out_from, overrides=sets or [])  # fmt: skip
@@ -921,14 +924,23 @@ def study_compare_command(
     teacher's ("sr") and snapped entity in the teacher's top 3."""
     from softnav.evaluate.stats import PairingError
     from softnav.evaluate.tables import comparison_table
-    from softnav.pipeline.learning_study import compare_points
+    from softnav.pipeline.learning_study import compare_point_errors, compare_points
 
     try:
         comparison = compare_points(a, b, resamples, seed)
+        errors = compare_point_errors(a, b, resamples, seed)
     except (PairingError, FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
     typer.echo(comparison_table(comparison, fmt="text"))
+    if errors is None:
+        typer.echo("median error: not compared (a decision has no error: unparsed, or scored before lines had one)")
+    else:
+        low, high = errors.delta_ci
+        typer.echo(
+            f"median error (m): A {errors.median_a:.3f}, B {errors.median_b:.3f}, B-A {errors.delta:+.3f}"
+            f" [{low:+.3f}, {high:+.3f}], p (B lower) {errors.p_b_lower:.4f}; paired bootstrap of the median"
+        )
 
 
 @app.command("study-table")

@@ -28,6 +28,7 @@ from softnav.encoders.config import (
 from softnav.evaluate.config import IMAGE_GOAL_INPUTS, EvalConfig, ReproduceConfig
 from softnav.mapping.config import MappingConfig, PerceptionConfig
 from softnav.policy.config import (
+    TENTHS_RULES,
     DecisionConfig,
     LMConfig,
     LoRAConfig,
@@ -86,7 +87,8 @@ class Config:
             self.sft, align_samples=align, base_lm=base_lm_dir or self.sft.base_lm, seed=self.seed, lm=self.lm,
             lora=self.lora, projector=self.projector, prompt=dataclasses.replace(self.prompt, interface=interface),
             selector=selector,
-            val_constrained=self.decision.constrained, mixed_precision=mixed_precision(self.compute_dtype()),
+            val_constrained=self.decision.constrained, val_tenths=self.decision.tenths,
+            mixed_precision=mixed_precision(self.compute_dtype()),
             frontier_targets=self.decision.encoder_stop,
         )  # fmt: skip
 
@@ -159,6 +161,12 @@ class Config:
             raise ConfigError(f"{where}: set runtime.precision at the top level, not sft.mixed_precision")
         if self.sft.frontier_targets != SFTConfig().frontier_targets:
             raise ConfigError(f"{where}: set decision.encoder_stop at the top level, not sft.frontier_targets")
+        if self.sft.val_tenths != SFTConfig().val_tenths:
+            raise ConfigError(f"{where}: set decision.tenths at the top level, not sft.val_tenths")
+        if self.decision.tenths not in TENTHS_RULES:
+            raise ConfigError(
+                f"{where}: decision.tenths = {self.decision.tenths!r}; expected one of {', '.join(TENTHS_RULES)}"
+            )
         self.sim.check_scan_frame(where)
         self._check_answer_digits(where)
         if not self.decision.snap_to_objects and not self.decision.encoder_stop:
@@ -214,6 +222,7 @@ ADDED_LATER: dict[str, Any] = {
     "sft.align_samples": 0,  # projector alignment before SFT; none before it existed
     "sft.init_from": "",
     "decision.integer_digits": 3,  # the grammar's bound before it was a setting
+    "decision.tenths": "argmax",  # greedy decoding's digit after the point
     "decision.encoder_stop": False,  # the LM decided every stop before the encoder's rule could
     "sft.frontier_targets": False,
     # encoders were trained on torch's default threads, two on the 2-core machines that made them

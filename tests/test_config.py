@@ -144,3 +144,13 @@ def test_the_answer_grammar_must_reach_the_whole_map():
     with pytest.raises(ConfigError, match=r"decision.integer_digits = 4; expected 1, 2 or 3"):
         load_config("tiny", ["decision.integer_digits=4"])
     load_config("tiny", ["decision.integer_digits=1", "mapping.size_cells=380"])  # +-9.5 m: one digit is enough
+
+
+def test_the_tenths_rule_is_checked_and_set_once_at_the_top_level():
+    assert load_config("paper").decision.tenths == "argmax"  # greedy, as the paper decodes
+    cfg = load_config("tiny", ["decision.tenths=mean"])
+    assert cfg.sft_config("soft").val_tenths == "mean"  # the held-out answers decode as the agent does
+    with pytest.raises(ConfigError, match=r"decision.tenths = 'median'; expected one of argmax, mean"):
+        load_config("tiny", ["decision.tenths=median"])
+    with pytest.raises(ConfigError, match=r"set decision.tenths at the top level, not sft.val_tenths"):
+        load_config("tiny", ["sft.val_tenths=mean"])

@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 
 from softnav.evaluate.results import append_result
-from softnav.evaluate.stats import PairingError, compare_files, paired_bootstrap, paired_ratio_bootstrap
+from softnav.evaluate.stats import (
+    PairingError,
+    compare_files,
+    paired_bootstrap,
+    paired_median_bootstrap,
+    paired_ratio_bootstrap,
+)
 
 
 def runs(success_a: np.ndarray, success_b: np.ndarray, spl_a=None, spl_b=None) -> tuple[list[dict], list[dict]]:
@@ -154,3 +160,20 @@ def test_ratio_bootstrap_refuses_impossible_counts() -> None:
         paired_ratio_bootstrap([2.0], [1.0], [1.0])
     with pytest.raises(ValueError, match="no cluster holds a trial"):
         paired_ratio_bootstrap([0.0], [0.0], [0.0])
+
+
+def test_median_bootstrap_finds_a_lower_median_and_not_an_equal_one() -> None:
+    rng = np.random.default_rng(3)
+    a = rng.uniform(0.5, 3.0, size=100)
+    lower = paired_median_bootstrap(a, a - 0.4, resamples=2_000, seed=1)  # every item 0.4 lower
+    assert lower.delta == pytest.approx(-0.4) and lower.p_b_lower < 0.01
+    assert lower.delta_ci[0] <= -0.4 + 1e-9 and lower.delta_ci[1] >= -0.4 - 1e-9 and lower.n == 100
+    same = paired_median_bootstrap(a, a, resamples=2_000, seed=1)
+    assert same.delta == 0.0 and same.p_b_lower == 1.0  # no resample says B is lower
+    higher = paired_median_bootstrap(a, a + 0.4, resamples=2_000, seed=1)
+    assert higher.p_b_lower == 1.0
+    assert paired_median_bootstrap(a, a - 0.4, resamples=2_000, seed=1) == lower  # seeded
+    with pytest.raises(ValueError, match="one length"):
+        paired_median_bootstrap(a, a[:-1])
+    with pytest.raises(ValueError, match="finite"):
+        paired_median_bootstrap([1.0, float("nan")], [1.0, 2.0])

@@ -87,9 +87,13 @@ def test_summary_keeps_recognisers_apart_and_refuses_duplicate_episodes() -> Non
     lm = rec("e1", "softnav", "val_seen", 0.0, 0.0, 0.1)
     ruled = {**lm, "extra": {**enc["extra"], "snap_to_objects": True}}
     frontiers = {**lm, "extra": {**enc["extra"], "snap_to_objects": False}}
-    assert [r.agent for r in summarize([lm, ruled, frontiers])] == [
+    # greedy tenths, as every line before the setting existed, is not named; the mean rule is
+    greedy = {**frontiers, "extra": {**frontiers["extra"], "tenths": "argmax"}}
+    mean = {**lm, "episode_id": "e2", "extra": {**frontiers["extra"], "tenths": "mean"}}
+    assert sorted(r.agent for r in summarize([lm, ruled, greedy, mean])) == [
         "softnav",
         "softnav (encoder recogniser)",
+        "softnav (encoder recogniser) [frontiers only, tenths=mean]",
         "softnav (encoder recogniser) [frontiers only]",
     ]
 

@@ -13,17 +13,19 @@ from _train_helpers import make_base_lm, make_samples, one_thread, tiny_sft_conf
 from safetensors.torch import load_file
 
 from softnav.pipeline.learning_study import (
+    compare_point_errors,
     compare_points,
     load_points,
     parse_reference,
     plot_scaling,
     rescore_point,
     run_point,
+    score_point_on,
     study_split,
     study_table,
     training_subset,
 )
-from softnav.teacher.sft_samples import SFTSampleWriter, target_label
+from softnav.teacher.sft_samples import SFTSampleWriter, load_sft_samples, target_label
 
 HERE = Path(__file__).parent
 _threads = pytest.fixture(scope="module", autouse=True)(one_thread)
@@ -114,9 +116,24 @@ def test_a_point_scores_its_training_samples_and_a_rescore_agrees(base_lm, pool,
     assert (tmp_path / "p" / "policy" / "final" / "val_decisions-free.jsonl").read_text() == trained
     same = compare_points(tmp_path / "p", tmp_path / "p", resamples=200)
     assert same.n == 8 and same.metrics["sr"].delta == 0.0
+    errors = compare_point_errors(tmp_path / "p", tmp_path / "p", resamples=200)
+    parsed = [json.loads(x) for x in trained.splitlines() if "error" in json.loads(x)]
+    if len(parsed) == 8:  # every answer parsed: the errors pair, and a point is never below itself
+        assert errors.delta == 0.0 and errors.p_b_lower == 1.0 and errors.n == 8
+    else:  # an unparsed answer has no error to pair
+        assert errors is None
     assert json.loads((tmp_path / "p" / "study.json").read_text()) == again
+    assert record["tenths"] == again["tenths"] == "argmax"
+    mean = rescore_point(tmp_path / "p", pool, tenths="mean")  # both decodings again, under the other rule
+    assert mean["tenths"] == "mean" and mean["grammar"]["n"] == mean["free"]["n"] == 8
+    grammar = (tmp_path / "p" / "policy" / "final" / "val_decisions-grammar.jsonl").read_text().splitlines()
+    assert len(grammar) == 8 and all(json.loads(x)["episode_id"] for x in grammar)
     with pytest.raises(FileNotFoundError, match=r"no study\.json"):
         rescore_point(tmp_path / "missing", pool)
+    # every decision of another directory (here the whole pool, training homes too) scored by the point
+    scores, lines = score_point_on(tmp_path / "p", pool)
+    assert scores["grammar"]["n"] == len(lines) == len(load_sft_samples(pool)) and scores["tenths"] == "argmax"
+    assert scores["grammar"]["parse_rate"] == 1.0  # the grammar always parses
 
 
 def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> None:
@@ -158,7 +175,6 @@ def test_alignment_examples_show_one_entity_and_answer_its_coordinate() -> None:
 def test_sft_starts_from_the_aligned_weights(base_lm, pool, tmp_path) -> None:
     """With `align_samples`, stage 1 trains into OUT/align/ and SFT starts from its weights (and the
     two stages resume separately); without, SFT starts from the fresh projector."""
-    from softnav.teacher.sft_samples import load_sft_samples
     from softnav.train.alignment import train_with_alignment
     from softnav.train.sft import build_policy, load_weights
 
@@ -184,7 +200,6 @@ def _tensors_of(final: Path) -> dict[str, torch.Tensor]:
 
 def test_the_alignment_stage_is_scored_on_single_entities_of_the_held_out_homes(base_lm, pool, tmp_path) -> None:
     """Stage 1 writes one token's coordinate: it is scored on that, on entities of held-out homes only."""
-    from softnav.teacher.sft_samples import load_sft_samples
     from softnav.train.alignment import train_with_alignment
 
     samples = load_sft_samples(pool)

@@ -384,3 +384,73 @@ def test_the_lean_decoding_step_gives_the_lm_s_own_logits_bit_for_bit_and_the_sa
             assert runs[True].token_ids == runs[False].token_ids, (seed, constrained)
     lm.train()
     assert not lean_decode_supported(lm)  # dropout would run: the LM's own forward then
+
+
+class PlannedLM(ScriptedLM):
+    """Proposes one planned logits row per forward: a token id (one-hot) or a full logits vector."""
+
+    def __init__(self, plan: list, vocab: int) -> None:
+        super().__init__([], 0, vocab)
+        self.plan = plan
+
+    def forward(self, inputs_embeds, attention_mask, position_ids, use_cache, past_key_values=None):
+        step = self.plan[min(self.calls, len(self.plan) - 1)]
+        self.calls += 1
+        logits = torch.zeros(inputs_embeds.shape[0], inputs_embeds.shape[1], self.vocab)
+        if isinstance(step, int):
+            logits[:, -1, step] = 1.0
+        else:
+            logits[:, -1] = step
+        return type("Out", (), {"logits": logits, "past_key_values": "kv"})()
+
+
+def _char_ids(tokenizer, delimiter: int) -> dict[str, int]:
+    vocab = constrained_vocabulary(tokenizer, delimiter, len(tokenizer))
+    return {t: i for i, t in sorted(vocab.texts.items(), reverse=True) if len(t) == 1}
+
+
+def _unsure_tenths(char: dict[str, int], vocab: int, peak: str, peak_logit: float) -> torch.Tensor:
+    """Logits with every digit at 0 and `peak` at `peak_logit`: argmax writes `peak`; with a low peak
+    the digits are nearly uniform and their mean is near 4.5."""
+    logits = torch.full((vocab,), -30.0)
+    for d in "0123456789":
+        logits[char[d]] = 0.0
+    logits[char[peak]] = peak_logit
+    return logits
+
+
+@pytest.mark.parametrize("constrained", [False, True])
+def test_the_mean_tenths_rule_writes_the_digit_nearest_the_mean_and_changes_nothing_else(tokenizer, constrained):
+    ids = special_ids(tokenizer, CFG)
+    char = _char_ids(tokenizer, ids.delimiter)
+    n = len(tokenizer)
+    unsure = _unsure_tenths(char, n, "8", 0.5)  # p(8) = 0.155, each other digit 0.094: mean 4.72
+    sure = _unsure_tenths(char, n, "8", 10.0)  # p(8) > 0.99: mean 7.99
+    plan = [char["1"], char["."], unsure, char[","], char[" "], char["-"], char["2"], char["."], sure, ids.delimiter]
+
+    def answer(tenths: str) -> str:
+        out = generate_from_embeds(
+            PlannedLM(plan, n), torch.zeros(1, 2, 4), torch.ones(1, 2, dtype=torch.long), tokenizer=tokenizer,
+            delimiter_id=ids.delimiter, pad_id=ids.pad, max_new_tokens=16, constrained=constrained,
+            skip_forced=False, tenths=tenths,
+        )  # fmt: skip
+        assert out.finished == [True]
+        return out.texts[0]
+
+    assert answer("argmax") == "1.8, -2.8"
+    assert answer("mean") == "1.5, -2.8"  # a flat distribution's mean; a confident LM keeps its digit
+    with pytest.raises(ValueError, match="tenths 'median': expected one of argmax, mean"):
+        answer("median")
+
+
+def test_the_mean_tenths_rule_leaves_a_free_answer_that_is_no_digit_alone(tokenizer):
+    ids = special_ids(tokenizer, CFG)
+    char = _char_ids(tokenizer, ids.delimiter)
+    plan = [char["1"], char["."], ids.delimiter]  # the LM ends its answer where a digit would go
+    out = generate_from_embeds(
+        PlannedLM(plan, len(tokenizer)), torch.zeros(1, 2, 4), torch.ones(1, 2, dtype=torch.long),
+        tokenizer=tokenizer, delimiter_id=ids.delimiter, pad_id=ids.pad, max_new_tokens=16, tenths="mean",
+    )  # fmt: skip
+    assert out.texts == ["1."]
+    with pytest.raises(CoordinateParseError):  # it does not parse, as under argmax
+        parse_coordinate(out.texts[0])

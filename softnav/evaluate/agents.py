@@ -150,6 +150,7 @@ def _build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | 
             extra = {"recogniser": "encoder", **rule, "snap_to_objects": cfg.decision.snap_to_objects}
         if cfg.eval.scene_encoder:  # another encoder under the checkpoint's projector and LM: its lines say which
             extra["scene_encoder"] = cfg.eval.scene_encoder
+        extra["tenths"] = cfg.decision.tenths  # how its answers chose the digit after each point
         try:
             return BuiltAgent(build_softnav_agent(name, cfg, str(checkpoint)), steps_itself=False, extra=extra)
         except (ComponentError, AgentSetupError) as err:

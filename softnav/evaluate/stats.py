@@ -338,6 +338,60 @@ def paired_ratio_bootstrap(
     )
 
 
+@dataclass(frozen=True)
+class MedianComparison:
+    """A paired bootstrap of the median of a per-item quantity (e.g. an error) of run B against run A."""
+
+    median_a: float
+    median_b: float
+    delta: float  # median_b - median_a
+    delta_ci: tuple[float, float]
+    p_b_lower: float  # one-sided, H1: B's median is lower: (1 + #{delta* >= 0}) / (resamples + 1)
+    n: int
+    resamples: int
+    seed: int
+
+
+def paired_median_bootstrap(
+    values_a: Sequence[float],
+    values_b: Sequence[float],
+    resamples: int = 10_000,
+    seed: int = 0,
+    confidence: float = 0.95,
+) -> MedianComparison:
+    """Paired bootstrap of median(B) − median(A) over items resampled together: for a quantity
+    where lower is better and whose median, not mean, is the reported figure (the learning study's
+    coordinate error, whose mean a few far-off answers dominate)."""
+    a, b = (np.asarray(x, dtype=np.float64) for x in (values_a, values_b))
+    if not (a.ndim == b.ndim == 1 and a.size == b.size and a.size > 0):
+        raise ValueError(
+            f"values_a and values_b: expected two non-empty 1-D arrays of one length, got {a.shape}, {b.shape}"
+        )
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError("values_a and values_b: expected finite numbers")
+    if not isinstance(resamples, int) or resamples < 100:
+        raise ValueError(f"resamples must be an integer >= 100, got {resamples!r}")
+    rng = np.random.default_rng(seed)
+    deltas = np.empty(resamples, dtype=np.float64)
+    chunk = max(1, 4_000_000 // a.size)
+    for start in range(0, resamples, chunk):
+        stop = min(resamples, start + chunk)
+        index = rng.integers(0, a.size, size=(stop - start, a.size))
+        deltas[start:stop] = np.median(b[index], axis=1) - np.median(a[index], axis=1)
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(deltas, [tail, 1.0 - tail])
+    return MedianComparison(
+        median_a=float(np.median(a)),
+        median_b=float(np.median(b)),
+        delta=float(np.median(b) - np.median(a)),
+        delta_ci=(float(low), float(high)),
+        p_b_lower=float((1 + np.count_nonzero(deltas >= -_TIES)) / (resamples + 1)),
+        n=int(a.size),
+        resamples=resamples,
+        seed=seed,
+    )
+
+
 def compare_files(
     path_a: str | os.PathLike[str],
     path_b: str | os.PathLike[str],

@@ -61,7 +61,8 @@ _RECOGNISER_BEFORE_KEY = {"exhausted": "rescue"}
 def agent_label(record: Mapping[str, Any]) -> str:
     """The agent's name, plus its recogniser when that is not the default ground truth, plus any
     stop-rule setting or frontier distance weight that is not the default, plus "frontiers only" for
-    an LM agent whose answers snap to frontiers only (`decision.snap_to_objects` off), plus the
+    an LM agent whose answers snap to frontiers only (`decision.snap_to_objects` off), plus the tenths
+    rule of an LM agent that did not write the greedy digit after each point (`decision.tenths`), plus the
     guardrail of a frontier baseline held to SoftNav's (`eval.frontier_guardrail`), plus "image goals
     visual" for an agent that read GOAT's image goals from their image (`eval.image_goals`), plus
     the encoder a SoftNav agent read in place of its checkpoint's (`eval.scene_encoder`).
@@ -84,6 +85,8 @@ def agent_label(record: Mapping[str, Any]) -> str:
     changed = [_setting(k, extra[k]) for k, v in _RULE_DEFAULTS.items() if k in extra and extra[k] != v]
     if extra.get("snap_to_objects") is False:  # an LM agent whose answers snap to frontiers only
         changed.append("frontiers only")
+    if extra.get("tenths", "argmax") != "argmax":  # an LM agent's digit after the point not greedy
+        changed.append(f"tenths={extra['tenths']}")
     if "frontier_guardrail" in extra:  # a frontier baseline held to SoftNav's guardrail
         changed.append(f"guardrail r={extra['frontier_guardrail']:g}")
     if extra.get("image_goals") == "visual":  # image goals read from the image, not their name

@@ -39,7 +39,6 @@ from softnav.train.data import lm_decisions
 from softnav.train.holdout import split_by_scene
 
 RESULT_NAME = "study.json"
-DECISIONS_FREE = "val_decisions-free.jsonl"  # per held-out decision, free decoding (`train.sft.train_sft`)
 DECODINGS = ("free", "grammar")
 RECIPE_KEYS = (
     "epochs",
@@ -83,14 +82,11 @@ def point_samples(
     return pool, training_subset(train_pool, n_train, sft.seed), held_out
 
 
-def rescore_point(out: Path, samples_dir: Path, held_out_dir: Path | None = None) -> dict[str, Any]:
-    """Score a finished point's final policy again, free decoding, on its held-out decisions and on as
-    many of its training samples (as a point run now records them): for points trained before those
-    readouts existed. Writes them into its study.json as `free` (updated) and `train_free`, and the
-    held-out decisions one per line for `compare_points`."""
+def _point_recipe(out: Path, tenths: str | None) -> tuple[dict[str, Any], SFTConfig, Path]:
+    """(study record, SFT recipe, final policy directory) of a finished point; the recipe reads its
+    base LM through the point's own link, and `tenths` (when given) replaces its decoding rule."""
     from softnav._configbase import from_dict
     from softnav.policy.policy import SoftNavPolicy
-    from softnav.train.sft import build_policy, evaluate_policy, load_weights
 
     record_path = out / RESULT_NAME
     if not record_path.is_file():
@@ -100,22 +96,63 @@ def rescore_point(out: Path, samples_dir: Path, held_out_dir: Path | None = None
     sft = from_dict(SFTConfig, SoftNavPolicy.read_recipe(final), str(final))
     base = out / BASE_LM_DIR
     sft = dataclasses.replace(sft, base_lm=str(base.resolve()) if base.exists() else sft.base_lm, init_from="")
+    if tenths is not None:
+        sft = dataclasses.replace(sft, val_tenths=tenths)
+    return record, sft, final
+
+
+def rescore_point(
+    out: Path, samples_dir: Path, held_out_dir: Path | None = None, tenths: str | None = None
+) -> dict[str, Any]:
+    """Score a finished point's final policy again on its held-out decisions (both decodings) and on
+    as many of its training samples (free decoding, as a point run now records them): for points
+    trained before those readouts existed, or decoded with another `tenths` rule (default: the one it
+    was scored with). Writes them into its study.json as `free` and `grammar` (updated) and
+    `train_free`, and the held-out decisions one per line for `compare_points`."""
+    from softnav.train.sft import build_policy, decisions_name, evaluate_policy, load_weights, score_both_decodings
+
+    record, sft, final = _point_recipe(out, tenths)
     _, train, held_out = point_samples(sft, samples_dir, record["n_train"], held_out_dir)
     module, _ = build_policy(sft, train)
     load_weights(module, final)
-    lines: list[dict[str, Any]] = []
+    lines: dict[str, list[dict[str, Any]]] = {}
     only = sft.frontier_targets
-    record["free"] = {
-        **record["free"],
-        **evaluate_policy(module, held_out, sft.val_batch_size, records=lines, frontiers_only=only),
-    }
-    write_durable(final / DECISIONS_FREE, "".join(json.dumps(x) + "\n" for x in lines).encode())
+    scores = score_both_decodings(
+        module, held_out, sft.val_batch_size, lines, frontiers_only=only, tenths=sft.val_tenths
+    )
+    for decoding in DECODINGS:
+        record[decoding] = {**record[decoding], **scores[decoding]}
+        text = "".join(json.dumps(x) + "\n" for x in lines[decoding])
+        write_durable(final / decisions_name(decoding), text.encode())
     pick = np.random.default_rng([sft.seed, 11]).permutation(len(train))[: len(held_out)]
     record["train_free"] = evaluate_policy(
-        module, [train[i] for i in sorted(pick)], sft.val_batch_size, frontiers_only=only
+        module, [train[i] for i in sorted(pick)], sft.val_batch_size, frontiers_only=only, tenths=sft.val_tenths
     )
-    write_json(record_path, record)
+    record["tenths"] = sft.val_tenths
+    write_json(out / RESULT_NAME, record)
     return record
+
+
+def score_point_on(
+    out: Path, samples_dir: Path, tenths: str | None = None
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """A finished point's scores (under the grammar, as the agent decodes at the tiny preset, and
+    free) on every decision of another sample directory, e.g. the teacher's decisions on a
+    validation split's episodes (`collect_sft_samples(split=...)`): does the choice it learned on
+    train homes carry over there? Returns (scores by decoding, the grammar's decision lines)."""
+    from softnav.train.sft import GRAMMAR, build_policy, load_weights, score_both_decodings
+
+    _, sft, final = _point_recipe(out, tenths)
+    decisions = lm_decisions(load_sft_samples(samples_dir), sft.frontier_targets)
+    if not decisions:
+        raise ValueError(f"{samples_dir}: no decisions to score (the teacher succeeded in none of its episodes?)")
+    module, _ = build_policy(sft, decisions)
+    load_weights(module, final)
+    lines: dict[str, list[dict[str, Any]]] = {}
+    scores = score_both_decodings(
+        module, decisions, sft.val_batch_size, lines, frontiers_only=sft.frontier_targets, tenths=sft.val_tenths
+    )
+    return {"tenths": sft.val_tenths, **scores}, lines[GRAMMAR]
 
 
 def point_config(cfg: Config, agent: str, base_lm_dir: Path | None) -> SFTConfig:
@@ -185,6 +222,7 @@ def run_point(
         "held_out_from": str(held_out_dir or samples_dir),
         "overrides": list(overrides),
         "recipe": {k: to_dict(sft)[k] for k in RECIPE_KEYS},
+        "tenths": sft.val_tenths,  # how its held-out answers chose the digit after each point
         "lora": to_dict(sft.lora),
         "base_lm": sft.base_lm,
         "steps": result.steps,
@@ -203,20 +241,41 @@ def run_point(
     return record
 
 
+def _decision_lines(point: Path) -> list[dict[str, Any]]:
+    """A finished point's held-out decisions, free decoding, one record each."""
+    from softnav.train.sft import FREE, decisions_name
+
+    path = point / POLICY_DIR / "final" / decisions_name(FREE)
+    if not path.is_file():
+        raise FileNotFoundError(f"{point}: no policy/final/{path.name}; rescore it (train study --rescore)")
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
 def compare_points(a: Path, b: Path, resamples: int = 10_000, seed: int = 0) -> Any:
     """Paired bootstrap of point B against point A over their held-out decisions (free decoding):
     "sr" is target = teacher's, and the share whose snapped entity is in the teacher's top 3."""
     from softnav.evaluate.stats import paired_bootstrap
 
-    def lines(point: Path) -> list[dict[str, Any]]:
-        path = point / POLICY_DIR / "final" / DECISIONS_FREE
-        if not path.is_file():
-            raise FileNotFoundError(f"{point}: no policy/final/{DECISIONS_FREE}; rescore it (train study --rescore)")
-        return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-
     return paired_bootstrap(
-        lines(a), lines(b), ("sr", "in_teacher_top3"), resamples, seed, label_a=a.name, label_b=b.name
-    )
+        _decision_lines(a), _decision_lines(b), ("sr", "in_teacher_top3"), resamples, seed,
+        label_a=a.name, label_b=b.name,
+    )  # fmt: skip
+
+
+def compare_point_errors(a: Path, b: Path, resamples: int = 10_000, seed: int = 0) -> Any:
+    """Paired bootstrap of B's median coordinate error against A's on the same held-out decisions
+    (free decoding), or None where a decision has no error to pair (an answer that did not parse,
+    or a point scored before its lines carried one: rescore it)."""
+    from softnav.evaluate.stats import paired_median_bootstrap
+
+    errors_a = {x["episode_id"]: x.get("error") for x in _decision_lines(a)}
+    errors_b = {x["episode_id"]: x.get("error") for x in _decision_lines(b)}
+    if set(errors_a) != set(errors_b):
+        raise ValueError(f"{a} and {b}: not the same held-out decisions; compare points of one held-out split")
+    ids = sorted(errors_a)
+    if any(errors_a[i] is None or errors_b[i] is None for i in ids):
+        return None
+    return paired_median_bootstrap([errors_a[i] for i in ids], [errors_b[i] for i in ids], resamples, seed)
 
 
 # --------------------------------------------------------------------------- table and figure
@@ -240,11 +299,11 @@ def _places(by_place: dict[str, float | None] | None) -> str:
 def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
     """Markdown rows: one per point (its name, recipe, and the held-out scores both ways)."""
     out = [
-        "| point | agent | train samples | steps | epochs | proj. lr | LoRA lr | parse free | parse grammar"
+        "| point | agent | train samples | steps | epochs | proj. lr | LoRA lr | tenths | parse free | parse grammar"
         " | target = teacher's, free | grammar | in teacher's top 3, free | median error free (m) | grammar (m)"
         " | answer to its snapped entity, free (m) | token acc. | training samples: target = teacher's"
         " | their median error (m) | samples/s | answer loss by place, free: sign / units / tenths (nats) |",
-        "|---|---|" + "---:|" * 18,
+        "|---|---|" + "---:|" * 5 + "---|" + "---:|" * 13,
     ]
     for name, r in points:
         f, g, rec = r["free"], r["grammar"], r["recipe"]
@@ -252,7 +311,8 @@ def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
         fit = r.get("train_free") or {}
         out.append(
             f"| {name} | {r['agent']} | {r['n_train']} | {r['steps']} | {r['epochs_run']:.1f} |"
-            f" {rec['projector_lr']:g} | {rec['lora_lr']:g} | {_pct(f['parse_rate'])} | {_pct(g['parse_rate'])} |"
+            f" {rec['projector_lr']:g} | {rec['lora_lr']:g} | {r.get('tenths', 'argmax')} |"
+            f" {_pct(f['parse_rate'])} | {_pct(g['parse_rate'])} |"
             f" {_pct(f['nearest_entity_is_target'])} | {_pct(g['nearest_entity_is_target'])} |"
             f" {_pct(f.get('nearest_entity_in_teacher_top3'))} |"
             f" {_m(f['coordinate_error_median'])} | {_m(g['coordinate_error_median'])} |"

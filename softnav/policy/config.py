@@ -68,6 +68,11 @@ class PromptConfig:
     confidence_decimals: int = 2
 
 
+# How the digit after a number's point is chosen: the LM's most likely (greedy decoding), or the
+# one nearest the mean of its distribution over the ten digits (`decision.generate_from_embeds`)
+TENTHS_RULES = ("argmax", "mean")
+
+
 @dataclass
 class DecisionConfig:
     """Decoding the LM's answer and snapping it to a candidate (paper §III-D)."""
@@ -77,6 +82,10 @@ class DecisionConfig:
     # constrained: digits before the point (1-3). 2 reaches +-99.9 m, past every preset's map grid
     # (640 cells x 5 cm: +-16 m), so a third digit could only name a point off the map
     integer_digits: int = 2
+    # the digit after each number's point (TENTHS_RULES): "argmax" (greedy, the paper's) or "mean";
+    # on held-out train homes "mean" did not help episodes, so every preset decodes greedily
+    # (docs/results-learning-study.md, "The digit after the point")
+    tenths: str = "argmax"
     skip_forced_tokens: bool = True  # constrained: no forward for a token the grammar forces (same tokens)
     lean_decode: bool = True  # decoding steps without transformers' per-call plumbing (same logits, bit for bit)
     ratio: float = 2.0  # frontier guardrail r: ineligible if > r x the nearest frontier's distance

@@ -4,6 +4,11 @@ Decoding is greedy with a KV cache, from ``inputs_embeds``, until the delimiter 
 `max_new_tokens`. With ``constrained=True`` a logits mask driven by `CoordinateGrammar` (a small
 state machine over characters, applied to each vocabulary entry's text) lets the LM emit only a
 well-formed coordinate (what `geometry.parse_coordinate` accepts) and then the delimiter.
+With ``tenths="mean"`` the digit after each number's point is not the LM's most likely one but
+the one nearest the mean of its distribution over the ten digits (`TENTHS_RULES`): the greedy
+digit of an LM unsure of the tenths is a mode of a flat distribution, up to 0.9 m from where the
+mean would put it, and the mean is the estimate of least expected squared error. (Measured on
+held-out train homes, it did not help episodes: every preset decodes greedily.)
 
 Snapping (paper §III-D, `snap_to_candidate`): the answer ``c`` (episode frame) goes to the
 nearest *eligible* candidate. A frontier ``f`` is eligible when its floor distance from the
@@ -33,7 +38,7 @@ from torch import nn
 from transformers import PreTrainedTokenizerBase
 
 from softnav.geometry import CoordinateParseError, EpisodeFrame, parse_coordinate
-from softnav.policy.config import DecisionConfig
+from softnav.policy.config import TENTHS_RULES, DecisionConfig
 from softnav.policy.lm import lean_decode_step, lean_decode_supported, lm_forward, output_cache, positions_from_mask
 from softnav.policy.protocol import rescue_decision
 from softnav.types import FRONTIER, OBJECT, Decision, Frontier, SceneObject
@@ -113,6 +118,27 @@ class ConstrainedVocabulary:
             i: t for i, t in enumerate(texts) if t and i not in special and i != delimiter_id and set(t) <= _ALPHABET
         }
         self._allowed: dict[GrammarState, torch.Tensor] = {}
+        self._digit_ids: torch.Tensor | None = None
+
+    def digit_ids(self) -> torch.Tensor:
+        """The token of each digit 0-9, in order: the choices of the tenths rule "mean"."""
+        if self._digit_ids is None:
+            by_text = {t: i for i, t in sorted(self.texts.items(), reverse=True)}  # the lowest id of a text
+            missing = [d for d in _DIGITS if d not in by_text]
+            if missing:
+                raise ValueError(f"decision.tenths 'mean': the tokenizer has no token for the digit(s) {missing}")
+            self._digit_ids = torch.tensor([by_text[d] for d in _DIGITS], dtype=torch.long)
+        return self._digit_ids
+
+    def tenths_next(self, state: GrammarState | None) -> bool:
+        """Whether the next character after `state` is a number's tenths digit."""
+        return state is not None and state[1] == _DOT
+
+    def track(self, state: GrammarState | None, token_id: int) -> GrammarState | None:
+        """`state` after `token_id`, or None once the text leaves the grammar (free decoding)."""
+        if state is None or token_id == self.delimiter_id or token_id not in self.texts:
+            return None
+        return self.grammar.advance(state, self.texts[token_id])
 
     def allowed(self, state: GrammarState) -> torch.Tensor:
         if state not in self._allowed:
@@ -178,6 +204,7 @@ def generate_from_embeds(
     prefill_dtype: torch.dtype | None = None,
     lean: bool = True,
     integer_digits: int = 3,
+    tenths: str = "argmax",
 ) -> Generation:
     """Greedy decoding with a KV cache from a left-padded batch of embeddings.
 
@@ -197,6 +224,10 @@ def generate_from_embeds(
 
     `lean` (where `lm.lean_decode_supported`): the decoding steps run `lm.lean_decode_step`, the
     LM's own operations without the per-call framework around them; the same logits, bit for bit.
+
+    `tenths` (`TENTHS_RULES`): "mean" writes, where the answer so far ends in a number's point and
+    the LM's choice is a digit, the digit nearest the mean of the LM's distribution over the ten
+    digits instead. Only that digit changes: an answer parses exactly when it would under "argmax".
     """
     if inputs_embeds.ndim != 3 or attention_mask.shape != inputs_embeds.shape[:2]:
         raise ValueError(
@@ -207,6 +238,8 @@ def generate_from_embeds(
         raise ValueError("generation needs a left-padded batch (collate with padding_side='left')")
     if max_new_tokens < 1:
         raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
+    if tenths not in TENTHS_RULES:
+        raise ValueError(f"tenths {tenths!r}: expected one of {', '.join(TENTHS_RULES)}")
     if constrained and max_new_tokens < MIN_CONSTRAINED_TOKENS:
         raise ValueError(
             f"constrained decoding needs max_new_tokens >= {MIN_CONSTRAINED_TOKENS} to always finish a"
@@ -229,11 +262,19 @@ def generate_from_embeds(
     lean = lean and lean_decode_supported(lm)
     finished = [False] * batch
     tokens: list[list[int]] = [[] for _ in range(batch)]
+    # the tenths rule follows each answer through the grammar, also without its mask (free decoding)
+    digits = None
+    if tenths == "mean":
+        bound = integer_digits if constrained else 3  # free: what parse_coordinate accepts
+        digits = constrained_vocabulary(tokenizer, delimiter_id, logits_out.shape[-1], bound)
+    tracked: list[GrammarState | None] = [CoordinateGrammar.start] * batch
 
     def take(row: int, token: int) -> None:
         tokens[row].append(token)
         if vocab is not None:
             states[row] = vocab.next_state(states[row], token)
+        if digits is not None:
+            tracked[row] = digits.track(tracked[row], token)
         finished[row] = token == delimiter_id or len(tokens[row]) >= max_new_tokens
 
     while True:
@@ -246,6 +287,8 @@ def generate_from_embeds(
                 allowed[row, vocab.allowed(states[row]).to(device)] = True
             logits = logits.masked_fill(~allowed, float("-inf"))
         chosen = logits.argmax(dim=-1).tolist()
+        if digits is not None:
+            _mean_tenths(chosen, logits, digits, tracked, finished)
         new: list[list[int]] = [[] for _ in range(batch)]
         for row in range(batch):
             if finished[row]:
@@ -283,6 +326,25 @@ def generate_from_embeds(
         body = ids_row[: ids_row.index(delimiter_id)] if delimiter_id in ids_row else ids_row
         texts.append(tokenizer.decode(body, skip_special_tokens=False))
     return Generation(texts, tokens, [delimiter_id in ids_row for ids_row in tokens])
+
+
+def _mean_tenths(
+    chosen: list[int],
+    logits: torch.Tensor,
+    digits: ConstrainedVocabulary,
+    tracked: list[GrammarState | None],
+    finished: list[bool],
+) -> None:
+    """In place: each unfinished row about to write a tenths digit writes the one nearest the mean
+    of its ten digits' softmax (a choice that is no digit, in free decoding, is left alone)."""
+    ids = digits.digit_ids().to(logits.device)
+    id_list = ids.tolist()
+    for row, token in enumerate(chosen):
+        if finished[row] or not digits.tenths_next(tracked[row]) or token not in id_list:
+            continue
+        p = torch.softmax(logits[row, ids].double(), dim=-1)
+        mean = float((p * torch.arange(10, dtype=p.dtype, device=p.device)).sum())
+        chosen[row] = id_list[min(int(mean + 0.5), 9)]
 
 
 # ----------------------------------------------------------------------------- snapping

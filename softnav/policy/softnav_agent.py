@@ -317,6 +317,7 @@ class SoftNavAgent:
                 lean=self.decision_cfg.lean_decode,
                 prefill_dtype=self.dtype,
                 integer_digits=self.decision_cfg.integer_digits,
+                tenths=self.decision_cfg.tenths,
             )
             end = self._clock.now()
         finally:

@@ -49,6 +49,7 @@ class SFTCollectJob(WorkerJob):
 
     encoder_dir: str = ""
     workers: int = 1
+    split: str = "train"  # another split's decisions score a policy; they never train one
 
 
 class RecordingPolicy:
@@ -126,7 +127,7 @@ def _init(job: SFTCollectJob) -> None:
     _STATE.update(
         cfg=cfg,
         env=env,
-        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), "train")},
+        episodes={e.episode_id: e for e in load_episodes(Path(job.data_dir), job.split)},
         recorder=RecordingPolicy(teacher, encoder, VisualStream(cfg.visual).eval(), cfg.visual.memory_frames, cfg),
     )
 
@@ -166,21 +167,24 @@ class SFTCollectReport:
 def collect_sft_samples(
     cfg: Config, preset: str, overrides: list[str], data_dir: Path, encoder_dir: Path, out_dir: Path,
     target_samples: int, workers: int = 1, progress: bool = True, episodes: int | None = None,
+    split: str = "train",
 ) -> SFTCollectReport:  # fmt: skip
     """Collect (or resume) until `out_dir` holds at least `target_samples` samples or train runs out.
 
     `episodes` limits the run to that many train episodes spread over every home (`choose_episodes`),
     so that a collection that stops early still covers every home; a later call with more extends it.
+    `split`: the teacher's decisions on another split's episodes (the same `episodes` that `softnav
+    eval --episodes` plays), to measure how often a policy agrees with them there; never to train on.
     """
     if target_samples <= 0:
         raise ValueError(f"target_samples {target_samples}: expected a positive number")
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     writer = SFTSampleWriter(out_dir)
     have = samples_on_disk(Path(out_dir))
-    chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), "train"), episodes)]
+    chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), split), episodes)]
     todo = [eid for eid in chosen if not writer.is_complete(eid)]
     job = SFTCollectJob(preset=preset, overrides=tuple(overrides), seed=cfg.seed, data_dir=str(data_dir),
-                        encoder_dir=str(encoder_dir), workers=workers)  # fmt: skip
+                        encoder_dir=str(encoder_dir), workers=workers, split=split)  # fmt: skip
     bar = tqdm(total=target_samples, initial=min(have, target_samples), desc="SFT samples", disable=not progress)
     ran = successes = 0
     try:

@@ -37,6 +37,7 @@ class SFTConfig:
     val_fraction: float = 0.1  # share of scenes held out for validation
     val_batch_size: int = 8
     val_constrained: bool = False  # decode held-out answers under the coordinate grammar (decision.constrained)
+    val_tenths: str = "argmax"  # held-out answers' digit after the point (decision.tenths)
     # train and score on the teacher's frontier decisions only, snapped among frontiers
     # (decision.encoder_stop: the encoder's stop rule takes every decision where the teacher, the same
     # rule on the same encoder, chose an object, so the LM is only ever asked where it explored)

@@ -71,6 +71,7 @@ RESUMABLE_KEYS = (
     "keep_checkpoints",
     "log_every",
     "val_batch_size",
+    "val_tenths",  # the held-out answers are decoded once training has ended
 )
 
 
@@ -326,6 +327,7 @@ def evaluate_policy(
     records: list[dict[str, Any]] | None = None,
     teacher_forced: dict[str, Any] | None = None,
     frontiers_only: bool = False,
+    tenths: str = DecisionConfig.tenths,
 ) -> dict[str, Any]:
     """Held-out scores: the teacher-forced ones (`teacher_forced_scores`, computed here unless given:
     they are the same under either decoding); greedy answers' coordinate error (metres, episode
@@ -334,7 +336,8 @@ def evaluate_policy(
     `decision.integer_digits`). `records`, when given, gets one line per decision (its answer and
     whether it snapped to the teacher's target), for paired comparisons of two policies on the same
     decisions. `frontiers_only` snaps answers among a decision's frontiers only (`sft.frontier_targets`,
-    as the agent snaps them without `decision.snap_to_objects`)."""
+    as the agent snaps them without `decision.snap_to_objects`). `tenths`: how the digit after each
+    point is chosen (`decision.tenths`)."""
     if not samples:
         return {"n": 0}
     forced = teacher_forced if teacher_forced is not None else teacher_forced_scores(module, samples, batch_size)
@@ -352,7 +355,7 @@ def evaluate_policy(
         chunk = list(samples[start : start + batch_size])
         batch = prompt(chunk, module.selector).to(module.lm.device)
         gen = module.generate(module.embed(batch), batch.attention_mask, max_new_tokens=max_new_tokens,
-                              constrained=constrained, integer_digits=integer_digits)  # fmt: skip
+                              constrained=constrained, integer_digits=integer_digits, tenths=tenths)  # fmt: skip
         for sample, text in zip(chunk, gen.texts, strict=True):
             line: dict[str, Any] = {"episode_id": f"{sample.episode_id}@{sample.step}", "answer": text,
                                     "success": False, "in_teacher_top3": 0.0}  # fmt: skip
@@ -364,6 +367,7 @@ def evaluate_policy(
                 continue
             parsed += 1
             errors.append(float(np.linalg.norm(xy - np.asarray(sample.target_xy))))
+            line["error"] = errors[-1]  # metres from the teacher's target
             if sample.target_index >= 0 and len(sample.scene.kinds):
                 entity_xy = sample.frame.to_episode(np.asarray(sample.scene.positions)).reshape(-1, 2)
                 with_target += 1
@@ -405,16 +409,22 @@ def evaluate_policy(
 FREE, GRAMMAR = "free", "grammar"  # the two ways held-out answers are decoded
 
 
+def decisions_name(decoding: str) -> str:
+    """The file of a final policy's held-out decisions under `decoding`, one per line."""
+    return f"val_decisions-{decoding}.jsonl"
+
+
 def score_both_decodings(
     module: SoftNavPolicy,
     samples: Sequence[SFTSample],
     batch_size: int,
     records: dict[str, list[dict[str, Any]]] | None = None,
     frontiers_only: bool = False,
+    tenths: str = DecisionConfig.tenths,
 ) -> dict[str, dict[str, float | None]]:
     """Held-out scores under free greedy decoding and under the coordinate grammar: the first says
     whether the LM writes the answer format itself, the second what the agent gets with
-    `decision.constrained`."""
+    `decision.constrained`. Both choose the digit after each point by `tenths`."""
     lines = {} if records is None else records
     forced = teacher_forced_scores(module, samples, batch_size) if samples else None
     return {
@@ -426,6 +436,7 @@ def score_both_decodings(
             records=lines.setdefault(decoding, []),
             teacher_forced=forced,
             frontiers_only=frontiers_only,
+            tenths=tenths,
         )
         for decoding in (FREE, GRAMMAR)
     }
@@ -676,7 +687,9 @@ def train_sft(
     unwrapped = accelerator.unwrap_model(model)
     decisions: dict[str, list[dict[str, Any]]] = {}
     by_decoding = (
-        score_both_decodings(unwrapped, val, cfg.val_batch_size, decisions, frontiers_only=cfg.frontier_targets)
+        score_both_decodings(
+            unwrapped, val, cfg.val_batch_size, decisions, frontiers_only=cfg.frontier_targets, tenths=cfg.val_tenths
+        )
         if evaluate and main
         else {}
     )
@@ -685,8 +698,9 @@ def train_sft(
     if score_training > 0 and evaluate and main:
         pick = np.random.default_rng([cfg.seed, 11]).permutation(len(train))[: min(score_training, len(train))]
         train_scores = evaluate_policy(
-            unwrapped, [train[i] for i in sorted(pick)], cfg.val_batch_size, frontiers_only=cfg.frontier_targets
-        )
+            unwrapped, [train[i] for i in sorted(pick)], cfg.val_batch_size,
+            frontiers_only=cfg.frontier_targets, tenths=cfg.val_tenths,
+        )  # fmt: skip
     final = out / "final"
     if main:
         tmp = out / "final.tmp"
@@ -699,7 +713,7 @@ def train_sft(
         write_json(tmp / EVAL_NAME, record)
         for decoding, lines in decisions.items():  # per held-out decision, for paired comparisons
             text = "".join(json.dumps(x) + "\n" for x in lines)
-            write_durable(tmp / f"val_decisions-{decoding}.jsonl", text.encode())
+            write_durable(tmp / decisions_name(decoding), text.encode())
         if final.exists():
             shutil.rmtree(final)
         os.replace(tmp, final)
