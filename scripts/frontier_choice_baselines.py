@@ -8,7 +8,10 @@ The held-out decisions are those `softnav train study` scores with `decision.enc
 pool's split by scene (`sft.val_fraction`, `sft.seed`), the teacher's frontier decisions only.
 Distances are on the floor plane (x, z), as the agent's guardrail measures them.
 
-Run: python scripts/frontier_choice_baselines.py SAMPLES_DIR [--preset tiny]
+With `--all`, every frontier decision of the directory instead: e.g. the teacher's decisions on a
+validation split collected by `scripts/split_decisions.py`.
+
+Run: python scripts/frontier_choice_baselines.py SAMPLES_DIR [--preset tiny] [--all]
 """
 
 from __future__ import annotations
@@ -31,13 +34,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("samples", type=Path, help="an SFT sample directory (softnav train sft-samples --out)")
     parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--all", action="store_true", help="every decision of SAMPLES_DIR, not its held-out homes'")
     args = parser.parse_args()
     cfg = load_config(args.preset)
     sft = cfg.sft
-    _, held_out = study_split(load_sft_samples(args.samples), sft.val_fraction, sft.seed)
+    samples = load_sft_samples(args.samples)
+    held_out = samples if args.all else study_split(samples, sft.val_fraction, sft.seed)[1]
     decisions = lm_decisions(held_out, frontier_targets=True)
     if not decisions:
-        raise SystemExit(f"{args.samples}: no held-out frontier decisions")
+        raise SystemExit(f"{args.samples}: no {'' if args.all else 'held-out '}frontier decisions")
     nearest, random_pick, outside, random_eligible, n_eligible = [], [], [], [], []
     for sample in decisions:
         frontiers = np.flatnonzero(np.asarray(sample.scene.kinds) == FRONTIER)
@@ -52,7 +57,7 @@ def main() -> None:
         random_eligible.append(target_eligible / eligible.sum())
         n_eligible.append(int(eligible.sum()))
     print(json.dumps({
-        "held_out_frontier_decisions": len(decisions),
+        "frontier_decisions" if args.all else "held_out_frontier_decisions": len(decisions),
         "frontiers_per_decision_mean": float(np.mean([1.0 / p for p in random_pick])),
         "random_frontier_is_target": float(np.mean(random_pick)),
         "nearest_frontier_is_target": float(np.mean(nearest)),

@@ -21,6 +21,7 @@ import json
 from pathlib import Path
 
 from softnav.config import load_config
+from softnav.evaluate.stats import paired_bootstrap, paired_median_bootstrap
 from softnav.persistence import write_durable, write_json
 from softnav.pipeline.learning_study import score_point_on
 from softnav.policy.agents import resolve_encoder_dir
@@ -71,7 +72,31 @@ def main() -> None:
             f"{point.name}: {g['n']} decisions, target = teacher's {g['nearest_entity_is_target']:.3f},"
             f" top 3 {g['nearest_entity_in_teacher_top3']:.3f}, median error {g['coordinate_error_median']:.2f} m"
         )
+    result["compared_with_first"] = compare_with_first(args.out, [p.name for p in args.points])
     write_json(args.out, result)
+
+
+def compare_with_first(out: Path, names: list[str]) -> dict[str, dict]:
+    """Each later point against the first on the same decisions: paired bootstraps of target =
+    teacher's and of the teacher's top 3 (the study's `compare_points`), and of the median error."""
+    lines = {n: [json.loads(x) for x in out.with_name(f"{out.stem}-{n}.jsonl").read_text().splitlines()] for n in names}
+    compared = {}
+    for name in names[1:]:
+        a, b = lines[names[0]], lines[name]
+        c = paired_bootstrap(a, b, ("sr", "in_teacher_top3"), label_a=names[0], label_b=name)
+        m = paired_median_bootstrap([x["error"] for x in a], [x["error"] for x in b])  # the grammar always parses
+        compared[name] = {
+            "against": names[0],
+            **{
+                k: {"delta": v.delta, "delta_ci": list(v.delta_ci), "p_b_better": v.p_value}
+                for k, v in c.metrics.items()
+            },
+            "median_error": {"delta": m.delta, "delta_ci": list(m.delta_ci), "p_b_lower": m.p_b_lower},
+        }
+        sr = c.metrics["sr"]
+        print(f"{name} vs {names[0]}: target = teacher's {sr.delta:+.3f} (p {sr.p_value:.4f}),"
+              f" median error {m.delta:+.2f} m (p {m.p_b_lower:.4f})")  # fmt: skip
+    return compared
 
 
 if __name__ == "__main__":
