@@ -147,6 +147,7 @@ def test_encoder_stop_takes_an_accepted_object_without_the_lm() -> None:
     decision = agent.decide(view)
     assert decision.kind == OBJECT and decision.stop_at_target
     assert agent.last_timing is not None and agent.last_timing.lm_prefill == 0.0 and agent.last_timing.encoder > 0
+    assert agent.last_lm_readout is None  # the stop rule decided: no LM state to ask the teacher about
     heads = agent.scene_encoder.encode_view(view).heads
     assert heads is not None and decision.entity_id == view.objects[int(np.argmax(heads.grounding_probs))].object_id
 
@@ -156,9 +157,14 @@ def test_encoder_stop_with_frontier_snapping_asks_the_lm_for_a_frontier_only(see
     """With no object accepted and `decision.snap_to_objects=false` (the paper's §III-D), the LM's
     answer always lands on a frontier, however many objects the view holds."""
     agent = _encoder_stop_agent(["decision.snap_to_objects=false"], math.inf)
-    decision = agent.decide(_view(load_config("micro"), 3, 8, seed=seed))
+    view = _view(load_config("micro"), 3, 8, seed=seed)
+    decision = agent.decide(view)
     assert decision.kind == FRONTIER and not decision.stop_at_target and decision.parse_ok
     assert agent.last_timing is not None and agent.last_timing.lm_prefill > 0
+    # the heads' readout of the state the LM decided in: one frontier logit per frontier of the view
+    assert agent.last_lm_readout is not None and len(agent.last_lm_readout.frontier_logits) == len(view.frontiers)
+    agent.reset()
+    assert agent.last_lm_readout is None
 
 
 @pytest.mark.parametrize(("exhausted", "kind"), [("best-object", OBJECT), ("rescue", None)])

@@ -65,6 +65,7 @@ from softnav.policy.prompts import INTERFACES, build_inputs, instruction_for, sp
 from softnav.policy.protocol import AgentView, rescue_decision
 from softnav.policy.scene_encoding import (
     EncodedView,
+    HeadReadout,
     ImageGoalSceneEncoder,
     ViewEncoder,
     as_view_encoder,
@@ -201,6 +202,9 @@ class SoftNavAgent:
         self.timings: list[DecisionTiming] = []
         self.last_timing: DecisionTiming | None = None
         self.last_prompt_text = ""
+        # the encoder heads' readout at the last decision the LM took (None where the stop rule, a
+        # rescue or an encoder without heads decided): what the 3d-policy would choose in that state
+        self.last_lm_readout: HeadReadout | None = None
 
     # ------------------------------------------------------------------ protocol
 
@@ -209,6 +213,7 @@ class SoftNavAgent:
         self.memory.reset()
         self.timings = []
         self.last_timing = None
+        self.last_lm_readout = None
 
     def observe(self, frame: Frame) -> None:
         """Keep one frame for the rolling visual memory (encoded at the next decision)."""
@@ -225,6 +230,7 @@ class SoftNavAgent:
         timing.visual_frames = self.memory.flush()
         timing.visual = clock.now() - start
         start = clock.now()
+        self.last_lm_readout = None
         if not view.frontiers and not view.objects:
             decision = rescue_decision(view.position)
         else:
@@ -269,6 +275,7 @@ class SoftNavAgent:
         ruled = self._stop_rule_decision(view, encoded)
         if ruled is not None:
             return ruled
+        self.last_lm_readout = encoded.heads
         scene = encoded.tokens
         if c.selector is not None:
             embedding = self.scene_encoder.text_encoder.encode([instruction])[0].to(c.device)

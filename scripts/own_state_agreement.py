@@ -1,0 +1,125 @@
+"""How often does a trained SoftNav point choose the teacher's frontier in the states its own episodes reach?
+
+The learning study scores a point on the teacher's decisions: states the teacher's own
+trajectories reach (`scripts/split_decisions.py` for a validation split). In its own episodes the
+student reaches other states. This plays a split's episodes with the point (as `softnav eval`
+plays them: same seeds, same loop) and, at every decision its LM takes, asks the teacher what it
+would choose there: the 3d-policy's frontier is the argmax of the encoder's frontier head, which
+the SoftNav agent computes anyway for its stop rule (`SoftNavAgent.last_lm_readout`). The teacher
+is stateless between decisions, so asking it changes nothing the student does. It measures; it
+chooses nothing.
+
+Usage: python scripts/own_state_agreement.py POINT SPLIT OUT.json [--episodes N] [--scenes a,b] [--set k=v ...]
+  e.g. python scripts/own_state_agreement.py runs/study/points/softnav-frontiers-n4800 val_seen \
+       docs/results/learning-study/frontier-decision/val/own-states-val_seen-softnav-frontiers-n4800.json --episodes 120
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from softnav.config import load_config
+from softnav.evaluate.agents import build_agent
+from softnav.evaluate.evaluation import select_episodes
+from softnav.evaluate.runner import episode_seed, seed_everything
+from softnav.persistence import write_json
+from softnav.policy.decision import eligible_frontiers
+from softnav.policy.protocol import AgentView, run_decision_agent
+from softnav.sim.benchmark import default_data_dir, ensure_benchmark, load_episodes
+from softnav.sim.env import make_env
+from softnav.types import FRONTIER, Decision, EpisodeSpec, Frame
+
+
+class AskingTeacher:
+    """The student, unchanged, plus one line per LM decision: its frontier and the teacher's."""
+
+    def __init__(self, student: Any, ratio: float, ratio_floor: float) -> None:
+        self.student = student
+        self.name = student.name
+        self.ratio, self.ratio_floor = ratio, ratio_floor
+        self.lines: list[dict[str, Any]] = []
+        self.episode_id = ""
+
+    def reset(self, episode: EpisodeSpec) -> None:
+        self.episode_id = episode.episode_id
+        self.student.reset(episode)
+
+    def observe(self, frame: Frame) -> None:
+        self.student.observe(frame)
+
+    def decide(self, view: AgentView) -> Decision:
+        decision = self.student.decide(view)
+        heads = self.student.last_lm_readout
+        if heads is not None and decision.kind == FRONTIER and len(view.frontiers):
+            logits = np.asarray(heads.frontier_logits)
+            ids = [f.frontier_id for f in view.frontiers]
+            teacher = int(np.argmax(logits))
+            eligible = eligible_frontiers(view.frontiers, view.position, self.ratio, self.ratio_floor)
+            self.lines.append({
+                "episode_id": f"{self.episode_id}@{view.step}",
+                "success": ids[teacher] == decision.entity_id,
+                "in_teacher_top3": float(decision.entity_id in {ids[i] for i in np.argsort(-logits)[:3]}),
+                "teacher_eligible": bool(eligible[teacher]),
+                "frontiers": len(ids),
+                "eligible": int(eligible.sum()),
+            })  # fmt: skip
+        return decision
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("point", type=Path)
+    parser.add_argument("split")
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--episodes", type=int, default=None)
+    parser.add_argument("--scenes", default="", help="only these homes (comma-separated), e.g. held-out train homes")
+    parser.add_argument("--agent", default="softnav")
+    parser.add_argument("--set", dest="sets", action="append", default=[])
+    parser.add_argument("--preset", default="tiny")
+    args = parser.parse_args()
+    cfg = load_config(args.preset, args.sets, seed=0)
+    data_dir = ensure_benchmark(default_data_dir(cfg), cfg)
+    episodes = load_episodes(data_dir, args.split)
+    if args.scenes:
+        scenes = set(args.scenes.split(","))
+        episodes = [e for e in episodes if e.scene_id in scenes]
+    episodes = select_episodes(episodes, args.episodes)
+    env = make_env(cfg.sim, data_dir)
+    built = build_agent(args.agent, env, cfg, 0, str(args.point))
+    agent = AskingTeacher(built.agent, cfg.decision.ratio, cfg.decision.ratio_floor)
+    successes = []
+    for episode in tqdm(episodes, desc="episodes"):
+        seed_everything(episode_seed(episode.episode_id, 0))
+        run_decision_agent(env, agent, episode, cfg.protocol, cfg.mapping, cfg.sim.camera_height, cfg.perception)
+        successes.append({"episode_id": episode.episode_id, "success": float(env.get_metrics()["success"])})
+    lines = agent.lines
+    if not lines:
+        raise SystemExit("no LM decision in these episodes")
+    share = {k: float(np.mean([x[k] for x in lines])) for k in ("success", "in_teacher_top3", "teacher_eligible")}
+    result = {
+        "point": args.point.name,
+        "split": args.split,
+        "episodes": len(episodes),
+        "sr": float(np.mean([x["success"] for x in successes])),
+        "lm_decisions": len(lines),
+        "student_frontier_is_teachers": share["success"],
+        "student_frontier_in_teachers_top3": share["in_teacher_top3"],
+        "teachers_frontier_within_guardrail": share["teacher_eligible"],
+        "random_eligible_frontier_is_teachers": float(
+            np.mean([x["teacher_eligible"] / max(x["eligible"], 1) for x in lines])
+        ),
+        "frontiers_per_decision_mean": float(np.mean([x["frontiers"] for x in lines])),
+        "episodes_success": successes,
+        "decisions": lines,
+    }
+    write_json(args.out, result)
+    print({k: v for k, v in result.items() if k not in ("episodes_success", "decisions")})
+
+
+if __name__ == "__main__":
+    main()
