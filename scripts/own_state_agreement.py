@@ -9,7 +9,11 @@ the SoftNav agent computes anyway for its stop rule (`SoftNavAgent.last_lm_reado
 is stateless between decisions, so asking it changes nothing the student does. It measures; it
 chooses nothing.
 
+Each share comes with a 95 % interval from a bootstrap over episodes (a decision's states are not
+independent of its episode's others); `--summarise OUT.json` recomputes the figures of a saved run.
+
 Usage: python scripts/own_state_agreement.py POINT SPLIT OUT.json [--episodes N] [--scenes a,b] [--set k=v ...]
+       python scripts/own_state_agreement.py --summarise OUT.json
   e.g. python scripts/own_state_agreement.py runs/study/points/softnav-frontiers-n4800 val_seen \
        docs/results/learning-study/frontier-decision/val/own-states-val_seen-softnav-frontiers-n4800.json --episodes 120
 """
@@ -17,6 +21,8 @@ Usage: python scripts/own_state_agreement.py POINT SPLIT OUT.json [--episodes N]
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -71,8 +77,47 @@ class AskingTeacher:
         return decision
 
 
+def episode_bootstrap(lines: list[dict[str, Any]], key: str, resamples: int = 10_000, seed: int = 0) -> list[float]:
+    """95 % interval of the share of `key` over decisions, resampling whole episodes."""
+    by_episode: dict[str, list[float]] = {}
+    for x in lines:
+        by_episode.setdefault(x["episode_id"].rsplit("@", 1)[0], []).append(float(x[key]))
+    hits = np.array([sum(v) for v in by_episode.values()])
+    counts = np.array([len(v) for v in by_episode.values()])
+    index = np.random.default_rng(seed).integers(0, len(hits), size=(resamples, len(hits)))
+    shares = hits[index].sum(axis=1) / counts[index].sum(axis=1)
+    return [float(q) for q in np.quantile(shares, [0.025, 0.975])]
+
+
+def summary(lines: list[dict[str, Any]]) -> dict[str, Any]:
+    """The shares of a run's LM decisions, with their episode-bootstrap intervals."""
+    allowed = [x for x in lines if x["teacher_eligible"]]
+    out: dict[str, Any] = {"lm_decisions": len(lines)}
+    for name, key, subset in [
+        ("student_frontier_is_teachers", "success", lines),
+        ("student_frontier_in_teachers_top3", "in_teacher_top3", lines),
+        ("teachers_frontier_within_guardrail", "teacher_eligible", lines),
+        ("student_frontier_is_teachers_where_allowed", "success", allowed),
+    ]:
+        out[name] = float(np.mean([x[key] for x in subset]))
+        out[name + "_ci"] = episode_bootstrap(subset, key)
+    out["random_eligible_frontier_is_teachers"] = float(
+        np.mean([x["teacher_eligible"] / max(x["eligible"], 1) for x in lines])
+    )
+    out["random_eligible_frontier_is_teachers_where_allowed"] = float(np.mean([1 / x["eligible"] for x in allowed]))
+    out["frontiers_per_decision_mean"] = float(np.mean([x["frontiers"] for x in lines]))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    if len(sys.argv) == 3 and sys.argv[1] == "--summarise":
+        path = Path(sys.argv[2])
+        saved = json.loads(path.read_text())
+        saved.update(summary(saved["decisions"]))
+        write_json(path, saved)
+        print({k: v for k, v in saved.items() if k not in ("episodes_success", "decisions")})
+        return
     parser.add_argument("point", type=Path)
     parser.add_argument("split")
     parser.add_argument("out", type=Path)
@@ -100,20 +145,12 @@ def main() -> None:
     lines = agent.lines
     if not lines:
         raise SystemExit("no LM decision in these episodes")
-    share = {k: float(np.mean([x[k] for x in lines])) for k in ("success", "in_teacher_top3", "teacher_eligible")}
     result = {
         "point": args.point.name,
         "split": args.split,
         "episodes": len(episodes),
         "sr": float(np.mean([x["success"] for x in successes])),
-        "lm_decisions": len(lines),
-        "student_frontier_is_teachers": share["success"],
-        "student_frontier_in_teachers_top3": share["in_teacher_top3"],
-        "teachers_frontier_within_guardrail": share["teacher_eligible"],
-        "random_eligible_frontier_is_teachers": float(
-            np.mean([x["teacher_eligible"] / max(x["eligible"], 1) for x in lines])
-        ),
-        "frontiers_per_decision_mean": float(np.mean([x["frontiers"] for x in lines])),
+        **summary(lines),
         "episodes_success": successes,
         "decisions": lines,
     }

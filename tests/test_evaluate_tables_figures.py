@@ -90,9 +90,13 @@ def test_summary_keeps_recognisers_apart_and_refuses_duplicate_episodes() -> Non
     # greedy tenths, as every line before the setting existed, is not named; the mean rule is
     greedy = {**frontiers, "extra": {**frontiers["extra"], "tenths": "argmax"}}
     mean = {**lm, "episode_id": "e2", "extra": {**frontiers["extra"], "tenths": "mean"}}
-    assert sorted(r.agent for r in summarize([lm, ruled, greedy, mean])) == [
+    # the paper's guardrail (every line before the ratio was recorded) is not named; another is
+    paper = {**lm, "episode_id": "e3", "extra": {**frontiers["extra"], "guardrail_ratio": 2.0}}
+    wide = {**lm, "episode_id": "e3", "extra": {**frontiers["extra"], "guardrail_ratio": 1000.0}}
+    assert sorted(r.agent for r in summarize([lm, ruled, greedy, mean, paper, wide])) == [
         "softnav",
         "softnav (encoder recogniser)",
+        "softnav (encoder recogniser) [frontiers only, guardrail r=1000]",
         "softnav (encoder recogniser) [frontiers only, tenths=mean]",
         "softnav (encoder recogniser) [frontiers only]",
     ]

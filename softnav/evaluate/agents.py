@@ -151,6 +151,7 @@ def _build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | 
         if cfg.eval.scene_encoder:  # another encoder under the checkpoint's projector and LM: its lines say which
             extra["scene_encoder"] = cfg.eval.scene_encoder
         extra["tenths"] = cfg.decision.tenths  # how its answers chose the digit after each point
+        extra["guardrail_ratio"] = cfg.decision.ratio  # the frontiers its answers may snap to
         try:
             return BuiltAgent(build_softnav_agent(name, cfg, str(checkpoint)), steps_itself=False, extra=extra)
         except (ComponentError, AgentSetupError) as err:

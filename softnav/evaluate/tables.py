@@ -16,6 +16,7 @@ import numpy as np
 from softnav.checkpoint_parts import ENCODER_DIR
 from softnav.evaluate.config import EvalConfig
 from softnav.evaluate.stats import Comparison, metric_field
+from softnav.policy.config import DecisionConfig
 from softnav.sim.task import OBJECT_GOAL
 
 # Splits in the task's order; any other split follows, alphabetically.
@@ -44,6 +45,7 @@ def split_rank(split: str) -> tuple[int, str]:
     return (SPLIT_ORDER.index(split), "") if split in SPLIT_ORDER else (len(SPLIT_ORDER), split)
 
 
+_PAPER_GUARDRAIL = DecisionConfig().ratio  # every LM line before its ratio was recorded ran with it
 _RULE_KEYS = ("recogniser_threshold", "naming_threshold", "exhausted", "frontier_distance_weight")
 _RULE_DEFAULTS = {name: getattr(EvalConfig(), name) for name in _RULE_KEYS}
 # a 3d-policy line written before a setting existed ran with this value (MTU3D's rule throughout),
@@ -62,7 +64,8 @@ def agent_label(record: Mapping[str, Any]) -> str:
     """The agent's name, plus its recogniser when that is not the default ground truth, plus any
     stop-rule setting or frontier distance weight that is not the default, plus "frontiers only" for
     an LM agent whose answers snap to frontiers only (`decision.snap_to_objects` off), plus the tenths
-    rule of an LM agent that did not write the greedy digit after each point (`decision.tenths`), plus the
+    rule of an LM agent that did not write the greedy digit after each point (`decision.tenths`) and its
+    guardrail when it is not the paper's r = 2 (`decision.ratio`), plus the
     guardrail of a frontier baseline held to SoftNav's (`eval.frontier_guardrail`), plus "image goals
     visual" for an agent that read GOAT's image goals from their image (`eval.image_goals`), plus
     the encoder a SoftNav agent read in place of its checkpoint's (`eval.scene_encoder`).
@@ -87,6 +90,8 @@ def agent_label(record: Mapping[str, Any]) -> str:
         changed.append("frontiers only")
     if extra.get("tenths", "argmax") != "argmax":  # an LM agent's digit after the point not greedy
         changed.append(f"tenths={extra['tenths']}")
+    if extra.get("guardrail_ratio", _PAPER_GUARDRAIL) != _PAPER_GUARDRAIL:  # an LM agent's other guardrail
+        changed.append(f"guardrail r={extra['guardrail_ratio']:g}")
     if "frontier_guardrail" in extra:  # a frontier baseline held to SoftNav's guardrail
         changed.append(f"guardrail r={extra['frontier_guardrail']:g}")
     if extra.get("image_goals") == "visual":  # image goals read from the image, not their name
