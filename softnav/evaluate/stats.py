@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -205,17 +205,27 @@ def mean_ci(values: np.ndarray, resamples: int, confidence: float, seed: int) ->
     return low, high
 
 
-def _resampled_sums(values: Sequence[np.ndarray], resamples: int, rng: np.random.Generator) -> list[np.ndarray]:
-    """Each array's sum over `resamples` resamples of its indices with replacement (the same
-    indices for every array: the pairing), drawn in chunks to bound memory."""
-    n = values[0].size
+def _check_resamples(resamples: Any) -> None:
+    if not isinstance(resamples, int) or resamples < 100:
+        raise ValueError(f"resamples must be an integer >= 100, got {resamples!r}")
+
+
+def _resample_chunks(n: int, resamples: int, rng: np.random.Generator) -> Iterator[tuple[slice, np.ndarray]]:
+    """`resamples` resamples of n indices with replacement, drawn in chunks to bound memory: each
+    chunk's rows of the output, and its (rows, n) indices."""
     chunk = max(1, 4_000_000 // n)
-    out = [np.empty(resamples, dtype=np.float64) for _ in values]
     for start in range(0, resamples, chunk):
         stop = min(resamples, start + chunk)
-        index = rng.integers(0, n, size=(stop - start, n))
+        yield slice(start, stop), rng.integers(0, n, size=(stop - start, n))
+
+
+def _resampled_sums(values: Sequence[np.ndarray], resamples: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Each array's sum over `resamples` resamples of its indices with replacement (the same
+    indices for every array: the pairing)."""
+    out = [np.empty(resamples, dtype=np.float64) for _ in values]
+    for rows, index in _resample_chunks(values[0].size, resamples, rng):
         for v, o in zip(values, out, strict=True):
-            o[start:stop] = v[index].sum(axis=1)
+            o[rows] = v[index].sum(axis=1)
     return out
 
 
@@ -238,8 +248,7 @@ def paired_bootstrap(
 
     Every metric uses the same resampled episode indices, so their CIs are jointly consistent.
     """
-    if not isinstance(resamples, int) or resamples < 100:
-        raise ValueError(f"resamples must be an integer >= 100, got {resamples!r}")
+    _check_resamples(resamples)
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
     if not metrics:
@@ -317,8 +326,7 @@ def paired_ratio_bootstrap(
         raise ValueError("successes and trials: expected 0 <= successes <= trials in every cluster")
     if n.sum() == 0:
         raise ValueError("trials: no cluster holds a trial")
-    if not isinstance(resamples, int) or resamples < 100:
-        raise ValueError(f"resamples must be an integer >= 100, got {resamples!r}")
+    _check_resamples(resamples)
     gained, held = _resampled_sums([b - a, n], resamples, np.random.default_rng(seed))
     deltas = gained / np.maximum(held, 1.0)
     tail = (1.0 - confidence) / 2.0
@@ -369,15 +377,10 @@ def paired_median_bootstrap(
         )
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
         raise ValueError("values_a and values_b: expected finite numbers")
-    if not isinstance(resamples, int) or resamples < 100:
-        raise ValueError(f"resamples must be an integer >= 100, got {resamples!r}")
-    rng = np.random.default_rng(seed)
+    _check_resamples(resamples)
     deltas = np.empty(resamples, dtype=np.float64)
-    chunk = max(1, 4_000_000 // a.size)
-    for start in range(0, resamples, chunk):
-        stop = min(resamples, start + chunk)
-        index = rng.integers(0, a.size, size=(stop - start, a.size))
-        deltas[start:stop] = np.median(b[index], axis=1) - np.median(a[index], axis=1)
+    for rows, index in _resample_chunks(a.size, resamples, np.random.default_rng(seed)):
+        deltas[rows] = np.median(b[index], axis=1) - np.median(a[index], axis=1)
     tail = (1.0 - confidence) / 2.0
     low, high = np.quantile(deltas, [tail, 1.0 - tail])
     return MedianComparison(
