@@ -21,9 +21,8 @@ import json
 from pathlib import Path
 
 from softnav.config import load_config
-from softnav.evaluate.stats import paired_bootstrap, paired_median_bootstrap
 from softnav.persistence import write_durable, write_json
-from softnav.pipeline.learning_study import score_point_on
+from softnav.pipeline.learning_study import compare_decision_errors, compare_decisions, score_point_on
 from softnav.policy.agents import resolve_encoder_dir
 from softnav.policy.config import TENTHS_RULES
 from softnav.sim.benchmark import default_data_dir, ensure_benchmark, load_episodes
@@ -78,13 +77,16 @@ def main() -> None:
 
 def compare_with_first(out: Path, names: list[str]) -> dict[str, dict]:
     """Each later point against the first on the same decisions: paired bootstraps of target =
-    teacher's and of the teacher's top 3 (the study's `compare_points`), and of the median error."""
+    teacher's and of the teacher's top 3, and of the median error (the study's `compare_points`
+    and `compare_point_errors`)."""
     lines = {n: [json.loads(x) for x in out.with_name(f"{out.stem}-{n}.jsonl").read_text().splitlines()] for n in names}
     compared = {}
     for name in names[1:]:
         a, b = lines[names[0]], lines[name]
-        c = paired_bootstrap(a, b, ("sr", "in_teacher_top3"), label_a=names[0], label_b=name)
-        m = paired_median_bootstrap([x["error"] for x in a], [x["error"] for x in b])  # the grammar always parses
+        c = compare_decisions(a, b, names[0], name)
+        m = compare_decision_errors(a, b, names[0], name)
+        if m is None:  # the grammar always parses, so every decision has an error
+            raise RuntimeError(f"{name}: a decision line without its error")
         compared[name] = {
             "against": names[0],
             **{

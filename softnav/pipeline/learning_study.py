@@ -254,25 +254,43 @@ def _decision_lines(point: Path) -> list[dict[str, Any]]:
 def compare_points(a: Path, b: Path, resamples: int = 10_000, seed: int = 0) -> Any:
     """Paired bootstrap of point B against point A over their held-out decisions (free decoding):
     "sr" is target = teacher's, and the share whose snapped entity is in the teacher's top 3."""
-    from softnav.evaluate.stats import paired_bootstrap
-
-    return paired_bootstrap(
-        _decision_lines(a), _decision_lines(b), ("sr", "in_teacher_top3"), resamples, seed,
-        label_a=a.name, label_b=b.name,
-    )  # fmt: skip
+    return compare_decisions(_decision_lines(a), _decision_lines(b), a.name, b.name, resamples, seed)
 
 
 def compare_point_errors(a: Path, b: Path, resamples: int = 10_000, seed: int = 0) -> Any:
     """Paired bootstrap of B's median coordinate error against A's on the same held-out decisions
     (free decoding), or None where a decision has no error to pair (an answer that did not parse,
     or a point scored before its lines carried one: rescore it)."""
+    return compare_decision_errors(_decision_lines(a), _decision_lines(b), str(a), str(b), resamples, seed)
+
+
+def compare_decisions(
+    lines_a: Sequence[dict[str, Any]], lines_b: Sequence[dict[str, Any]], label_a: str, label_b: str,
+    resamples: int = 10_000, seed: int = 0,
+) -> Any:  # fmt: skip
+    """`compare_points` on two policies' decision lines (`evaluate_policy(records=...)`) of the same
+    decisions, wherever they were scored."""
+    from softnav.evaluate.stats import paired_bootstrap
+
+    return paired_bootstrap(
+        lines_a, lines_b, ("sr", "in_teacher_top3"), resamples, seed, label_a=label_a, label_b=label_b
+    )
+
+
+def compare_decision_errors(
+    lines_a: Sequence[dict[str, Any]], lines_b: Sequence[dict[str, Any]], label_a: str, label_b: str,
+    resamples: int = 10_000, seed: int = 0,
+) -> Any:  # fmt: skip
+    """`compare_point_errors` on two policies' decision lines of the same decisions."""
     from softnav.evaluate.stats import paired_median_bootstrap
 
-    errors_a = {x["episode_id"]: x.get("error") for x in _decision_lines(a)}
-    errors_b = {x["episode_id"]: x.get("error") for x in _decision_lines(b)}
+    errors_a = {x["episode_id"]: x.get("error") for x in lines_a}
+    errors_b = {x["episode_id"]: x.get("error") for x in lines_b}
     if set(errors_a) != set(errors_b):
-        raise ValueError(f"{a} and {b}: not the same held-out decisions; compare points of one held-out split")
-    ids = sorted(errors_a)
+        raise ValueError(
+            f"{label_a} and {label_b}: not the same held-out decisions; compare points of one held-out split"
+        )
+    ids = list(errors_a)  # A's order
     if any(errors_a[i] is None or errors_b[i] is None for i in ids):
         return None
     return paired_median_bootstrap([errors_a[i] for i in ids], [errors_b[i] for i in ids], resamples, seed)
