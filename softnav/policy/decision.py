@@ -262,18 +262,19 @@ def generate_from_embeds(
     lean = lean and lean_decode_supported(lm)
     finished = [False] * batch
     tokens: list[list[int]] = [[] for _ in range(batch)]
-    # the tenths rule follows each answer through the grammar, also without its mask (free decoding)
+    # the tenths rule follows each answer through the grammar: the mask's own states when
+    # constrained, else its own (None once a free answer leaves the grammar)
     digits = None
     if tenths == "mean":
         bound = integer_digits if constrained else 3  # free: what parse_coordinate accepts
         digits = constrained_vocabulary(tokenizer, delimiter_id, logits_out.shape[-1], bound)
-    tracked: list[GrammarState | None] = [CoordinateGrammar.start] * batch
+    tracked: list[GrammarState | None] = states if constrained else [CoordinateGrammar.start] * batch  # type: ignore[assignment]
 
     def take(row: int, token: int) -> None:
         tokens[row].append(token)
         if vocab is not None:
             states[row] = vocab.next_state(states[row], token)
-        if digits is not None:
+        if digits is not None and not constrained:
             tracked[row] = digits.track(tracked[row], token)
         finished[row] = token == delimiter_id or len(tokens[row]) >= max_new_tokens
 
