@@ -4,8 +4,9 @@ The learning study scores a point on the teacher's decisions: states the teacher
 trajectories reach (`scripts/split_decisions.py` for a validation split). In its own episodes the
 student reaches other states. This plays a split's episodes with the point (as `softnav eval`
 plays them: same seeds, same loop) and, at every decision its LM takes, asks the teacher what it
-would choose there: the 3d-policy's frontier is the argmax of the encoder's frontier head, which
-the SoftNav agent computes anyway for its stop rule (`SoftNavAgent.last_lm_readout`). The teacher
+would choose there: the 3d-policy's frontier choice (`ThreeDPolicyAgent.choose_frontier`) on the
+encoder's heads, which the SoftNav agent computes anyway for its stop rule
+(`SoftNavAgent.last_lm_readout`); "top 3" ranks the frontier head's logits. The teacher
 is stateless between decisions, so asking it changes nothing the student does. It measures; it
 chooses nothing.
 
@@ -34,6 +35,7 @@ from softnav.evaluate.agents import build_agent
 from softnav.evaluate.evaluation import select_episodes
 from softnav.evaluate.runner import episode_seed, seed_everything
 from softnav.persistence import write_json
+from softnav.policy.agents import ThreeDPolicyAgent, three_d_policy
 from softnav.policy.decision import eligible_frontiers
 from softnav.policy.protocol import AgentView, run_decision_agent
 from softnav.sim.benchmark import default_data_dir, ensure_benchmark, load_episodes
@@ -44,8 +46,9 @@ from softnav.types import FRONTIER, Decision, EpisodeSpec, Frame
 class AskingTeacher:
     """The student, unchanged, plus one line per LM decision: its frontier and the teacher's."""
 
-    def __init__(self, student: Any, ratio: float, ratio_floor: float) -> None:
+    def __init__(self, student: Any, teacher: ThreeDPolicyAgent, ratio: float, ratio_floor: float) -> None:
         self.student = student
+        self.teacher = teacher  # only its frontier choice is asked: it keeps no state between decisions
         self.name = student.name
         self.ratio, self.ratio_floor = ratio, ratio_floor
         self.lines: list[dict[str, Any]] = []
@@ -64,7 +67,7 @@ class AskingTeacher:
         if heads is not None and decision.kind == FRONTIER and len(view.frontiers):
             logits = np.asarray(heads.frontier_logits)
             ids = [f.frontier_id for f in view.frontiers]
-            teacher = int(np.argmax(logits))
+            teacher = self.teacher.choose_frontier(heads, view)
             eligible = eligible_frontiers(view.frontiers, view.position, self.ratio, self.ratio_floor)
             self.lines.append({
                 "episode_id": f"{self.episode_id}@{view.step}",
@@ -136,7 +139,8 @@ def main() -> None:
     episodes = select_episodes(episodes, args.episodes)
     env = make_env(cfg.sim, data_dir)
     built = build_agent(args.agent, env, cfg, 0, str(args.point))
-    agent = AskingTeacher(built.agent, cfg.decision.ratio, cfg.decision.ratio_floor)
+    teacher = three_d_policy(built.agent.scene_encoder, cfg.eval)  # the SFT teacher, as collect_sft builds it
+    agent = AskingTeacher(built.agent, teacher, cfg.decision.ratio, cfg.decision.ratio_floor)
     successes = []
     for episode in tqdm(episodes, desc="episodes"):
         seed_everything(episode_seed(episode.episode_id, 0))
