@@ -104,6 +104,26 @@ def test_writer_resumes_and_drops_a_torn_shard(tmp_path):
         _same(a, b)
 
 
+def test_a_pool_keeps_its_provenance_and_refuses_samples_collected_otherwise(tmp_path):
+    samples = make_samples(n_scenes=1, per_scene=2)  # one episode, ep-0-0
+    teacher = {"teacher": "3d-policy", "teacher_settings": {"recogniser_threshold": 0.5}, "encoder": "ab12"}
+    with SFTSampleWriter(tmp_path / "pool", provenance=teacher) as writer:
+        writer.add(samples[0])
+        writer.end_episode("ep-0-0")
+    assert json.loads((tmp_path / "pool" / MANIFEST).read_text())["provenance"] == teacher
+    SFTSampleWriter(tmp_path / "pool", provenance=dict(teacher)).close()  # the same collection resumes
+    other = {**teacher, "teacher": "best-eligible-frontier"}
+    with pytest.raises(ValueError, match="teacher: '3d-policy' there, 'best-eligible-frontier' now"):
+        SFTSampleWriter(tmp_path / "pool", provenance=other)
+    with pytest.raises(ValueError, match="encoder: 'ab12' there, None now"):
+        SFTSampleWriter(tmp_path / "pool", provenance={k: v for k, v in teacher.items() if k != "encoder"})
+    # a pool written before provenance was recorded resumes unchecked, and is not stamped after the fact
+    _write(tmp_path / "old", samples)
+    with SFTSampleWriter(tmp_path / "old", provenance=other):
+        pass
+    assert "provenance" not in json.loads((tmp_path / "old" / MANIFEST).read_text())
+
+
 def test_unfinished_episodes_are_not_written(tmp_path):
     samples = make_samples(n_scenes=1, per_scene=4)
     writer = SFTSampleWriter(tmp_path)

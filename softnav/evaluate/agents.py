@@ -178,14 +178,10 @@ def _build_agent(name: str, env: Any, cfg: Config, seed: int, checkpoint: str | 
         geodesic = env.privileged_geodesic if choice == "best" else None
         eligible = None
         if cfg.eval.frontier_guardrail:
-            from softnav.policy.decision import eligible_frontiers
+            from softnav.policy.decision import frontier_guardrail
 
-            ratio, floor = cfg.decision.ratio, cfg.decision.ratio_floor
-
-            def eligible(view: Any) -> Any:  # SoftNav's guardrail mask of the view's frontiers
-                return eligible_frontiers(view.frontiers, view.position, ratio, floor)
-
-            extra = {**extra, "frontier_guardrail": ratio}
+            eligible = frontier_guardrail(cfg.decision.ratio, cfg.decision.ratio_floor)
+            extra = {**extra, "frontier_guardrail": cfg.decision.ratio}
         agent = FrontierAgent(choice, recogniser, seed, geodesic, eligible)
         return BuiltAgent(agent, steps_itself=False, extra=extra)
     strategy = "best" if name == "teacher" else name.split("-")[1]

@@ -55,4 +55,6 @@ class ReproduceConfig:
     # the 3d-policy and nearest-frontier as their checkpoint and by SoftNav under its OVON projector,
     # LoRA and LM (`eval.scene_encoder`); about an hour per task at the tiny preset on two cores
     task_encoders: bool = False
-    sft_teacher: str = "3d-policy"  # whose successful decisions are distilled: "3d-policy" (the paper) | "privileged"
+    # whose successful decisions are distilled: "3d-policy" (the paper) | "privileged" (smoke tests) |
+    # "best-eligible-frontier" (privileged frontier targets within SoftNav's guardrail; teacher/collect_sft.py)
+    sft_teacher: str = "3d-policy"

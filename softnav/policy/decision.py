@@ -29,7 +29,7 @@ answer is no evidence for stopping at any object.
 from __future__ import annotations
 
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,7 +40,7 @@ from transformers import PreTrainedTokenizerBase
 from softnav.geometry import CoordinateParseError, EpisodeFrame, parse_coordinate
 from softnav.policy.config import TENTHS_RULES, DecisionConfig
 from softnav.policy.lm import lean_decode_step, lean_decode_supported, lm_forward, output_cache, positions_from_mask
-from softnav.policy.protocol import rescue_decision
+from softnav.policy.protocol import AgentView, rescue_decision
 from softnav.types import FRONTIER, OBJECT, Decision, Frontier, SceneObject
 
 # ----------------------------------------------------------------------------- grammar
@@ -362,6 +362,16 @@ def eligible_frontiers(
     """Boolean mask of frontiers that pass the distance-ratio guardrail."""
     waypoints = np.stack([f.waypoint for f in frontiers]) if frontiers else np.zeros((0, 3))
     return eligible_waypoints(waypoints, agent_position, ratio, ratio_floor)
+
+
+def frontier_guardrail(ratio: float, ratio_floor: float = 0.5) -> Callable[[AgentView], np.ndarray]:
+    """SoftNav's guardrail as a mask of a view's frontiers: what an agent held to the frontiers
+    SoftNav's answers may snap to can choose (the frontier baselines' and an SFT teacher's)."""
+
+    def eligible(view: AgentView) -> np.ndarray:
+        return eligible_frontiers(view.frontiers, view.position, ratio, ratio_floor)
+
+    return eligible
 
 
 def eligible_waypoints(

@@ -1,9 +1,10 @@
 """Collect SFT samples as the paper does: the 3D-policy teacher's decisions in its successful episodes.
 
 The teacher is the frozen scene encoder with MTU3D's rule (`ThreeDPolicyAgent`) — the system the
-paper distils from — run on `train` homes through the one decision loop
-(`reproduce.sft_teacher: privileged` swaps in the privileged geodesic teacher instead, for smoke
-tests whose barely trained encoder never succeeds). At every decision the
+paper distils from — run on `train` homes through the one decision loop. `reproduce.sft_teacher`
+swaps in another (`SFT_TEACHERS`, `sft_teacher`): the privileged geodesic teacher, for smoke tests
+whose barely trained encoder never succeeds, or a privileged frontier choice held to SoftNav's
+guardrail behind the 3d-policy's own stop rule (targets the student can take). At every decision the
 recorder keeps what the SoftNav policy will see at that step: the encoder's `SceneTokens`
 (frontiers first), the visual-memory tokens of the last K frames, the instruction and its text
 embedding, the agent's pose and the episode frame; and the teacher's target as the label, with
@@ -29,7 +30,10 @@ from tqdm import tqdm
 from softnav.config import Config
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.visual import FrameMemory, VisualStream
-from softnav.policy.agents import load_frozen_encoder, three_d_policy
+from softnav.evaluate.identity import directory_digest
+from softnav.policy.agents import EncoderRecogniser, load_frozen_encoder, stop_rule, three_d_policy
+from softnav.policy.baselines import FrontierAgent
+from softnav.policy.decision import frontier_guardrail
 from softnav.policy.prompts import instruction_for
 from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
 from softnav.policy.scene_encoding import ViewEncoder, as_view_encoder
@@ -107,6 +111,49 @@ class RecordingPolicy:
         return decision
 
 
+# whose decisions are distilled (`reproduce.sft_teacher`); the first is the paper's
+SFT_TEACHERS = ("3d-policy", "privileged", "best-eligible-frontier")
+
+
+def check_sft_teacher(name: str) -> None:
+    if name not in SFT_TEACHERS:
+        raise ValueError(f"reproduce.sft_teacher {name!r}: expected one of {', '.join(SFT_TEACHERS)}")
+
+
+def sft_teacher(cfg: Config, env: NavigationEnv, encoder: SceneEncoder, seed: int) -> Any:
+    """The teacher `reproduce.sft_teacher` names.
+
+    - `3d-policy`: MTU3D's rule on the frozen encoder, as evaluated (the paper's teacher);
+    - `privileged`: the geodesic teacher that sees the goal instances (`TeacherAgent`, "best");
+    - `best-eligible-frontier`: among the frontiers SoftNav's guardrail allows (`decision.ratio`),
+      the one with the shortest geodesic path to the goal, behind the 3d-policy's stop rule (the
+      encoder recogniser). Its frontier targets are privileged; every one is a frontier the
+      student's answer may snap to, and its objects are the ones the encoder itself would stop at.
+      The agent `softnav eval --agent best-frontier --set eval.recogniser=encoder --set
+      eval.frontier_guardrail=true` plays the same.
+    """
+    check_sft_teacher(cfg.reproduce.sft_teacher)
+    if cfg.reproduce.sft_teacher == "3d-policy":
+        return three_d_policy(encoder, cfg.eval)
+    if cfg.reproduce.sft_teacher == "privileged":
+        return TeacherAgent(env, strategy="best", seed=seed)
+    eligible = frontier_guardrail(cfg.decision.ratio, cfg.decision.ratio_floor)
+    recogniser = EncoderRecogniser(encoder, stop_rule(cfg.eval))
+    return FrontierAgent("best", recogniser, seed, env.privileged_geodesic, eligible)
+
+
+def teacher_settings(cfg: Config) -> dict[str, Any]:
+    """The settings the configured teacher's decisions depend on (a pool's provenance records them)."""
+    check_sft_teacher(cfg.reproduce.sft_teacher)
+    if cfg.reproduce.sft_teacher == "privileged":
+        return {}
+    stop = {"recogniser_threshold": cfg.eval.recogniser_threshold, "naming_threshold": cfg.eval.naming_threshold,
+            "exhausted": cfg.eval.exhausted}  # fmt: skip
+    if cfg.reproduce.sft_teacher == "3d-policy":
+        return {**stop, "frontier_distance_weight": cfg.eval.frontier_distance_weight}
+    return {**stop, "guardrail_ratio": cfg.decision.ratio, "guardrail_ratio_floor": cfg.decision.ratio_floor}
+
+
 _STATE: dict[str, Any] = {}
 
 
@@ -117,12 +164,7 @@ def _init(job: SFTCollectJob) -> None:
     threads = 1 if job.workers > 1 else None
     env = make_env(cfg.sim, job.data_dir, render_threads=threads)
     encoder = load_frozen_encoder(job.encoder_dir)
-    if cfg.reproduce.sft_teacher == "3d-policy":
-        teacher: Any = three_d_policy(encoder, cfg.eval)
-    elif cfg.reproduce.sft_teacher == "privileged":
-        teacher = TeacherAgent(env, strategy="best", seed=job.seed)
-    else:
-        raise ValueError(f"reproduce.sft_teacher {cfg.reproduce.sft_teacher!r}: expected '3d-policy' or 'privileged'")
+    teacher = sft_teacher(cfg, env, encoder, job.seed)
     _STATE.clear()
     _STATE.update(
         cfg=cfg,
@@ -178,8 +220,11 @@ def collect_sft_samples(
     """
     if target_samples <= 0:
         raise ValueError(f"target_samples {target_samples}: expected a positive number")
+    check_sft_teacher(cfg.reproduce.sft_teacher)  # here, not in a worker
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
-    writer = SFTSampleWriter(out_dir)
+    provenance = {"teacher": cfg.reproduce.sft_teacher, "teacher_settings": teacher_settings(cfg), "split": split,
+                  "encoder": directory_digest(encoder_dir)}  # fmt: skip
+    writer = SFTSampleWriter(out_dir, provenance=provenance)
     have = samples_on_disk(Path(out_dir))
     chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), split), episodes)]
     todo = [eid for eid in chosen if not writer.is_complete(eid)]

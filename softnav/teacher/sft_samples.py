@@ -199,7 +199,13 @@ class SFTSampleWriter(ShardWriter[SFTSample]):
     records_key = "n_samples"
     record_word = "samples"
 
-    def __init__(self, directory: str | Path, episodes_per_shard: int = 8) -> None:
+    def __init__(
+        self, directory: str | Path, episodes_per_shard: int = 8, provenance: dict[str, Any] | None = None
+    ) -> None:
+        """`provenance`: what the samples were collected with (teacher, encoder, split). A new
+        directory records it; resuming one that recorded another is refused, so that two teachers'
+        or two encoders' samples never mix in one pool. A directory written before provenance was
+        recorded is resumed unchecked, as before."""
         if episodes_per_shard <= 0:
             raise ValueError(f"episodes_per_shard must be positive, got {episodes_per_shard}")
         path = Path(directory)
@@ -208,6 +214,21 @@ class SFTSampleWriter(ShardWriter[SFTSample]):
                "dims": {"embedding": None, "visual": None, "instruction": None}, "shards": []}  # fmt: skip
         super().__init__(path, manifest, new, episodes_per_shard)
         self._dims: dict[str, int | None] = dict(self._manifest["dims"])
+        if provenance is not None:
+            self._adopt_provenance(json.loads(json.dumps(provenance)))  # as the manifest will hold it
+
+    def _adopt_provenance(self, provenance: dict[str, Any]) -> None:
+        stored = self._manifest.get("provenance")
+        if stored is None:
+            if not self._manifest["shards"]:
+                self._manifest["provenance"] = provenance
+            return
+        differ = sorted(key for key in stored.keys() | provenance.keys() if stored.get(key) != provenance.get(key))
+        if differ:
+            said = "; ".join(f"{key}: {stored.get(key)!r} there, {provenance.get(key)!r} now" for key in differ)
+            raise ValueError(
+                f"{self.directory}: its samples were collected otherwise ({said}); collect into another directory"
+            )
 
     def check(self, sample: SFTSample) -> None:
         sample.validate()
