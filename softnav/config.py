@@ -225,6 +225,7 @@ ADDED_LATER: dict[str, Any] = {
     "decision.tenths": "argmax",  # greedy decoding's digit after the point
     "decision.encoder_stop": False,  # the LM decided every stop before the encoder's rule could
     "sft.frontier_targets": False,
+    "sft.train_seed": -1,  # the run's seed was sft.seed
     # encoders were trained on torch's default threads, two on the 2-core machines that made them
     "encoder_training.threads": 2,
     "eval.frontier_guardrail": False,  # frontier baselines chose among every frontier before

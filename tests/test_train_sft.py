@@ -111,6 +111,24 @@ def test_resume_from_a_checkpoint_reproduces_the_straight_run(base_lm, samples, 
     assert any(not torch.equal(a[k], c[k]) for k in a), "a different seed should give different weights"
 
 
+def test_train_seed_varies_only_the_run_not_its_samples(base_lm, samples, tmp_path):
+    def run(name: str, **seeds: int):
+        result = train_sft(samples, tmp_path / name, tiny_sft_config(base_lm, epochs=1, **seeds), evaluate=False)
+        state = json.loads(next((tmp_path / name / "checkpoints").glob("step-*/trainer_state.json")).read_text())
+        return _policy_tensors(result.final_dir), state["data_digest"]
+
+    default, digest = run("default")
+    same, same_digest = run("same", train_seed=0)  # train_seed = seed: the default run, bit for bit
+    _assert_same(default, same)
+    other, other_digest = run("other", train_seed=5)
+    assert any(not torch.equal(default[k], other[k]) for k in default), "another train_seed trains otherwise"
+    assert digest == same_digest == other_digest  # the same training samples in the same split
+    _, split_digest = run("split", seed=1, train_seed=0)
+    assert split_digest != digest  # sft.seed still draws the split
+    with pytest.raises(ValueError, match=r"sft\.train_seed must be >= 0, or -1"):
+        tiny_sft_config(base_lm, train_seed=-2).validate()
+
+
 def test_resume_after_sigkill_reproduces_the_straight_run(base_lm, samples, tmp_path):
     straight = train_sft(samples, tmp_path / "straight", tiny_sft_config(base_lm, epochs=3), evaluate=False)
     run = tmp_path / "killed"

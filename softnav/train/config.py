@@ -46,7 +46,10 @@ class SFTConfig:
     progress: bool = True  # tqdm bar
     tensorboard: bool = True  # also log to TensorBoard when it is installed
     mixed_precision: str = "no"  # accelerate's: "no" | "bf16" | "fp16"
-    seed: int = 0
+    seed: int = 0  # the held-out split, the training subset and everything below unless train_seed says otherwise
+    # the optimisation's own seed (initial weights, dropout, batch order); -1: `seed`. A replicate at
+    # another train_seed keeps the held-out homes and the training samples, and varies only the run
+    train_seed: int = -1
     # projector alignment before SFT (LLaVA stage 1, `train.alignment`): this many single-entity
     # examples from the training decisions; 0 = none (the paper's recipe)
     align_samples: int = 0
@@ -56,6 +59,11 @@ class SFTConfig:
     projector: ProjectorConfig = field(default_factory=default_projector)
     prompt: PromptConfig = field(default_factory=PromptConfig)
     selector: SelectorConfig = field(default_factory=SelectorConfig)
+
+    @property
+    def run_seed(self) -> int:
+        """The seed of the optimisation: `train_seed`, or `seed` when it is -1."""
+        return self.seed if self.train_seed == -1 else self.train_seed
 
     def validate(self) -> None:
         """Raise ValueError naming the first value out of range."""
@@ -69,6 +77,8 @@ class SFTConfig:
         for name in ("projector_lr", "lora_lr", "selector_lr"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"sft.{name} must be > 0, got {getattr(self, name)}")
+        if self.train_seed < -1:
+            raise ValueError(f"sft.train_seed must be >= 0, or -1 for sft.seed; got {self.train_seed}")
         if self.keep_checkpoints < 1:
             raise ValueError(f"sft.keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
         if not 0.0 <= self.min_lr_ratio <= 1.0:

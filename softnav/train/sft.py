@@ -607,9 +607,9 @@ def train_sft(
     digest = data_digest(train)
 
     accelerator = _accelerator(cfg.mixed_precision)
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    random.seed(cfg.seed)
+    torch.manual_seed(cfg.run_seed)
+    np.random.seed(cfg.run_seed)
+    random.seed(cfg.run_seed)
     module, _ = build_policy(cfg, all_samples)
     if cfg.init_from:
         load_weights(module, Path(cfg.init_from))
@@ -651,7 +651,7 @@ def train_sft(
 
     last_loss = float("nan")
     while position.step < total:
-        order = epoch_order(len(train), position.epoch, cfg.seed)
+        order = epoch_order(len(train), position.epoch, cfg.run_seed)
         group = range(position.micro, min(position.micro + cfg.grad_accum, n_micro))
         micro_batches = []
         for j in group:
