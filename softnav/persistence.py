@@ -70,6 +70,25 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+def directory_digest(root: str | os.PathLike[str]) -> str:
+    """sha256 over every file under `root` (links followed): relative path, then content digest.
+    Of content, not of place or time: a copy elsewhere has the same digest."""
+    root = Path(root)
+    digest = hashlib.sha256()
+    seen: set[str] = set()
+    for folder, dirs, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:  # a link loop: each real directory once
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs.sort()
+        for name in sorted(files):
+            path = Path(folder) / name
+            digest.update(f"{path.relative_to(root).as_posix()}\0{sha256_file(path)}\n".encode())
+    return digest.hexdigest()[:16]
+
+
 class ShardWriter(Generic[R]):
     """Appends records episode by episode into shards listed in a manifest; reopening resumes.
 

@@ -6,7 +6,8 @@ import shutil
 from pathlib import Path
 
 from softnav.config import load_config
-from softnav.evaluate.identity import benchmark_digest, checkpoint_digest, config_digest, directory_digest
+from softnav.evaluate.identity import benchmark_digest, checkpoint_digest, config_digest
+from softnav.persistence import directory_digest
 
 
 def test_a_directory_digest_follows_content_not_place(tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ from typing import Any
 from softnav._configbase import to_dict
 from softnav.config import Config
 from softnav.evaluate.agents import reads_encoder_only
+from softnav.persistence import directory_digest, sha256_file
 from softnav.sim.episode_files import content_path
 
 # Settings that cannot change an episode's line: how many episodes and processes, what the
@@ -36,33 +37,6 @@ NOT_OUTCOME = (
     "image_goal",  # how an image-goal map is fitted: the map itself is in the checkpoint's digest
     "eval.scene_encoder",  # a path: the encoder it names is in the checkpoint's digest
 )
-_CHUNK = 1 << 20
-
-
-def _file_digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        while chunk := handle.read(_CHUNK):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
-def directory_digest(root: str | os.PathLike[str]) -> str:
-    """sha256 over every file under `root` (links followed): relative path, then content digest."""
-    root = Path(root)
-    digest = hashlib.sha256()
-    seen: set[str] = set()
-    for folder, dirs, files in os.walk(root, followlinks=True):
-        real = os.path.realpath(folder)
-        if real in seen:  # a link loop: each real directory once
-            dirs[:] = []
-            continue
-        seen.add(real)
-        dirs.sort()
-        for name in sorted(files):
-            path = Path(folder) / name
-            digest.update(f"{path.relative_to(root).as_posix()}\0{_file_digest(path)}\n".encode())
-    return digest.hexdigest()[:16]
 
 
 def benchmark_digest(data_dir: str | os.PathLike[str], split: str, task: str = "ovon") -> str:
@@ -75,10 +49,10 @@ def benchmark_digest(data_dir: str | os.PathLike[str], split: str, task: str = "
         digest.update(f"task\0{task}\n".encode())
     for episodes in sorted((episode_root / split / "content").glob("*.json.gz")):
         scene_id = episodes.name[: -len(".json.gz")]
-        digest.update(f"{scene_id}\0{_file_digest(content_path(episode_root, split, scene_id))}\n".encode())
+        digest.update(f"{scene_id}\0{sha256_file(content_path(episode_root, split, scene_id))}\n".encode())
         home = data_dir / "homes" / f"{scene_id}.json"
         if home.is_file():
-            digest.update(f"home\0{_file_digest(home)}\n".encode())
+            digest.update(f"home\0{sha256_file(home)}\n".encode())
     return digest.hexdigest()[:16]
 
 

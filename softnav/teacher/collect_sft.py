@@ -30,7 +30,7 @@ from tqdm import tqdm
 from softnav.config import Config
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.visual import FrameMemory, VisualStream
-from softnav.evaluate.identity import directory_digest
+from softnav.persistence import directory_digest
 from softnav.policy.agents import EncoderRecogniser, load_frozen_encoder, stop_rule, three_d_policy
 from softnav.policy.baselines import FrontierAgent
 from softnav.policy.decision import frontier_guardrail
