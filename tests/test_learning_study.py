@@ -107,6 +107,7 @@ def test_a_point_scores_its_training_samples_and_a_rescore_agrees(base_lm, pool,
     rescore of the finished point rebuilds it from its files and gets the same figures."""
     record = run_point(tiny_sft_config(base_lm, epochs=2), "softnav", pool, None, None, tmp_path / "p", 8)
     assert record["train_free"]["n"] == 8 and record["lora"]["r"] == tiny_sft_config(base_lm).lora.r
+    assert record["recipe"]["train_seed"] == -1  # a replicate's own seed would show here
     for key in ("nearest_entity_in_teacher_top3", "nearest_entity_kind_is_target_kind"):
         assert key in record["free"] and key in record["train_free"]
     trained = (tmp_path / "p" / "policy" / "final" / "val_decisions-free.jsonl").read_text()

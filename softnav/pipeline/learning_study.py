@@ -49,6 +49,7 @@ RECIPE_KEYS = (
     "batch_size",
     "grad_accum",
     "align_samples",
+    "train_seed",  # a replicate's optimisation seed (-1: sft.seed)
 )
 
 
