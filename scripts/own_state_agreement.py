@@ -34,6 +34,7 @@ from softnav.config import load_config
 from softnav.evaluate.agents import build_agent
 from softnav.evaluate.evaluation import select_episodes
 from softnav.evaluate.runner import episode_seed, seed_everything
+from softnav.evaluate.stats import cluster_ratio_ci
 from softnav.persistence import write_json
 from softnav.policy.agents import ThreeDPolicyAgent, three_d_policy
 from softnav.policy.decision import eligible_frontiers
@@ -80,16 +81,13 @@ class AskingTeacher:
         return decision
 
 
-def episode_bootstrap(lines: list[dict[str, Any]], key: str, resamples: int = 10_000, seed: int = 0) -> list[float]:
+def episode_bootstrap(lines: list[dict[str, Any]], key: str) -> list[float]:
     """95 % interval of the share of `key` over decisions, resampling whole episodes."""
     by_episode: dict[str, list[float]] = {}
     for x in lines:
         by_episode.setdefault(x["episode_id"].rsplit("@", 1)[0], []).append(float(x[key]))
-    hits = np.array([sum(v) for v in by_episode.values()])
-    counts = np.array([len(v) for v in by_episode.values()])
-    index = np.random.default_rng(seed).integers(0, len(hits), size=(resamples, len(hits)))
-    shares = hits[index].sum(axis=1) / counts[index].sum(axis=1)
-    return [float(q) for q in np.quantile(shares, [0.025, 0.975])]
+    hits = [sum(v) for v in by_episode.values()]
+    return list(cluster_ratio_ci(hits, [len(v) for v in by_episode.values()]))
 
 
 def summary(lines: list[dict[str, Any]]) -> dict[str, Any]:

@@ -11,6 +11,7 @@ import pytest
 from softnav.evaluate.results import append_result
 from softnav.evaluate.stats import (
     PairingError,
+    cluster_ratio_ci,
     compare_files,
     paired_bootstrap,
     paired_median_bootstrap,
@@ -160,6 +161,23 @@ def test_ratio_bootstrap_refuses_impossible_counts() -> None:
         paired_ratio_bootstrap([2.0], [1.0], [1.0])
     with pytest.raises(ValueError, match="no cluster holds a trial"):
         paired_ratio_bootstrap([0.0], [0.0], [0.0])
+
+
+def test_cluster_ratio_interval_pools_trials_and_widens_when_clusters_disagree() -> None:
+    trials = np.array([4.0, 1.0, 3.0, 2.0] * 10)
+    agreeing = trials / 2  # every episode at one half
+    assert cluster_ratio_ci(agreeing, trials, resamples=1000) == pytest.approx((0.5, 0.5))
+    split = np.where(np.arange(40) % 2 == 0, trials, 0.0)  # episodes all right or all wrong
+    low, high = cluster_ratio_ci(split, trials, resamples=5000, seed=1)
+    pooled = split.sum() / trials.sum()  # 0.7: the 4- and 3-trial episodes are the right ones
+    assert pooled == pytest.approx(0.7) and low < pooled < high and high - low > 0.1
+    assert cluster_ratio_ci(split, trials, resamples=1000, seed=7) == cluster_ratio_ci(split, trials, 1000, seed=7)
+    with pytest.raises(ValueError, match="0 <= successes <= trials"):
+        cluster_ratio_ci([2.0], [1.0])
+    with pytest.raises(ValueError, match="one length"):
+        cluster_ratio_ci([1.0, 0.0], [1.0])
+    with pytest.raises(ValueError, match="resamples must be an integer >= 100"):
+        cluster_ratio_ci([1.0], [1.0], resamples=10)
 
 
 def test_median_bootstrap_finds_a_lower_median_and_not_an_equal_one() -> None:

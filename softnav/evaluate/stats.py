@@ -305,6 +305,26 @@ class RatioComparison:
     seed: int
 
 
+def cluster_ratio_ci(
+    successes: Sequence[float], trials: Sequence[float], resamples: int = 10_000, seed: int = 0,
+    confidence: float = 0.95,
+) -> tuple[float, float]:  # fmt: skip
+    """The interval of a success rate pooled over clusters (cluster i holds `trials[i]` trials, of
+    which `successes[i]` succeeded), resampling clusters whole: one policy's share of decisions
+    when the decisions of one episode are not independent (`paired_ratio_bootstrap` pairs two)."""
+    hits, n = (np.asarray(x, dtype=np.float64) for x in (successes, trials))
+    if not (hits.ndim == n.ndim == 1 and hits.size == n.size and n.size):
+        raise ValueError(f"successes and trials: expected two non-empty 1-D arrays of one length, got shapes"
+                         f" {hits.shape}, {n.shape}")  # fmt: skip
+    if np.any(n < 0) or np.any(hits < 0) or np.any(hits > n) or n.sum() == 0:
+        raise ValueError("successes and trials: expected 0 <= successes <= trials and at least one trial")
+    _check_resamples(resamples)
+    gained, held = _resampled_sums([hits, n], resamples, np.random.default_rng(seed))
+    tail = (1.0 - confidence) / 2.0
+    low, high = np.quantile(gained / np.maximum(held, 1.0), [tail, 1.0 - tail])
+    return float(low), float(high)
+
+
 def paired_ratio_bootstrap(
     successes_a: Sequence[float],
     successes_b: Sequence[float],
