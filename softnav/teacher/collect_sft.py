@@ -17,6 +17,7 @@ Privileged only in that success is read from the simulator's metrics to filter e
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -147,8 +148,7 @@ def teacher_settings(cfg: Config) -> dict[str, Any]:
     check_sft_teacher(cfg.reproduce.sft_teacher)
     if cfg.reproduce.sft_teacher == "privileged":
         return {}
-    stop = {"recogniser_threshold": cfg.eval.recogniser_threshold, "naming_threshold": cfg.eval.naming_threshold,
-            "exhausted": cfg.eval.exhausted}  # fmt: skip
+    stop = {f"stop_{key}": value for key, value in dataclasses.asdict(stop_rule(cfg.eval)).items()}  # as built
     if cfg.reproduce.sft_teacher == "3d-policy":
         return {**stop, "frontier_distance_weight": cfg.eval.frontier_distance_weight}
     return {**stop, "guardrail_ratio": cfg.decision.ratio, "guardrail_ratio_floor": cfg.decision.ratio_floor}
