@@ -957,9 +957,26 @@ def study_table_command(
             " (e.g. 'random frontier=0.153', scripts/frontier_choice_baselines.py); repeatable.",
         ),
     ] = None,
+    curves: Annotated[
+        Path | None,
+        typer.Option(
+            "--curves",
+            help="Also draw each point's training loss and learning rate against the step (PNG);"
+            " needs the points' run directories.",
+        ),
+    ] = None,
 ) -> None:
-    """The learning study's table (markdown) of finished points, and optionally its data-scaling figure."""
-    from softnav.pipeline.learning_study import load_points, parse_reference, plot_scaling, study_table
+    """The learning study's table (markdown) of finished points, and optionally its data-scaling
+    figure and the points' training curves."""
+    from softnav.pipeline.learning_study import (
+        load_points,
+        parse_reference,
+        plot_scaling,
+        plot_training_curves,
+        replicate_groups,
+        study_table,
+        training_curve,
+    )
 
     if chance and figure is None:
         _fail("--chance draws on the figure: give --figure PATH as well")
@@ -967,12 +984,19 @@ def study_table_command(
     try:
         references = [parse_reference(text) for text in chance or []]
         loaded = load_points(points)
+        if figure is not None:
+            replicate_groups(loaded)  # a curve of one recipe per agent: refused before anything is written
+        if curves is not None:
+            for point in points:
+                training_curve(point)
     except (FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
     typer.echo("\n".join(study_table(loaded)))
     if figure is not None:
         typer.echo(f"figure written to {plot_scaling(loaded, figure, references)}")
+    if curves is not None:
+        typer.echo(f"training curves written to {plot_training_curves(points, curves)}")
 
 
 def _token(cfg: Config, token_file: Path | None) -> str:

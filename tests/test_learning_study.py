@@ -18,11 +18,14 @@ from softnav.pipeline.learning_study import (
     load_points,
     parse_reference,
     plot_scaling,
+    plot_training_curves,
+    replicate_groups,
     rescore_point,
     run_point,
     score_point_on,
     study_split,
     study_table,
+    training_curve,
     training_subset,
 )
 from softnav.teacher.sft_samples import SFTSampleWriter, load_sft_samples, target_label
@@ -156,6 +159,46 @@ def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> N
             parse_reference(bad)
     with pytest.raises(FileNotFoundError, match=r"no study\.json"):
         load_points([tmp_path])
+    curve = training_curve(tmp_path / "n4")  # one step each: its loss, rate and gradient norm
+    assert curve.steps.tolist() == [1] and curve.loss[0] > 0 and curve.lora_lr[0] > 0 and curve.grad_norm[0] > 0
+    curves = plot_training_curves([tmp_path / "n4", tmp_path / "n12"], tmp_path / "fig" / "curves.png")
+    assert curves.stat().st_size > 10_000
+    (tmp_path / "copies").mkdir()
+    copy = tmp_path / "copies" / "n4.json"
+    copy.write_text((tmp_path / "n4" / "study.json").read_text())
+    with pytest.raises(FileNotFoundError, match="carries no training curve"):
+        training_curve(copy.parent)
+
+
+def _record(n: int, agreement: float, train_seed: int | None = None, epochs: int = 6) -> dict:
+    """A finished point's record, as much of it as the curve reads."""
+    recipe = {"epochs": epochs, "projector_lr": 1e-3, "lora_lr": 1e-3}
+    if train_seed is not None:  # points trained before the option record no seed
+        recipe["train_seed"] = train_seed
+    scores = {"parse_rate": 1.0, "nearest_entity_is_target": agreement, "coordinate_error_median": 1.0}
+    return {"agent": "softnav", "n_train": n, "pool": "p", "recipe": recipe, "free": scores, "grammar": scores}
+
+
+def test_replicates_of_a_size_are_grouped_and_other_recipes_refused(tmp_path) -> None:
+    """Points of one agent and size that differ only in sft.train_seed are one size's runs; the
+    figure draws their mean and each run. Another recipe at that size, or a seed twice, is refused."""
+    points = [
+        ("n300", _record(300, 0.1)),
+        ("n4800-run1", _record(4800, 0.3, train_seed=1)),
+        ("n4800", _record(4800, 0.6)),  # before sft.train_seed: its run's seed was sft.seed
+    ]
+    groups = replicate_groups(points)
+    assert [(n, [name for name, _ in runs]) for n, runs in groups["softnav"]] == [
+        (300, ["n300"]),
+        (4800, ["n4800-run1", "n4800"]),
+    ]
+    once = plot_scaling(points[:2], tmp_path / "one-run-each.png")
+    both = plot_scaling(points, tmp_path / "replicates.png")
+    assert once.stat().st_size > 10_000 and both.read_bytes() != once.read_bytes()
+    with pytest.raises(ValueError, match=r"n4800 and n4800-e8: .*differ in recipe;"):
+        replicate_groups([points[2], ("n4800-e8", _record(4800, 0.3, epochs=8))])
+    with pytest.raises(ValueError, match=r"the same sft\.train_seed twice"):
+        replicate_groups([points[2], ("again", _record(4800, 0.5, train_seed=-1))])
 
 
 def test_alignment_examples_show_one_entity_and_answer_its_coordinate() -> None:

@@ -67,7 +67,7 @@ def test_a_step_moves_only_projector_lora_and_selector(base_lm, samples, interfa
     optimizer = torch.optim.AdamW(parameter_groups(module, cfg))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
     stats = train_step(Accelerator(cpu=True), module, optimizer, scheduler, [samples[:2], samples[2:4]], 1.0)
-    assert math.isfinite(stats.loss) and 0.0 <= stats.token_accuracy <= 1.0
+    assert math.isfinite(stats.loss) and 0.0 <= stats.token_accuracy <= 1.0 and stats.grad_norm > 0
     changed = {n for n, p in module.named_parameters() if not torch.equal(p, before[n])}
     assert changed <= trainable
     frozen = set(before) - trainable
@@ -78,6 +78,26 @@ def test_a_step_moves_only_projector_lora_and_selector(base_lm, samples, interfa
     names = {g["name"] for g in optimizer.param_groups}
     assert "lora" in names and ("projector" in names) == (interface == "soft")
     assert stats.lrs["lora"] == pytest.approx(cfg.lora_lr)
+
+
+def test_a_step_reports_its_gradient_norm_before_clipping(base_lm, samples):
+    """The logged norm is the one the step's gradients had, clipped or not; clipping changes the
+    update, not the figure (a spike in the log is the gradient's, not the clip's bound)."""
+    cfg = tiny_sft_config(base_lm)
+    norms, moved = [], []
+    for clip in (0.0, 1e-4):
+        torch.manual_seed(0)
+        module, _ = build_policy(cfg, samples)
+        module.train()
+        before = {n: p.detach().clone() for n, p in module.named_parameters() if p.requires_grad}
+        optimizer = torch.optim.SGD(parameter_groups(module, cfg))
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
+        torch.manual_seed(1)
+        stats = train_step(Accelerator(cpu=True), module, optimizer, scheduler, [samples[:2]], clip)
+        norms.append(stats.grad_norm)
+        moved.append(sum(float((p - before[n]).norm() ** 2) for n, p in module.named_parameters() if n in before))
+    assert norms[0] > 1e-3 and norms[1] == pytest.approx(norms[0], rel=1e-5)
+    assert moved[1] < moved[0]  # SGD: the clipped step is the shorter one
 
 
 def test_optimizer_groups_carry_the_paper_learning_rates():

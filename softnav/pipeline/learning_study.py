@@ -315,14 +315,19 @@ def _places(by_place: dict[str, float | None] | None) -> str:
     return " / ".join(_m(by_place.get(place)) for place in ("sign", "units", "tenths"))
 
 
+def _seed(seed: int) -> str:
+    return "sft.seed" if seed == -1 else str(seed)
+
+
 def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
     """Markdown rows: one per point (its name, recipe, and the held-out scores both ways)."""
     out = [
-        "| point | agent | train samples | steps | epochs | proj. lr | LoRA lr | tenths | parse free | parse grammar"
+        "| point | agent | train samples | steps | epochs | proj. lr | LoRA lr | train seed | tenths | parse free"
+        " | parse grammar"
         " | target = teacher's, free | grammar | in teacher's top 3, free | median error free (m) | grammar (m)"
         " | answer to its snapped entity, free (m) | token acc. | training samples: target = teacher's"
         " | their median error (m) | samples/s | answer loss by place, free: sign / units / tenths (nats) |",
-        "|---|---|" + "---:|" * 5 + "---|" + "---:|" * 13,
+        "|---|---|" + "---:|" * 6 + "---|" + "---:|" * 13,
     ]
     for name, r in points:
         f, g, rec = r["free"], r["grammar"], r["recipe"]
@@ -330,7 +335,7 @@ def study_table(points: Sequence[tuple[str, dict[str, Any]]]) -> list[str]:
         fit = r.get("train_free") or {}
         out.append(
             f"| {name} | {r['agent']} | {r['n_train']} | {r['steps']} | {r['epochs_run']:.1f} |"
-            f" {rec['projector_lr']:g} | {rec['lora_lr']:g} | {r.get('tenths', 'argmax')} |"
+            f" {rec['projector_lr']:g} | {rec['lora_lr']:g} | {_seed(train_seed(r))} | {r.get('tenths', 'argmax')} |"
             f" {_pct(f['parse_rate'])} | {_pct(g['parse_rate'])} |"
             f" {_pct(f['nearest_entity_is_target'])} | {_pct(g['nearest_entity_is_target'])} |"
             f" {_pct(f.get('nearest_entity_in_teacher_top3'))} |"
@@ -357,12 +362,69 @@ def parse_reference(text: str) -> tuple[str, float]:
     return label.strip(), share
 
 
+def train_seed(record: dict[str, Any]) -> int:
+    """A point's `sft.train_seed` (-1: the run's seed was `sft.seed`; points trained before the
+    option existed record none, and ran at `sft.seed`)."""
+    return int(record["recipe"].get("train_seed", -1))
+
+
+def _run_identity(record: dict[str, Any]) -> dict[str, Any]:
+    """Everything that defines a point's run except its optimisation seed: points equal here are
+    replicates of one recipe."""
+    recipe = {k: v for k, v in record["recipe"].items() if k != "train_seed"}
+    return {
+        "pool": record.get("pool"),
+        "held_out_from": record.get("held_out_from"),
+        "base_lm": record.get("base_lm"),
+        "recipe": recipe,
+        "lora": record.get("lora"),
+        "tenths": record.get("tenths", "argmax"),
+    }
+
+
+def replicate_groups(
+    points: Sequence[tuple[str, dict[str, Any]]],
+) -> dict[str, list[tuple[int, list[tuple[str, dict[str, Any]]]]]]:
+    """Per agent, its points by training-set size: [(n_train, [(name, record), ...])], sorted by
+    size. Points of one agent and size are replicates (they differ only in `sft.train_seed`); a
+    different recipe, pool or base LM at the same size is refused, since a curve draws one recipe,
+    and so is a seed run twice."""
+    by_key: dict[tuple[str, int], list[tuple[str, dict[str, Any]]]] = {}
+    for name, record in points:
+        by_key.setdefault((record["agent"], int(record["n_train"])), []).append((name, record))
+    out: dict[str, list[tuple[int, list[tuple[str, dict[str, Any]]]]]] = {}
+    for (agent, n), group in sorted(by_key.items()):
+        first_name, first = group[0]
+        for name, record in group[1:]:
+            a, b = _run_identity(first), _run_identity(record)
+            if a != b:
+                differ = sorted(k for k in a if a[k] != b[k])
+                raise ValueError(
+                    f"points {first_name} and {name}: both {agent} at {n} training samples, but they"
+                    f" differ in {', '.join(differ)}; a scaling curve draws replicates of one recipe"
+                    " (points that differ only in sft.train_seed): pass one of them"
+                )
+        seeds = [train_seed(r) for _, r in group]
+        if len(set(seeds)) < len(seeds):
+            names = ", ".join(name for name, _ in group)
+            raise ValueError(f"points {names}: the same sft.train_seed twice at {n} samples; one run is counted once")
+        out.setdefault(agent, []).append((n, group))
+    return out
+
+
+def _panel_value(record: dict[str, Any], decoding: str, key: str, share: bool) -> float:
+    y = record[decoding][key]
+    return np.nan if y is None else (100 * y if share else y)
+
+
 def plot_scaling(
     points: Sequence[tuple[str, dict[str, Any]]], path: Path, references: Sequence[tuple[str, float]] = ()
 ) -> Path:
-    """The data-scaling figure: held-out scores against training samples, one line per agent.
-    `references` (label, share) are drawn across the agreement panel: the chance levels a point's
-    agreement with the teacher is read against."""
+    """The data-scaling figure: held-out scores against training samples, one line per agent and
+    decoding. Replicates of a size (`replicate_groups`) draw each run as a small dot and the line
+    through their mean, so the spread between runs of one recipe shows. `references` (label, share)
+    are drawn across the agreement panel: the chance levels a point's agreement with the teacher is
+    read against."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -373,18 +435,21 @@ def plot_scaling(
         ("nearest_entity_is_target", "snapped target = teacher's", True),
         ("coordinate_error_median", "median coordinate error (m)", False),
     )
+    groups = replicate_groups(points)
+    replicated = any(len(runs) > 1 for series in groups.values() for _, runs in series)
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    agents = sorted({r["agent"] for _, r in points})
     for ax, (key, title, share) in zip(axes, panels, strict=True):
-        for agent in agents:
-            rows = sorted((r["n_train"], r) for _, r in points if r["agent"] == agent)
-            xs = [n for n, _ in rows]
+        for agent, series in groups.items():
+            xs = [n for n, _ in series]
             for decoding, style in (("free", "-o"), ("grammar", "--s")):
-                ys = [r[decoding][key] for _, r in rows]
-                ys = [np.nan if y is None else (100 * y if share else y) for y in ys]
-                ax.plot(xs, ys, style, label=f"{agent}, {decoding}")
+                runs = [[_panel_value(r, decoding, key, share) for _, r in group] for _, group in series]
+                mean = " (mean of its runs)" if replicated else ""
+                (line,) = ax.plot(xs, [np.mean(ys) for ys in runs], style, label=f"{agent}, {decoding}{mean}")
+                if replicated:
+                    dots = [(n, y) for n, ys in zip(xs, runs, strict=True) for y in ys]
+                    ax.plot(*zip(*dots, strict=True), ".", color=line.get_color(), alpha=0.6, markersize=5)
         ax.set_xscale("log")
-        ax.set_xticks(sorted({r["n_train"] for _, r in points}))
+        ax.set_xticks(sorted({n for series in groups.values() for n, _ in series}))
         ax.get_xaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
         ax.get_xaxis().set_minor_formatter(matplotlib.ticker.NullFormatter())
         if key == "nearest_entity_is_target":
@@ -415,3 +480,77 @@ def load_points(paths: Sequence[Path]) -> list[tuple[str, dict[str, Any]]]:
             raise FileNotFoundError(f"{p}: no {RESULT_NAME}; expected a finished `softnav train study --out` directory")
         out.append((file.parent.name if file.name == RESULT_NAME else file.stem, json.loads(file.read_text())))
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainingCurve:
+    """A point's SFT run, one entry per logged optimiser step."""
+
+    steps: np.ndarray
+    loss: np.ndarray
+    lora_lr: np.ndarray
+    grad_norm: np.ndarray  # before clipping; NaN for runs logged before the trainer recorded it
+
+
+def training_curve(point: Path) -> TrainingCurve:
+    """A point's training curve from its metrics log (`train.sft`, which drops a killed run's lines
+    past its checkpoint on resume, so no step is counted twice)."""
+    from softnav.train.sft import METRICS_NAME
+
+    path = point / POLICY_DIR / METRICS_NAME
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{point}: no {POLICY_DIR}/{METRICS_NAME}; expected a `softnav train study --out` directory"
+            " (a point's copied study.json carries no training curve)"
+        )
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    by_step = {int(r["step"]): r for r in rows if "loss" in r}  # validation lines carry no loss
+    steps = sorted(by_step)
+    if not steps:
+        raise ValueError(f"{path}: no training step logged yet")
+    return TrainingCurve(
+        steps=np.array(steps),
+        loss=np.array([by_step[k]["loss"] for k in steps], dtype=float),
+        lora_lr=np.array([by_step[k]["lr"].get("lora", np.nan) for k in steps], dtype=float),
+        grad_norm=np.array([by_step[k].get("grad_norm", np.nan) for k in steps], dtype=float),
+    )
+
+
+def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
+    w = min(window, len(values))
+    return np.convolve(values, np.ones(w) / w, mode="valid")
+
+
+def plot_training_curves(points: Sequence[Path], path: Path, window: int = 50) -> Path:
+    """Training loss and gradient norm (running means over `window` steps) and the learning rate
+    against the optimiser step, one line per point: replicates and schedules of one recipe side by
+    side, to see where their held-out scores part (a spike, a plateau, the schedule)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if window < 1:
+        raise ValueError(f"window {window}: expected a number of steps >= 1")
+    curves = [(point.name, training_curve(point)) for point in points]
+    fig, (loss_ax, norm_ax, lr_ax) = plt.subplots(1, 3, figsize=(15, 3.8))
+    for name, curve in curves:
+        w = min(window, len(curve.steps))
+        loss_ax.plot(curve.steps[w - 1 :], _running_mean(curve.loss, w), label=name, linewidth=1.2)
+        if np.isfinite(curve.grad_norm).all():
+            norm_ax.plot(curve.steps[w - 1 :], _running_mean(curve.grad_norm, w), label=name, linewidth=1.2)
+        lr_ax.plot(curve.steps, curve.lora_lr, label=name, linewidth=1.2)
+    loss_ax.set_title(f"training loss (running mean of {window} steps)")
+    norm_ax.set_title("gradient norm before clipping (same mean)")
+    if not any(np.isfinite(c.grad_norm).all() for _, c in curves):
+        norm_ax.text(0.5, 0.5, "not logged by these runs", ha="center", va="center", transform=norm_ax.transAxes)
+    lr_ax.set_title("LoRA learning rate")
+    for ax in (loss_ax, norm_ax, lr_ax):
+        ax.set_xlabel("optimiser step")
+        ax.grid(alpha=0.3)
+    loss_ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -527,6 +527,7 @@ class StepStats:
     loss: float  # mean of the micro-batches' token-mean losses
     token_accuracy: float  # argmax = label over every label token of the step
     lrs: dict[str, float]  # the lr each parameter group stepped with
+    grad_norm: float  # global gradient norm before clipping: where a loss spike came from
 
 
 def train_step(
@@ -545,13 +546,14 @@ def train_step(
             loss, ok, n = model(samples)
             accelerator.backward(loss / len(micro_batches))
         loss_sum, correct, tokens = loss_sum + float(loss.detach()), correct + float(ok), tokens + float(n)
-    if grad_clip > 0:
-        accelerator.clip_grad_norm_(model.parameters(), grad_clip)
+    # an infinite bound measures the norm and scales nothing (some engines, e.g. DeepSpeed, return None)
+    norm = accelerator.clip_grad_norm_(model.parameters(), grad_clip if grad_clip > 0 else math.inf)
     lrs = {g.get("name", str(i)): float(g["lr"]) for i, g in enumerate(optimizer.param_groups)}
     optimizer.step()
     scheduler.step()
     optimizer.zero_grad(set_to_none=True)
-    return StepStats(loss_sum / len(micro_batches), correct / max(tokens, 1.0), lrs)
+    grad_norm = math.nan if norm is None else float(norm)
+    return StepStats(loss_sum / len(micro_batches), correct / max(tokens, 1.0), lrs, grad_norm)
 
 
 def _accelerator(mixed_precision: str) -> Accelerator:
@@ -670,7 +672,7 @@ def train_sft(
         last_loss = step.loss
         if position.step % cfg.log_every == 0 or position.step == total:
             log.write({"step": position.step, "epoch": epoch_done, "loss": step.loss, "lr": step.lrs,
-                       "token_accuracy": step.token_accuracy})  # fmt: skip
+                       "token_accuracy": step.token_accuracy, "grad_norm": step.grad_norm})  # fmt: skip
         due = (cfg.save_every and position.step % cfg.save_every == 0) or position.step == total
         if due:
             accelerator.wait_for_everyone()
