@@ -961,8 +961,8 @@ def study_table_command(
         Path | None,
         typer.Option(
             "--curves",
-            help="Also draw each point's training loss and learning rate against the step (PNG);"
-            " needs the points' run directories.",
+            help="Also draw each point's training loss, gradient norm and learning rate against the"
+            " step (PNG); needs the points' run directories.",
         ),
     ] = None,
 ) -> None:
