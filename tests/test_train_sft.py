@@ -95,7 +95,8 @@ def test_a_step_reports_its_gradient_norm_before_clipping(base_lm, samples):
         torch.manual_seed(1)
         stats = train_step(Accelerator(cpu=True), module, optimizer, scheduler, [samples[:2]], clip)
         norms.append(stats.grad_norm)
-        moved.append(sum(float((p - before[n]).norm() ** 2) for n, p in module.named_parameters() if n in before))
+        after = {n: p.detach() for n, p in module.named_parameters() if n in before}
+        moved.append(sum(float((after[n] - before[n]).norm() ** 2) for n in before))
     assert norms[0] > 1e-3 and norms[1] == pytest.approx(norms[0], rel=1e-5)
     assert moved[1] < moved[0]  # SGD: the clipped step is the shorter one
 
