@@ -305,6 +305,24 @@ class RatioComparison:
     seed: int
 
 
+def _cluster_counts(
+    successes: Mapping[str, Sequence[float]], trials: Sequence[float]
+) -> tuple[list[np.ndarray], np.ndarray]:
+    """Per-cluster success and trial counts as float arrays, refused unless they are 1-D, of one
+    length, 0 <= successes <= trials in every cluster, and some cluster holds a trial."""
+    arrays = [np.asarray(x, dtype=np.float64) for x in successes.values()]
+    n = np.asarray(trials, dtype=np.float64)
+    if not all(x.ndim == 1 and x.size == n.size for x in arrays) or n.ndim != 1:
+        names = ", ".join(successes)
+        shapes = ", ".join(str(x.shape) for x in (*arrays, n))
+        raise ValueError(f"{names} and trials: expected 1-D arrays of one length, got shapes {shapes}")
+    if np.any(n < 0) or any(np.any(x < 0) or np.any(x > n) for x in arrays):
+        raise ValueError("successes and trials: expected 0 <= successes <= trials in every cluster")
+    if n.sum() == 0:
+        raise ValueError("trials: no cluster holds a trial")
+    return arrays, n
+
+
 def cluster_ratio_ci(
     successes: Sequence[float], trials: Sequence[float], resamples: int = 10_000, seed: int = 0,
     confidence: float = 0.95,
@@ -312,12 +330,7 @@ def cluster_ratio_ci(
     """The interval of a success rate pooled over clusters (cluster i holds `trials[i]` trials, of
     which `successes[i]` succeeded), resampling clusters whole: one policy's share of decisions
     when the decisions of one episode are not independent (`paired_ratio_bootstrap` pairs two)."""
-    hits, n = (np.asarray(x, dtype=np.float64) for x in (successes, trials))
-    if not (hits.ndim == n.ndim == 1 and hits.size == n.size and n.size):
-        raise ValueError(f"successes and trials: expected two non-empty 1-D arrays of one length, got shapes"
-                         f" {hits.shape}, {n.shape}")  # fmt: skip
-    if np.any(n < 0) or np.any(hits < 0) or np.any(hits > n) or n.sum() == 0:
-        raise ValueError("successes and trials: expected 0 <= successes <= trials and at least one trial")
+    (hits,), n = _cluster_counts({"successes": successes}, trials)
     _check_resamples(resamples)
     gained, held = _resampled_sums([hits, n], resamples, np.random.default_rng(seed))
     tail = (1.0 - confidence) / 2.0
@@ -338,14 +351,7 @@ def paired_ratio_bootstrap(
     Clusters are resampled whole, since the trials of one lifelong episode share a map and are not
     independent, and each resample's rate is its sums' ratio (an episode with more trials weighs more),
     unlike `paired_bootstrap`, which averages one value per episode."""
-    a, b, n = (np.asarray(x, dtype=np.float64) for x in (successes_a, successes_b, trials))
-    if not (a.ndim == b.ndim == n.ndim == 1 and a.size == b.size == n.size):
-        raise ValueError(f"successes_a, successes_b and trials: expected three 1-D arrays of one length, got"
-                         f" shapes {a.shape}, {b.shape}, {n.shape}")  # fmt: skip
-    if np.any(n < 0) or np.any(a < 0) or np.any(b < 0) or np.any(a > n) or np.any(b > n):
-        raise ValueError("successes and trials: expected 0 <= successes <= trials in every cluster")
-    if n.sum() == 0:
-        raise ValueError("trials: no cluster holds a trial")
+    (a, b), n = _cluster_counts({"successes_a": successes_a, "successes_b": successes_b}, trials)
     _check_resamples(resamples)
     gained, held = _resampled_sums([b - a, n], resamples, np.random.default_rng(seed))
     deltas = gained / np.maximum(held, 1.0)
