@@ -986,9 +986,7 @@ def study_table_command(
         loaded = load_points(points)
         if figure is not None:
             replicate_groups(loaded)  # a curve of one recipe per agent: refused before anything is written
-        if curves is not None:
-            for point in points:
-                training_curve(point)
+        named_curves = [(point.name, training_curve(point)) for point in points] if curves is not None else []
     except (FileNotFoundError, ValueError) as err:
         _fail(str(err))
         return
@@ -996,7 +994,7 @@ def study_table_command(
     if figure is not None:
         typer.echo(f"figure written to {plot_scaling(loaded, figure, references)}")
     if curves is not None:
-        typer.echo(f"training curves written to {plot_training_curves(points, curves)}")
+        typer.echo(f"training curves written to {plot_training_curves(named_curves, curves)}")
 
 
 def _token(cfg: Config, token_file: Path | None) -> str:

@@ -161,7 +161,8 @@ def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> N
         load_points([tmp_path])
     curve = training_curve(tmp_path / "n4")  # one step each: its loss, rate and gradient norm
     assert curve.steps.tolist() == [1] and curve.loss[0] > 0 and curve.lora_lr[0] > 0 and curve.grad_norm[0] > 0
-    curves = plot_training_curves([tmp_path / "n4", tmp_path / "n12"], tmp_path / "fig" / "curves.png")
+    named = [(name, training_curve(tmp_path / name)) for name in ("n4", "n12")]
+    curves = plot_training_curves(named, tmp_path / "fig" / "curves.png")
     assert curves.stat().st_size > 10_000
     (tmp_path / "copies").mkdir()
     copy = tmp_path / "copies" / "n4.json"

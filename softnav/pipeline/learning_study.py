@@ -516,15 +516,17 @@ def training_curve(point: Path) -> TrainingCurve:
     )
 
 
-def _running_mean(values: np.ndarray, window: int) -> np.ndarray:
+def _running_mean(steps: np.ndarray, values: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """(step, mean of the `window` values up to it), the window shortened to a run shorter than it."""
     w = min(window, len(values))
-    return np.convolve(values, np.ones(w) / w, mode="valid")
+    return steps[w - 1 :], np.convolve(values, np.ones(w) / w, mode="valid")
 
 
-def plot_training_curves(points: Sequence[Path], path: Path, window: int = 50) -> Path:
+def plot_training_curves(curves: Sequence[tuple[str, TrainingCurve]], path: Path, window: int = 50) -> Path:
     """Training loss and gradient norm (running means over `window` steps) and the learning rate
-    against the optimiser step, one line per point: replicates and schedules of one recipe side by
-    side, to see where their held-out scores part (a spike, a plateau, the schedule)."""
+    against the optimiser step, one line per named curve (`training_curve`): replicates and
+    schedules of one recipe side by side, to see where their held-out scores part (a spike, a
+    plateau, the schedule)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -532,17 +534,17 @@ def plot_training_curves(points: Sequence[Path], path: Path, window: int = 50) -
 
     if window < 1:
         raise ValueError(f"window {window}: expected a number of steps >= 1")
-    curves = [(point.name, training_curve(point)) for point in points]
     fig, (loss_ax, norm_ax, lr_ax) = plt.subplots(1, 3, figsize=(15, 3.8))
+    any_norm = False
     for name, curve in curves:
-        w = min(window, len(curve.steps))
-        loss_ax.plot(curve.steps[w - 1 :], _running_mean(curve.loss, w), label=name, linewidth=1.2)
+        loss_ax.plot(*_running_mean(curve.steps, curve.loss, window), label=name, linewidth=1.2)
         if np.isfinite(curve.grad_norm).all():
-            norm_ax.plot(curve.steps[w - 1 :], _running_mean(curve.grad_norm, w), label=name, linewidth=1.2)
+            norm_ax.plot(*_running_mean(curve.steps, curve.grad_norm, window), label=name, linewidth=1.2)
+            any_norm = True
         lr_ax.plot(curve.steps, curve.lora_lr, label=name, linewidth=1.2)
     loss_ax.set_title(f"training loss (running mean of {window} steps)")
     norm_ax.set_title("gradient norm before clipping (same mean)")
-    if not any(np.isfinite(c.grad_norm).all() for _, c in curves):
+    if not any_norm:
         norm_ax.text(0.5, 0.5, "not logged by these runs", ha="center", va="center", transform=norm_ax.transAxes)
     lr_ax.set_title("LoRA learning rate")
     for ax in (loss_ax, norm_ax, lr_ax):
