@@ -10,6 +10,7 @@ import pytest
 import torch
 from test_encoders_synthetic import write_synthetic
 
+from softnav._configbase import ConfigError
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
 from softnav.encoders.scene import CALIBRATION_NAME, NovelNameStop, SceneEncoder
 from softnav.encoders.text import TextEncoder
@@ -262,6 +263,46 @@ def test_held_out_names_are_never_trained_on(tmp_path) -> None:
     assert stop["n_real"] > 0 and stop["n"] > stop["n_real"] and stop["naming_weight"] in (0.0, 0.5, 1.0, 2.0)
     saved = SceneEncoder.from_pretrained(tmp_path / "out").novel_name_stop
     assert saved == NovelNameStop(stop["decision_threshold"], stop["grounding_threshold"], stop["naming_weight"])
+
+
+def test_name_exemplars_are_chosen_on_the_held_out_homes(tmp_path) -> None:
+    """With `name_exemplars`, the grid of shrinkage and ridge strength is scored on the held-out homes
+    and the best harmonic mean kept; the seen-name bias is then chosen on the exemplars' logits, and
+    both are saved with the encoder, which then names objects by them."""
+    write_synthetic(tmp_path / "lists", n_scenes=6, decisions_per_scene=12, seed=2)
+    cfg = EncoderTrainConfig(epochs=2, batch_size=16, val_fraction=0.34, progress=False, held_out_names=1.0,
+                             name_exemplars=True)  # fmt: skip
+    train_encoder(tmp_path / "lists", tmp_path / "out", cfg, seed=0, encoder_cfg=SMALL)
+    summary = json.loads((tmp_path / "out" / "train_summary.json").read_text())
+    grid, chosen = summary["name_exemplars"]["grid"], summary["name_exemplars"]["chosen"]
+    assert len(grid) == 9 and max(row["harmonic"] for row in grid) == next(
+        row["harmonic"] for row in grid
+        if (row["shrinkage"], row["ridge_strength"]) == (chosen["shrinkage"], chosen["ridge_strength"])
+    )
+    encoder = SceneEncoder.from_pretrained(tmp_path / "out")
+    assert encoder.name_exemplars is not None and encoder.name_exemplars.shrinkage == chosen["shrinkage"]
+    assert encoder.seen_name_bias == summary["seen_name_bias"]["seen_name_bias"]
+    plain = EncoderTrainConfig(epochs=2, batch_size=16, val_fraction=0.34, progress=False, held_out_names=1.0)
+    train_encoder(tmp_path / "lists", tmp_path / "plain", plain, seed=0, encoder_cfg=SMALL)
+    assert SceneEncoder.from_pretrained(tmp_path / "plain").name_exemplars is None  # the default: by the cosine
+    assert not json.loads((tmp_path / "plain" / "train_summary.json").read_text())["name_exemplars"]
+
+
+def test_a_replicate_at_another_train_seed_keeps_the_held_out_homes_and_names(tmp_path) -> None:
+    write_synthetic(tmp_path / "lists", n_scenes=6, decisions_per_scene=12, seed=2)
+    runs = {}
+    for train_seed in (-1, 1):
+        cfg = EncoderTrainConfig(epochs=1, batch_size=16, val_fraction=0.34, progress=False, held_out_names=1.0,
+                                 train_seed=train_seed)  # fmt: skip
+        train_encoder(tmp_path / "lists", tmp_path / f"run{train_seed}", cfg, seed=0, encoder_cfg=SMALL)
+        runs[train_seed] = json.loads((tmp_path / f"run{train_seed}" / "train_summary.json").read_text())
+    for key in ("val_scenes", "held_out_names", "seed"):
+        assert runs[-1][key] == runs[1][key]
+    assert (runs[-1]["train_seed"], runs[1]["train_seed"]) == (0, 1)
+    weights = [SceneEncoder.from_pretrained(tmp_path / f"run{s}").state_dict() for s in (-1, 1)]
+    assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    with pytest.raises(ConfigError, match="train_seed"):
+        EncoderTrainConfig(train_seed=-2).check()
 
 
 def test_without_names_drops_goals_and_unlabels_objects(tmp_path) -> None:

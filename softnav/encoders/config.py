@@ -153,6 +153,20 @@ class EncoderTrainConfig:
     # zero-shot figures and the seen-name bias of calibrated stacking are measured and chosen on
     # train homes and names, never on a validation split
     held_out_names: float = 0.15
+    # rank names by predicted exemplars (`encoders/exemplars.py`) rather than by the cosine with the
+    # raw name embedding, fitted after training on the training homes and chosen on the held-out
+    # ones; needs held-out names. They name novel objects better on held-out train names (generalised
+    # top-1 0.20 -> 0.30) but do not help the stop rule for such names there (F1 0.151 -> 0.142), which
+    # is what navigation reads, so they are off by default (docs/deviations.md §18)
+    name_exemplars: bool = False
+    # the optimisation's own seed (initial weights, batch order, relabelling); -1: the run's seed. A
+    # replicate at another train_seed keeps the held-out homes and names and varies only the run
+    # (docs/deviations.md §19)
+    train_seed: int = -1
+
+    def optimisation_seed(self, seed: int) -> int:
+        """The seed of the optimisation: `train_seed`, or the run's `seed` when it is -1."""
+        return seed if self.train_seed == -1 else self.train_seed
 
     def check(self, where: str = "encoder_training") -> None:
         """The checks of this section's values, for the config loader and for `train_encoder` called
@@ -161,6 +175,10 @@ class EncoderTrainConfig:
             raise ConfigError(
                 f"{where}: encoder_training.threads = {self.threads!r}; expected a whole number >= 0"
                 " (0: torch's default)"
+            )
+        if isinstance(self.train_seed, bool) or not isinstance(self.train_seed, int) or self.train_seed < -1:
+            raise ConfigError(
+                f"{where}: encoder_training.train_seed = {self.train_seed!r}; expected a seed >= 0, or -1 for the run's"
             )
         for key in ("relabel_fraction", "held_out_names"):
             share = getattr(self, key)

@@ -45,6 +45,7 @@ from torch.nn import functional as F
 
 from softnav._configbase import from_dict, to_dict
 from softnav.encoders.config import EPISODE_POSITIONS, SceneEncoderConfig
+from softnav.encoders.exemplars import NameExemplars
 from softnav.encoders.features import (
     FRONTIER_DIM,
     OBJECT_BOX_DIM,
@@ -254,6 +255,9 @@ class SceneEncoder(nn.Module):
         # the stop rule for a goal name outside `vocabulary`, chosen on held-out train names
         # (train.stop_calibration); None: the trained names' rule for every name
         self.novel_name_stop: NovelNameStop | None = None
+        # names ranked by predicted exemplars instead of the cosine (`encoders/exemplars.py`; fitted
+        # after training on the training homes, chosen on held-out ones); None: by the cosine
+        self.name_exemplars: NameExemplars | None = None
         self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
 
     @property
@@ -342,6 +346,14 @@ class SceneEncoder(nn.Module):
         names = F.normalize(name_embeddings, dim=-1)
         return self.logit_scale.exp().clamp(max=100.0) * output.object_text @ names.T
 
+    def name_logits(self, output: SceneOutput, names: list[str], name_embeddings: torch.Tensor) -> torch.Tensor:
+        """(B, No, V) how well each object fits each name, as this encoder ranks names: by the
+        predicted exemplars where it has them, else by `open_vocab_logits` (what training optimises).
+        `names` label the embeddings' rows ("" for an embedding without a name, an image goal's)."""
+        if self.name_exemplars is None:
+            return self.open_vocab_logits(output, name_embeddings)
+        return self.name_exemplars.logits(output.object_text, self.name_exemplars.exemplars(names, name_embeddings))
+
     @torch.no_grad()
     def naming_probs(self, output: SceneOutput, name: str, embedding: torch.Tensor | None = None) -> torch.Tensor:
         """(B, No) probability that each object is a `name`, by the open-vocabulary head's softmax over
@@ -353,16 +365,18 @@ class SceneEncoder(nn.Module):
         key = tuple(self.vocabulary)
         if self._vocabulary_embeddings is None or self._vocabulary_embeddings[0] != key:
             self._vocabulary_embeddings = (key, self.text_encoder.encode(list(key)))
-        embeddings = self._vocabulary_embeddings[1]
+        embeddings, names = self._vocabulary_embeddings[1], list(key)
         index = len(key)  # the goal's entry: a new one unless it is a training name
         if embedding is not None:
             embeddings = torch.cat([embeddings, embedding.reshape(1, -1).to(embeddings.dtype)])
+            names.append("")
         elif name in key:
             index = key.index(name)
         else:
             embeddings = torch.cat([embeddings, self.text_encoder.encode([name])])
+            names.append(name)
         device = output.object_text.device
-        logits = self.open_vocab_logits(output, embeddings.to(device))
+        logits = self.name_logits(output, names, embeddings.to(device))
         seen = torch.zeros(embeddings.shape[0], device=device, dtype=logits.dtype)
         seen[: len(key)] = self.seen_name_bias
         probs = torch.softmax(logits - seen, dim=-1)
@@ -423,6 +437,8 @@ class SceneEncoder(nn.Module):
         (out / CALIBRATION_NAME).write_text(json.dumps(calibration, indent=2))
         if self.vocabulary:
             (out / VOCABULARY_NAME).write_text(json.dumps(sorted(self.vocabulary), indent=0))
+        if self.name_exemplars is not None:
+            self.name_exemplars.save(out)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, text_encoder: TextEncoder | None = None) -> SceneEncoder:
@@ -450,6 +466,7 @@ class SceneEncoder(nn.Module):
             if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
                 raise ValueError(f"{path / VOCABULARY_NAME}: expected a JSON list of category names")
             model.vocabulary = names
+        model.name_exemplars = NameExemplars.load(path)
         return model.eval()
 
 

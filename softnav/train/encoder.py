@@ -45,6 +45,7 @@ from tqdm import tqdm
 
 from softnav.checkpoint_parts import ENCODER_DIR
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
+from softnav.encoders.exemplars import NameExemplars, fit_name_exemplars, fit_temperature
 from softnav.encoders.features import collate
 from softnav.encoders.scene import SceneEncoder, SceneOutput
 from softnav.encoders.text import TextEncoder
@@ -244,7 +245,7 @@ def evaluate_encoder(
         tally.add("decision_acc", float(correct.sum()), len(chunk), max(positives, 1 - positives) * len(chunk))
         known = labels["category"] >= 0
         if known.any() and len(vocab):
-            pred = model.open_vocab_logits(out, names).argmax(-1)
+            pred = model.name_logits(out, vocab, names).argmax(-1)
             hit = (pred == labels["category"]) & known
             tally.add("open_vocab_top1", float(hit.sum()), float(known.sum()), float(known.sum()) / len(vocab))
     return tally.result()
@@ -254,15 +255,15 @@ def evaluate_encoder(
 def object_name_logits(
     model: SceneEncoder, records: list[DecisionRecord], vocab: list[str], batch_size: int = 32
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(n, V) open-vocabulary logits of every object of `records` whose label is in `vocab`, and the
-    (n,) index of that label."""
+    """(n, V) name logits (`SceneEncoder.name_logits`) of every object of `records` whose label is in
+    `vocab`, and the (n,) index of that label."""
     model.eval()
     index = {name: i for i, name in enumerate(vocab)}
     device = next(model.parameters()).device
     names = model.text_encoder.encode(vocab).to(device)
     rows, labels = [], []
     for chunk, out in batched_outputs(model, records, batch_size):
-        logits = model.open_vocab_logits(out, names).float().cpu()
+        logits = model.name_logits(out, vocab, names).float().cpu()
         for i, record in enumerate(chunk):
             for j, name in enumerate(record.object_categories):
                 if name in index:
@@ -459,7 +460,8 @@ def _train_encoder(
     data = load_decision_lists(decision_dir)
     if not data.records:
         raise ValueError(f"decision list {decision_dir} holds no decisions to train on")
-    enc_cfg = dataclasses.replace(encoder_cfg or SceneEncoderConfig(), features=data.features, seed=seed)
+    run_seed = cfg.optimisation_seed(seed)  # weights, batch order, relabelling; `seed` keeps the split
+    enc_cfg = dataclasses.replace(encoder_cfg or SceneEncoderConfig(), features=data.features, seed=run_seed)
     records = data.records
     if enc_cfg.episode_position != "none":
         records = with_episode_frames(records, frames or {})
@@ -475,7 +477,7 @@ def _train_encoder(
     log_path = out_path / LOG_NAME
     log_path.write_text("")
 
-    torch.manual_seed(seed)
+    torch.manual_seed(run_seed)
     device = torch.device(cfg.device)
     model = SceneEncoder(enc_cfg, text_encoder).to(device)
     names = model.text_encoder.encode(train_vocab).to(device)
@@ -489,8 +491,8 @@ def _train_encoder(
     if model.episode_positions:
         weights["position"] = cfg.loss_position
     clip_groups = model.clip_groups()
-    generator = torch.Generator().manual_seed(seed)
-    relabel_rng = np.random.default_rng([seed, 7])
+    generator = torch.Generator().manual_seed(run_seed)
+    relabel_rng = np.random.default_rng([run_seed, 7])
     steps_per_epoch = (len(train) + cfg.batch_size - 1) // cfg.batch_size
     bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="encoder", disable=not cfg.progress)
     metrics: dict[str, float] = {}
@@ -522,33 +524,97 @@ def _train_encoder(
         with open(log_path, "a") as fh:
             fh.write(json.dumps(line) + "\n")
     bar.close()
-    calibration: dict[str, float] = {}
-    stacking: dict[str, float] = {}
-    held_out_zero_shot: dict[str, float] = {}
-    novel_stop: dict[str, float] = {}
-    if val:
-        calibration = calibrate_encoder(model, val, cfg.decision_fbeta)
-        logits, labels = object_name_logits(model, val, eval_vocab)
-        seen = np.array([name in set(train_vocab) for name in eval_vocab], dtype=np.float64)
-        if len(labels) and 0 < (seen[labels] > 0).sum() < len(labels):
-            stacking = choose_seen_bias(logits, labels, seen)
-            model.seen_name_bias = stacking["seen_name_bias"]
-        if set(vocabulary(val)) - set(train_vocab):
-            from softnav.train.stop_calibration import calibrate_novel_name_stop
-
-            model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
-            novel_stop = calibrate_novel_name_stop(model, val, train_vocab, cfg.decision_fbeta, seed)
-            held_out_zero_shot = zero_shot_metrics(model, val, train_vocab)
-            metrics = {**metrics, **{f"held_out_names_{k}": v for k, v in held_out_zero_shot.items()}}
+    calibration = calibrate_encoder(model, val, cfg.decision_fbeta) if val else {}
+    naming = calibrate_naming(model, train, val, train_vocab, cfg, seed)
+    metrics = {**metrics, **{f"held_out_names_{k}": v for k, v in naming["held_out_names_zero_shot"].items()}}
     model.eval().cpu()
-    model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
     model.save_pretrained(out_path)
     summary = {
-        "seed": seed, "threads": torch.get_num_threads(), "train_vocab": train_vocab, "eval_vocab": eval_vocab,
-        "final_val": metrics,
-        "decision_calibration": calibration, "held_out_names": held_out, "seen_name_bias": stacking,
-        "held_out_names_zero_shot": held_out_zero_shot, "novel_name_stop": novel_stop,
+        "seed": seed, "train_seed": run_seed, "threads": torch.get_num_threads(), "train_vocab": train_vocab,
+        "eval_vocab": eval_vocab,
+        "final_val": metrics, "decision_calibration": calibration, "held_out_names": held_out, **naming,
         "train_scenes": sorted({r.scene_id for r in train}), "val_scenes": sorted({r.scene_id for r in val}),
     }  # fmt: skip
     (out_path / SUMMARY_NAME).write_text(json.dumps(summary, indent=1))
     return metrics
+
+
+def calibrate_naming(
+    model: SceneEncoder, train: list[DecisionRecord], val: list[DecisionRecord], train_vocab: list[str],
+    cfg: EncoderTrainConfig, seed: int,
+) -> dict[str, dict]:  # fmt: skip
+    """Everything about names that is chosen after training on the held-out homes (`val`): the name
+    exemplars (with `cfg.name_exemplars`), the seen-name bias of calibrated stacking, the stop rule
+    for goal names outside training, and the zero-shot figures on the held-out names. Sets them on
+    `model` (and its `vocabulary`); returns the summary's entries. `train` is the training homes'
+    decisions as trained on (held-out names unlabelled)."""
+    model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
+    out: dict[str, dict] = {"name_exemplars": {}, "seen_name_bias": {}, "held_out_names_zero_shot": {},
+                            "novel_name_stop": {}}  # fmt: skip
+    novel = set(vocabulary(val)) - set(train_vocab)
+    if not val:
+        return out
+    eval_vocab = sorted(set(train_vocab) | set(vocabulary(val)))
+    if cfg.name_exemplars and novel:
+        model.name_exemplars, out["name_exemplars"] = choose_name_exemplars(model, train, val, train_vocab, eval_vocab)
+    logits, labels = object_name_logits(model, val, eval_vocab)
+    seen = np.array([name in set(train_vocab) for name in eval_vocab], dtype=np.float64)
+    if len(labels) and 0 < (seen[labels] > 0).sum() < len(labels):
+        out["seen_name_bias"] = choose_seen_bias(logits, labels, seen)
+        model.seen_name_bias = out["seen_name_bias"]["seen_name_bias"]
+    if novel:
+        from softnav.train.stop_calibration import calibrate_novel_name_stop
+
+        out["novel_name_stop"] = calibrate_novel_name_stop(model, val, train_vocab, cfg.decision_fbeta, seed)
+        out["held_out_names_zero_shot"] = zero_shot_metrics(model, val, train_vocab)
+    return out
+
+
+EXEMPLAR_SHRINKAGE = (0.03, 0.1, 0.3)
+EXEMPLAR_RIDGE = (0.3, 1.0, 3.0)
+
+
+@torch.no_grad()
+def object_texts(model: SceneEncoder, records: list[DecisionRecord], names: set[str]) -> tuple[np.ndarray, list[str]]:
+    """Every object of `records` labelled with one of `names`: its open-vocabulary embedding, its name."""
+    model.eval()
+    rows, labels = [], []
+    for chunk, out in batched_outputs(model, records, 32):
+        text = out.object_text.float().cpu().numpy()
+        for i, record in enumerate(chunk):
+            for j, name in enumerate(record.object_categories):
+                if name in names:
+                    rows.append(text[i, j])
+                    labels.append(name)
+    return np.array(rows, dtype=np.float64).reshape(len(rows), -1), labels
+
+
+def choose_name_exemplars(
+    model: SceneEncoder, train: list[DecisionRecord], val: list[DecisionRecord], train_vocab: list[str],
+    eval_vocab: list[str],
+) -> tuple[NameExemplars, dict]:  # fmt: skip
+    """Name exemplars fitted on the training homes' objects for each shrinkage and ridge strength of
+    the grid, their temperature fitted on the held-out homes' trained-name objects; kept: the one
+    whose calibrated stacking has the best harmonic mean of seen and novel top-1 on the held-out
+    homes (as `choose_seen_bias`). Returns it and the grid's figures."""
+    x_train, y_train = object_texts(model, train, set(train_vocab))
+    x_val, y_val = object_texts(model, val, set(eval_vocab))
+    embeddings = model.text_encoder.encode(eval_vocab)
+    by_name = dict(zip(eval_vocab, embeddings.float().numpy(), strict=True))
+    index = {n: i for i, n in enumerate(eval_vocab)}
+    labels = np.array([index[n] for n in y_val])
+    seen = np.array([n in set(train_vocab) for n in eval_vocab], dtype=np.float64)
+    grid, best, best_harmonic = [], None, -1.0
+    for shrinkage in EXEMPLAR_SHRINKAGE:
+        for strength in EXEMPLAR_RIDGE:
+            exemplars = fit_name_exemplars(x_train, y_train, by_name, shrinkage, strength)
+            exemplars.temperature = fit_temperature(exemplars, x_val, y_val)
+            logits = exemplars.logits(torch.from_numpy(x_val), exemplars.exemplars(eval_vocab, embeddings)).numpy()
+            row = {"shrinkage": shrinkage, "ridge_strength": strength, "temperature": exemplars.temperature,
+                   **choose_seen_bias(logits, labels, seen)}  # fmt: skip
+            grid.append(row)
+            if round(row["harmonic"], 12) > best_harmonic:  # ties: the first, the least shrunk and ridged
+                best, best_harmonic = exemplars, round(row["harmonic"], 12)
+    assert best is not None
+    return best, {"chosen": {"shrinkage": best.shrinkage, "ridge_strength": best.ridge_strength,
+                             "temperature": best.temperature}, "grid": grid}  # fmt: skip
