@@ -226,7 +226,8 @@ def test_a_task_encoder_replaces_the_checkpoints_under_its_projector_and_lm(chec
     policy = built.agent.policy
     expected = SceneEncoder.from_pretrained(task_encoder / "encoder").state_dict()
     got = policy.scene_encoder.state_dict()
-    assert set(got) == set(expected) and all(torch.equal(got[k], expected[k]) for k in expected)
+    # the task's weights, in the agent's precision (runtime.precision auto: bf16 on a CPU with AVX512-BF16)
+    assert set(got) == set(expected) and all(torch.equal(got[k], expected[k].to(got[k].dtype)) for k in expected)
     assert not all(torch.equal(got[k], own.scene_encoder.state_dict()[k]) for k in expected)
     for name, tensor in own.projector.state_dict().items():
         assert torch.equal(policy.projector.state_dict()[name], tensor), name
