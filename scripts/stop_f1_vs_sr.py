@@ -22,19 +22,22 @@ import matplotlib.pyplot as plt
 from softnav.evaluate.results import read_results_file
 
 ROOT = Path("docs/results/open-vocabulary")
-# encoder run -> (file holding its novel-name stop rule, folder of its 3d-policy lines)
-_SUMMARY = "exemplars/{}/encoder/train_summary.json"
-RUNS = {
-    "other machine": (
-        "350-names-novel-name-stop/encoder/novel_name_stop.json",
-        "350-names-novel-name-stop/best-object",
-    ),
-    **{
-        f"seed {seed}{label}": (_SUMMARY.format(f"train-seed{seed}{tag}"), f"exemplars/train-seed{seed}{tag}")
-        for seed in (0, 1)
-        for tag, label in (("", ""), ("-exemplars", ", exemplars"))
-    },
-}
+# encoder run -> (file holding its novel-name stop rule, folder of its 3d-policy lines): the other
+# machine's run, then every run of `exemplars/` (train-seedN, train-seedN-exemplars)
+OTHER_MACHINE = ("350-names-novel-name-stop/encoder/novel_name_stop.json", "350-names-novel-name-stop/best-object")
+
+
+def runs() -> dict[str, tuple[str, str]]:
+    found = {"other machine": OTHER_MACHINE}
+    for folder in sorted((ROOT / "exemplars").glob("train-seed*")):
+        seed, _, tag = folder.name.removeprefix("train-seed").partition("-")
+        found[f"seed {seed}" + (f", {tag}" if tag else "")] = (
+            f"exemplars/{folder.name}/encoder/train_summary.json",
+            f"exemplars/{folder.name}",
+        )
+    return found
+
+
 SPLITS = ("val_seen_synonyms", "val_unseen")
 
 
@@ -48,7 +51,7 @@ def main() -> None:
     parser.add_argument("--figure", type=Path)
     args = parser.parse_args()
     rows = []
-    for name, (stop_file, lines) in RUNS.items():
+    for name, (stop_file, lines) in runs().items():
         f1 = json.loads((ROOT / stop_file).read_text())["novel_name_stop"]["fbeta"]
         rates = {s: success_rate(ROOT / lines / f"3d-policy-{s}.jsonl") for s in SPLITS}
         rows.append((name, f1, rates))
