@@ -7,7 +7,7 @@ encoder's head is, with cross-entropy of scaled cosines against the trained name
 either as their raw MiniLM embeddings (the encoder today) or through a learned name tower
 (`scene_encoder.name_tower`: linear or a residual MLP). Scored on held-out *train* names: classic and
 generalised top-1, the latter with calibrated stacking at the bias that maximises the harmonic mean
-of seen and novel top-1 (as `choose_seen_bias`).
+of seen and novel top-1 (`choose_seen_bias`).
 
 Run: python scripts/name_tower_check.py [--epochs 60] [--json OUT]
 """
@@ -27,9 +27,9 @@ from scripts.build_appearance import embed
 from scripts.zero_shot_ceiling import held_out_train_names, instances
 from softnav.sim import appearance
 from softnav.sim.vocabulary import goal_categories, train_only_categories
+from softnav.train.encoder import choose_seen_bias
 
 TOWERS = ("none", "linear", "mlp", "low-rank-16")
-BIASES = np.arange(0.0, 30.01, 0.25)
 
 
 class NameTower(nn.Module):
@@ -91,10 +91,6 @@ def train(tower: str, fit: list[str], vectors: torch.Tensor, args: argparse.Name
     return objects.eval(), names.eval()
 
 
-def top1(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray, bias: float) -> float:
-    return float(((logits - bias * seen).argmax(1) == labels).mean())
-
-
 def score(tower: str, fit: list[str], held: list[str], vectors: dict[str, torch.Tensor],
           args: argparse.Namespace) -> dict[str, float]:  # fmt: skip
     candidates = fit + held
@@ -113,17 +109,13 @@ def score(tower: str, fit: list[str], held: list[str], vectors: dict[str, torch.
     novel, seen_logits = logits(nx), logits(sx)
     novel_labels = ny.numpy() + len(fit)
 
-    def harmonic(b: float) -> float:
-        a, s = top1(novel, novel_labels, seen, b), top1(seen_logits, sy.numpy(), seen, b)
-        return 0.0 if a + s == 0 else 2 * a * s / (a + s)
-
-    bias = float(max(BIASES, key=harmonic))
+    choice = choose_seen_bias(np.vstack([novel, seen_logits]), np.concatenate([novel_labels, sy.numpy()]), seen)
     return {
         "classic_top1": float((novel[:, len(fit) :].argmax(1) == ny.numpy()).mean()),
-        "generalised_top1_uncalibrated": top1(novel, novel_labels, seen, 0.0),
-        "generalised_top1_calibrated": top1(novel, novel_labels, seen, bias),
-        "seen_top1_calibrated": top1(seen_logits, sy.numpy(), seen, bias),
-        "bias": bias,
+        "generalised_top1_uncalibrated": choice["novel_top1_at_0"],
+        "generalised_top1_calibrated": choice["novel_top1"],
+        "seen_top1_calibrated": choice["seen_top1"],
+        "bias": choice["seen_name_bias"],
     }
 
 

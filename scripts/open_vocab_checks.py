@@ -24,24 +24,16 @@ import torch
 
 from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import DecisionRecord
-from softnav.train.encoder import batched_outputs, held_out_split, without_names
+from softnav.train.encoder import batched_outputs, held_out_split, object_texts, without_names
 from softnav.train.stop_calibration import goal_mask, novel_goal_decisions
 
 BIASES = tuple(0.25 * k for k in range(121))
 TEXT_SCALES = (0.0, 2.0, 4.0, 8.0, 15.0, 20.0, 30.0)
 
 
-@torch.no_grad()
 def object_embeddings(model: SceneEncoder, records: list[DecisionRecord]) -> tuple[np.ndarray, list[str]]:
     """Every labelled object's open-vocabulary embedding and its label."""
-    rows, labels = [], []
-    for chunk, out in batched_outputs(model, records, 64):
-        for i, record in enumerate(chunk):
-            for j, name in enumerate(record.object_categories):
-                if name:
-                    rows.append(out.object_text[i, j].float().numpy())
-                    labels.append(name)
-    return np.array(rows), labels
+    return object_texts(model, records, {c for r in records for c in r.object_categories if c}, batch_size=64)
 
 
 def stacking(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray) -> dict[str, float]:

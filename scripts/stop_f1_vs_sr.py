@@ -19,7 +19,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from softnav.evaluate.results import read_results_file
+from softnav.evaluate.results import read_results
+from softnav.evaluate.tables import summarize
 
 ROOT = Path("docs/results/open-vocabulary")
 # encoder run -> (file holding its novel-name stop rule, folder of its 3d-policy lines): the other
@@ -42,8 +43,8 @@ SPLITS = ("val_seen_synonyms", "val_unseen")
 
 
 def success_rate(path: Path) -> float:
-    records = read_results_file(path).records
-    return 100.0 * sum(float(r["success"]) for r in records) / len(records)
+    (row,) = summarize(read_results(path))  # one agent, one split per file
+    return 100.0 * row.sr
 
 
 def main() -> None:

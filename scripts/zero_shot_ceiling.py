@@ -39,7 +39,7 @@ from scripts.build_appearance import embed
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.sim import appearance
 from softnav.sim.vocabulary import goal_categories, train_only_categories
-from softnav.train.encoder import held_out_names
+from softnav.train.encoder import choose_seen_bias, held_out_names, top1_hits
 
 BIASES = np.arange(0.0, 40.01, 0.5)
 FAMILY_FLOOR = 1e-3  # a trained name's family is known, up to this much doubt
@@ -130,7 +130,7 @@ def _base(name: str) -> tuple[str, tuple[int, int, int], tuple[float, float, flo
 
 def generalised(scores: np.ndarray, labels: np.ndarray, seen: np.ndarray, bias: float) -> float:
     """Top-1 of novel-name instances among all candidates, `bias` taken off the trained ones."""
-    return float(((scores - bias * seen).argmax(1) == labels).mean())
+    return float(top1_hits(scores, labels, seen, bias).mean())
 
 
 def evaluate(observer: IdealObserver, trained: list[str], novel: list[str], per_name: int, seed: int,
@@ -157,19 +157,16 @@ def evaluate(observer: IdealObserver, trained: list[str], novel: list[str], per_
 
 
 def choose_bias(observer: IdealObserver, trained: list[str], novel: list[str], per_name: int, seed: int) -> float:
-    """The bias maximising the harmonic mean of seen and novel top-1 (as `choose_seen_bias`)."""
+    """The bias maximising the harmonic mean of seen and novel top-1 (`choose_seen_bias`, on this
+    observer's log-likelihood scale)."""
     candidates = trained + novel
     seen = np.array([1.0] * len(trained) + [0.0] * len(novel))
     nl, nf, nlab = instances(novel, per_name, seed + 2)
     sl, sf, slab = instances(trained, max(1, per_name // 4), seed + 3)
     novel_scores, seen_scores = observer.scores(nl, nf, candidates), observer.scores(sl, sf, candidates)
 
-    def harmonic(b: float) -> float:
-        a = generalised(novel_scores, nlab + len(trained), seen, b)
-        s = generalised(seen_scores, slab, seen, b)
-        return 0.0 if a + s == 0 else 2 * a * s / (a + s)
-
-    return float(max(BIASES, key=harmonic))
+    logits, labels = np.vstack([novel_scores, seen_scores]), np.concatenate([nlab + len(trained), slab])
+    return choose_seen_bias(logits, labels, seen, candidates=tuple(float(b) for b in BIASES))["seen_name_bias"]
 
 
 def main() -> None:

@@ -64,13 +64,16 @@ class NameExemplars:
                 out[i] = self.means[index[name]]
         return out
 
-    def logits(self, object_text: torch.Tensor, exemplars: np.ndarray) -> torch.Tensor:
-        """(..., N) log-likelihood of each object under each exemplar, over the temperature (the
-        object's own squared norm is the same for every name, so it is left out)."""
+    def scores(self, object_text: torch.Tensor, exemplars: np.ndarray) -> torch.Tensor:
+        """(..., N) fp64 log-likelihood of each object under each exemplar, before the temperature
+        (the object's own squared norm is the same for every name, so it is left out)."""
         white = object_text.detach().double() @ torch.from_numpy(self.whiten).to(object_text.device)
         ex = torch.from_numpy(exemplars).to(object_text.device)
-        scores = white @ ex.T - 0.5 * (ex**2).sum(-1)
-        return (scores / self.temperature).to(object_text.dtype)
+        return white @ ex.T - 0.5 * (ex**2).sum(-1)
+
+    def logits(self, object_text: torch.Tensor, exemplars: np.ndarray) -> torch.Tensor:
+        """(..., N) `scores` over the temperature, in the objects' dtype."""
+        return (self.scores(object_text, exemplars) / self.temperature).to(object_text.dtype)
 
     def save(self, directory: str | Path) -> None:
         out = Path(directory)
@@ -134,8 +137,7 @@ def fit_temperature(exemplars: NameExemplars, embeddings: np.ndarray, labels: li
     if not keep:
         raise ValueError("fit_temperature needs objects of trained names")
     target = np.array([index[labels[i]] for i in keep])
-    raw = exemplars.logits(torch.from_numpy(np.asarray(embeddings)[keep]), exemplars.means).double().numpy()
-    raw = raw * exemplars.temperature
+    raw = exemplars.scores(torch.from_numpy(np.asarray(embeddings)[keep]), exemplars.means).numpy()
 
     def nll(t: float) -> float:
         z = raw / t

@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -282,10 +282,13 @@ def top1_hits(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray, bias: fl
 SEEN_BIAS_CANDIDATES = tuple(round(0.25 * k, 2) for k in range(121))  # 0 to 30 (logits are scaled cosines)
 
 
-def choose_seen_bias(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray) -> dict[str, float]:
+def choose_seen_bias(
+    logits: np.ndarray, labels: np.ndarray, seen: np.ndarray, candidates: Sequence[float] = SEEN_BIAS_CANDIDATES
+) -> dict[str, float]:
     """The seen-name bias with the best harmonic mean of seen-object and novel-object top-1 (the
-    generalised zero-shot protocol's usual criterion; ties: the smallest bias). `seen` marks the
-    trained names among the logits' columns; both kinds of object must be present."""
+    generalised zero-shot protocol's usual criterion; ties: the smallest bias), among `candidates`
+    (in the logits' units). `seen` marks the trained names among the logits' columns; both kinds of
+    object must be present."""
     seen = np.asarray(seen, dtype=np.float64)
     is_seen = seen[labels] > 0
     if is_seen.all() or not is_seen.any():
@@ -296,7 +299,7 @@ def choose_seen_bias(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray) -
         a, b = float(hits[is_seen].mean()), float(hits[~is_seen].mean())
         return a, b, (2 * a * b / (a + b) if a + b > 0 else 0.0)
 
-    best = max(SEEN_BIAS_CANDIDATES, key=lambda g: (round(scores(g)[2], 12), -g))
+    best = max(candidates, key=lambda g: (round(scores(g)[2], 12), -g))
     a, b, h = scores(best)
     a0, b0, h0 = scores(0.0)
     return {
@@ -575,18 +578,21 @@ EXEMPLAR_RIDGE = (0.3, 1.0, 3.0)
 
 
 @torch.no_grad()
-def object_texts(model: SceneEncoder, records: list[DecisionRecord], names: set[str]) -> tuple[np.ndarray, list[str]]:
-    """Every object of `records` labelled with one of `names`: its open-vocabulary embedding, its name."""
+def object_texts(
+    model: SceneEncoder, records: list[DecisionRecord], names: set[str], batch_size: int = 32
+) -> tuple[np.ndarray, list[str]]:
+    """Every object of `records` labelled with one of `names`: its (n, D) fp32 open-vocabulary
+    embedding, and its name."""
     model.eval()
     rows, labels = [], []
-    for chunk, out in batched_outputs(model, records, 32):
+    for chunk, out in batched_outputs(model, records, batch_size):
         text = out.object_text.float().cpu().numpy()
         for i, record in enumerate(chunk):
             for j, name in enumerate(record.object_categories):
                 if name in names:
                     rows.append(text[i, j])
                     labels.append(name)
-    return np.array(rows, dtype=np.float64).reshape(len(rows), -1), labels
+    return np.array(rows, dtype=np.float32).reshape(len(rows), -1), labels
 
 
 def choose_name_exemplars(
@@ -609,7 +615,8 @@ def choose_name_exemplars(
         for strength in EXEMPLAR_RIDGE:
             exemplars = fit_name_exemplars(x_train, y_train, by_name, shrinkage, strength)
             exemplars.temperature = fit_temperature(exemplars, x_val, y_val)
-            logits = exemplars.logits(torch.from_numpy(x_val), exemplars.exemplars(eval_vocab, embeddings)).numpy()
+            logits = exemplars.scores(torch.from_numpy(x_val), exemplars.exemplars(eval_vocab, embeddings))
+            logits = (logits / exemplars.temperature).numpy()
             row = {"shrinkage": shrinkage, "ridge_strength": strength, "temperature": exemplars.temperature,
                    **choose_seen_bias(logits, labels, seen)}  # fmt: skip
             grid.append(row)
