@@ -182,7 +182,7 @@ def _record(n: int, agreement: float, train_seed: int | None = None, epochs: int
 
 def test_replicates_of_a_size_are_grouped_and_other_recipes_refused(tmp_path) -> None:
     """Points of one agent and size that differ only in sft.train_seed are one size's runs; the
-    figure draws their mean and each run. Another recipe at that size, or a seed twice, is refused."""
+    figure draws their mean and each run. Another recipe or pool at that size, or a seed twice, is refused."""
     points = [
         ("n300", _record(300, 0.1)),
         ("n4800-run1", _record(4800, 0.3, train_seed=1)),
@@ -200,6 +200,11 @@ def test_replicates_of_a_size_are_grouped_and_other_recipes_refused(tmp_path) ->
         replicate_groups([points[2], ("n4800-e8", _record(4800, 0.3, epochs=8))])
     with pytest.raises(ValueError, match=r"the same sft\.train_seed twice"):
         replicate_groups([points[2], ("again", _record(4800, 0.5, train_seed=-1))])
+    # a pool regenerated at the same path (another encoder's teacher) is another run, not a replicate
+    first_pool = {**_record(4800, 0.6), "pool_samples": 7446, "n_held_out": 105}
+    regenerated = {**_record(4800, 0.5, train_seed=1), "pool_samples": 7638, "n_held_out": 104}
+    with pytest.raises(ValueError, match=r"differ in n_held_out, pool_samples;"):
+        replicate_groups([("n4800", first_pool), ("n4800-regenerated", regenerated)])
 
 
 def test_alignment_examples_show_one_entity_and_answer_its_coordinate() -> None:

@@ -373,8 +373,12 @@ def _run_identity(record: dict[str, Any]) -> dict[str, Any]:
     replicates of one recipe."""
     recipe = {k: v for k, v in record["recipe"].items() if k != "train_seed"}
     return {
+        # a pool's path names where it was collected, not what: a pool regenerated or extended at the
+        # same path (another encoder, more episodes) differs in its size and in its held-out decisions
         "pool": record.get("pool"),
+        "pool_samples": record.get("pool_samples"),
         "held_out_from": record.get("held_out_from"),
+        "n_held_out": record.get("n_held_out"),
         "base_lm": record.get("base_lm"),
         "recipe": recipe,
         "lora": record.get("lora"),
