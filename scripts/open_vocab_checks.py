@@ -24,10 +24,9 @@ import torch
 
 from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import DecisionRecord
-from softnav.train.encoder import batched_outputs, held_out_split, object_texts, without_names
+from softnav.train.encoder import batched_outputs, choose_seen_bias, held_out_split, object_texts, without_names
 from softnav.train.stop_calibration import goal_mask, novel_goal_decisions
 
-BIASES = tuple(0.25 * k for k in range(121))
 TEXT_SCALES = (0.0, 2.0, 4.0, 8.0, 15.0, 20.0, 30.0)
 
 
@@ -37,21 +36,15 @@ def object_embeddings(model: SceneEncoder, records: list[DecisionRecord]) -> tup
 
 
 def stacking(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray) -> dict[str, float]:
-    """Seen and novel top-1 at the bias with the best harmonic mean, and novel top-1 at the limit."""
+    """Seen and novel top-1 at the bias with the best harmonic mean (`choose_seen_bias`), and novel
+    top-1 at the limit."""
+    choice = choose_seen_bias(logits, labels, seen)
     novel = ~seen[labels]
-
-    def top1(bias: float) -> tuple[float, float]:
-        hits = (logits - bias * seen[None, :]).argmax(1) == labels
-        return float(hits[~novel].mean()), float(hits[novel].mean())
-
-    def harmonic(bias: float) -> float:
-        a, b = top1(bias)
-        return 2 * a * b / (a + b) if a + b else 0.0
-
-    best = max(BIASES, key=lambda b: (round(harmonic(b), 12), -b))
-    seen_top1, novel_top1 = top1(best)
     classic = float((np.where(seen[None, :], -np.inf, logits).argmax(1) == labels)[novel].mean())
-    return {"bias": best, "seen_top1": seen_top1, "novel_top1": novel_top1, "novel_top1_limit": classic}
+    return {
+        "bias": choice["seen_name_bias"], "seen_top1": choice["seen_top1"],
+        "novel_top1": choice["novel_top1"], "novel_top1_limit": classic,
+    }  # fmt: skip
 
 
 def main() -> None:

@@ -23,6 +23,7 @@ from softnav.evaluate.results import read_results
 from softnav.evaluate.tables import summarize
 
 ROOT = Path("docs/results/open-vocabulary")
+SPLITS = ("val_seen_synonyms", "val_unseen")
 # encoder run -> (file holding its novel-name stop rule, folder of its 3d-policy lines): the other
 # machine's run, then every run of `exemplars/` (train-seedN, train-seedN-exemplars)
 OTHER_MACHINE = ("350-names-novel-name-stop/encoder/novel_name_stop.json", "350-names-novel-name-stop/best-object")
@@ -38,8 +39,6 @@ def runs() -> dict[str, tuple[str, str]]:
         )
     return found
 
-
-SPLITS = ("val_seen_synonyms", "val_unseen")
 
 
 def success_rate(path: Path) -> float:
