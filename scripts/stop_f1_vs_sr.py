@@ -40,7 +40,6 @@ def runs() -> dict[str, tuple[str, str]]:
     return found
 
 
-
 def success_rate(path: Path) -> float:
     (row,) = summarize(read_results(path))  # one agent, one split per file
     return 100.0 * row.sr

@@ -276,7 +276,8 @@ def test_name_exemplars_are_chosen_on_the_held_out_homes(tmp_path) -> None:
     summary = json.loads((tmp_path / "out" / "train_summary.json").read_text())
     grid, chosen = summary["name_exemplars"]["grid"], summary["name_exemplars"]["chosen"]
     assert len(grid) == 9 and max(row["harmonic"] for row in grid) == next(
-        row["harmonic"] for row in grid
+        row["harmonic"]
+        for row in grid
         if (row["shrinkage"], row["ridge_strength"]) == (chosen["shrinkage"], chosen["ridge_strength"])
     )
     encoder = SceneEncoder.from_pretrained(tmp_path / "out")

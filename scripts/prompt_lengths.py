@@ -1,0 +1,60 @@
+"""Prompt lengths of an SFT pool under each interface, and the share of padding in its batches.
+
+Why Text-Hint + LoRA costs several times SoftNav's SFT step: every entity is a line of text instead
+of one soft token. Each sample is built as the trainer builds it (`train.data.sample_to_inputs`), so
+the lengths count the visual-memory and soft-token placeholders too. Padding is measured for
+batches of the preset's `sft.batch_size` drawn at random (the trainer's order) and, for
+comparison, for batches of samples sorted by length.
+
+Run: python scripts/prompt_lengths.py SAMPLES_DIR BASE_LM_DIR [--preset tiny] [--interfaces soft text-hint]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from softnav.config import load_config
+from softnav.policy.policy import load_base_lm
+from softnav.teacher.sft_samples import load_sft_samples
+from softnav.train.data import sample_to_inputs
+
+
+def padding_share(lengths: np.ndarray, batch_size: int) -> float:
+    """Pad tokens over all tokens when `lengths` are cut into consecutive batches, each padded to its longest."""
+    full = len(lengths) // batch_size * batch_size
+    batches = lengths[:full].reshape(-1, batch_size)
+    padded = float(batches.max(axis=1).sum() * batch_size)
+    return 1.0 - float(batches.sum()) / padded
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("samples", type=Path, help="an SFT sample pool (softnav train sft-samples --out)")
+    parser.add_argument("base_lm", type=Path, help="the base LM whose tokenizer writes the prompts")
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--interfaces", nargs="+", default=["soft", "text-hint"])
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random batch order")
+    args = parser.parse_args()
+    cfg = load_config(args.preset)
+    samples = load_sft_samples(args.samples)
+    out: dict[str, object] = {"samples": str(args.samples), "n": len(samples), "batch_size": cfg.sft.batch_size}
+    for interface in args.interfaces:
+        sft = cfg.sft_config(interface, base_lm_dir=str(args.base_lm))
+        _, tokenizer = load_base_lm(sft.lm, sft.base_lm)
+        lengths = np.array([int(sample_to_inputs(s, tokenizer, sft.prompt).input_ids.shape[0]) for s in samples])
+        shuffled = lengths[np.random.default_rng(args.seed).permutation(len(lengths))]
+        out[interface] = {
+            "tokens_min": int(lengths.min()), "tokens_median": float(np.median(lengths)),
+            "tokens_max": int(lengths.max()), "tokens_mean": float(lengths.mean()),
+            "padding_share_random_batches": round(padding_share(shuffled, cfg.sft.batch_size), 4),
+            "padding_share_sorted_batches": round(padding_share(np.sort(lengths), cfg.sft.batch_size), 4),
+        }  # fmt: skip
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
