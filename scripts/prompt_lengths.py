@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from softnav.config import load_config
-from softnav.policy.policy import load_base_lm
+from softnav.policy.lm import load_tokenizer
 from softnav.teacher.sft_samples import load_sft_samples
 from softnav.train.data import sample_to_inputs
 
@@ -34,17 +34,17 @@ def padding_share(lengths: np.ndarray, batch_size: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("samples", type=Path, help="an SFT sample pool (softnav train sft-samples --out)")
-    parser.add_argument("base_lm", type=Path, help="the base LM whose tokenizer writes the prompts")
+    parser.add_argument("base_lm", type=Path, help="the base LM directory whose tokenizer writes the prompts")
     parser.add_argument("--preset", default="tiny")
     parser.add_argument("--interfaces", nargs="+", default=["soft", "text-hint"])
     parser.add_argument("--seed", type=int, default=0, help="seed of the random batch order")
     args = parser.parse_args()
     cfg = load_config(args.preset)
     samples = load_sft_samples(args.samples)
+    tokenizer = load_tokenizer(args.base_lm)  # the lengths need no weights: every interface shares the LM's tokenizer
     out: dict[str, object] = {"samples": str(args.samples), "n": len(samples), "batch_size": cfg.sft.batch_size}
     for interface in args.interfaces:
         sft = cfg.sft_config(interface, base_lm_dir=str(args.base_lm))
-        _, tokenizer = load_base_lm(sft.lm, sft.base_lm)
         lengths = np.array([int(sample_to_inputs(s, tokenizer, sft.prompt).input_ids.shape[0]) for s in samples])
         shuffled = lengths[np.random.default_rng(args.seed).permutation(len(lengths))]
         out[interface] = {
