@@ -293,3 +293,71 @@ def test_frontier_targets_train_and_score_only_the_teachers_frontier_decisions(b
     module, _ = build_policy(cfg, train)
     scores = evaluate_policy(module, lm_decisions(held, True), 4, constrained=True, frontiers_only=True)
     assert scores["parse_rate"] == 1.0 and scores["nearest_entity_kind_is_target_kind"] == 1.0
+
+
+def test_sorted_within_steps_keeps_each_steps_samples_and_pads_less():
+    import numpy as np
+
+    from softnav.train.data import sorted_within_steps
+
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(200, 1600, 203)
+    order = rng.permutation(203)
+    step = 16
+    out = sorted_within_steps(order, lengths, step)
+    assert sorted(out) == list(range(203))
+    for lo in range(0, 203, step):  # the last window is short, as an epoch's last step is
+        assert set(out[lo : lo + step]) == set(order[lo : lo + step])
+        assert list(lengths[out[lo : lo + step]]) == sorted(lengths[order[lo : lo + step]])
+
+    def padded(o):  # tokens processed when micro-batches of 4 are cut in this order and padded to their longest
+        return sum(int(lengths[o[i : i + 4]].max()) * len(o[i : i + 4]) for i in range(0, len(o), 4))
+
+    assert padded(out) < padded(order)
+    with pytest.raises(ValueError, match="step_samples must be >= 1"):
+        sorted_within_steps(order, lengths, 0)
+    with pytest.raises(ValueError, match="lengths has 10 entries"):
+        sorted_within_steps(order, lengths[:10], step)
+
+
+def test_sort_micro_batches_feeds_each_step_its_samples_sorted_and_resumes(base_lm, samples, tmp_path, monkeypatch):
+    """`sft.sort_micro_batches`: each optimizer step takes the same samples as without it, its
+    micro-batches cut from them in order of prompt length; a cut run resumes to the straight one."""
+    import softnav.train.sft as sft
+    from softnav.train.data import prompt_lengths
+
+    seen: dict[str, list[list[list[tuple[str, int]]]]] = {}
+    original = sft.train_step
+
+    def recording(name):
+        def step(accelerator, model, optimizer, scheduler, micro_batches, grad_clip):
+            seen[name].append([[(s.episode_id, s.step) for s in mb] for mb in micro_batches])
+            return original(accelerator, model, optimizer, scheduler, micro_batches, grad_clip)
+
+        return step
+
+    for name, on in (("plain", False), ("sorted", True)):
+        seen[name] = []
+        monkeypatch.setattr(sft, "train_step", recording(name))
+        train_sft(samples, tmp_path / name, tiny_sft_config(base_lm, interface="text-hint", epochs=3,
+                                                              sort_micro_batches=on), evaluate=False)  # fmt: skip
+    assert len(seen["plain"]) == len(seen["sorted"]) == 6
+    cfg = tiny_sft_config(base_lm, interface="text-hint")
+    _, tokenizer = build_policy(cfg, samples)
+    by_key = {(s.episode_id, s.step): s for s in samples}
+    length = dict(zip(by_key, prompt_lengths(list(by_key.values()), tokenizer, cfg.prompt), strict=True))
+    reordered = 0
+    for plain, ordered in zip(seen["plain"], seen["sorted"], strict=True):
+        assert sorted(k for mb in plain for k in mb) == sorted(k for mb in ordered for k in mb)
+        flat = [length[k] for mb in ordered for k in mb]
+        assert flat == sorted(flat)
+        reordered += plain != ordered
+    assert reordered > 0  # the fixture's prompts differ in length, so some step is cut otherwise
+    monkeypatch.setattr(sft, "train_step", original)
+    straight = _policy_tensors(tmp_path / "sorted" / "final")
+    cut = tmp_path / "cut"
+    train_sft(samples, cut, tiny_sft_config(base_lm, interface="text-hint", epochs=3, max_steps=2,
+                                            sort_micro_batches=True), evaluate=False)  # fmt: skip
+    resumed = train_sft(samples, cut, tiny_sft_config(base_lm, interface="text-hint", epochs=3,
+                                                      sort_micro_batches=True), evaluate=False)  # fmt: skip
+    _assert_same(straight, _policy_tensors(resumed.final_dir))

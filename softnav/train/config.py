@@ -42,6 +42,9 @@ class SFTConfig:
     # (decision.encoder_stop: the encoder's stop rule takes every decision where the teacher, the same
     # rule on the same encoder, chose an object, so the LM is only ever asked where it explored)
     frontier_targets: bool = False
+    # sort each optimizer step's samples by prompt length before cutting them into micro-batches: the
+    # step sees the same samples and pads less (Text-Hint's prompts: 26 % padding at 4 x 4, 11 % sorted)
+    sort_micro_batches: bool = False
     log_every: int = 1  # optimizer steps between metric lines
     progress: bool = True  # tqdm bar
     tensorboard: bool = True  # also log to TensorBoard when it is installed

@@ -39,6 +39,24 @@ def epoch_order(n: int, epoch: int, seed: int) -> np.ndarray:
     return np.random.default_rng([seed, epoch]).permutation(n)
 
 
+def sorted_within_steps(order: np.ndarray, lengths: np.ndarray, step_samples: int) -> np.ndarray:
+    """`order` with each optimizer step's window of `step_samples` samples sorted by prompt length.
+
+    Every step keeps exactly its samples; only their split into micro-batches changes, so that each
+    micro-batch pads to a length near its own samples' (`sft.sort_micro_batches`). The sort is
+    stable, so equal lengths keep the epoch's random order.
+    """
+    if step_samples < 1:
+        raise ValueError(f"step_samples must be >= 1, got {step_samples}")
+    if len(lengths) < (int(order.max()) + 1 if len(order) else 0):
+        raise ValueError(f"lengths has {len(lengths)} entries but the order indexes sample {int(order.max())}")
+    out = order.copy()
+    for lo in range(0, len(order), step_samples):
+        window = order[lo : lo + step_samples]
+        out[lo : lo + step_samples] = window[np.argsort(lengths[window], kind="stable")]
+    return out
+
+
 def visual_tensor(sample: SFTSample) -> torch.Tensor | None:
     """The stored float16 visual memory as float32 (the LM's injection casts it to its own dtype)."""
     return None if sample.visual is None else torch.as_tensor(np.asarray(sample.visual, dtype=np.float32))
@@ -63,6 +81,12 @@ def sample_to_inputs(
         visual=visual_tensor(sample),
         target_xy=sample.target_xy if with_target else None,
     )
+
+
+def prompt_lengths(samples: Sequence[SFTSample], tokenizer: PreTrainedTokenizerBase, cfg: PromptConfig) -> np.ndarray:
+    """Each sample's prompt length in tokens, its answer included, as `sample_to_inputs` builds it
+    (before any token selection: with the selector on it ranks the samples, it does not size them)."""
+    return np.array([int(sample_to_inputs(s, tokenizer, cfg).input_ids.shape[0]) for s in samples], dtype=np.int64)
 
 
 class SFTCollator:

@@ -3,7 +3,8 @@
 The loop, in one sitting (nanoGPT-style): the base LM is frozen and wrapped with LoRA; the
 trainable parts form three AdamW groups (projector 1e-4, LoRA 2e-5, selector) under one
 schedule (linear warmup, then cosine). Each optimizer step accumulates `grad_accum` micro-batches
-of `batch_size` samples taken in a seeded per-epoch permutation, clips the global gradient norm,
+of `batch_size` samples taken in a seeded per-epoch permutation (with `sort_micro_batches`, each
+step's samples sorted by prompt length before the cut), clips the global gradient norm,
 steps, and logs one JSON line (step, loss, lr per group, token accuracy). Everything runs through
 `accelerate.Accelerator`, so the same code runs on several GPUs (each process takes its slice of
 a micro-batch) or on the CPU.
@@ -55,7 +56,14 @@ from softnav.policy.policy import POLICY_CONFIG, SELECTOR_WEIGHTS, PolicyConfig,
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
 from softnav.train.answer_places import loss_by_place
 from softnav.train.config import SFTConfig
-from softnav.train.data import InstructionEncoder, SFTCollator, epoch_order, lm_decisions
+from softnav.train.data import (
+    InstructionEncoder,
+    SFTCollator,
+    epoch_order,
+    lm_decisions,
+    prompt_lengths,
+    sorted_within_steps,
+)
 from softnav.train.holdout import split_by_scene
 from softnav.types import FRONTIER
 
@@ -651,9 +659,12 @@ def train_sft(
     log = _MetricLog(out, position.step, cfg.tensorboard, main)
     bar = tqdm(total=total, initial=position.step, desc="sft", disable=not (cfg.progress and main))
 
+    lengths = prompt_lengths(train, module.batcher.tokenizer, cfg.prompt) if cfg.sort_micro_batches else None
     last_loss = float("nan")
     while position.step < total:
         order = epoch_order(len(train), position.epoch, cfg.run_seed)
+        if lengths is not None:  # a step starts at a micro-batch that is a multiple of grad_accum: windows align
+            order = sorted_within_steps(order, lengths, per_micro * cfg.grad_accum)
         group = range(position.micro, min(position.micro + cfg.grad_accum, n_micro))
         micro_batches = []
         for j in group:
