@@ -28,14 +28,8 @@ from accelerate import Accelerator
 
 from softnav.config import load_config
 from softnav.teacher.sft_samples import SFTSample, load_sft_samples
-from softnav.train.data import epoch_order, lm_decisions, prompt_lengths, sorted_within_steps
+from softnav.train.data import epoch_order, lm_decisions, padding_share, prompt_lengths, sorted_within_steps
 from softnav.train.sft import build_policy, parameter_groups, train_step
-
-
-def _padding_share(batches: list[list[int]], lengths: np.ndarray) -> float:
-    real = sum(int(lengths[b].sum()) for b in batches)
-    padded = sum(int(lengths[b].max()) * len(b) for b in batches)
-    return 1.0 - real / padded
 
 
 def main() -> None:
@@ -93,7 +87,7 @@ def main() -> None:
             "optimizer_step_s": round(step_s, 3),
             "optimizer_step_s_all": [round(t, 3) for t in times[path]],
             "samples_per_s": round(per_step / step_s, 3),
-            "padding_share": round(_padding_share(batches, lengths), 4),
+            "padding_share": round(padding_share(lengths[order[per_step:]], cfg.batch_size), 4),  # the timed steps
             "tokens_processed_per_step": int(sum(int(lengths[b].max()) * len(b) for b in batches) / args.steps),
         }
     result = {

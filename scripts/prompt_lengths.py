@@ -21,15 +21,7 @@ import numpy as np
 from softnav.config import load_config
 from softnav.policy.lm import load_tokenizer
 from softnav.teacher.sft_samples import load_sft_samples
-from softnav.train.data import prompt_lengths, sorted_within_steps
-
-
-def padding_share(lengths: np.ndarray, batch_size: int) -> float:
-    """Pad tokens over all tokens when `lengths` are cut into consecutive batches, each padded to its longest."""
-    full = len(lengths) // batch_size * batch_size
-    batches = lengths[:full].reshape(-1, batch_size)
-    padded = float(batches.max(axis=1).sum() * batch_size)
-    return 1.0 - float(batches.sum()) / padded
+from softnav.train.data import padding_share, prompt_lengths, sorted_within_steps
 
 
 def main() -> None:

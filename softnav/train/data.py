@@ -89,6 +89,15 @@ def prompt_lengths(samples: Sequence[SFTSample], tokenizer: PreTrainedTokenizerB
     return np.array([int(sample_to_inputs(s, tokenizer, cfg).input_ids.shape[0]) for s in samples], dtype=np.int64)
 
 
+def padding_share(lengths: np.ndarray, batch_size: int) -> float:
+    """Pad tokens over all tokens when `lengths` are cut into consecutive batches of `batch_size`
+    (a short last batch is left out), each padded to its longest: what a micro-batch order costs."""
+    full = len(lengths) // batch_size * batch_size
+    batches = np.asarray(lengths[:full]).reshape(-1, batch_size)
+    padded = float(batches.max(axis=1).sum() * batch_size)
+    return 1.0 - float(batches.sum()) / padded
+
+
 class SFTCollator:
     """Samples -> one padded `PromptBatch` for the configured interface."""
 
