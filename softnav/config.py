@@ -219,6 +219,7 @@ ADDED_LATER: dict[str, Any] = {
     "sim.scan_front": [],
     "scene_encoder.episode_position": "none",
     "encoder_training.name_exemplars": False,  # names ranked by the cosine, as before exemplars existed
+    "encoder_training.name_looks": False,  # names read the embedding alone, as before looks existed
     "encoder_training.train_seed": -1,  # the run's seed was the optimisation's
     "encoder_training.loss_position": 1.0,
     "sft.align_samples": 0,  # projector alignment before SFT; none before it existed

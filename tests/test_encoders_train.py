@@ -27,6 +27,7 @@ from softnav.train.encoder import (
     without_names,
 )
 from softnav.train.holdout import split_by_scene
+from softnav.train.stop_calibration import NAMING_WEIGHTS
 
 SMALL = SceneEncoderConfig(embed_dim=64, num_layers=1, num_heads=4, point_hidden=32, crop_hidden=8)
 
@@ -260,7 +261,7 @@ def test_held_out_names_are_never_trained_on(tmp_path) -> None:
     assert bias in SEEN_BIAS_CANDIDATES
     assert SceneEncoder.from_pretrained(tmp_path / "out").seen_name_bias == bias
     stop = summary["novel_name_stop"]  # the stop rule for names outside training, chosen on them
-    assert stop["n_real"] > 0 and stop["n"] > stop["n_real"] and stop["naming_weight"] in (0.0, 0.5, 1.0, 2.0)
+    assert stop["n_real"] > 0 and stop["n"] > stop["n_real"] and stop["naming_weight"] in NAMING_WEIGHTS
     saved = SceneEncoder.from_pretrained(tmp_path / "out").novel_name_stop
     assert saved == NovelNameStop(stop["decision_threshold"], stop["grounding_threshold"], stop["naming_weight"])
 

@@ -159,6 +159,11 @@ class EncoderTrainConfig:
     # top-1 0.20 -> 0.30) but do not help the stop rule for such names there (F1 0.151 -> 0.142), which
     # is what navigation reads, so they are off by default (docs/deviations.md §18)
     name_exemplars: bool = False
+    # add the observed looks' log-likelihood (`encoders/looks.py`: median colour and box size, a
+    # name's look predicted from its embedding) to the name logits, its weight chosen on the held-out
+    # homes (0: off); fitted after training, so `scripts/fit_name_exemplars.py --looks` adds them to a
+    # trained encoder (docs/deviations.md §20)
+    name_looks: bool = False
     # the optimisation's own seed (initial weights, batch order, relabelling); -1: the run's seed. A
     # replicate at another train_seed keeps the held-out homes and names and varies only the run
     # (docs/deviations.md §19)

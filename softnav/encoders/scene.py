@@ -55,6 +55,7 @@ from softnav.encoders.features import (
     collate,
     scene_features,
 )
+from softnav.encoders.looks import NameLooks, object_looks
 from softnav.encoders.text import TextEncoder, TextFeatures, shared_text_encoder
 from softnav.geometry import EpisodeFrame, MapGrid
 from softnav.types import FRONTIER, OBJECT, Frontier, Pose, SceneObject, SceneTokens
@@ -96,6 +97,7 @@ class SceneOutput:
     decision_logits: torch.Tensor  # (B,) > 0 means "go to an object"
     object_text: torch.Tensor  # (B, No, text_dim), unit length
     positions: torch.Tensor | None = None  # (B, Nf + No, 2) episode-frame (x, y) metres (position head)
+    object_looks: torch.Tensor | None = None  # (B, No, 7) fp32 measured looks, when the encoder names by them
 
     @property
     def n_frontier_slots(self) -> int:
@@ -258,6 +260,9 @@ class SceneEncoder(nn.Module):
         # names ranked by predicted exemplars instead of the cosine (`encoders/exemplars.py`; fitted
         # after training on the training homes, chosen on held-out ones); None: by the cosine
         self.name_exemplars: NameExemplars | None = None
+        # observed looks (colour, size) added to the name logits (`encoders/looks.py`; fitted after
+        # training, their weight chosen on held-out homes); None: names read the embedding alone
+        self.name_looks: NameLooks | None = None
         self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
 
     @property
@@ -337,8 +342,19 @@ class SceneEncoder(nn.Module):
             positions = self.position_head(x.detach() + code) * self.cfg.position_scale
         elif self.cfg.episode_position == "input":
             positions = self.position_head(x) * self.cfg.position_scale
+        looks = None
+        if self.name_looks is not None:
+            looks = object_looks(batch.object_points, batch.object_point_mask, batch.object_box)
         return SceneOutput(
-            queries, batch.frontier_mask, batch.object_mask, frontier, grounding, decision, object_text, positions
+            queries,
+            batch.frontier_mask,
+            batch.object_mask,
+            frontier,
+            grounding,
+            decision,
+            object_text,
+            positions,
+            looks,
         )
 
     def open_vocab_logits(self, output: SceneOutput, name_embeddings: torch.Tensor) -> torch.Tensor:
@@ -348,11 +364,21 @@ class SceneEncoder(nn.Module):
 
     def name_logits(self, output: SceneOutput, names: list[str], name_embeddings: torch.Tensor) -> torch.Tensor:
         """(B, No, V) how well each object fits each name, as this encoder ranks names: by the
-        predicted exemplars where it has them, else by `open_vocab_logits` (what training optimises).
-        `names` label the embeddings' rows ("" for an embedding without a name, an image goal's)."""
-        if self.name_exemplars is None:
-            return self.open_vocab_logits(output, name_embeddings)
-        return self.name_exemplars.logits(output.object_text, self.name_exemplars.exemplars(names, name_embeddings))
+        predicted exemplars where it has them, else by `open_vocab_logits` (what training optimises);
+        plus the observed looks' log-likelihood where it has name looks. `names` label the
+        embeddings' rows ("" for an embedding without a name, an image goal's)."""
+        exemplars = self.name_exemplars
+        if exemplars is None:
+            logits = self.open_vocab_logits(output, name_embeddings)
+        else:
+            logits = exemplars.logits(output.object_text, exemplars.exemplars(names, name_embeddings))
+        if self.name_looks is None:
+            return logits
+        if output.object_looks is None:
+            raise ValueError("this encoder names by observed looks but the output carries none (run the encoder with"
+                             " its name_looks set)")  # fmt: skip
+        looks = self.name_looks.log_likelihoods(output.object_looks, names, name_embeddings)
+        return (logits.double() + self.name_looks.weight * looks).to(logits.dtype)
 
     @torch.no_grad()
     def naming_probs(self, output: SceneOutput, name: str, embedding: torch.Tensor | None = None) -> torch.Tensor:
@@ -439,6 +465,8 @@ class SceneEncoder(nn.Module):
             (out / VOCABULARY_NAME).write_text(json.dumps(sorted(self.vocabulary), indent=0))
         if self.name_exemplars is not None:
             self.name_exemplars.save(out)
+        if self.name_looks is not None:
+            self.name_looks.save(out)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, text_encoder: TextEncoder | None = None) -> SceneEncoder:
@@ -467,6 +495,7 @@ class SceneEncoder(nn.Module):
                 raise ValueError(f"{path / VOCABULARY_NAME}: expected a JSON list of category names")
             model.vocabulary = names
         model.name_exemplars = NameExemplars.load(path)
+        model.name_looks = NameLooks.load(path)
         return model.eval()
 
 

@@ -47,6 +47,7 @@ from softnav.checkpoint_parts import ENCODER_DIR
 from softnav.encoders.config import EncoderTrainConfig, SceneEncoderConfig
 from softnav.encoders.exemplars import NameExemplars, fit_name_exemplars, fit_temperature
 from softnav.encoders.features import collate
+from softnav.encoders.looks import LOOK_DIM, MIN_NAMES, NameLooks, fit_name_looks, object_looks
 from softnav.encoders.scene import SceneEncoder, SceneOutput
 from softnav.encoders.text import TextEncoder
 from softnav.geometry import EpisodeFrame
@@ -279,7 +280,8 @@ def top1_hits(logits: np.ndarray, labels: np.ndarray, seen: np.ndarray, bias: fl
     return (logits - bias * seen[None, :]).argmax(1) == labels
 
 
-SEEN_BIAS_CANDIDATES = tuple(round(0.25 * k, 2) for k in range(121))  # 0 to 30 (logits are scaled cosines)
+# 0 to 60 in the logits' units: scaled cosines need up to 30, observed looks' log-likelihoods add to them
+SEEN_BIAS_CANDIDATES = tuple(round(0.25 * k, 2) for k in range(241))
 
 
 def choose_seen_bias(
@@ -547,19 +549,21 @@ def calibrate_naming(
     cfg: EncoderTrainConfig, seed: int,
 ) -> dict[str, dict]:  # fmt: skip
     """Everything about names that is chosen after training on the held-out homes (`val`): the name
-    exemplars (with `cfg.name_exemplars`), the seen-name bias of calibrated stacking, the stop rule
-    for goal names outside training, and the zero-shot figures on the held-out names. Sets them on
-    `model` (and its `vocabulary`); returns the summary's entries. `train` is the training homes'
-    decisions as trained on (held-out names unlabelled)."""
+    exemplars (with `cfg.name_exemplars`), the name looks (with `cfg.name_looks`), the seen-name bias
+    of calibrated stacking, the stop rule for goal names outside training, and the zero-shot figures
+    on the held-out names. Sets them on `model` (and its `vocabulary`); returns the summary's entries.
+    `train` is the training homes' decisions as trained on (held-out names unlabelled)."""
     model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
-    out: dict[str, dict] = {"name_exemplars": {}, "seen_name_bias": {}, "held_out_names_zero_shot": {},
-                            "novel_name_stop": {}}  # fmt: skip
+    out: dict[str, dict] = {"name_exemplars": {}, "name_looks": {}, "seen_name_bias": {},
+                            "held_out_names_zero_shot": {}, "novel_name_stop": {}}  # fmt: skip
     novel = set(vocabulary(val)) - set(train_vocab)
     if not val:
         return out
     eval_vocab = sorted(set(train_vocab) | set(vocabulary(val)))
     if cfg.name_exemplars and novel:
         model.name_exemplars, out["name_exemplars"] = choose_name_exemplars(model, train, val, train_vocab, eval_vocab)
+    if cfg.name_looks and novel:
+        model.name_looks, out["name_looks"] = choose_name_looks(model, train, val, train_vocab, eval_vocab, seed)
     logits, labels = object_name_logits(model, val, eval_vocab)
     seen = np.array([name in set(train_vocab) for name in eval_vocab], dtype=np.float64)
     if len(labels) and 0 < (seen[labels] > 0).sum() < len(labels):
@@ -571,6 +575,52 @@ def calibrate_naming(
         out["novel_name_stop"] = calibrate_novel_name_stop(model, val, train_vocab, cfg.decision_fbeta, seed)
         out["held_out_names_zero_shot"] = zero_shot_metrics(model, val, train_vocab)
     return out
+
+
+def labelled_object_looks(
+    records: list[DecisionRecord], vocab: list[str], batch_size: int = 64
+) -> tuple[np.ndarray, list[str]]:
+    """(n, 7) observed look (`encoders.looks.object_looks`) of every object of `records` whose label is
+    in `vocab`, in the order of `object_name_logits` and `object_texts`, and its label."""
+    keep, rows, labels = set(vocab), [], []
+    for start in range(0, len(records), batch_size):
+        chunk = records[start : start + batch_size]
+        batch = collate([r.features for r in chunk])
+        looks = object_looks(batch.object_points, batch.object_point_mask, batch.object_box).numpy()
+        for i, record in enumerate(chunk):
+            named = [(j, name) for j, name in enumerate(record.object_categories) if name in keep]
+            rows += [looks[i, j] for j, _ in named]
+            labels += [name for _, name in named]
+    return np.array(rows, dtype=np.float64).reshape(len(rows), LOOK_DIM), labels
+
+
+LOOK_WEIGHTS = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)  # the name looks' weight beside the encoder's own logits
+
+
+def choose_name_looks(
+    model: SceneEncoder, train: list[DecisionRecord], val: list[DecisionRecord], train_vocab: list[str],
+    eval_vocab: list[str], seed: int,
+) -> tuple[NameLooks | None, dict]:  # fmt: skip
+    """Name looks fitted on the training homes' trained-name objects, their weight beside the encoder's
+    own name logits (its exemplars, when set) chosen on the held-out homes by the best harmonic mean
+    of seen and novel top-1 under calibrated stacking (as `choose_seen_bias`). None when weight 0
+    wins (the looks do not help) or too few names were trained on. Returns them and the figures."""
+    model.name_looks = None
+    train_looks, train_labels = labelled_object_looks(train, train_vocab)
+    if len(set(train_labels)) < MIN_NAMES:
+        return None, {"skipped": f"{len(set(train_labels))} trained names; name looks need {MIN_NAMES}"}
+    embeddings = model.text_encoder.encode(eval_vocab)
+    by_name = dict(zip(eval_vocab, embeddings.float().numpy(), strict=True))
+    looks = fit_name_looks(train_looks, train_labels, by_name, seed)
+    own, labels = object_name_logits(model, val, eval_vocab)
+    val_looks, _ = labelled_object_looks(val, eval_vocab)
+    scores = looks.log_likelihoods(torch.from_numpy(val_looks), eval_vocab, embeddings)
+    seen = np.array([n in set(train_vocab) for n in eval_vocab], dtype=np.float64)
+    grid = [{"weight": w, **choose_seen_bias(own + w * scores.numpy(), labels, seen)} for w in LOOK_WEIGHTS]
+    best = max(grid, key=lambda row: (round(row["harmonic"], 12), -row["weight"]))  # ties: the smaller weight
+    looks.weight = float(best["weight"])
+    figures = {"chosen": {"weight": looks.weight, "ridge_strength": looks.ridge_strength}, "grid": grid}
+    return (looks if looks.weight > 0 else None), figures
 
 
 EXEMPLAR_SHRINKAGE = (0.03, 0.1, 0.3)

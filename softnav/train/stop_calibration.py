@@ -34,7 +34,7 @@ from softnav.teacher.decision_lists import DecisionRecord
 from softnav.train.encoder import batched_outputs
 
 CANDIDATE_QUANTILES = tuple(k / 40 for k in range(41))  # both thresholds' candidates: these quantiles
-NAMING_WEIGHTS = (0.0, 0.5, 1.0, 2.0)  # how much the goal probability reads the naming head (ties: less)
+NAMING_WEIGHTS = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0)  # how much the goal probability reads the naming head (ties: less)
 
 
 def choose_stop_thresholds(
