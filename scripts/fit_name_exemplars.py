@@ -1,14 +1,14 @@
-"""Give a trained encoder name exemplars (and, with --looks, name looks) without retraining.
+"""Give a trained encoder name exemplars (unless --cosine), name looks (--looks) and rival names (--rivals).
 
 `softnav train encoder` fits them at the end of training (`train.encoder.calibrate_naming`, with
-`encoder_training.name_exemplars` and `encoder_training.name_looks`); the weights do not depend on
+`encoder_training.name_exemplars`, `.name_looks` and `.rival_names`); the weights do not depend on
 them. This runs the same function on the same training and held-out homes of an older run:
 exemplars, then the looks' weight, the seen-name bias, the stop rule for names outside training
 and the held-out zero-shot figures chosen again with them. It writes a new encoder directory
 (weights copied), so that result lines of the old one keep their identity, and prints what it chose.
 
-Usage: python scripts/fit_name_exemplars.py RUN OUT [--looks]   (RUN as given to `softnav train
-       encoder --out`: RUN/encoder and RUN/decisions/train; OUT: the new encoder directory)
+Usage: python scripts/fit_name_exemplars.py RUN OUT [--cosine] [--looks] [--rivals]   (RUN as given to
+       `softnav train encoder --out`: RUN/encoder and RUN/decisions/train; OUT: the new encoder directory)
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from softnav.encoders.scene import SceneEncoder
 from softnav.train.encoder import SUMMARY_NAME, calibrate_naming, held_out_split, without_names
 
 
-def main(run: Path, out: Path, looks: bool) -> None:
+def main(run: Path, out: Path, exemplars: bool, looks: bool, rivals: bool) -> None:
     if out.exists():
         raise SystemExit(f"{out} exists; pass a new directory")
     try:
@@ -33,10 +33,11 @@ def main(run: Path, out: Path, looks: bool) -> None:
     except ValueError as err:
         raise SystemExit(str(err)) from None
     model = SceneEncoder.from_pretrained(run / "encoder")
-    naming = calibrate_naming(model, without_names(train, summary["held_out_names"]), val, summary["train_vocab"],
-                              EncoderTrainConfig(name_exemplars=True, name_looks=looks), summary["seed"])  # fmt: skip
-    if not naming["name_exemplars"]:
-        raise SystemExit(f"{run}: the held-out homes hold no name outside training to choose exemplars on")
+    cfg = EncoderTrainConfig(name_exemplars=exemplars, name_looks=looks, rival_names=rivals)
+    train = without_names(train, summary["held_out_names"])
+    naming = calibrate_naming(model, train, val, summary["train_vocab"], cfg, summary["seed"])
+    if not naming["held_out_names_zero_shot"]:
+        raise SystemExit(f"{run}: the held-out homes hold no name outside training to choose on")
     shutil.copytree(run / "encoder", out)
     model.save_pretrained(out)
     summary |= naming
@@ -51,7 +52,9 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
     parser.add_argument("out", type=Path)
+    parser.add_argument("--cosine", action="store_true", help="keep naming by the cosine: no exemplars")
     parser.add_argument("--looks", action="store_true", help="fit name looks too (encoders/looks.py)")
+    parser.add_argument("--rivals", action="store_true", help="let background names rival a novel goal's name")
     args = parser.parse_args()
     torch.set_num_threads(2)
-    main(args.run, args.out, args.looks)
+    main(args.run, args.out, not args.cosine, args.looks, args.rivals)

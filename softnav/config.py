@@ -220,6 +220,7 @@ ADDED_LATER: dict[str, Any] = {
     "scene_encoder.episode_position": "none",
     "encoder_training.name_exemplars": False,  # names ranked by the cosine, as before exemplars existed
     "encoder_training.name_looks": False,  # names read the embedding alone, as before looks existed
+    "encoder_training.rival_names": False,  # a novel name competed with the trained names alone
     "encoder_training.train_seed": -1,  # the run's seed was the optimisation's
     "encoder_training.loss_position": 1.0,
     "sft.align_samples": 0,  # projector alignment before SFT; none before it existed

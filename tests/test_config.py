@@ -55,7 +55,15 @@ def test_digest_tracks_the_sections_asked_for():
 def test_a_setting_added_later_keeps_old_digests_at_its_neutral_value():
     off = load_config("tiny", ["encoder_training.relabel_fraction=0"])
     before = to_dict(off.encoder_training)
-    for later in ("relabel_fraction", "loss_position", "threads", "name_exemplars", "name_looks", "train_seed"):
+    for later in (
+        "relabel_fraction",
+        "loss_position",
+        "threads",
+        "name_exemplars",
+        "name_looks",
+        "rival_names",
+        "train_seed",
+    ):
         del before[later]  # the section before these existed
     old = hashlib.sha256(json.dumps({"encoder_training": before}, sort_keys=True).encode()).hexdigest()[:16]
     assert off.digest("encoder_training") == old and ADDED_LATER["encoder_training.relabel_fraction"] == 0.0

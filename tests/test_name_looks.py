@@ -1,5 +1,5 @@
-"""Naming by observed looks: the measured look, known answers on synthetic names, persistence, and
-the encoder's and the recipe's use of them."""
+"""Naming by observed looks and rival names: the measured look, known answers on synthetic names,
+persistence, and the encoder's and the recipe's use of them."""
 
 from __future__ import annotations
 
@@ -16,8 +16,10 @@ from test_name_exemplars import _encoder_output
 
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.looks import LOOK_DIM, LOOKS_NAME, NameLooks, fit_name_looks, object_looks
-from softnav.encoders.scene import SceneEncoder
-from softnav.train.encoder import LOOK_WEIGHTS, train_encoder
+from softnav.encoders.scene import RIVALS_NAME, SceneEncoder
+from softnav.sim.vocabulary import evaluation_only_categories, goal_categories, train_only_categories
+from softnav.teacher.decision_lists import load_decision_lists
+from softnav.train.encoder import LOOK_WEIGHTS, rival_names, train_encoder
 
 E = 10  # name-embedding width of the synthetic world
 
@@ -167,3 +169,42 @@ def test_name_looks_are_chosen_on_the_held_out_homes(tmp_path) -> None:
     else:
         assert encoder.name_looks is not None and encoder.name_looks.weight == chosen["weight"]
     assert encoder.seen_name_bias == summary["seen_name_bias"]["seen_name_bias"]
+
+
+def test_rival_names_compete_with_a_novel_goal_s_name(tmp_path) -> None:
+    """A rival name takes probability from a novel goal's name (never from itself when it is the
+    goal), a trained goal keeps its entry, and the rivals survive a save and load."""
+    encoder = SceneEncoder(SMALL).eval()
+    encoder.vocabulary = ["chair", "sofa", "bed"]
+    out = _encoder_output(encoder)
+    alone = encoder.naming_probs(out, "armchair")
+    encoder.rival_names = ["stool", "armchair"]
+    with_rivals = encoder.naming_probs(out, "armchair")
+    assert (with_rivals < alone).all()  # "stool" competes; "armchair" is not its own rival
+    names = ["chair", "sofa", "bed", "stool", "armchair"]
+    expected = torch.softmax(encoder.name_logits(out, names, encoder.text_encoder.encode(names)), -1)[..., -1]
+    torch.testing.assert_close(with_rivals, expected)
+    trained = encoder.naming_probs(out, "sofa")
+    names = ["chair", "sofa", "bed", "stool", "armchair"]
+    torch.testing.assert_close(
+        trained, torch.softmax(encoder.name_logits(out, names, encoder.text_encoder.encode(names)), -1)[..., 1]
+    )
+    encoder.save_pretrained(tmp_path)
+    assert SceneEncoder.from_pretrained(tmp_path).rival_names == ["armchair", "stool"]
+    (tmp_path / RIVALS_NAME).write_text('{"stool": 1}')
+    with pytest.raises(ValueError, match="list of category names"):
+        SceneEncoder.from_pretrained(tmp_path)
+
+
+def test_the_background_vocabulary_holds_no_trained_held_out_home_or_evaluation_name(tmp_path) -> None:
+    """`rival_names` are training-vocabulary names absent from training and from the held-out homes;
+    never an evaluation-only name."""
+    write_synthetic(tmp_path / "lists", n_scenes=4, decisions_per_scene=6, seed=3)
+    records = load_decision_lists(tmp_path / "lists").records
+    train_vocab = ["chair", "bed", "toilet"]
+    rivals = rival_names(train_vocab, records)
+    held_out_home_names = {c for r in records for c in r.object_categories if c} | {r.category for r in records}
+    assert rivals and not set(rivals) & (set(train_vocab) | held_out_home_names)
+    assert not set(rivals) & set(evaluation_only_categories())
+    assert set(rivals) <= set(goal_categories("val_seen")) | set(train_only_categories())
+    assert rivals == sorted(rivals)

@@ -64,6 +64,7 @@ CONFIG_NAME = "scene_encoder_config.json"
 WEIGHTS_NAME = "scene_encoder.safetensors"
 CALIBRATION_NAME = "decision_calibration.json"  # written by training; absent: threshold 0
 VOCABULARY_NAME = "vocabulary.json"  # the category names trained on; absent: no naming probabilities
+RIVALS_NAME = "rival_names.json"  # names outside training that rival a novel goal's; absent: none
 NOVEL_NAME_STOP_KEYS = ("novel_name_decision_threshold", "novel_name_grounding_threshold", "novel_name_naming_weight")
 _NEG = -1e4  # finite "minus infinity" for masked logits (keeps softmax and max NaN-free)
 
@@ -263,6 +264,9 @@ class SceneEncoder(nn.Module):
         # observed looks (colour, size) added to the name logits (`encoders/looks.py`; fitted after
         # training, their weight chosen on held-out homes); None: names read the embedding alone
         self.name_looks: NameLooks | None = None
+        # names outside training that rival a novel goal's name in `naming_probs`: a background
+        # vocabulary of household names the encoder never saw (set at calibration); empty: none
+        self.rival_names: list[str] = []
         self._vocabulary_embeddings: tuple[tuple[str, ...], torch.Tensor] | None = None
 
     @property
@@ -383,16 +387,21 @@ class SceneEncoder(nn.Module):
     @torch.no_grad()
     def naming_probs(self, output: SceneOutput, name: str, embedding: torch.Tensor | None = None) -> torch.Tensor:
         """(B, No) probability that each object is a `name`, by the open-vocabulary head's softmax over
-        the training vocabulary plus `name`: a new name must win against every name it was trained on,
-        whose logits carry the calibrated `seen_name_bias` less. `embedding` (its pooled text
-        embedding) stands for a goal that has no name, an image goal's: it is never a training name."""
+        the training vocabulary, the rival names and `name`: a new name must win against every name it
+        was trained on, whose logits carry the calibrated `seen_name_bias` less, and against the rival
+        names (names outside training that are not the goal's, on equal terms). `embedding` (its
+        pooled text embedding) stands for a goal that has no name, an image goal's: it is never a
+        training name."""
         if not self.vocabulary:
             raise ValueError("this encoder has no training vocabulary (vocabulary.json): it cannot name objects")
-        key = tuple(self.vocabulary)
-        if self._vocabulary_embeddings is None or self._vocabulary_embeddings[0] != key:
-            self._vocabulary_embeddings = (key, self.text_encoder.encode(list(key)))
-        embeddings, names = self._vocabulary_embeddings[1], list(key)
-        index = len(key)  # the goal's entry: a new one unless it is a training name
+        key, rivals = tuple(self.vocabulary), tuple(n for n in self.rival_names if n not in self.vocabulary)
+        if self._vocabulary_embeddings is None or self._vocabulary_embeddings[0] != key + rivals:
+            self._vocabulary_embeddings = (key + rivals, self.text_encoder.encode(list(key + rivals)))
+        embeddings, names = self._vocabulary_embeddings[1], list(key + rivals)
+        if name in rivals:  # the goal's own name is no rival of itself
+            keep = [i for i, n in enumerate(names) if i < len(key) or n != name]
+            embeddings, names = embeddings[keep], [names[i] for i in keep]
+        index = len(names)  # the goal's entry: a new one unless it is a training name
         if embedding is not None:
             embeddings = torch.cat([embeddings, embedding.reshape(1, -1).to(embeddings.dtype)])
             names.append("")
@@ -467,6 +476,8 @@ class SceneEncoder(nn.Module):
             self.name_exemplars.save(out)
         if self.name_looks is not None:
             self.name_looks.save(out)
+        if self.rival_names:
+            (out / RIVALS_NAME).write_text(json.dumps(sorted(self.rival_names), indent=0))
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, text_encoder: TextEncoder | None = None) -> SceneEncoder:
@@ -494,6 +505,11 @@ class SceneEncoder(nn.Module):
             if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
                 raise ValueError(f"{path / VOCABULARY_NAME}: expected a JSON list of category names")
             model.vocabulary = names
+        if (path / RIVALS_NAME).is_file():
+            rivals = json.loads((path / RIVALS_NAME).read_text())
+            if not isinstance(rivals, list) or not all(isinstance(n, str) and n for n in rivals):
+                raise ValueError(f"{path / RIVALS_NAME}: expected a JSON list of category names")
+            model.rival_names = rivals
         model.name_exemplars = NameExemplars.load(path)
         model.name_looks = NameLooks.load(path)
         return model.eval()

@@ -52,7 +52,7 @@ from softnav.encoders.scene import SceneEncoder, SceneOutput
 from softnav.encoders.text import TextEncoder
 from softnav.geometry import EpisodeFrame
 from softnav.runtime import torch_threads
-from softnav.sim.vocabulary import goal_categories
+from softnav.sim.vocabulary import goal_categories, train_only_categories
 from softnav.teacher.decision_lists import DecisionRecord, load_decision_lists, with_episode_frames
 from softnav.train.holdout import split_by_scene
 
@@ -549,7 +549,8 @@ def calibrate_naming(
     cfg: EncoderTrainConfig, seed: int,
 ) -> dict[str, dict]:  # fmt: skip
     """Everything about names that is chosen after training on the held-out homes (`val`): the name
-    exemplars (with `cfg.name_exemplars`), the name looks (with `cfg.name_looks`), the seen-name bias
+    exemplars (with `cfg.name_exemplars`), the name looks (with `cfg.name_looks`), the rival names (with
+    `cfg.rival_names`), the seen-name bias
     of calibrated stacking, the stop rule for goal names outside training, and the zero-shot figures
     on the held-out names. Sets them on `model` (and its `vocabulary`); returns the summary's entries.
     `train` is the training homes' decisions as trained on (held-out names unlabelled)."""
@@ -564,6 +565,8 @@ def calibrate_naming(
         model.name_exemplars, out["name_exemplars"] = choose_name_exemplars(model, train, val, train_vocab, eval_vocab)
     if cfg.name_looks and novel:
         model.name_looks, out["name_looks"] = choose_name_looks(model, train, val, train_vocab, eval_vocab, seed)
+    model.rival_names = rival_names(train_vocab, val) if cfg.rival_names else []
+    out["rival_names"] = {"names": len(model.rival_names)}
     logits, labels = object_name_logits(model, val, eval_vocab)
     seen = np.array([name in set(train_vocab) for name in eval_vocab], dtype=np.float64)
     if len(labels) and 0 < (seen[labels] > 0).sum() < len(labels):
@@ -592,6 +595,17 @@ def labelled_object_looks(
             rows += [looks[i, j] for j, _ in named]
             labels += [name for _, name in named]
     return np.array(rows, dtype=np.float64).reshape(len(rows), LOOK_DIM), labels
+
+
+def rival_names(train_vocab: list[str], val: list[DecisionRecord]) -> list[str]:
+    """The background vocabulary: names of the training vocabulary (`sim/vocabulary.py`: val_seen
+    and training-only names) that training never named (`train_vocab`) and the held-out homes do not
+    hold (held-out names seen only in training homes, unlabelled, count; names never drawn too). None
+    of them is an evaluation-only name (the vocabulary's near-duplicate rule), and none is a novel
+    name of the held-out homes, so a goal chosen on there meets them as it meets them on a
+    validation split: as rivals that are never its own objects' names."""
+    present = set(train_vocab) | set(vocabulary(val))
+    return sorted(n for n in goal_categories("val_seen") + train_only_categories() if n not in present)
 
 
 LOOK_WEIGHTS = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0)  # the name looks' weight beside the encoder's own logits
