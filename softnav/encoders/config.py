@@ -164,10 +164,10 @@ class EncoderTrainConfig:
     # homes (0: off); fitted after training, so `scripts/fit_name_exemplars.py --looks` adds them to a
     # trained encoder (docs/deviations.md §20)
     name_looks: bool = False
-    # let names of the training vocabulary that neither training nor the held-out homes hold rival a
-    # novel goal's name in the naming probabilities (a background vocabulary, `rival_names`), so that
-    # an object of an unknown name is not goal-like merely because no trained name fits it
-    # (docs/deviations.md §20)
+    # let names of the training vocabulary that training never named and the held-out homes do not
+    # hold rival a novel goal's name in the naming probabilities (a background vocabulary,
+    # `train.encoder.rival_names`), so that an object of an unknown name is not goal-like merely
+    # because no trained name fits it; with name_looks, it lifts both novel splits (docs/deviations.md §20)
     rival_names: bool = False
     # the optimisation's own seed (initial weights, batch order, relabelling); -1: the run's seed. A
     # replicate at another train_seed keeps the held-out homes and names and varies only the run

@@ -549,11 +549,11 @@ def calibrate_naming(
     cfg: EncoderTrainConfig, seed: int,
 ) -> dict[str, dict]:  # fmt: skip
     """Everything about names that is chosen after training on the held-out homes (`val`): the name
-    exemplars (with `cfg.name_exemplars`), the name looks (with `cfg.name_looks`), the rival names (with
-    `cfg.rival_names`), the seen-name bias
-    of calibrated stacking, the stop rule for goal names outside training, and the zero-shot figures
-    on the held-out names. Sets them on `model` (and its `vocabulary`); returns the summary's entries.
-    `train` is the training homes' decisions as trained on (held-out names unlabelled)."""
+    exemplars (with `cfg.name_exemplars`), the name looks (with `cfg.name_looks`), the rival names
+    (with `cfg.rival_names`), the seen-name bias of calibrated stacking, the stop rule for goal names
+    outside training, and the zero-shot figures on the held-out names. Sets them on `model` (and its
+    `vocabulary`); returns the summary's entries. `train` is the training homes' decisions as
+    trained on (held-out names unlabelled)."""
     model.vocabulary = list(train_vocab)  # what naming_probs ranks a name against
     out: dict[str, dict] = {"name_exemplars": {}, "name_looks": {}, "seen_name_bias": {},
                             "held_out_names_zero_shot": {}, "novel_name_stop": {}}  # fmt: skip
