@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import platform
 import statistics
 import time
 from collections.abc import Callable
@@ -99,7 +98,7 @@ def main() -> None:
     pose = Pose((0.0, 0.0, 0.0), 0.4)
     text = TextEncoder()
     result: dict[str, object] = {
-        "device": str(device), "torch_threads": torch.get_num_threads(), "machine": platform.machine(),
+        "device": str(device), "torch_threads": torch.get_num_threads(),
         "entities": {"frontiers": 32, "objects": 96}, "repeats": args.repeats, "scene": {}, "visual": {},
     }  # fmt: skip
     instruction = "find the toilet"

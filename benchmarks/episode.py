@@ -28,7 +28,6 @@ import argparse
 import hashlib
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -167,7 +166,6 @@ def main() -> None:
         "split": args.split,
         "episodes_per_agent": args.episodes,
         "checkpoint": args.checkpoint.name,
-        "machine": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "load_average_1m_before": round(os.getloadavg()[0], 2),
     }

@@ -141,7 +141,6 @@ def main() -> None:
         "final_frontiers": len(frontiers),
         "final_objects": len(bank),
         "python": platform.python_version(),
-        "machine": platform.machine(),
     }
     emit(result, args.out)
 

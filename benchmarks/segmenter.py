@@ -127,7 +127,6 @@ def main() -> None:
         "quality_before": quality(labels_before, frames, min_pixels),
         "quality_now": quality(labels_now, frames, min_pixels),
         "python": platform.python_version(),
-        "machine": platform.machine(),
     }
     emit(result, args.out)
 

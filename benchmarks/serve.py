@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import platform
 import secrets
 import socket
 import subprocess
@@ -159,7 +158,6 @@ def main() -> None:
         "seconds": seconds,
         "solo_seconds": solo_s,
         "cpus": os.cpu_count(),
-        "machine": platform.machine(),
     }
     emit(result, args.out)
     if not result["identical"]:

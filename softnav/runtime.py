@@ -84,15 +84,25 @@ def resolve_precision(cfg: RuntimeConfig, device: torch.device | str = "cpu", *,
     choice = cfg.precision
     if choice not in PRECISIONS:
         raise PrecisionError(f"runtime.precision {choice!r}: expected one of {', '.join(PRECISIONS)}")
-    if choice != "auto":
+    if choice == "fp32":
         return dtypes[choice]
     supported, why = bf16_support(device)
+    if choice == "bf16":
+        if not supported:  # honoured, since it was asked for, but said: it is many times slower
+            _say(f"runtime.precision=bf16 on {torch.device(device).type}: {why}, so bf16 matrix products are "
+                 "emulated, many times slower than fp32 (docs/results-training-speed.md); auto would pick fp32",
+                 quiet)  # fmt: skip
+        return dtypes[choice]
     chosen = "bf16" if supported else "fp32"
-    message = f"runtime.precision=auto: {chosen} on {torch.device(device).type} ({why})"
+    _say(f"runtime.precision=auto: {chosen} on {torch.device(device).type} ({why})", quiet)
+    return dtypes[chosen]
+
+
+def _say(message: str, quiet: bool) -> None:
+    """Print `message` to stderr once per process (unless `quiet`)."""
     if not quiet and message not in _said:
         _said.add(message)
         print(f"softnav: {message}", file=sys.stderr)
-    return dtypes[chosen]
 
 
 def mixed_precision(dtype: torch.dtype) -> str:
