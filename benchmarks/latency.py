@@ -10,8 +10,8 @@ constrained (a well-formed coordinate, then the delimiter), so the answer length
     python benchmarks/latency.py --preset paper --device cuda    # paper sizes, bf16 LM, on a GPU
 
 The default precision is the preset's `runtime.precision` (auto: bf16 where the device has it).
-With `--compare` (default) the old path (fp32, a forward for every token, the LM's own forward for
-each decoding step) runs on the same weights and inputs, interleaved decision by decision, and
+With `--compare` (default) the old path (fp32, LoRA unmerged, a forward for every token, the LM's
+own forward for each decoding step) runs on the same weights and inputs, interleaved decision by decision, and
 `speedup` gives old / new per part; `--old-path KEY=VALUE` sets the old path to compare against.
 
 Reported (seconds, median over `--decisions` timed decisions after `--warmup`): visual per frame,
@@ -128,7 +128,7 @@ def projector_alone(agent: SoftNavAgent, n_tokens: int, width: int, repeats: int
 # the map-bounded answer grammar (same weights, same inputs); `--old-path` compares against another.
 OLD_PATH = [
     "runtime.precision=fp32", "decision.skip_forced_tokens=false", "decision.lean_decode=false",
-    "decision.integer_digits=3",
+    "decision.integer_digits=3", "decision.merge_lora=false",
 ]  # fmt: skip
 
 

@@ -234,6 +234,9 @@ ADDED_LATER: dict[str, Any] = {
     "encoder_training.threads": 2,
     "eval.frontier_guardrail": False,  # frontier baselines chose among every frontier before
     "eval.image_goals": "category",  # image goals were given as their category before the visual path
+    # bf16 agents (every stored LM row) merged LoRA before it was a setting; fp32 agents did not,
+    # which gives the same answers to fp32 rounding
+    "decision.merge_lora": True,
 }
 
 

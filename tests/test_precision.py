@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import sys
 from pathlib import Path
 
@@ -37,6 +38,21 @@ def test_auto_picks_bf16_only_where_the_hardware_has_it(tmp_path):
     assert resolve_precision(RuntimeConfig("auto"), "cpu", quiet=True) in (torch.float32, torch.bfloat16)
     with pytest.raises(PrecisionError, match="expected one of auto, fp32, bf16"):
         resolve_precision(RuntimeConfig("fp16"))
+
+
+def test_explicit_bf16_is_honoured_and_said_where_the_cpu_emulates_it(monkeypatch, capsys):
+    from softnav import runtime
+
+    monkeypatch.setattr(runtime, "_said", set())
+    monkeypatch.setattr(runtime, "cpu_flags", lambda path="/proc/cpuinfo": {"avx2", "fma"})
+    assert resolve_precision(RuntimeConfig("bf16"), "cpu") == torch.bfloat16
+    assert resolve_precision(RuntimeConfig("bf16"), "cpu") == torch.bfloat16  # said once per process
+    said = capsys.readouterr().err
+    assert said.count("runtime.precision=bf16") == 1 and "emulated" in said and "auto would pick fp32" in said
+    monkeypatch.setattr(runtime, "cpu_flags", lambda path="/proc/cpuinfo": {"avx512f", "amx_bf16"})
+    assert resolve_precision(RuntimeConfig("bf16"), "cpu") == torch.bfloat16
+    assert resolve_precision(RuntimeConfig("fp32"), "cpu") == torch.float32
+    assert capsys.readouterr().err == ""  # nothing to say where bf16 is native, or for fp32
 
 
 def test_casting_keeps_rotary_frequencies_in_fp32():
@@ -101,12 +117,58 @@ def test_sft_autocasts_at_the_configured_precision_and_may_switch_in_one_process
     assert load_config("tiny", ["runtime.precision=bf16"]).sft_config("soft").mixed_precision == "bf16"
 
 
-def test_an_fp32_agent_refuses_components_a_bf16_agent_has_set_up():
+def test_an_fp32_agent_refuses_components_a_bf16_agent_has_cast():
     from softnav.policy.softnav_agent import AgentSetupError
 
     cfg = load_config("micro", ["runtime.precision=bf16"])
     parts = SoftNavPolicy.random(cfg, "soft")
     SoftNavAgent(parts, cfg, "soft")
     SoftNavAgent(parts, cfg, "soft")  # a second bf16 agent on them is fine
-    with pytest.raises(AgentSetupError, match="components of its own"):
+    with pytest.raises(AgentSetupError, match=r"lower precision.*components of its own"):
         SoftNavAgent(parts, load_config("micro", ["runtime.precision=fp32"]), "soft")
+
+
+def test_lora_is_merged_into_fp32_weights_unless_the_agent_decides_with_the_unmerged_model():
+    from softnav.policy.softnav_agent import AgentSetupError, merged
+
+    fp32 = load_config("micro", ["runtime.precision=fp32"])
+    unmerged_cfg = load_config("micro", ["runtime.precision=fp32", "decision.merge_lora=false"])
+    parts = SoftNavPolicy.random(fp32, "soft")
+    SoftNavAgent(parts, fp32, "soft")
+    assert merged(parts.lm)
+    SoftNavAgent(parts, fp32, "soft")  # a second merging agent on them is fine
+    with pytest.raises(AgentSetupError, match=r"merges LoRA.*components of its own"):
+        SoftNavAgent(parts, unmerged_cfg, "soft")
+    unmerged = SoftNavPolicy.random(fp32, "soft")
+    SoftNavAgent(unmerged, unmerged_cfg, "soft")
+    assert not merged(unmerged.lm)
+
+
+def test_merged_and_unmerged_fp32_agents_decide_alike():
+    """The merge is exact to fp32 rounding: on 8 fixed synthetic decisions of seeded random weights
+    (LoRA B drawn away from zero, so that the adapters change the answer), the same answer text."""
+    from softnav.policy.softnav_agent import merged
+
+    lm_decides = ["decision.encoder_stop=false", "decision.snap_to_objects=true", "decision.constrained=true"]
+    parts = SoftNavPolicy.random(load_config("micro", ["runtime.precision=fp32"]), "soft")
+    with torch.no_grad():
+        for name, param in parts.lm.named_parameters():
+            if "lora_B" in name:
+                param.normal_(0, 0.3)
+    agents = []
+    for merge, policy in (("true", copy.deepcopy(parts)), ("false", parts)):
+        cfg = load_config("micro", [*lm_decides, "runtime.precision=fp32", f"decision.merge_lora={merge}"])
+        agents.append(SoftNavAgent(policy, cfg, "soft"))
+    assert merged(agents[0].policy.lm) and not merged(agents[1].policy.lm)
+    config = load_config("micro")
+    for seed in range(8):
+        view = synthetic_view(config, 4 + seed % 5, 6 + seed % 7, seed)
+        rng = np.random.default_rng(seed)
+        frames = [synthetic_frame(config, rng) for _ in range(config.visual.memory_frames)]
+        answers = []
+        for agent in agents:
+            agent.reset()
+            for frame in frames:
+                agent.observe(frame)
+            answers.append(agent.decide(view).raw_output)
+        assert answers[0] == answers[1], (seed, answers)

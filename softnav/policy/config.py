@@ -88,6 +88,11 @@ class DecisionConfig:
     tenths: str = "argmax"
     skip_forced_tokens: bool = True  # constrained: no forward for a token the grammar forces (same tokens)
     lean_decode: bool = True  # decoding steps without transformers' per-call plumbing (same logits, bit for bit)
+    # LoRA merged into the LM's weights where they are fp32 (exact to fp32 rounding: at the tiny
+    # preset's full rank, 7 matrix products per layer instead of 21); false: the unmerged model that
+    # SFT trained, bit for bit. bf16 weights (the paper preset) are never merged: rounding would eat
+    # most of LoRA's small update
+    merge_lora: bool = True
     ratio: float = 2.0  # frontier guardrail r: ineligible if > r x the nearest frontier's distance
     ratio_floor: float = 0.5  # metres: the guardrail's reference distance is at least this
     snap_to_objects: bool = True  # detected objects are candidates (choosing one = drive there and STOP)

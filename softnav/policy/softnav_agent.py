@@ -36,10 +36,11 @@ runs its prefill under autocast in the compute dtype; the one-position decoding 
 run in the weights' dtype. On an AMX CPU a bf16 matrix product over the prompt's ~300 positions
 is about 7x faster than fp32, but over one position it is about 6x slower (oneDNN's small-M
 path), so a bf16 copy of the tiny LM would lose more in decoding than it gains in the prefill.
-Outside fp32 the LoRA adapters are also merged into fp32 LM weights (exact to fp32 rounding):
-a decoding step then runs 7 matrix products per layer instead of 15. bf16 weights (the paper
-preset) keep LoRA separate, since a merge would round most of its small update away; in fp32
-nothing is merged and every decision is the one of the unmerged model.
+The LoRA adapters are merged into fp32 LM weights (`decision.merge_lora`, exact to fp32
+rounding): the prefill and every decoding step then run 7 matrix products per layer instead of
+21 at the tiny preset's full rank. bf16 weights (the paper preset) keep LoRA separate, since a
+merge would round most of its small update away; with `decision.merge_lora=false` every decision
+is the one of the unmerged model that SFT trained, bit for bit.
 """
 
 from __future__ import annotations
@@ -131,6 +132,11 @@ class _ForwardLog:
         self.spans.append((self._start, self.clock.now()))
 
 
+def _floating_dtypes(*modules: torch.nn.Module | None) -> set[torch.dtype]:
+    """The dtypes of the floating-point parameters of `modules` (None: none)."""
+    return {p.dtype for m in modules if m is not None for p in m.parameters() if p.is_floating_point()}
+
+
 def merged(lm: PeftModel) -> bool:
     """Whether every LoRA layer of `lm` is merged into its base weights."""
     layers = [m for m in lm.modules() if hasattr(m, "merged") and hasattr(m, "lora_A")]
@@ -165,16 +171,23 @@ class SoftNavAgent:
         # runtime.precision (module docstring): the parts that only ever run over many positions
         # hold their weights in the compute dtype; the LM keeps lm.dtype and autocasts its prefill
         self.dtype = resolve_precision(cfg.runtime, policy.device)
-        if self.dtype == torch.float32 and isinstance(policy.lm, PeftModel) and merged(policy.lm):
-            raise AgentSetupError(
-                "this policy was set up for a bf16 agent (LoRA merged into the LM); an fp32 agent needs"
-                " components of its own (load or build the policy again)"
-            )
-        cast_frozen(self.dtype, policy.visual, policy.scene_encoder, policy.projector, policy.selector)
         fp32_lm = policy.lm.get_input_embeddings().weight.dtype == torch.float32
         lora = isinstance(policy.lm, PeftModel)
-        if self.dtype != torch.float32 and fp32_lm and lora and not merged(policy.lm):
-            policy.lm.merge_adapter()  # exact to fp32 rounding: half the matrix products per step
+        merge = cfg.decision.merge_lora and fp32_lm and lora
+        frozen = (policy.visual, policy.scene_encoder, policy.projector, policy.selector)
+        if self.dtype == torch.float32 and _floating_dtypes(*frozen) - {torch.float32}:
+            raise AgentSetupError(
+                "this policy's encoders were cast to a lower precision by an agent before this one; an fp32"
+                " agent needs components of its own (load or build the policy again)"
+            )
+        if lora and merged(policy.lm) and not merge:
+            raise AgentSetupError(
+                "this policy was set up for an agent that merges LoRA into the LM (decision.merge_lora);"
+                " an agent of the unmerged model needs components of its own (load or build the policy again)"
+            )
+        cast_frozen(self.dtype, *frozen)
+        if merge and not merged(policy.lm):
+            policy.lm.merge_adapter()  # exact to fp32 rounding: a third of the matrix products at full rank
         self.policy = policy
         self.scene_encoder: ViewEncoder = (
             as_view_encoder(policy.scene_encoder)
