@@ -146,21 +146,25 @@ def test_lora_is_merged_into_fp32_weights_unless_the_agent_decides_with_the_unme
 
 def test_merged_and_unmerged_fp32_agents_decide_alike():
     """The merge is exact to fp32 rounding: on 8 fixed synthetic decisions of seeded random weights
-    (LoRA B drawn away from zero, so that the adapters change the answer), the same answer text."""
+    (LoRA B drawn away from zero, so that the adapters change the answer: without them at least one
+    answer differs), the same answer text merged and unmerged."""
     from softnav.policy.softnav_agent import merged
 
     lm_decides = ["decision.encoder_stop=false", "decision.snap_to_objects=true", "decision.constrained=true"]
     parts = SoftNavPolicy.random(load_config("micro", ["runtime.precision=fp32"]), "soft")
+    no_adapters = copy.deepcopy(parts)
+    generator = torch.Generator().manual_seed(0)
     with torch.no_grad():
         for name, param in parts.lm.named_parameters():
-            if "lora_B" in name:
-                param.normal_(0, 0.3)
+            if "lora_A" in name or "lora_B" in name:  # A too: PEFT draws it from the global generator
+                param.copy_(torch.randn(param.shape, generator=generator) * 0.3)
     agents = []
-    for merge, policy in (("true", copy.deepcopy(parts)), ("false", parts)):
+    for merge, policy in (("true", copy.deepcopy(parts)), ("false", parts), ("false", no_adapters)):
         cfg = load_config("micro", [*lm_decides, "runtime.precision=fp32", f"decision.merge_lora={merge}"])
         agents.append(SoftNavAgent(policy, cfg, "soft"))
     assert merged(agents[0].policy.lm) and not merged(agents[1].policy.lm)
     config = load_config("micro")
+    differs_without_adapters = 0
     for seed in range(8):
         view = synthetic_view(config, 4 + seed % 5, 6 + seed % 7, seed)
         rng = np.random.default_rng(seed)
@@ -172,3 +176,5 @@ def test_merged_and_unmerged_fp32_agents_decide_alike():
                 agent.observe(frame)
             answers.append(agent.decide(view).raw_output)
         assert answers[0] == answers[1], (seed, answers)
+        differs_without_adapters += answers[2] != answers[1]
+    assert differs_without_adapters > 0
