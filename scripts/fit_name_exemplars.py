@@ -22,19 +22,18 @@ import torch
 
 from softnav.encoders.config import EncoderTrainConfig
 from softnav.encoders.scene import SceneEncoder
-from softnav.train.encoder import SUMMARY_NAME, calibrate_naming, held_out_split, without_names
+from softnav.train.encoder import SUMMARY_NAME, calibrate_naming, trained_split
 
 
 def main(run: Path, out: Path, exemplars: bool, looks: bool, rivals: bool) -> None:
     if out.exists():
         raise SystemExit(f"{out} exists; pass a new directory")
     try:
-        summary, train, val = held_out_split(run)
+        summary, train, val = trained_split(run)
     except ValueError as err:
         raise SystemExit(str(err)) from None
     model = SceneEncoder.from_pretrained(run / "encoder")
     cfg = EncoderTrainConfig(name_exemplars=exemplars, name_looks=looks, rival_names=rivals)
-    train = without_names(train, summary["held_out_names"])
     naming = calibrate_naming(model, train, val, summary["train_vocab"], cfg, summary["seed"])
     if not naming["held_out_names_zero_shot"]:
         raise SystemExit(f"{run}: the held-out homes hold no name outside training to choose on")

@@ -32,11 +32,10 @@ from softnav.encoders.scene import SceneEncoder
 from softnav.train.encoder import (
     LOOK_WEIGHTS,
     choose_seen_bias,
-    held_out_split,
     labelled_object_looks,
     object_texts,
     top1_hits,
-    without_names,
+    trained_split,
 )
 from softnav.train.stop_calibration import (
     NAMING_WEIGHTS,
@@ -67,10 +66,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     try:
-        summary, train, val = held_out_split(args.run)
+        summary, train, val = trained_split(args.run)
     except ValueError as err:
         raise SystemExit(str(err)) from None
-    train = without_names(train, summary["held_out_names"])
     train_vocab, names = summary["train_vocab"], summary["eval_vocab"]
     known = set(train_vocab)
     model = SceneEncoder.from_pretrained(args.run / "encoder").eval()

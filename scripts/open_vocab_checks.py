@@ -24,7 +24,7 @@ import torch
 
 from softnav.encoders.scene import SceneEncoder
 from softnav.teacher.decision_lists import DecisionRecord
-from softnav.train.encoder import batched_outputs, choose_seen_bias, held_out_split, object_texts, without_names
+from softnav.train.encoder import batched_outputs, choose_seen_bias, object_texts, trained_split
 from softnav.train.stop_calibration import goal_mask, novel_goal_decisions
 
 TEXT_SCALES = (0.0, 2.0, 4.0, 8.0, 15.0, 20.0, 30.0)
@@ -54,10 +54,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     try:
-        summary, train, val = held_out_split(args.run)
+        summary, train, val = trained_split(args.run)
     except ValueError as err:
         raise SystemExit(str(err)) from None
-    train = without_names(train, summary["held_out_names"])
     model = SceneEncoder.from_pretrained(args.run / "encoder").eval()
     train_vocab, names = summary["train_vocab"], summary["eval_vocab"]
     scale = float(model.logit_scale.detach().exp().clamp(max=100.0))

@@ -63,7 +63,7 @@ SUMMARY_NAME = "train_summary.json"
 def held_out_split(run: str | Path) -> tuple[dict, list[DecisionRecord], list[DecisionRecord]]:
     """An encoder run's summary and its train decisions split into (train, held-out) homes as its
     training split them (`RUN/encoder`, `RUN/decisions/train`); the train side keeps every name
-    (`without_names` drops the held-out ones). ValueError if the split no longer gives the homes
+    (`trained_split` drops the held-out ones). ValueError if the split no longer gives the homes
     the encoder was validated on (a changed decision list or `val_fraction`)."""
     run = Path(run)
     summary = json.loads((run / ENCODER_DIR / SUMMARY_NAME).read_text())
@@ -72,6 +72,13 @@ def held_out_split(run: str | Path) -> tuple[dict, list[DecisionRecord], list[De
     if sorted({r.scene_id for r in val}) != summary["val_scenes"]:
         raise ValueError(f"{run}: the held-out homes differ from the ones the encoder was validated on")
     return summary, train, val
+
+
+def trained_split(run: str | Path) -> tuple[dict, list[DecisionRecord], list[DecisionRecord]]:
+    """`held_out_split` with the train side as the encoder trained on it: its held-out names
+    dropped (`without_names`), so that a check or a refit on those names sees them as novel."""
+    summary, train, val = held_out_split(run)
+    return summary, without_names(train, summary["held_out_names"]), val
 
 
 def vocabulary(records: list[DecisionRecord]) -> list[str]:
