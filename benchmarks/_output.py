@@ -9,23 +9,10 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 from pathlib import Path
 from typing import Any
 
-from softnav.runtime import CPU_BF16_FLAGS, cpu_flags
-
-
-def cpu_model(path: str | Path = "/proc/cpuinfo") -> str:
-    """The CPU's model name from /proc/cpuinfo, or the platform's processor string."""
-    try:
-        for line in Path(path).read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name":
-                return value.strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+from softnav.runtime import CPU_BF16_FLAGS, cpu_flags, cpu_model
 
 
 def machine() -> dict[str, Any]:

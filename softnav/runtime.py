@@ -48,17 +48,30 @@ class RuntimeConfig:
     precision: str = "auto"  # "auto" | "fp32" | "bf16"
 
 
-def cpu_flags(path: str | Path = "/proc/cpuinfo") -> set[str]:
-    """The CPU's feature flags from /proc/cpuinfo (empty where there is none, e.g. macOS)."""
+def _cpuinfo_field(keys: tuple[str, ...], path: str | Path) -> str | None:
+    """The first value of any of `keys` in /proc/cpuinfo (None where there is none, e.g. macOS)."""
     try:
         text = Path(path).read_text()
     except OSError:
-        return set()
+        return None
     for line in text.splitlines():
         key, _, value = line.partition(":")
-        if key.strip() in ("flags", "Features"):
-            return set(value.split())
-    return set()
+        if key.strip() in keys:
+            return value
+    return None
+
+
+def cpu_flags(path: str | Path = "/proc/cpuinfo") -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where there is none, e.g. macOS)."""
+    return set((_cpuinfo_field(("flags", "Features"), path) or "").split())
+
+
+def cpu_model(path: str | Path = "/proc/cpuinfo") -> str:
+    """The CPU's model name from /proc/cpuinfo, or the platform's processor string."""
+    import platform
+
+    model = _cpuinfo_field(("model name",), path)
+    return model.strip() if model else platform.processor() or platform.machine()
 
 
 def bf16_support(device: torch.device | str, flags: set[str] | None = None) -> tuple[bool, str]:
