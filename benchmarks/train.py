@@ -5,17 +5,21 @@ tokenizer trained on a small text, and synthetic samples shaped like the tiny pr
 frames x 15 visual tokens at the LM width, `--entities` scene tokens of the scene encoder's
 width (256) and the soft interface. Timed: optimizer steps of `train_step` (forward, backward,
 clip, AdamW) after one warm-up step; samples/s counts every sample of every micro-batch. Each
-run measures fp32 and `--precision` (default `auto`: bf16 where the CPU has AMX/AVX512-BF16, as
-`runtime.precision` picks it) one after the other, each in a fresh process, and prints the ratio.
+run measures, one after the other and each in a fresh process, the old path (fp32, PEFT's LoRA
+adapters), `--precision` alone (default `auto`: bf16 where the CPU has AMX/AVX512-BF16, as
+`runtime.precision` picks it) and the new path (`--precision` and `--lora-forward`, default `auto`:
+the merged weight W + s·B·A where it takes fewer multiply-adds, `train.lora_forward`), and prints
+the ratios. The three paths alternate for `--rounds` rounds (each path's figures: its median
+round), so that a change in the machine's load hits all three alike.
 Peak memory: each process's maximum resident set (resource.getrusage), and on CUDA torch's peak
 allocation. Weights are random: this measures speed, not learning.
 Where the time goes (CPU): one more step of each precision runs under torch's profiler, and the
 output splits its operator time into matrix products (mm, addmm, bmm, linear's kernels: what AMX
 speeds up), attention, and the rest; `precision_bound` is the speed-up that bf16 could give if it
 sped up only the matrix products and attention by the ratio measured here (Amdahl's law).
-Usage: python benchmarks/train.py [--preset tiny] [--out FILE] [--steps N] [--batch-size B] [--grad-accum A]
-       [--entities N] [--interface soft|text-hint|rich-text] [--precision auto|fp32|bf16]
-       [--threads T] [--device cpu|cuda]
+Usage: python benchmarks/train.py [--preset tiny] [--out FILE] [--steps N] [--rounds R] [--batch-size B]
+       [--grad-accum A] [--entities N] [--interface soft|text-hint|rich-text] [--precision auto|fp32|bf16]
+       [--lora-forward auto|adapters|merged] [--threads T] [--device cpu|cuda]
 """
 
 from __future__ import annotations
@@ -42,7 +46,8 @@ from softnav.policy.config import ProjectorConfig, PromptConfig
 from softnav.policy.lm import build_tiny_lm, build_tokenizer
 from softnav.runtime import PRECISIONS, RuntimeConfig, bf16_support, mixed_precision, resolve_precision
 from softnav.teacher.sft_samples import SFTSample
-from softnav.train.config import SFTConfig
+from softnav.train.config import LORA_FORWARDS, SFTConfig
+from softnav.train.lora_forward import use_lora_forward
 from softnav.train.sft import build_policy, parameter_groups, train_step
 from softnav.types import FRONTIER, OBJECT, Pose, SceneTokens
 
@@ -123,8 +128,8 @@ def precision_bound(base: dict[str, float], new: dict[str, float]) -> dict[str, 
     }
 
 
-def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
-    """Samples/s and peak memory of SFT steps at one `runtime.precision`, in this process."""
+def measure(args: argparse.Namespace, precision: str, lora_forward: str) -> dict[str, Any]:
+    """Samples/s and peak memory of SFT steps at one `runtime.precision` and `sft.lora_forward`, in this process."""
     if args.threads:
         torch.set_num_threads(args.threads)
     device = "cuda" if args.device == "cuda" else "cpu"
@@ -141,7 +146,7 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
             base_lm=tmp, batch_size=args.batch_size, grad_accum=args.grad_accum, lm=lm_cfg, lora=preset.lora,
             prompt=prompt,
             projector=ProjectorConfig(in_dim=ENTITY_DIM, out_dim=lm_cfg.hidden_size), progress=False,
-            mixed_precision=mixed_precision(dtype),
+            mixed_precision=mixed_precision(dtype), lora_forward=lora_forward,
         )  # fmt: skip
         per_step = args.batch_size * args.grad_accum
         samples = _samples(per_step * (args.steps + 2), args.entities, lm_cfg.hidden_size, seed=0)
@@ -150,6 +155,7 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
         torch.manual_seed(0)
         module, _ = build_policy(cfg, samples)
         module = module.to(accelerator.device).train()
+        merged_layers = use_lora_forward(module.lm, lora_forward)
         optimizer = torch.optim.AdamW(parameter_groups(module, cfg))
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 1.0)
 
@@ -176,6 +182,8 @@ def measure(args: argparse.Namespace, precision: str) -> dict[str, Any]:
     step_s = float(np.median(times))
     result = {
         "precision": precision,
+        "lora_forward": lora_forward,
+        "lora_layers_that_can_merge": merged_layers,
         "dtype": str(dtype).removeprefix("torch."),
         "mixed_precision": cfg.mixed_precision,
         "device": str(accelerator.device),
@@ -202,23 +210,36 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--preset", default="tiny", help="the preset whose LM and LoRA are trained")
     parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=3, help="fresh processes per path, alternating")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--grad-accum", type=int, default=4)
     parser.add_argument("--entities", type=int, default=32)
     parser.add_argument("--interface", default="soft", choices=("soft", "text-hint", "rich-text"))
     parser.add_argument("--precision", default="auto", choices=PRECISIONS, help="measured next to fp32")
+    parser.add_argument("--lora-forward", default="auto", choices=LORA_FORWARDS, help="the new path's sft.lora_forward")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     args = parser.parse_args()
-    if args.steps < 1 or args.batch_size < 1 or args.grad_accum < 1 or args.entities < 1:
-        parser.error("--steps, --batch-size, --grad-accum and --entities must be >= 1")
-    # one fresh process per precision: accelerate's state is per process, and so is the peak RSS
+    if min(args.steps, args.rounds, args.batch_size, args.grad_accum, args.entities) < 1:
+        parser.error("--steps, --rounds, --batch-size, --grad-accum and --entities must be >= 1")
+    # one fresh process per path: accelerate's state is per process, and so is the peak RSS
     context = multiprocessing.get_context("spawn")
-    runs = {}
-    for precision in ("fp32", args.precision):
-        with context.Pool(1) as pool:
-            runs[precision] = pool.apply(measure, (args, precision))
-    base, new = runs["fp32"], runs[args.precision]
+    paths = {
+        "old": ("fp32", "adapters"),
+        "precision": (args.precision, "adapters"),
+        "new": (args.precision, args.lora_forward),
+    }
+    # the paths alternate round by round, so that a change in the machine's load hits all alike;
+    # each path's figures are those of its median round
+    rounds: dict[str, list[dict[str, Any]]] = {name: [] for name in paths}
+    for _ in range(args.rounds):
+        for name, (precision, lora_forward) in paths.items():
+            with context.Pool(1) as pool:
+                rounds[name].append(pool.apply(measure, (args, precision, lora_forward)))
+    runs = {name: sorted(done, key=lambda r: r["samples_per_s"])[len(done) // 2] for name, done in rounds.items()}
+    for name, done in rounds.items():
+        runs[name]["samples_per_s_rounds"] = [r["samples_per_s"] for r in done]
+    base, precision_only, new = runs["old"], runs["precision"], runs["new"]
     lora = load_config(args.preset).lora
     result = {
         "benchmark": "train_sft_tiny",
@@ -228,25 +249,33 @@ def main() -> None:
         "interface": args.interface,
         "preset": args.preset,
         "lora": {"r": lora.r, "target_modules": list(lora.target_modules)},
+        "rounds": args.rounds,
         "batch_size": args.batch_size,
         "grad_accum": args.grad_accum,
         "entities": args.entities,
         "visual_tokens": VISUAL_TOKENS,
         "precision": args.precision,
+        "lora_forward": args.lora_forward,
+        "old_path": {"precision": "fp32", "lora_forward": "adapters"},
         "samples_per_s": new["samples_per_s"],
-        "samples_per_s_fp32": base["samples_per_s"],
+        "samples_per_s_fp32": base["samples_per_s"],  # the old path
         "speedup_vs_fp32": round(new["samples_per_s"] / base["samples_per_s"], 2),
+        "samples_per_s_precision_only": precision_only["samples_per_s"],
+        "speedup_precision_only": round(precision_only["samples_per_s"] / base["samples_per_s"], 2),
+        "speedup_lora_forward": round(new["samples_per_s"] / precision_only["samples_per_s"], 2),
         "peak_rss_mb": new["peak_rss_mb"],
         "peak_rss_mb_fp32": base["peak_rss_mb"],
-        **precision_bound(base["operator_seconds"], new["operator_seconds"]),
+        **precision_bound(base["operator_seconds"], precision_only["operator_seconds"]),
         "runs": runs,
     }
     print(
-        f"{args.interface}: {new['samples_per_s']} samples/s at {new['dtype']} vs {base['samples_per_s']} at fp32"
-        f" ({result['speedup_vs_fp32']}x); peak RSS {new['peak_rss_mb']} vs {base['peak_rss_mb']} MB; matrix"
-        f" products + attention are {result['fp32_share_matrix_and_attention']:.0%} of an fp32 step and run"
-        f" {result['matrix_and_attention_speedup']}x faster, so precision alone can give at most"
-        f" {result['precision_bound']}x",
+        f"{args.interface}: {new['samples_per_s']} samples/s at {new['dtype']} with lora_forward={args.lora_forward}"
+        f" vs {base['samples_per_s']} at fp32 with PEFT's adapters ({result['speedup_vs_fp32']}x: precision"
+        f" {result['speedup_precision_only']}x, then the LoRA forward {result['speedup_lora_forward']}x); peak RSS"
+        f" {new['peak_rss_mb']} vs {base['peak_rss_mb']} MB; matrix products + attention are"
+        f" {result['fp32_share_matrix_and_attention']:.0%} of an fp32 step and run"
+        f" {result['matrix_and_attention_speedup']}x faster at {precision_only['dtype']}, so precision alone can"
+        f" give at most {result['precision_bound']}x",
         file=sys.stderr,
     )
     emit(result, args.out)

@@ -41,7 +41,7 @@ from softnav.policy.config import (
 from softnav.runtime import PRECISIONS, RuntimeConfig, mixed_precision, resolve_precision
 from softnav.serve.config import ServeConfig
 from softnav.sim.config import RENDERERS, DatasetConfig, HomeConfig, MultiGoalConfig, SimConfig
-from softnav.train.config import BaseLMConfig, SFTConfig
+from softnav.train.config import LORA_FORWARDS, BaseLMConfig, SFTConfig
 
 # Sections of `sft` and `base_lm` that the top level owns: a trained directory stores the full
 # SFTConfig (so it rebuilds itself), but a preset sets these once, at the top.
@@ -163,6 +163,10 @@ class Config:
             raise ConfigError(f"{where}: set decision.encoder_stop at the top level, not sft.frontier_targets")
         if self.sft.val_tenths != SFTConfig().val_tenths:
             raise ConfigError(f"{where}: set decision.tenths at the top level, not sft.val_tenths")
+        if self.sft.lora_forward not in LORA_FORWARDS:
+            raise ConfigError(
+                f"{where}: sft.lora_forward = {self.sft.lora_forward!r}; expected one of {', '.join(LORA_FORWARDS)}"
+            )
         if self.decision.tenths not in TENTHS_RULES:
             raise ConfigError(
                 f"{where}: decision.tenths = {self.decision.tenths!r}; expected one of {', '.join(TENTHS_RULES)}"

@@ -163,3 +163,10 @@ def test_the_tenths_rule_is_checked_and_set_once_at_the_top_level():
         load_config("tiny", ["decision.tenths=median"])
     with pytest.raises(ConfigError, match=r"set decision.tenths at the top level, not sft.val_tenths"):
         load_config("tiny", ["sft.val_tenths=mean"])
+
+
+def test_the_lora_forward_is_checked_when_the_config_is_read():
+    assert load_config("tiny").sft_config("soft").lora_forward == "auto"  # the merged weight where it is cheaper
+    assert load_config("tiny", ["sft.lora_forward=adapters"]).sft_config("soft").lora_forward == "adapters"
+    with pytest.raises(ConfigError, match=r"sft\.lora_forward = 'fast'; expected one of auto, adapters, merged"):
+        load_config("tiny", ["sft.lora_forward=fast"])

@@ -36,6 +36,7 @@ NOT_OUTCOME = (
     "multigoal",
     "image_goal",  # how an image-goal map is fitted: the map itself is in the checkpoint's digest
     "eval.scene_encoder",  # a path: the encoder it names is in the checkpoint's digest
+    "sft.lora_forward",  # how SFT computed its products: the weights it trained are in the checkpoint's digest
 )
 
 

@@ -12,6 +12,9 @@ from dataclasses import dataclass, field
 
 from softnav.policy.config import LMConfig, LoRAConfig, ProjectorConfig, PromptConfig, SelectorConfig, default_projector
 
+# how LoRA layers compute while they train (`train.lora_forward`)
+LORA_FORWARDS = ("auto", "adapters", "merged")
+
 
 @dataclass
 class SFTConfig:
@@ -45,6 +48,10 @@ class SFTConfig:
     # sort each optimizer step's samples by prompt length before cutting them into micro-batches: the
     # step sees the same samples and pads less (Text-Hint's prompts: 26 % padding at 4 x 4, 11 % sorted)
     sort_micro_batches: bool = False
+    # how LoRA layers compute their products while training (`train.lora_forward`): "adapters" as
+    # PEFT does, "merged" through W + s·B·A (the same function: fewer products where the rank is near
+    # the width), "auto" whichever takes fewer multiply-adds, layer by layer
+    lora_forward: str = "auto"
     log_every: int = 1  # optimizer steps between metric lines
     progress: bool = True  # tqdm bar
     tensorboard: bool = True  # also log to TensorBoard when it is installed
@@ -90,6 +97,8 @@ class SFTConfig:
             raise ValueError(f"sft.val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.mixed_precision not in ("no", "bf16", "fp16"):
             raise ValueError(f"sft.mixed_precision must be 'no', 'bf16' or 'fp16', got {self.mixed_precision!r}")
+        if self.lora_forward not in LORA_FORWARDS:
+            raise ValueError(f"sft.lora_forward must be one of {', '.join(LORA_FORWARDS)}, got {self.lora_forward!r}")
         if self.selector.enabled and self.prompt.interface != "soft":
             raise ValueError(f"the token selector needs the soft interface, not {self.prompt.interface!r}")
 

@@ -5,7 +5,9 @@ trainable parts form three AdamW groups (projector 1e-4, LoRA 2e-5, selector) un
 schedule (linear warmup, then cosine). Each optimizer step accumulates `grad_accum` micro-batches
 of `batch_size` samples taken in a seeded per-epoch permutation (with `sort_micro_batches`, each
 step's samples sorted by prompt length before the cut), clips the global gradient norm,
-steps, and logs one JSON line (step, loss, lr per group, token accuracy). Everything runs through
+steps, and logs one JSON line (step, loss, lr per group, token accuracy). LoRA layers compute
+their products as `sft.lora_forward` says (`train.lora_forward`: through the merged weight where
+that takes fewer multiply-adds, the tiny preset's full rank). Everything runs through
 `accelerate.Accelerator`, so the same code runs on several GPUs (each process takes its slice of
 a micro-batch) or on the CPU.
 
@@ -65,6 +67,7 @@ from softnav.train.data import (
     sorted_within_steps,
 )
 from softnav.train.holdout import split_by_scene
+from softnav.train.lora_forward import use_lora_forward
 from softnav.types import FRONTIER
 
 METRICS_NAME = "metrics.jsonl"
@@ -136,8 +139,10 @@ def parameter_groups(module: SoftNavPolicy, cfg: SFTConfig) -> list[dict[str, An
 
 
 def _load_config(directory: Path) -> SFTConfig:
+    recipe = SoftNavPolicy.read_recipe(directory)
+    recipe.setdefault("lora_forward", "adapters")  # every run before the setting trained PEFT's adapters
     try:
-        return from_dict(SFTConfig, SoftNavPolicy.read_recipe(directory), f"{directory / POLICY_CONFIG}")
+        return from_dict(SFTConfig, recipe, f"{directory / POLICY_CONFIG}")
     except ConfigError as err:
         raise ValueError(str(err)) from None
 
@@ -625,6 +630,7 @@ def train_sft(
         load_weights(module, Path(cfg.init_from))
     module = module.to(accelerator.device)
     module.train()
+    use_lora_forward(module.lm, cfg.lora_forward)
 
     world, rank = accelerator.num_processes, accelerator.process_index
     per_micro = cfg.batch_size * world
