@@ -59,8 +59,10 @@ def _plain_lora(module: nn.Module) -> str | None:
 
 
 def _dropout_of(module: nn.Module, name: str) -> nn.Module | None:
+    """The layer's LoRA dropout, or None where it passes its input through (PEFT's Identity, p = 0)."""
     dropout = module.lora_dropout[name]
-    return None if isinstance(dropout, nn.Identity) or getattr(dropout, "p", 0.0) == 0.0 else dropout
+    passes = isinstance(dropout, nn.Identity) or (isinstance(dropout, nn.Dropout) and dropout.p == 0.0)
+    return None if passes else dropout
 
 
 def _training_forward(self: nn.Module, x: torch.Tensor, *args: Any, **kwargs: Any) -> torch.Tensor:
