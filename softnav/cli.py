@@ -812,7 +812,8 @@ def train_sft_samples_command(
     encoder: Annotated[Path, typer.Option("--encoder", help="The frozen scene encoder (train encoder --out).")],
     out: OutDir,
     samples: Annotated[
-        int | None, typer.Option("--samples", help="Stop at this many samples (default: reproduce.sft_samples).")
+        int | None,
+        typer.Option("--samples", help="Stop at this many samples (default: reproduce.sft_samples; 0 there: no cap)."),
     ] = None,
     episodes: Annotated[
         int | None,
@@ -827,8 +828,7 @@ def train_sft_samples_command(
     """Collect SFT samples: the teacher's decisions in its successful train episodes (resumable; a larger
     --episodes or --samples extends a collection)."""
     from softnav.policy.agents import resolve_encoder_dir
-    from softnav.sim.benchmark import ensure_benchmark
-    from softnav.teacher.collect_sft import collect_sft_samples
+    from softnav.teacher.collect_sft import collect_sft_samples, sft_benchmark
 
     _positive("--samples", samples)
     _positive("--episodes", episodes)
@@ -839,11 +839,11 @@ def train_sft_samples_command(
     except FileNotFoundError as err:
         _fail(str(err))
         return
-    data = ensure_benchmark(_data_dir(cfg, data_dir), cfg)
     try:
+        where = sft_benchmark(cfg, sets or [], _data_dir(cfg, data_dir))
         report = collect_sft_samples(
-            cfg, preset, sets or [], data, encoder_dir, out, target_samples=samples or cfg.reproduce.sft_samples,
-            workers=workers, episodes=episodes,
+            where.cfg, preset, where.overrides, where.data_dir, encoder_dir, out,
+            target_samples=samples or cfg.reproduce.sft_samples or None, workers=workers, episodes=episodes,
         )  # fmt: skip
     except ValueError as err:
         _fail(str(err))

@@ -47,7 +47,9 @@ from softnav.train.config import LORA_FORWARDS, BaseLMConfig, SFTConfig
 # SFTConfig (so it rebuilds itself), but a preset sets these once, at the top.
 _SHARED_PARTS = {"sft": ("lm", "lora", "projector", "prompt", "selector"), "base_lm": ("lm",)}
 # counts that must be positive in every command: refused when the config loads, before any work
-_POSITIVE_COUNTS = ("sim.max_steps", "eval.episodes_per_split", "eval.workers", "reproduce.sft_samples")
+_POSITIVE_COUNTS = ("sim.max_steps", "eval.episodes_per_split", "eval.workers")
+# counts where 0 means "none set" (no cap; the benchmark's own episodes)
+_COUNTS = ("reproduce.sft_samples", "reproduce.sft_episodes_per_home")
 
 
 @dataclass
@@ -139,6 +141,11 @@ class Config:
             value = getattr(getattr(self, section), key)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ConfigError(f"{where}: {name} = {value!r}; expected a positive integer")
+        for name in _COUNTS:
+            section, key = name.split(".")
+            value = getattr(getattr(self, section), key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ConfigError(f"{where}: {name} = {value!r}; expected an integer >= 0")
         fbeta = self.encoder_training.decision_fbeta
         if not isinstance(fbeta, (int, float)) or not 0.0 <= fbeta < float("inf"):
             raise ConfigError(f"{where}: encoder_training.decision_fbeta = {fbeta!r}; expected a number >= 0")

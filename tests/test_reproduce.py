@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -14,6 +15,8 @@ from softnav.config import load_config
 from softnav.evaluate.checkpoints import build_softnav_agent
 from softnav.evaluate.variants import reproduced_agents, reproduced_trained
 from softnav.pipeline.reproduce import SPLITS, Reproduction
+from softnav.sim.benchmark import scene_ids
+from softnav.teacher.sft_samples import load_sft_samples
 
 EVAL_AGENTS = reproduced_agents()
 
@@ -30,6 +33,7 @@ OVERRIDES = [
     "encoder_training.epochs=1",
     "base_lm.steps=2",
     "reproduce.sft_samples=4",
+    "reproduce.sft_episodes_per_home=3",  # the SFT teacher plays a larger benchmark on the same homes
     "reproduce.sft_teacher=privileged",
     "protocol.max_decisions=4",
     "protocol.max_steps_per_target=25",
@@ -50,6 +54,10 @@ def test_reproduce_runs_every_stage_and_resumes(tmp_path, capsys):
     expected |= {f"train:{v.name}" for v in reproduced_trained()}
     assert expected <= set(stages) and all(stage["complete"] for stage in stages.values())
     assert set(stages["eval"]["detail"]) == {f"{agent}:{split}" for agent in EVAL_AGENTS for split in SPLITS}
+    sft_data = Path(stages["sft_samples"]["detail"]["benchmark"])
+    assert sft_data.parent == tmp_path and sft_data != tmp_path / "data"
+    assert json.loads((sft_data / "MANIFEST.json").read_text())["identity"]["dataset"]["episodes_per_home"] == 3
+    assert {s.scene_id for s in load_sft_samples(rep.out / "sft_samples")} <= set(scene_ids(cfg, "train"))
     for agent in EVAL_AGENTS:
         for split in SPLITS:
             header, *lines = (rep.out / "results" / agent / f"{split}.jsonl").read_text().splitlines()

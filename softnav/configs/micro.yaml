@@ -24,6 +24,7 @@ visual:
   memory_frames: 4
 reproduce:
   sft_samples: 40
+  sft_episodes_per_home: 0  # the benchmark's own episodes: the demo needs no more
   tasks: []  # the multi-goal transfer stays out of the demo (`softnav reproduce --preset tiny` runs it)
   # a micro encoder (12 teacher episodes) is too weak for its 3d-policy to succeed often (4 of 36
   # train episodes when measured), so the demo distils the privileged teacher instead

@@ -1,4 +1,5 @@
-# The CPU preset: the whole pipeline in under an hour on two cores (docs/architecture.md §5).
+# The CPU preset: the whole pipeline on two cores, in hours (docs/architecture.md §5,
+# docs/results-training-speed.md).
 # Sensors are rendered at half the paper's resolution (same 42° hfov and portrait aspect),
 # which quarters the ray-casting cost; docs/deviations.md says what that changes.
 preset: tiny
@@ -44,14 +45,23 @@ decision:
   # (48 episodes, p < 0.0001; docs/results-learning-study.md, docs/deviations.md §4)
   encoder_stop: true
   snap_to_objects: false
-# SFT at 10x the paper's learning rates with a short warmup: the projector and LoRA start from
-# random and zero on a 3M-parameter LM. Chosen on held-out train homes (docs/results-learning-study.md,
-# docs/deviations.md §14); the paper preset keeps the paper's recipe. Written as decimals: YAML
-# reads 1e-3 as a string.
+# SFT at 5x the paper's projector rate (25x its LoRA rate) with a short warmup: the projector and
+# LoRA start from random and zero on a 3M-parameter LM. At 4,800 samples a peak rate of 5e-4 learned
+# the teacher's choice in three runs of three, 1e-3 in one of four. Six epochs (the paper's): two
+# agreed on 51 % but missed the 1.0 m median error (1.17 m) and underfit the training decisions
+# (docs/results-learning-study.md, docs/deviations.md §14); the paper preset keeps the paper's
+# recipe. Written as decimals: YAML reads 5e-4 as a string.
 sft:
-  projector_lr: 0.001
-  lora_lr: 0.001
+  projector_lr: 0.0005
+  lora_lr: 0.0005
   warmup_steps: 20
+# The SFT data: every decision of the teacher's successful episodes among 64 per train home (about
+# 5,700 frontier decisions to train on, where the paper distils ~1,200): the tiny LM learns the choice
+# at 4,800 samples and not at 1,200. The first 12 episodes per home are the benchmark's own; the
+# rest come from a benchmark on the same homes generated beside it (`teacher.collect_sft.sft_benchmark`).
+reproduce:
+  sft_samples: 0
+  sft_episodes_per_home: 64
 # Full-rank LoRA on every projection of the tiny LM (rank 256 = its width): full fine-tuning of its
 # linear layers. Rank 8 on four projections did not fit even the training decisions; this raised
 # held-out agreement with the teacher from 2.8 % to 9.8 % (paired bootstrap p = 0.009) and cut the

@@ -45,7 +45,12 @@ class EvalConfig:
 class ReproduceConfig:
     """`softnav reproduce`: how much SFT data to distil (the paper: ~1,200 samples)."""
 
+    # the SFT teacher stops at this many samples; 0 = no cap: every decision of its successful train episodes
     sft_samples: int = 1200
+    # train episodes per home that the SFT teacher plays; 0 = the benchmark's own (`dataset.episodes_per_home`).
+    # More: a benchmark generated beside the default one, on the same homes, whose first
+    # `dataset.episodes_per_home` episodes per home are the benchmark's own (`teacher.collect_sft.sft_benchmark`)
+    sft_episodes_per_home: int = 0
     # the multi-goal transfer (GOAT, SG3D): tasks run after the OVON evaluation, and episodes per split
     tasks: tuple[str, ...] = ("goat", "sg3d")
     goat_episodes: int = 30

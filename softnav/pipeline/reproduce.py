@@ -5,7 +5,8 @@ Stages (each skipped when its output is complete, so a killed run resumes where 
 1. benchmark     homes and OVON-layout episodes of every split
 2. encoder       decision lists from the privileged teacher on train homes; the scene encoder
 3. base_lm       the tiny preset's base LM on a corpus of train homes (paper preset: skipped)
-4. sft_samples   the 3d-policy teacher's decisions in its successful train episodes
+4. sft_samples   the 3d-policy teacher's decisions in its successful train episodes (with
+                 `reproduce.sft_episodes_per_home`, more of them on the same homes than the benchmark holds)
 5. variants      SoftNav, Text-Hint + LoRA, SoftNav + selector (K = 32, 96); Text-Hint and Rich-Text are zero-shot
 6. eval          every agent on the three validation splits, through one pool of workers
 7. tasks         the transfer: GOAT's and SG3D's episodes on the same homes, and SoftNav (trained on
@@ -157,15 +158,19 @@ class Reproduction(ReproductionSetup):
         return {"eval_loss_before": result.eval_loss_before, "eval_loss_after": result.eval_loss_after}
 
     def sft(self) -> dict[str, Any]:
-        from softnav.teacher.collect_sft import collect_sft_samples
+        from softnav.teacher.collect_sft import collect_sft_samples, sft_benchmark
 
+        where = sft_benchmark(self.cfg, self.overrides, self.data_dir, progress=self.progress)
         report = collect_sft_samples(
-            self.cfg, self.preset, self.overrides, self.data_dir, self.encoder_dir, self.sft_samples_dir,
-            target_samples=self.sft_samples, workers=self.workers, progress=self.progress,
+            where.cfg, self.preset, where.overrides, where.data_dir, self.encoder_dir, self.sft_samples_dir,
+            target_samples=self.sft_samples or None, workers=self.workers, progress=self.progress,
         )  # fmt: skip
         if report.samples == 0:
             raise RuntimeError("the 3d-policy teacher succeeded in no train episode: no SFT samples to train on")
-        return {"samples": report.samples, "episodes": report.episodes_run, "successful": report.successful_episodes}
+        return {
+            "samples": report.samples, "episodes": report.episodes_run, "successful": report.successful_episodes,
+            "benchmark": str(where.data_dir),
+        }  # fmt: skip
 
     def _link_parts(self, agent: str) -> Path:
         from softnav.policy.policy import link_parts

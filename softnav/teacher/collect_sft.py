@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from softnav._configbase import ConfigError
 from softnav.config import Config
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.visual import FrameMemory, VisualStream
@@ -38,7 +39,7 @@ from softnav.policy.decision import frontier_guardrail
 from softnav.policy.prompts import instruction_for
 from softnav.policy.protocol import AgentView, NavigationEnv, run_decision_agent
 from softnav.policy.scene_encoding import ViewEncoder, as_view_encoder
-from softnav.sim.benchmark import load_episodes
+from softnav.sim.benchmark import default_data_dir, ensure_benchmark, is_released_dataset, load_episodes
 from softnav.sim.env import make_env
 from softnav.sim.renderers import choose_renderer
 from softnav.teacher.collect import choose_episodes, ordered_in_workers, seed_episode
@@ -206,20 +207,55 @@ class SFTCollectReport:
     successful_episodes: int
 
 
+@dataclass(frozen=True)
+class SFTBenchmark:
+    """Where the SFT teacher plays: the config its workers rebuild (from `overrides`) and the benchmark."""
+
+    cfg: Config
+    overrides: list[str]
+    data_dir: Path
+
+
+def sft_benchmark(cfg: Config, overrides: Sequence[str], data_dir: Path, progress: bool = True) -> SFTBenchmark:
+    """The benchmark whose train episodes the SFT teacher plays, generated if it is missing.
+
+    With `reproduce.sft_episodes_per_home` 0 (or the benchmark's own count) it is `data_dir` itself.
+    Otherwise it is the same benchmark with that many episodes per home, beside `data_dir` under the
+    name `softnav generate --set dataset.episodes_per_home=N` gives it: the homes are the same, and
+    the first `dataset.episodes_per_home` episodes of every home are `data_dir`'s, byte for byte
+    (episodes are drawn in order from a per-home seed), so the teacher sees more starts in the homes
+    the encoder was trained on and nothing of the evaluation splits changes. The learning study's
+    4,800-sample point needed 64 episodes per home (docs/results-learning-study.md)."""
+    per_home = cfg.reproduce.sft_episodes_per_home
+    if per_home in (0, cfg.dataset.episodes_per_home):
+        return SFTBenchmark(cfg, list(overrides), ensure_benchmark(Path(data_dir), cfg, progress=progress))
+    if is_released_dataset(Path(data_dir)):
+        raise ConfigError(
+            f"reproduce.sft_episodes_per_home = {per_home}: adds episodes to a generated benchmark, but"
+            f" {data_dir} holds released episodes; set it to 0 to collect from those"
+        )
+    more = dataclasses.replace(cfg, dataset=dataclasses.replace(cfg.dataset, episodes_per_home=per_home))
+    beside = Path(data_dir).parent / default_data_dir(more).name
+    sets = [*overrides, f"dataset.episodes_per_home={per_home}"]
+    return SFTBenchmark(more, sets, ensure_benchmark(beside, more, progress=progress))
+
+
 def collect_sft_samples(
     cfg: Config, preset: str, overrides: list[str], data_dir: Path, encoder_dir: Path, out_dir: Path,
-    target_samples: int, workers: int = 1, progress: bool = True, episodes: int | None = None,
+    target_samples: int | None, workers: int = 1, progress: bool = True, episodes: int | None = None,
     split: str = "train",
 ) -> SFTCollectReport:  # fmt: skip
-    """Collect (or resume) until `out_dir` holds at least `target_samples` samples or train runs out.
+    """Collect (or resume) until `out_dir` holds at least `target_samples` samples (None: no cap)
+    or train runs out.
 
     `episodes` limits the run to that many train episodes spread over every home (`choose_episodes`),
     so that a collection that stops early still covers every home; a later call with more extends it.
     `split`: the teacher's decisions on another split's episodes (the same `episodes` that `softnav
     eval --episodes` plays), to measure how often a policy agrees with them there; never to train on.
     """
-    if target_samples <= 0:
-        raise ValueError(f"target_samples {target_samples}: expected a positive number")
+    if target_samples is not None and target_samples <= 0:
+        raise ValueError(f"target_samples {target_samples}: expected a positive number, or None for no cap")
+    cap = float("inf") if target_samples is None else target_samples
     check_sft_teacher(cfg.reproduce.sft_teacher)  # here, not in a worker
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     provenance = {"teacher": cfg.reproduce.sft_teacher, "teacher_settings": teacher_settings(cfg), "split": split,
@@ -230,10 +266,15 @@ def collect_sft_samples(
     todo = [eid for eid in chosen if not writer.is_complete(eid)]
     job = SFTCollectJob(preset=preset, overrides=tuple(overrides), seed=cfg.seed, data_dir=str(data_dir),
                         encoder_dir=str(encoder_dir), workers=workers, split=split)  # fmt: skip
-    bar = tqdm(total=target_samples, initial=min(have, target_samples), desc="SFT samples", disable=not progress)
+    # without a cap the bar counts episodes: how many samples they will give is not known ahead
+    capped = target_samples is not None
+    bar = tqdm(
+        total=target_samples if capped else len(todo), initial=min(have, target_samples) if capped else 0,
+        desc="SFT samples" if capped else "SFT episodes", disable=not progress,
+    )  # fmt: skip
     ran = successes = 0
     try:
-        if have < target_samples and todo:
+        if have < cap and todo:
             for episode_id, samples in _results(job, todo):
                 for sample in samples:
                     writer.add(sample)
@@ -241,9 +282,9 @@ def collect_sft_samples(
                 ran += 1
                 successes += int(bool(samples))
                 have += len(samples)
-                bar.update(min(len(samples), max(0, target_samples - bar.n)))
-                bar.set_postfix(episodes=ran, successful=successes)
-                if have >= target_samples:
+                bar.update(min(len(samples), max(0, cap - bar.n)) if capped else 1)
+                bar.set_postfix(episodes=ran, successful=successes, samples=have)
+                if have >= cap:
                     break
     finally:
         writer.close()

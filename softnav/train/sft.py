@@ -341,6 +341,7 @@ def evaluate_policy(
     teacher_forced: dict[str, Any] | None = None,
     frontiers_only: bool = False,
     tenths: str = DecisionConfig.tenths,
+    progress: str = "",
 ) -> dict[str, Any]:
     """Held-out scores: the teacher-forced ones (`teacher_forced_scores`, computed here unless given:
     they are the same under either decoding); greedy answers' coordinate error (metres, episode
@@ -350,7 +351,8 @@ def evaluate_policy(
     whether it snapped to the teacher's target), for paired comparisons of two policies on the same
     decisions. `frontiers_only` snaps answers among a decision's frontiers only (`sft.frontier_targets`,
     as the agent snaps them without `decision.snap_to_objects`). `tenths`: how the digit after each
-    point is chosen (`decision.tenths`)."""
+    point is chosen (`decision.tenths`). `progress`, when not empty, labels a progress bar of the
+    decisions decoded (hundreds of held-out decisions take minutes on a CPU)."""
     if not samples:
         return {"n": 0}
     forced = teacher_forced if teacher_forced is not None else teacher_forced_scores(module, samples, batch_size)
@@ -364,8 +366,10 @@ def evaluate_policy(
     errors: list[float] = []
     snap_gaps: list[float] = []  # how far each answer is from the entity it snaps to
     parsed = matched = with_target = in_top3 = with_scores = same_kind = 0
+    bar = tqdm(total=len(samples), desc=progress, unit="decision", disable=not progress, leave=False)
     for start in range(0, len(samples), batch_size):
         chunk = list(samples[start : start + batch_size])
+        bar.update(len(chunk))
         batch = prompt(chunk, module.selector).to(module.lm.device)
         gen = module.generate(module.embed(batch), batch.attention_mask, max_new_tokens=max_new_tokens,
                               constrained=constrained, integer_digits=integer_digits, tenths=tenths)  # fmt: skip
@@ -397,6 +401,7 @@ def evaluate_policy(
                     top3 = snapped in np.argsort(-np.asarray(sample.scene.scores), kind="stable")[:3]
                     in_top3 += int(top3)
                     line["in_teacher_top3"] = float(top3)
+    bar.close()
     module.train(was_training)
     nan = None  # JSON has no NaN: a score with nothing to average is null
     return {
@@ -434,6 +439,7 @@ def score_both_decodings(
     records: dict[str, list[dict[str, Any]]] | None = None,
     frontiers_only: bool = False,
     tenths: str = DecisionConfig.tenths,
+    progress: bool = False,
 ) -> dict[str, dict[str, float | None]]:
     """Held-out scores under free greedy decoding and under the coordinate grammar: the first says
     whether the LM writes the answer format itself, the second what the agent gets with
@@ -450,6 +456,7 @@ def score_both_decodings(
             teacher_forced=forced,
             frontiers_only=frontiers_only,
             tenths=tenths,
+            progress=f"held-out decisions, {decoding}" if progress else "",
         )
         for decoding in (FREE, GRAMMAR)
     }
@@ -707,7 +714,7 @@ def train_sft(
     decisions: dict[str, list[dict[str, Any]]] = {}
     by_decoding = (
         score_both_decodings(
-            unwrapped, val, cfg.val_batch_size, decisions, frontiers_only=cfg.frontier_targets, tenths=cfg.val_tenths
+            unwrapped, val, cfg.val_batch_size, decisions, cfg.frontier_targets, cfg.val_tenths, cfg.progress
         )
         if evaluate and main
         else {}
@@ -719,6 +726,7 @@ def train_sft(
         train_scores = evaluate_policy(
             unwrapped, [train[i] for i in sorted(pick)], cfg.val_batch_size,
             frontiers_only=cfg.frontier_targets, tenths=cfg.val_tenths,
+            progress="training decisions" if cfg.progress else "",
         )  # fmt: skip
     final = out / "final"
     if main:
