@@ -825,7 +825,8 @@ def train_sft_samples_command(
     sets: Sets = None,
     data_dir: DataDir = None,
 ) -> None:
-    """Collect SFT samples: the teacher's decisions in its successful train episodes (resumable; a larger
+    """Collect SFT samples: the teacher's decisions in its successful train episodes, on
+    reproduce.sft_episodes_per_home of them per home where the preset sets it (resumable; a larger
     --episodes or --samples extends a collection)."""
     from softnav.policy.agents import resolve_encoder_dir
     from softnav.teacher.collect_sft import collect_sft_samples, sft_benchmark

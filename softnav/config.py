@@ -49,7 +49,7 @@ _SHARED_PARTS = {"sft": ("lm", "lora", "projector", "prompt", "selector"), "base
 # counts that must be positive in every command: refused when the config loads, before any work
 _POSITIVE_COUNTS = ("sim.max_steps", "eval.episodes_per_split", "eval.workers")
 # counts where 0 means "none set" (no cap; the benchmark's own episodes)
-_COUNTS = ("reproduce.sft_samples", "reproduce.sft_episodes_per_home")
+_NON_NEGATIVE_COUNTS = ("reproduce.sft_samples", "reproduce.sft_episodes_per_home")
 
 
 @dataclass
@@ -141,7 +141,7 @@ class Config:
             value = getattr(getattr(self, section), key)
             if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
                 raise ConfigError(f"{where}: {name} = {value!r}; expected a positive integer")
-        for name in _COUNTS:
+        for name in _NON_NEGATIVE_COUNTS:
             section, key = name.split(".")
             value = getattr(getattr(self, section), key)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
