@@ -136,16 +136,13 @@ class Config:
         for name_a, a, name_b, b in pairs:
             if a != b:
                 raise ConfigError(f"{where}: {name_a} = {a} but {name_b} = {b}; they must be equal")
-        for name in _POSITIVE_COUNTS:
-            section, key = name.split(".")
-            value = getattr(getattr(self, section), key)
-            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-                raise ConfigError(f"{where}: {name} = {value!r}; expected a positive integer")
-        for name in _NON_NEGATIVE_COUNTS:
-            section, key = name.split(".")
-            value = getattr(getattr(self, section), key)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ConfigError(f"{where}: {name} = {value!r}; expected an integer >= 0")
+        for names, least, expected in ((_POSITIVE_COUNTS, 1, "a positive integer"),
+                                       (_NON_NEGATIVE_COUNTS, 0, "an integer >= 0")):  # fmt: skip
+            for name in names:
+                section, key = name.split(".")
+                value = getattr(getattr(self, section), key)
+                if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                    raise ConfigError(f"{where}: {name} = {value!r}; expected {expected}")
         fbeta = self.encoder_training.decision_fbeta
         if not isinstance(fbeta, (int, float)) or not 0.0 <= fbeta < float("inf"):
             raise ConfigError(f"{where}: encoder_training.decision_fbeta = {fbeta!r}; expected a number >= 0")

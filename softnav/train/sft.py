@@ -369,7 +369,6 @@ def evaluate_policy(
     bar = tqdm(total=len(samples), desc=progress, unit="decision", disable=not progress, leave=False)
     for start in range(0, len(samples), batch_size):
         chunk = list(samples[start : start + batch_size])
-        bar.update(len(chunk))
         batch = prompt(chunk, module.selector).to(module.lm.device)
         gen = module.generate(module.embed(batch), batch.attention_mask, max_new_tokens=max_new_tokens,
                               constrained=constrained, integer_digits=integer_digits, tenths=tenths)  # fmt: skip
@@ -401,6 +400,7 @@ def evaluate_policy(
                     top3 = snapped in np.argsort(-np.asarray(sample.scene.scores), kind="stable")[:3]
                     in_top3 += int(top3)
                     line["in_teacher_top3"] = float(top3)
+        bar.update(len(chunk))  # after the chunk is decoded, so the bar counts work done
     bar.close()
     module.train(was_training)
     nan = None  # JSON has no NaN: a score with nothing to average is null
