@@ -52,7 +52,7 @@ def main() -> None:
         parser.error(f"EPISODES {args.episodes}: expected 1 to {available} (split {args.split}'s episodes)")
     collect_sft_samples(
         cfg, args.preset, args.sets, data_dir, resolve_encoder_dir(args.encoder, "ENCODER"), args.samples_out,
-        target_samples=10**9, workers=args.workers, episodes=args.episodes, split=args.split,
+        target_samples=0, workers=args.workers, episodes=args.episodes, split=args.split,
     )  # fmt: skip
     result = {
         "split": args.split,

@@ -844,7 +844,7 @@ def train_sft_samples_command(
         where = sft_benchmark(cfg, sets or [], _data_dir(cfg, data_dir))
         report = collect_sft_samples(
             where.cfg, preset, where.overrides, where.data_dir, encoder_dir, out,
-            target_samples=samples or cfg.reproduce.sft_samples or None, workers=workers, episodes=episodes,
+            target_samples=samples or cfg.reproduce.sft_samples, workers=workers, episodes=episodes,
         )  # fmt: skip
     except ValueError as err:
         _fail(str(err))

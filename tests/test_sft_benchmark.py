@@ -1,5 +1,6 @@
 """Where the SFT teacher plays: the benchmark's own train episodes, or more of them on the same homes
-(`reproduce.sft_episodes_per_home`), and a collection without a cap plays every one."""
+(`reproduce.sft_episodes_per_home`); a collection without a cap plays every one, and one under a cap
+draws on every home alike."""
 
 from __future__ import annotations
 
@@ -12,7 +13,8 @@ from conftest import MICRO_OVERRIDES
 
 from softnav._configbase import ConfigError
 from softnav.config import load_config
-from softnav.sim.benchmark import load_episodes
+from softnav.sim.benchmark import ensure_benchmark, load_episodes
+from softnav.teacher.collect import in_rounds
 from softnav.teacher.collect_sft import collect_sft_samples, sft_benchmark
 from softnav.teacher.sft_samples import completed_episodes
 
@@ -62,9 +64,34 @@ def test_more_episodes_per_home_extend_the_benchmark_beside_it_and_keep_its_own(
     # with no cap, the teacher plays every train episode of the larger benchmark
     root = write_random_checkpoint(tmp_path / "ckpt", cfg)
     report = collect_sft_samples(where.cfg, "micro", where.overrides, where.data_dir, root / "encoder",
-                                 tmp_path / "samples", target_samples=None, progress=False)  # fmt: skip
+                                 tmp_path / "samples", target_samples=0, progress=False)  # fmt: skip
     assert set(completed_episodes(tmp_path / "samples")) == set(_episodes(where.data_dir, "train"))
     assert report.episodes_run == len(_episodes(where.data_dir, "train")) == 4
+
+
+def test_a_capped_collection_plays_the_homes_in_rounds(tmp_path):
+    overrides = ["dataset.homes={train: 3, val_seen: 1, val_seen_synonyms: 1, val_unseen: 1}",
+                 "dataset.episodes_per_home=2", "reproduce.sft_teacher=privileged"]  # fmt: skip
+    cfg = load_config("micro", overrides, seed=0)
+    data_dir = ensure_benchmark(tmp_path / "benchmark", cfg, progress=False)
+    train = load_episodes(data_dir, "train")
+    rounds = [e.episode_id for e in in_rounds(train)]
+    homes = sorted({e.scene_id for e in train})
+    assert len(homes) == 3 and [e.scene_id for e in in_rounds(train)] == homes + homes
+    root = write_random_checkpoint(tmp_path / "ckpt", cfg)
+    out = tmp_path / "samples"
+    first = collect_sft_samples(cfg, "micro", overrides, data_dir, root / "encoder", out, target_samples=1,
+                                progress=False)  # fmt: skip
+    assert first.samples >= 1
+    # extending the cap by one sample plays the next episode of the rounds: another home's, not the
+    # first home's second episode
+    more = collect_sft_samples(cfg, "micro", overrides, data_dir, root / "encoder", out,
+                               target_samples=first.samples + 1, progress=False)  # fmt: skip
+    done = set(completed_episodes(out))
+    assert done == set(rounds[: len(done)]) and len(done) >= 2 and more.episodes_run >= 1
+    with pytest.raises(ValueError, match="0 for no cap"):
+        collect_sft_samples(cfg, "micro", overrides, data_dir, root / "encoder", out, target_samples=-1,
+                            progress=False)  # fmt: skip
 
 
 def test_more_episodes_of_a_released_dataset_are_refused(tmp_path):

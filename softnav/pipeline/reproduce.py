@@ -163,7 +163,7 @@ class Reproduction(ReproductionSetup):
         where = sft_benchmark(self.cfg, self.overrides, self.data_dir, progress=self.progress)
         report = collect_sft_samples(
             where.cfg, self.preset, where.overrides, where.data_dir, self.encoder_dir, self.sft_samples_dir,
-            target_samples=self.sft_samples or None, workers=self.workers, progress=self.progress,
+            target_samples=self.sft_samples, workers=self.workers, progress=self.progress,
         )  # fmt: skip
         if report.samples == 0:
             raise RuntimeError("the 3d-policy teacher succeeded in no train episode: no SFT samples to train on")

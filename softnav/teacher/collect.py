@@ -123,23 +123,27 @@ def strategy_for(index: int, strategies: tuple[str, ...] | list[str]) -> str:
 
 
 def choose_episodes(episodes: list[EpisodeSpec], n: int | None) -> list[EpisodeSpec]:
-    """`n` episodes spread over every home (one per home in turn), then grouped home by home so
+    """`n` episodes spread over every home (`in_rounds`' first `n`), then grouped home by home so
     each worker builds a home once."""
     if n is not None and n <= 0:
         raise ValueError(f"collect episodes {n}: expected a positive number")
+    if n is not None and n > len(episodes):
+        raise ValueError(f"collect episodes {n}: the split has only {len(episodes)} episodes")
+    picked = in_rounds(episodes)[:n]
+    order = {e.episode_id: i for i, e in enumerate(episodes)}
+    return sorted(picked, key=lambda e: (e.scene_id, order[e.episode_id]))
+
+
+def in_rounds(episodes: list[EpisodeSpec]) -> list[EpisodeSpec]:
+    """Every home's first episode, then every home's second, and so on (homes sorted by id): a
+    collection that stops at a sample cap has then drawn on every home alike, not only on the homes
+    whose ids sort first. Episodes keep their order within a home."""
     by_scene: dict[str, list[EpisodeSpec]] = {}
     for e in episodes:
         by_scene.setdefault(e.scene_id, []).append(e)
-    queues = [list(v) for _, v in sorted(by_scene.items())]
-    picked: list[EpisodeSpec] = []
-    while any(queues) and (n is None or len(picked) < n):
-        for queue in queues:
-            if queue and (n is None or len(picked) < n):
-                picked.append(queue.pop(0))
-    if n is not None and n > len(picked):
-        raise ValueError(f"collect episodes {n}: the split has only {len(picked)} episodes")
-    order = {e.episode_id: i for i, e in enumerate(episodes)}
-    return sorted(picked, key=lambda e: (e.scene_id, order[e.episode_id]))
+    queues = [v for _, v in sorted(by_scene.items())]
+    depth = max((len(q) for q in queues), default=0)
+    return [q[i] for i in range(depth) for q in queues if i < len(q)]
 
 
 _STATE: dict[str, Any] = {}

@@ -10,7 +10,10 @@ recorder keeps what the SoftNav policy will see at that step: the encoder's `Sce
 embedding, the agent's pose and the episode frame; and the teacher's target as the label, with
 its kind and its row among the entities. Episodes that fail are run to the end and their
 decisions dropped (only successes teach), but they are marked done so a resumed collection does
-not run them again. Collection stops once `target_samples` samples are written.
+not run them again. Collection stops once `target_samples` samples are written; under such a cap
+the episodes are played in rounds over the homes (`in_rounds`), so the samples come from every train
+home alike rather than from the homes that sort first (at the price of building a home per episode:
+0.4-0.7 s for a tiny home; without a cap every episode is played, home by home).
 
 Privileged only in that success is read from the simulator's metrics to filter episodes.
 """
@@ -42,7 +45,7 @@ from softnav.policy.scene_encoding import ViewEncoder, as_view_encoder
 from softnav.sim.benchmark import default_data_dir, ensure_benchmark, is_released_dataset, load_episodes
 from softnav.sim.env import make_env
 from softnav.sim.renderers import choose_renderer
-from softnav.teacher.collect import choose_episodes, ordered_in_workers, seed_episode
+from softnav.teacher.collect import choose_episodes, in_rounds, ordered_in_workers, seed_episode
 from softnav.teacher.privileged import TeacherAgent
 from softnav.teacher.sft_samples import MANIFEST, SFTSample, SFTSampleWriter
 from softnav.types import Decision, EpisodeSpec, Frame, Pose
@@ -242,32 +245,32 @@ def sft_benchmark(cfg: Config, overrides: Sequence[str], data_dir: Path, progres
 
 def collect_sft_samples(
     cfg: Config, preset: str, overrides: list[str], data_dir: Path, encoder_dir: Path, out_dir: Path,
-    target_samples: int | None, workers: int = 1, progress: bool = True, episodes: int | None = None,
+    target_samples: int, workers: int = 1, progress: bool = True, episodes: int | None = None,
     split: str = "train",
 ) -> SFTCollectReport:  # fmt: skip
-    """Collect (or resume) until `out_dir` holds at least `target_samples` samples (None: no cap)
-    or train runs out.
+    """Collect (or resume) until `out_dir` holds at least `target_samples` samples (0: no cap, as in
+    `reproduce.sft_samples`) or train runs out.
 
     `episodes` limits the run to that many train episodes spread over every home (`choose_episodes`),
     so that a collection that stops early still covers every home; a later call with more extends it.
     `split`: the teacher's decisions on another split's episodes (the same `episodes` that `softnav
     eval --episodes` plays), to measure how often a policy agrees with them there; never to train on.
     """
-    if target_samples is not None and target_samples <= 0:
-        raise ValueError(f"target_samples {target_samples}: expected a positive number, or None for no cap")
-    cap = float("inf") if target_samples is None else target_samples
+    if target_samples < 0:
+        raise ValueError(f"target_samples {target_samples}: expected a positive number, or 0 for no cap")
+    capped = target_samples > 0
+    cap = target_samples if capped else float("inf")
     check_sft_teacher(cfg.reproduce.sft_teacher)  # here, not in a worker
     choose_renderer(cfg.sim.renderer)  # here, once, before any worker: says which; `gl` unavailable fails now
     provenance = {"teacher": cfg.reproduce.sft_teacher, "teacher_settings": teacher_settings(cfg), "split": split,
                   "encoder": directory_digest(encoder_dir)}  # fmt: skip
     writer = SFTSampleWriter(out_dir, provenance=provenance)
     have = samples_on_disk(Path(out_dir))
-    chosen = [e.episode_id for e in choose_episodes(load_episodes(Path(data_dir), split), episodes)]
-    todo = [eid for eid in chosen if not writer.is_complete(eid)]
+    chosen = choose_episodes(load_episodes(Path(data_dir), split), episodes)
+    todo = [e.episode_id for e in (in_rounds(chosen) if capped else chosen) if not writer.is_complete(e.episode_id)]
     job = SFTCollectJob(preset=preset, overrides=tuple(overrides), seed=cfg.seed, data_dir=str(data_dir),
                         encoder_dir=str(encoder_dir), workers=workers, split=split)  # fmt: skip
     # without a cap the bar counts episodes: how many samples they will give is not known ahead
-    capped = target_samples is not None
     bar = tqdm(
         total=target_samples if capped else len(todo), initial=min(have, target_samples) if capped else 0,
         desc="SFT samples" if capped else "SFT episodes", disable=not progress,
