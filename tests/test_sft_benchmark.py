@@ -16,7 +16,7 @@ from softnav.config import load_config
 from softnav.sim.benchmark import ensure_benchmark, load_episodes
 from softnav.teacher.collect import in_rounds
 from softnav.teacher.collect_sft import collect_sft_samples, sft_benchmark
-from softnav.teacher.sft_samples import completed_episodes
+from softnav.teacher.sft_samples import completed_episodes, load_sft_samples
 
 
 def _episodes(data_dir, split):
@@ -87,8 +87,12 @@ def test_a_capped_collection_plays_the_homes_in_rounds(tmp_path):
     # first home's second episode
     more = collect_sft_samples(cfg, "micro", overrides, data_dir, root / "encoder", out,
                                target_samples=first.samples + 1, progress=False)  # fmt: skip
-    done = set(completed_episodes(out))
-    assert done == set(rounds[: len(done)]) and len(done) >= 2 and more.episodes_run >= 1
+    done = completed_episodes(out)  # in write order
+    assert done == rounds[: len(done)] and len(done) >= 2 and more.episodes_run >= 1
+    # loaded, the pool is home by home whatever the order of play: what trains on it depends only on
+    # which episodes it holds
+    loaded = [(s.scene_id, s.episode_id) for s in load_sft_samples(out)]
+    assert loaded == sorted(loaded) and {e for _, e in loaded} <= set(done)
     with pytest.raises(ValueError, match="0 for no cap"):
         collect_sft_samples(cfg, "micro", overrides, data_dir, root / "encoder", out, target_samples=-1,
                             progress=False)  # fmt: skip

@@ -104,6 +104,20 @@ def test_writer_resumes_and_drops_a_torn_shard(tmp_path):
         _same(a, b)
 
 
+def test_a_pool_loads_home_by_home_whatever_order_it_was_written_in(tmp_path):
+    rng = np.random.default_rng(0)
+    # written in rounds over two homes, a released dataset's numeric ids among them
+    played = [("b", "10"), ("a", "ep-2"), ("b", "9"), ("a", "ep-10")]
+    samples = [make_sample(rng, episode, scene, step) for scene, episode in played for step in (0, 1)]
+    assert _write(tmp_path, samples) == [e for _, e in played]
+    loaded = load_sft_samples(tmp_path)
+    assert [(s.scene_id, s.episode_id, s.step) for s in loaded] == [
+        ("a", "ep-2", 0), ("a", "ep-2", 1), ("a", "ep-10", 0), ("a", "ep-10", 1),
+        ("b", "9", 0), ("b", "9", 1), ("b", "10", 0), ("b", "10", 1),
+    ]  # fmt: skip
+    assert completed_episodes(tmp_path) == [e for _, e in played]  # the manifest keeps write order
+
+
 def test_a_pool_keeps_its_provenance_and_refuses_samples_collected_otherwise(tmp_path):
     samples = make_samples(n_scenes=1, per_scene=2)  # one episode, ep-0-0
     teacher = {"teacher": "3d-policy", "teacher_settings": {"recogniser_threshold": 0.5}, "encoder": "ab12"}

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -353,13 +354,25 @@ def _load_shard(directory: Path, shard: dict[str, Any], dims: dict[str, Any]) ->
 
 
 def load_sft_samples(directory: str | Path) -> list[SFTSample]:
-    """All samples listed in the manifest, in write order; any problem names the file and key."""
+    """All samples listed in the manifest, home by home and episode by episode (`episode_order`),
+    each episode's decisions in the order they were made; any problem names the file and key.
+
+    Not in write order: a collection under a cap plays its homes in rounds, and one extended with
+    more episodes appends them at the end, yet a study's training subset and SFT's batches should
+    depend only on which episodes a pool holds."""
     directory = Path(directory)
     manifest = _read_manifest(directory)
     samples: list[SFTSample] = []
     for shard in manifest["shards"]:
         samples.extend(_load_shard(directory, shard, manifest["dims"]))
-    return samples
+    return sorted(samples, key=lambda s: episode_order(s.scene_id, s.episode_id))  # stable: decisions keep theirs
+
+
+def episode_order(scene_id: str, episode_id: str) -> tuple[str, tuple[str | int, ...]]:
+    """Sort key of an episode: its home, then its id with digit runs read as numbers (`"9"` before
+    `"10"`, as released datasets number their episodes)."""
+    parts = re.split(r"(\d+)", episode_id)  # text at even positions, digits at odd ones: always comparable
+    return scene_id, tuple(int(t) if i % 2 else t for i, t in enumerate(parts))
 
 
 def completed_episodes(directory: str | Path) -> list[str]:
