@@ -30,6 +30,8 @@ def test_the_config_digest_leaves_out_counts_and_keeps_what_changes_an_episode()
     base = config_digest(load_config("micro"))
     assert config_digest(load_config("micro", ["eval.workers=1", "eval.episodes_per_split=7"])) == base
     assert config_digest(load_config("micro", ["reproduce.sft_samples=3"])) == base
+    # how SFT trains: what it trained is in the checkpoint's digest
+    assert config_digest(load_config("micro", ["sft.lora_lr=0.001", "sft.epochs=2"])) == base
     assert config_digest(load_config("micro", ["sim.max_steps=299"])) != base
     assert config_digest(load_config("micro", ["eval.recogniser_threshold=0.6"])) != base
     assert config_digest(load_config("micro", seed=1)) == base  # the seed is a field of its own

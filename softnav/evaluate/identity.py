@@ -23,7 +23,8 @@ from softnav.sim.episode_files import content_path
 # Settings that cannot change an episode's line: how many episodes and processes, what the
 # reproduction distils, the preset's name (its values are in the digest), the seed (its own field),
 # where the episodes run (a process pool and Ray write the same lines), how multi-goal episodes are
-# generated (the benchmark digest covers the episode files they make), how an image-goal map is fitted.
+# generated (the benchmark digest covers the episode files they make), how an image-goal map is fitted,
+# how SFT trains (a recipe change in a preset leaves every untrained agent's results resumable).
 NOT_OUTCOME = (
     "preset",
     "seed",
@@ -36,7 +37,7 @@ NOT_OUTCOME = (
     "multigoal",
     "image_goal",  # how an image-goal map is fitted: the map itself is in the checkpoint's digest
     "eval.scene_encoder",  # a path: the encoder it names is in the checkpoint's digest
-    "sft.lora_forward",  # how SFT computed its products: the weights it trained are in the checkpoint's digest
+    "sft",  # how SFT trains: the weights it trained are in the checkpoint's digest, and evaluation reads no sft.*
 )
 
 
