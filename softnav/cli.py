@@ -992,10 +992,11 @@ def study_table_command(
         _fail(str(err))
         return
     typer.echo("\n".join(study_table(loaded)))
+    # on stderr: the table on stdout is what the docs redirect into a file
     if figure is not None:
-        typer.echo(f"figure written to {plot_scaling(loaded, figure, references)}")
+        typer.echo(f"figure written to {plot_scaling(loaded, figure, references)}", err=True)
     if curves is not None:
-        typer.echo(f"training curves written to {plot_training_curves(named_curves, curves)}")
+        typer.echo(f"training curves written to {plot_training_curves(named_curves, curves)}", err=True)
 
 
 def _token(cfg: Config, token_file: Path | None) -> str:

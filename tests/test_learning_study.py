@@ -11,7 +11,9 @@ import pytest
 import torch
 from _train_helpers import make_base_lm, make_samples, one_thread, tiny_sft_config
 from safetensors.torch import load_file
+from typer.testing import CliRunner
 
+from softnav.cli import app
 from softnav.pipeline.learning_study import (
     compare_point_errors,
     compare_points,
@@ -169,6 +171,11 @@ def test_the_table_and_the_figure_show_every_point(base_lm, pool, tmp_path) -> N
     copy.write_text((tmp_path / "n4" / "study.json").read_text())
     with pytest.raises(FileNotFoundError, match="carries no training curve"):
         training_curve(copy.parent)
+    # the command's stdout is the table alone (the docs redirect it into a file); what it wrote, on stderr
+    args = ["study-table", str(tmp_path / "n4"), str(tmp_path / "n12"), "--curves", str(tmp_path / "cli.png")]
+    shown = CliRunner().invoke(app, args)
+    assert shown.exit_code == 0, shown.output
+    assert shown.stdout.splitlines() == rows and "cli.png" in shown.stderr and (tmp_path / "cli.png").is_file()
 
 
 def _record(n: int, agreement: float, train_seed: int | None = None, epochs: int = 6) -> dict:
