@@ -47,10 +47,10 @@ decision:
   snap_to_objects: false
 # SFT at 5x the paper's projector rate (25x its LoRA rate) with a short warmup: the projector and
 # LoRA start from random and zero on a 3M-parameter LM. At 4,800 samples a peak rate of 5e-4 learned
-# the teacher's choice in three runs of three, 1e-3 in one of four. Six epochs (the paper's): two
-# agreed on 51 % but missed the 1.0 m median error (1.17 m) and underfit the training decisions
-# (docs/results-learning-study.md, docs/deviations.md §14); the paper preset keeps the paper's
-# recipe. Written as decimals: YAML reads 5e-4 as a string.
+# the teacher's choice in three runs of three, 1e-3 in one of four. Six epochs (the paper's): on
+# this preset's data they agreed with the teacher on 77 % of held-out decisions (0.60 m), two on
+# 51 % (1.17 m, underfitting) (docs/results-learning-study.md, docs/deviations.md §14); the paper
+# preset keeps the paper's recipe. Written as decimals: YAML reads 5e-4 as a string.
 sft:
   projector_lr: 0.0005
   lora_lr: 0.0005
