@@ -219,6 +219,7 @@ class Config:
 ADDED_LATER: dict[str, Any] = {
     "encoder_training.relabel_fraction": 0.0,
     "eval.geodesic_tolerance": 0.05,
+    "eval.reserve_steps": 0,
     "sim.scenes_dir": "",  # the scan settings change nothing for generated homes
     "sim.scan_floor_tolerance": 0.1,
     "sim.scan_step_height": 0.1,

@@ -153,6 +153,51 @@ def test_an_exhausted_home_sends_the_agent_to_the_best_scoring_object(text: Text
         StopRule(exhausted="explore")
 
 
+def test_a_budget_down_to_the_reserve_sends_the_agent_to_the_best_scoring_object(text: TextEncoder) -> None:
+    """Frontiers left, no object accepted: with `reserve_steps` steps or fewer left the agents take
+    the best-object choice (3d-policy, encoder recogniser); above the reserve, with the reserve off,
+    with a budget not known (a robot's) or under `rescue`, they explore on."""
+    encoder = _encoder(text, decision_bias=-20.0)  # the decision head says "frontier": nothing is accepted
+    view = _view(3, 5)
+    best = int(np.argmax(read_heads(encoder, view).grounding_probs))
+    for steps_left, reserve, exhausted, takes_object in (
+        (60, 60, "best-object", True),
+        (10, 60, "best-object", True),
+        (61, 60, "best-object", False),
+        (10, 0, "best-object", False),
+        (None, 60, "best-object", False),
+        (10, 60, "rescue", False),
+    ):
+        budget_view = dataclasses.replace(view, steps_left=steps_left)
+        rule = StopRule(1.0, 0.0, exhausted, reserve_steps=reserve)
+        decision = ThreeDPolicyAgent(encoder, rule).decide(budget_view)
+        found = EncoderRecogniser(encoder, rule).find_goal(budget_view)
+        if takes_object:
+            assert decision.kind == OBJECT and decision.stop_at_target and not decision.rescue
+            assert decision.entity_id == view.objects[best].object_id and found is view.objects[best]
+        else:
+            assert decision.kind == FRONTIER and not decision.stop_at_target and found is None
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match=r"reserve_steps .*: expected a whole number of steps >= 0"):
+            StopRule(reserve_steps=bad)  # type: ignore[arg-type]
+
+
+def test_the_reserve_is_read_from_eval_and_named_in_lines_only_when_set() -> None:
+    from softnav.config import Config
+    from softnav.policy.agents import stop_rule
+
+    cfg = Config()
+    assert stop_rule(cfg.eval).reserve_steps == 0
+    before = cfg.digest()
+    cfg.eval.reserve_steps = 80
+    assert stop_rule(cfg.eval).reserve_steps == 80 and cfg.digest() != before  # a run with it is another run
+    record = {"agent": "3d-policy", "extra": {"recogniser": "encoder-heads", "recogniser_threshold": 0.5,
+                                             "naming_threshold": 0.0, "exhausted": "best-object"}}  # fmt: skip
+    assert "reserve_steps" not in agent_label(record)
+    record["extra"]["reserve_steps"] = 80
+    assert "reserve_steps=80" in agent_label(record)
+
+
 def test_recogniser_follows_the_same_stop_rule(text: TextEncoder) -> None:
     view = _view(3, 6)
     encoder = _encoder(text, decision_bias=20.0)
@@ -175,6 +220,9 @@ def test_policy_runs_an_episode_encoding_once_per_decision(micro_benchmark, text
     original = encoder.encode_features
     encoder.encode_features = lambda *a, **k: calls.append(1) or original(*a, **k)  # type: ignore[method-assign]
     agent = ThreeDPolicyAgent(encoder, MTU3D_RULE)
+    budgets = []  # what each decision's view says of the step budget
+    decide = agent.decide
+    agent.decide = lambda view: budgets.append((view.step, view.steps_left)) or decide(view)  # type: ignore[method-assign]
     assert not any(p.requires_grad for p in encoder.parameters()) and not encoder.training
     env = NavEnv(cfg.sim, SceneStore(data_dir / "homes", cfg.sim))
     episode = load_episodes(data_dir, "val_seen")[0]
@@ -182,6 +230,7 @@ def test_policy_runs_an_episode_encoding_once_per_decision(micro_benchmark, text
     counters, trace = run_decision_agent(env, agent, episode, protocol, cfg.mapping, cfg.sim.camera_height)
     assert 1 <= counters["decisions"] <= 3 and len(trace.targets) == counters["decisions"]
     assert len(calls) == sum(not d.rescue for d in trace.targets)
+    assert budgets and all(step + left == cfg.sim.max_steps for step, left in budgets)  # one sub-task: its steps
     metrics = env.get_metrics()
     assert 0.0 <= metrics["spl"] <= metrics["success"] <= 1.0
 

@@ -240,8 +240,11 @@ def _stop_rule(cfg: Config) -> tuple[Any, dict[str, Any]]:
     try:
         rule = stop_rule(cfg.eval)
     except ValueError as err:
-        raise AgentError(f"eval.recogniser_threshold / eval.naming_threshold: {err}") from None
-    return rule, {"recogniser_threshold": grounding, "naming_threshold": naming, "exhausted": cfg.eval.exhausted}
+        raise AgentError(f"eval.recogniser_threshold / eval.naming_threshold / eval.reserve_steps: {err}") from None
+    extra = {"recogniser_threshold": grounding, "naming_threshold": naming, "exhausted": cfg.eval.exhausted}
+    if cfg.eval.reserve_steps:  # recorded when set: every line before the setting ran without it
+        extra["reserve_steps"] = cfg.eval.reserve_steps
+    return rule, extra
 
 
 def check_exhausted(cfg: Config) -> None:

@@ -23,6 +23,10 @@ class EvalConfig:
     # encoder recogniser, 3d-policy: no frontier left and no object passes the stop rule → "best-object"
     # (go to the object the rule scores best and stop there) | "rescue" (the paper's; docs/deviations.md §17)
     exhausted: str = "best-object"
+    # encoder recogniser, 3d-policy, SoftNav's encoder stop: with this many steps or fewer left in the
+    # budget and no object accepted, take the `exhausted` choice although frontiers are left (an
+    # episode that would time out gets one try); 0 = off (docs/deviations.md §17)
+    reserve_steps: int = 0
     # 3d-policy: frontier score = frontier-head logit - this x metres to the frontier; 0 = MTU3D's argmax
     # (chosen on held-out train homes: docs/deviations.md §5)
     frontier_distance_weight: float = 0.0

@@ -46,7 +46,7 @@ def split_rank(split: str) -> tuple[int, str]:
 
 
 _PAPER_GUARDRAIL = DecisionConfig().ratio  # every LM line before its ratio was recorded ran with it
-_RULE_KEYS = ("recogniser_threshold", "naming_threshold", "exhausted", "frontier_distance_weight")
+_RULE_KEYS = ("recogniser_threshold", "naming_threshold", "exhausted", "reserve_steps", "frontier_distance_weight")
 _RULE_DEFAULTS = {name: getattr(EvalConfig(), name) for name in _RULE_KEYS}
 # a 3d-policy line written before a setting existed ran with this value (MTU3D's rule throughout),
 # whatever the default is now
@@ -54,10 +54,12 @@ _RULE_BEFORE_KEY = {
     "recogniser_threshold": 0.0,
     "naming_threshold": 0.0,
     "exhausted": "rescue",
+    "reserve_steps": 0,
     "frontier_distance_weight": 0.0,
 }
-# an encoder recogniser's line from before `exhausted` existed rescued in an exhausted home
-_RECOGNISER_BEFORE_KEY = {"exhausted": "rescue"}
+# an encoder recogniser's line from before `exhausted` existed rescued in an exhausted home; none
+# written before `reserve_steps` had a reserve
+_RECOGNISER_BEFORE_KEY = {"exhausted": "rescue", "reserve_steps": 0}
 
 
 def agent_label(record: Mapping[str, Any]) -> str:

@@ -15,6 +15,8 @@ head names it the instruction's category. When no frontier is left and the rule 
 object of the bank, the rule's `exhausted` setting says what follows: go to the object it scores
 best and stop there (`best-object`, the default), or the protocol's rescue (`rescue`, MTU3D's
 and the paper's), which in a home already explored stops in place (docs/deviations.md §17).
+With `reserve_steps` set, the same best object is taken once the step budget runs that low,
+frontiers left or not: an episode that would time out gets one try (off by default).
 
 They use the encoder through the `ViewEncoder` seam (`policy.scene_encoding`); this project's
 `SceneEncoder` is adapted there, any other encoder that implements the seam works as it is.
@@ -119,11 +121,17 @@ class StopRule:
     its thresholds) and stops there, since a lifelong agent's later sub-tasks start in a home it
     has already explored, where a rescue finds nothing new and stops in place; `rescue` is the
     protocol's rescue (`exhausted_index`).
+
+    `reserve_steps` > 0: with that many steps or fewer left in the budget (`AgentView.steps_left`)
+    and no object accepted, the `best-object` choice is taken although frontiers are left, since
+    exploring on can only end in a timeout, which never succeeds; a view that does not know its
+    budget (a robot's) never triggers it, nor does `rescue`.
     """
 
     min_grounding: float = 0.5
     min_naming: float = 0.0
     exhausted: str = BEST_OBJECT
+    reserve_steps: int = 0
 
     def __post_init__(self) -> None:
         for name in ("min_grounding", "min_naming"):
@@ -132,6 +140,13 @@ class StopRule:
                 raise ValueError(f"stop rule {name} {value!r}: expected a probability in [0, 1]")
         if self.exhausted not in EXHAUSTED:
             raise ValueError(f"stop rule exhausted {self.exhausted!r}: expected one of {', '.join(EXHAUSTED)}")
+        if isinstance(self.reserve_steps, bool) or not isinstance(self.reserve_steps, int) or self.reserve_steps < 0:
+            raise ValueError(f"stop rule reserve_steps {self.reserve_steps!r}: expected a whole number of steps >= 0")
+
+    def out_of_budget(self, view: AgentView) -> bool:
+        """Whether `view`'s budget is down to the reserve (never when the reserve is 0 or the budget
+        is not known)."""
+        return self.reserve_steps > 0 and view.steps_left is not None and view.steps_left <= self.reserve_steps
 
     def check(self, encoder: ViewEncoder) -> None:
         if self.min_naming > 0 and not encoder.vocabulary:
@@ -192,16 +207,25 @@ class StopRule:
 
     def decide(self, encoder: ViewEncoder, heads: HeadReadout, view: AgentView) -> Decision | None:
         """The rule's part of a decision: the accepted goal object (drive there and stop); with no
-        frontier left, what `exhausted` says (an object, or the rescue); None: explore a frontier."""
-        goal = self.goal_index(encoder, heads, goal_name(encoder, view)) if view.objects else None
+        frontier left, what `exhausted` says (an object, or the rescue), and with the budget down to
+        the reserve its object; None: explore a frontier."""
+        goal = self.fallback_goal(encoder, heads, view)
         if goal is not None:
             return object_decision(view.objects[goal], float(view.position[1]))
         if view.frontiers:
             return None
-        fallback = self.exhausted_index(encoder, heads, goal_name(encoder, view)) if view.objects else None
-        if fallback is None:
-            return rescue_decision(view.position)
-        return object_decision(view.objects[fallback], float(view.position[1]))
+        return rescue_decision(view.position)
+
+    def fallback_goal(self, encoder: ViewEncoder, heads: HeadReadout, view: AgentView) -> int | None:
+        """The object to go to and stop at: the accepted goal, else, with no frontier left or the
+        budget down to the reserve, the `exhausted` choice; None: explore on (or rescue)."""
+        if not view.objects:
+            return None
+        instruction = goal_name(encoder, view)
+        goal = self.goal_index(encoder, heads, instruction)
+        if goal is None and (not view.frontiers or self.out_of_budget(view)):
+            goal = self.exhausted_index(encoder, heads, instruction)
+        return goal
 
 
 class ThreeDPolicyAgent:
@@ -262,14 +286,16 @@ class ThreeDPolicySettings(Protocol):
     recogniser_threshold: float
     naming_threshold: float
     exhausted: str
+    reserve_steps: int
     frontier_distance_weight: float
 
 
 def stop_rule(settings: ThreeDPolicySettings) -> StopRule:
     """The encoder agents' shared stop rule from the `eval.*` settings."""
     return StopRule(
-        min_grounding=settings.recogniser_threshold, min_naming=settings.naming_threshold, exhausted=settings.exhausted
-    )
+        min_grounding=settings.recogniser_threshold, min_naming=settings.naming_threshold,
+        exhausted=settings.exhausted, reserve_steps=settings.reserve_steps,
+    )  # fmt: skip
 
 
 def three_d_policy(encoder: ViewEncoder | SceneEncoder, settings: ThreeDPolicySettings) -> ThreeDPolicyAgent:
@@ -280,8 +306,9 @@ def three_d_policy(encoder: ViewEncoder | SceneEncoder, settings: ThreeDPolicySe
 
 class EncoderRecogniser:
     """The goal is the object the `StopRule` accepts (frontier baselines with learned recognition);
-    with no frontier left in the view, the object the rule's `exhausted` setting names, if any (the
-    frontier agent would otherwise rescue, as the 3d-policy would)."""
+    with no frontier left in the view, or the budget down to the rule's reserve, the object the
+    rule's `exhausted` setting names, if any (the frontier agent would otherwise rescue, as the
+    3d-policy would)."""
 
     def __init__(self, encoder: ViewEncoder | SceneEncoder, stop_rule: StopRule | None = None) -> None:
         self.encoder = as_view_encoder(encoder)
@@ -298,7 +325,5 @@ class EncoderRecogniser:
             return None
         heads = self.stop_rule.read(self.encoder, view)
         self.last_readout = heads
-        goal = self.stop_rule.goal_index(self.encoder, heads, goal_name(self.encoder, view))
-        if goal is None and not view.frontiers:
-            goal = self.stop_rule.exhausted_index(self.encoder, heads, goal_name(self.encoder, view))
+        goal = self.stop_rule.fallback_goal(self.encoder, heads, view)
         return None if goal is None else view.objects[goal]

@@ -104,6 +104,7 @@ class AgentView:
     recent_frames: list[Frame]  # the frames of this decision's look-around
     subtask: int = 0  # which sub-task of a multi-goal episode is running
     goal_image: np.ndarray | None = None  # an image goal's view (H x W x 3 uint8), when the sub-task has one
+    steps_left: int | None = None  # steps left in the sub-task's budget; None: not known (a robot)
 
 
 class DecisionAgent(Protocol):
@@ -253,6 +254,7 @@ class Observed:
     goal: str | None = None  # the goal as the task gives it (`objectgoal`); None: the episode's category
     subtask: int = 0  # the running sub-task of a multi-goal episode
     goal_image: np.ndarray | None = None  # the image goal's view (`instance_imagegoal`), if any
+    steps_left: int | None = None  # steps left in the running sub-task's budget; None: not known
 
 
 @dataclass
@@ -348,6 +350,7 @@ def decision_loop(
             recent_frames=recent,
             subtask=last.subtask,
             goal_image=last.goal_image,
+            steps_left=last.steps_left,
         )
         started = clock()
         decision = agent.decide(view)
@@ -401,7 +404,7 @@ def observed(obs: Observations, env: NavigationEnv) -> Observed:
     frame = frame_from_observations(obs, env.hfov) if "depth" in obs else None
     return Observed(
         np.asarray(obs["pose"]), env.steps, env.episode_over, frame, obs.get("objectgoal"),
-        int(obs.get("subtask", 0)), obs.get("instance_imagegoal"),
+        int(obs.get("subtask", 0)), obs.get("instance_imagegoal"), env.steps_left,
     )  # fmt: skip
 
 

@@ -268,6 +268,11 @@ class NavEnv:
         return self._steps
 
     @property
+    def steps_left(self) -> int:
+        """Steps left in the running sub-task's budget (`sim.max_steps` per sub-task)."""
+        return max(0, self.sim.max_steps - self._subtask_steps)
+
+    @property
     def hfov(self) -> float:
         return self.intrinsics.hfov
 

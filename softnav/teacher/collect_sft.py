@@ -153,6 +153,8 @@ def teacher_settings(cfg: Config) -> dict[str, Any]:
     if cfg.reproduce.sft_teacher == "privileged":
         return {}
     stop = {f"stop_{key}": value for key, value in dataclasses.asdict(stop_rule(cfg.eval)).items()}  # as built
+    if not stop.get("stop_reserve_steps"):  # off, as every pool collected before the setting: they still match
+        stop.pop("stop_reserve_steps", None)
     if cfg.reproduce.sft_teacher == "3d-policy":
         return {**stop, "frontier_distance_weight": cfg.eval.frontier_distance_weight}
     return {**stop, "guardrail_ratio": cfg.decision.ratio, "guardrail_ratio_floor": cfg.decision.ratio_floor}
