@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from softnav.checkpoint_parts import ENCODER_DIR, POLICY_DIR
-from softnav.config import Config
+from softnav.config import ADDED_LATER, Config
 from softnav.errors import SoftNavError
 from softnav.evaluate.variants import AGENTS, ENCODER, FRONTIER, SOFTNAV, STEP, TEACHER, variant
 from softnav.policy.baselines import FrontierAgent, RandomAgent
@@ -242,7 +242,7 @@ def _stop_rule(cfg: Config) -> tuple[Any, dict[str, Any]]:
     except ValueError as err:
         raise AgentError(f"eval.recogniser_threshold / eval.naming_threshold / eval.reserve_steps: {err}") from None
     extra = {"recogniser_threshold": grounding, "naming_threshold": naming, "exhausted": cfg.eval.exhausted}
-    if cfg.eval.reserve_steps:  # recorded when set: every line before the setting ran without it
+    if cfg.eval.reserve_steps != ADDED_LATER["eval.reserve_steps"]:  # every line before the setting ran at that value
         extra["reserve_steps"] = cfg.eval.reserve_steps
     return rule, extra
 

@@ -32,7 +32,7 @@ import torch
 from tqdm import tqdm
 
 from softnav._configbase import ConfigError
-from softnav.config import Config
+from softnav.config import ADDED_LATER, Config
 from softnav.encoders.scene import SceneEncoder
 from softnav.encoders.visual import FrameMemory, VisualStream
 from softnav.persistence import directory_digest
@@ -153,8 +153,8 @@ def teacher_settings(cfg: Config) -> dict[str, Any]:
     if cfg.reproduce.sft_teacher == "privileged":
         return {}
     stop = {f"stop_{key}": value for key, value in dataclasses.asdict(stop_rule(cfg.eval)).items()}  # as built
-    if not stop.get("stop_reserve_steps"):  # off, as every pool collected before the setting: they still match
-        stop.pop("stop_reserve_steps", None)
+    if stop.get("stop_reserve_steps") == ADDED_LATER["eval.reserve_steps"]:  # as every pool before it: still matches
+        stop.pop("stop_reserve_steps")
     if cfg.reproduce.sft_teacher == "3d-policy":
         return {**stop, "frontier_distance_weight": cfg.eval.frontier_distance_weight}
     return {**stop, "guardrail_ratio": cfg.decision.ratio, "guardrail_ratio_floor": cfg.decision.ratio_floor}
